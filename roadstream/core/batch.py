@@ -1,0 +1,105 @@
+"""The data unit of the stream graph: a columnar batch.
+
+A batch holds ``n`` samples: ``t_ns`` (int64 nanoseconds, non-decreasing) and named
+float64 columns of the same length. Batches are immutable by convention: stages must
+return new arrays rather than write into the ones they received (the conformance
+suite checks this), so one batch can fan out to several consumers without copies.
+
+>>> import numpy as np
+>>> b = Batch(np.array([0, 10_000_000]), {"acc_sprung": np.array([0.1, 0.2])})
+>>> len(b), b.columns
+(2, ('acc_sprung',))
+>>> Batch.concat([b, b.slice(1, 2)]).t_ns.tolist()
+[0, 10000000, 10000000]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+__all__ = ["Batch", "BatchError"]
+
+
+class BatchError(ValueError):
+    """A batch is malformed (columns of different lengths, wrong dtypes)."""
+
+
+@dataclass(frozen=True)
+class Batch:
+    t_ns: np.ndarray
+    data: Mapping[str, np.ndarray] = field(default_factory=dict)
+    meta: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t_ns)
+        if t.ndim != 1:
+            raise BatchError(f"batch: t_ns must be 1-D, got shape {t.shape}")
+        if t.dtype != np.int64:
+            if t.size and not np.issubdtype(t.dtype, np.integer):
+                raise BatchError(f"batch: t_ns must be integer nanoseconds, got dtype {t.dtype}")
+            t = t.astype(np.int64)
+        cols: dict[str, np.ndarray] = {}
+        for name, col in self.data.items():
+            a = np.asarray(col)
+            if a.dtype.kind not in "fiub":
+                raise BatchError(f"batch: column {name!r} must be numeric, got dtype {a.dtype}")
+            if a.shape[:1] != t.shape:
+                raise BatchError(f"batch: column {name!r} has {a.shape[:1]} rows, t_ns has {t.shape[0]}")
+            cols[name] = a
+        object.__setattr__(self, "t_ns", t)
+        object.__setattr__(self, "data", cols)
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.data[name]
+        except KeyError:
+            raise KeyError(f"batch has no column {name!r}; columns: {sorted(self.data)}") from None
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.data
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return tuple(self.data)
+
+    @classmethod
+    def empty(cls, columns: Iterable[str] = ()) -> "Batch":
+        return cls(np.zeros(0, np.int64), {c: np.zeros(0) for c in columns})
+
+    def slice(self, start: int, stop: int) -> "Batch":
+        return Batch(self.t_ns[start:stop], {k: v[start:stop] for k, v in self.data.items()}, self.meta)
+
+    def with_columns(self, **cols: np.ndarray) -> "Batch":
+        merged = dict(self.data)
+        merged.update(cols)
+        return Batch(self.t_ns, merged, self.meta)
+
+    def select(self, names: Iterable[str]) -> "Batch":
+        return Batch(self.t_ns, {n: self[n] for n in names}, self.meta)
+
+    @staticmethod
+    def concat(batches: Iterable["Batch"]) -> "Batch":
+        items = [b for b in batches]
+        if not items:
+            return Batch.empty()
+        names = items[0].columns
+        for b in items[1:]:
+            if b.columns != names:
+                raise BatchError(f"batch concat: columns differ: {names} vs {b.columns}")
+        return Batch(
+            np.concatenate([b.t_ns for b in items]),
+            {n: np.concatenate([b.data[n] for b in items]) for n in names},
+            items[-1].meta,
+        )
+
+    def equals(self, other: "Batch") -> bool:
+        """Bit-identical equality of times and columns (NaN equals NaN)."""
+        if self.columns != other.columns or not np.array_equal(self.t_ns, other.t_ns):
+            return False
+        return all(np.array_equal(self.data[k], other.data[k], equal_nan=True) for k in self.columns)
