@@ -1,0 +1,34 @@
+"""Built-in stages: ``plugin name -> "module:Class"``, imported lazily (python-can's BACKENDS).
+
+Add a stage with one line. A name whose module does not import yet is listed by
+``roadstream plugins`` as unavailable (with the import error) and rejected by the
+graph validator with that error.
+"""
+
+BUILTIN_PLUGINS: dict[str, str] = {
+    # sources
+    "synthetic": "plugins.synthetic:SyntheticSource",
+    "mcap_source": "plugins.mcap_source:McapSource",
+    "zenoh_source": "plugins.zenoh_source:ZenohSource",
+    "can_source": "plugins.can_source:CanSource",
+    "csv_source": "plugins.csv_source:CsvSource",
+    # operators
+    "resampler": "plugins.resampler:Resampler",
+    "narx": "plugins.narx:Narx",
+    "pasckf": "plugins.pasckf:Pasckf",
+    "sckf": "plugins.sckf:Sckf",
+    "arbiter": "plugins.arbiter:Arbiter",
+    "segments": "plugins.segments:SegmentAnalysis",
+    # sinks
+    "mcap_sink": "plugins.mcap_sink:McapSink",
+    "zenoh_sink": "plugins.zenoh_sink:ZenohSink",
+    # small stages for wiring, tests and the conformance suite
+    "passthrough": "plugins.passthrough:Passthrough",
+    "testing.counter": "plugins.testing:CounterSource",
+    "testing.gain": "plugins.testing:Gain",
+    "testing.running_sum": "plugins.testing:RunningSum",
+    "testing.iir": "plugins.testing:Iir",
+    "testing.merge": "plugins.testing:Merge",
+    "testing.collect": "plugins.testing:Collect",
+    "testing.fail": "plugins.testing:FailAfter",
+}

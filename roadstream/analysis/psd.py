@@ -1,0 +1,141 @@
+"""Displacement power spectral density of a road profile in spatial frequency.
+
+Symbols:
+
+    y(x)     profile elevation on a uniform distance grid, spacing dx      (m)
+    n        spatial frequency                                              (cycles/m)
+    Gd(n)    one-sided displacement PSD, integral_0^inf Gd dn = var(y)     (m^2/(cycles/m) = m^3)
+
+Gd is estimated with Welch's method (scipy.signal.welch): Hann-windowed segments with 50 %
+overlap, each detrended (linear by default: a road profile wanders like integrated noise),
+one-sided density scaling, sampling rate 1/dx samples per metre. The ISO 8608 class fit
+(roadstream.analysis.iso8608) builds on this PSD.
+
+A signal sampled in time (distance(t), elevation(t)) is mapped onto a uniform distance grid
+with resample_to_distance before any spatial analysis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["Psd", "displacement_psd", "resample_to_distance", "DEFAULT_WELCH_SEGMENT_M"]
+
+#: Default Welch segment length (m): 0.01 cycles/m resolution, so the lowest bin of the
+#: default ISO fit band (0.05 cycles/m) is bin 5, clear of the window's leakage from DC.
+DEFAULT_WELCH_SEGMENT_M = 100.0
+
+
+@dataclass(frozen=True)
+class Psd:
+    """One-sided displacement PSD: frequencies n (cycles/m) and density g (m^3).
+
+    nperseg and noverlap record the Welch segmentation (samples), window the taper.
+
+    >>> p = displacement_psd(np.random.default_rng(0).normal(size=4000), 0.05)
+    >>> p.n.shape == p.g.shape, p.nperseg
+    (True, 2000)
+    """
+
+    n: np.ndarray
+    g: np.ndarray
+    dx: float
+    nperseg: int
+    noverlap: int
+    n_segments: int
+    window: str
+
+
+def _check_profile(elevation: np.ndarray, dx: float) -> np.ndarray:
+    if not (np.isfinite(dx) and dx > 0):
+        raise ValueError(f"sample interval dx must be a positive finite number of metres, got {dx!r}")
+    y = np.asarray(elevation, dtype=float)
+    if y.ndim != 1:
+        raise ValueError(f"elevation must be one-dimensional, got shape {y.shape}")
+    if y.size < 8:
+        raise ValueError(f"elevation needs at least 8 samples for a PSD, got {y.size}")
+    bad = np.flatnonzero(~np.isfinite(y))
+    if bad.size:
+        raise ValueError(f"elevation has a non-finite value {y[bad[0]]!r} at index {bad[0]}")
+    return y
+
+
+def displacement_psd(
+    elevation: np.ndarray,
+    dx: float,
+    segment_m: float | None = None,
+    detrend: Literal["linear", "constant"] = "linear",
+) -> Psd:
+    """Welch estimate of the one-sided displacement PSD Gd(n) of a uniformly sampled profile.
+
+    segment_m is the Welch segment length in metres (default DEFAULT_WELCH_SEGMENT_M, or the
+    whole record when it is shorter). Segments overlap by 50 %, Hann window.
+
+    >>> x = np.arange(0, 400, 0.05)
+    >>> p = displacement_psd(0.01 * np.sin(2 * np.pi * 0.5 * x), 0.05)
+    >>> round(float(np.trapezoid(p.g, p.n)), 6)  # variance of a 1 cm sine: 5e-5 m^2
+    5e-05
+    """
+    y = _check_profile(elevation, dx)
+    seg = DEFAULT_WELCH_SEGMENT_M if segment_m is None else float(segment_m)
+    if not (np.isfinite(seg) and seg > 0):
+        raise ValueError(f"segment_m must be a positive number of metres, got {segment_m!r}")
+    nperseg = min(max(int(round(seg / dx)), 8), y.size)
+    noverlap = nperseg // 2
+    n, g = signal.welch(
+        y,
+        fs=1.0 / dx,
+        window="hann",
+        nperseg=nperseg,
+        noverlap=noverlap,
+        detrend=detrend,
+        scaling="density",
+        return_onesided=True,
+    )
+    n_segments = 1 + (y.size - nperseg) // (nperseg - noverlap)
+    return Psd(n=n, g=g, dx=float(dx), nperseg=nperseg, noverlap=noverlap, n_segments=n_segments, window="hann")
+
+
+def resample_to_distance(
+    distance: np.ndarray, values: np.ndarray, dx: float, name: str = "values"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map a time series (distance(t), values(t)) onto the uniform grid distance[0] + k dx.
+
+    Distance must be non-decreasing (the car may stop); samples taken while standing
+    still (equal distance) are averaged into one. Linear interpolation between samples.
+
+    >>> grid, y = resample_to_distance(np.array([0.0, 1.0, 1.0, 3.0]), np.array([0.0, 1.0, 3.0, 4.0]), 0.5)
+    >>> grid.tolist(), y.tolist()
+    ([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0], [0.0, 1.0, 2.0, 2.5, 3.0, 3.5, 4.0])
+    """
+    if not (np.isfinite(dx) and dx > 0):
+        raise ValueError(f"grid spacing dx must be a positive finite number of metres, got {dx!r}")
+    d = np.asarray(distance, dtype=float)
+    v = np.asarray(values, dtype=float)
+    if d.ndim != 1 or d.shape != v.shape:
+        raise ValueError(f"distance and {name} must be 1-D of equal length, got {d.shape} and {v.shape}")
+    if d.size < 2:
+        raise ValueError(f"need at least 2 samples to resample, got {d.size}")
+    for label, arr in (("distance", d), (name, v)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            raise ValueError(f"{label} has a non-finite value {arr[bad[0]]!r} at index {bad[0]}")
+    steps = np.diff(d)
+    back = np.flatnonzero(steps < 0)
+    if back.size:
+        i = int(back[0])
+        raise ValueError(f"distance decreases at index {i + 1}: {d[i]!r} -> {d[i + 1]!r} m")
+    # Collapse standing-still runs to their mean value so the abscissa is strictly increasing.
+    starts = np.concatenate([[0], np.flatnonzero(steps > 0) + 1])
+    counts = np.diff(np.concatenate([starts, [d.size]]))
+    d_u = d[starts]
+    v_u = np.add.reduceat(v, starts) / counts
+    if d_u.size < 2:
+        raise ValueError(f"distance does not advance (all samples at {d[0]!r} m)")
+    n_pts = int(np.floor((d_u[-1] - d_u[0]) / dx + 1e-9)) + 1
+    grid = d_u[0] + dx * np.arange(n_pts)
+    return grid, np.interp(grid, d_u, v_u)

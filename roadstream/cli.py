@@ -1,0 +1,158 @@
+"""The ``roadstream`` command line.
+
+Exit codes: 0 success, 2 bad input (unknown scenario, malformed file, invalid graph),
+1 internal failure. Errors print one line naming what was wrong; no traceback unless
+``ROADSTREAM_DEBUG=1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class UsageError(ValueError):
+    """Bad command-line input."""
+
+
+def _positive(kind: type = float) -> Callable[[str], float]:
+    def conv(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+        return value
+    return conv
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .io.drive_mcap import write_drive
+    from .scenarios import custom_scenario, get_scenario, simulate
+
+    sc = custom_scenario(args.route, args.speed or 36.0) if args.route else get_scenario(args.scenario)
+    if args.speed and not args.route:
+        sc = sc.with_(speeds_kmh=(float(args.speed),))
+    if args.noise is not None:
+        sc = sc.with_(noise_sigma=float(args.noise))
+    if args.bias:
+        sc = sc.with_(bias=float(args.bias))
+    drive = simulate(sc, seed=args.seed, duration_s=args.duration)
+    fmt = args.format or _format_from_suffix(args.out)
+    if fmt == "mcap":
+        n = write_drive(drive, args.out, truth=not args.no_truth)
+    else:
+        from .io.can_io import write_can_log  # CAN log formats share the DBC
+
+        n = write_can_log(drive, args.out, dbc=args.dbc)
+    print(f"simulated {sc.name}: {drive.duration_s:.2f} s, {drive.truth['distance'][-1]:.1f} m, seed {args.seed} "
+          f"-> {args.out} ({n} messages)")
+    return EXIT_OK
+
+
+def _format_from_suffix(path: str) -> str:
+    suffix = Path(path).suffix.lower()
+    return {".mcap": "mcap", ".asc": "asc", ".blf": "blf", ".log": "candump"}.get(suffix, "mcap")
+
+
+def cmd_iri(args: argparse.Namespace) -> int:
+    from .analysis.iri import iri_segments
+    from .io.profile import read_profile
+
+    distance, elevation = read_profile(args.profile)
+    print("start_m,end_m,iri_m_per_km")
+    for start, end, iri in iri_segments(distance, elevation, segment_length=args.segment):
+        print(f"{start:.3f},{end:.3f},{iri:.4f}")
+    return EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    summary = write_report(args.mcap, args.out)
+    print(summary)
+    return EXIT_OK
+
+
+def _core(name: str) -> Callable[..., int]:
+    from .core import commands
+
+    return getattr(commands, name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="roadstream", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--version", action="version", version=f"roadstream {__import__('roadstream').__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="simulate a drive (scenario P1-P6) and write it as MCAP or a CAN log")
+    s.add_argument("--scenario", default="P2", help="P1, P2, P3-20, P3-30, P3-50, P3-70, P4, P5, P6-P1, P6-P2")
+    s.add_argument("--route", help="custom route instead of a scenario, e.g. 'A:100,C:200' (class:metres)")
+    s.add_argument("--speed", type=_positive(), help="speed in km/h (overrides the scenario's)")
+    s.add_argument("--noise", type=float, help="accelerometer noise sigma, m/s^2")
+    s.add_argument("--bias", type=float, default=0.0, help="accelerometer bias, m/s^2")
+    s.add_argument("--out", required=True, help="output file (.mcap, .asc, .blf, .log)")
+    s.add_argument("--format", choices=["mcap", "asc", "blf", "candump"], help="default: from the file suffix")
+    s.add_argument("--dbc", help="DBC for CAN formats (default: the packaged vehicle.dbc)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--duration", type=_positive(), help="seconds (truncates or extends the route)")
+    s.add_argument("--no-truth", action="store_true", help="omit /truth/road")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("iri", help="standard IRI per segment of a two-column profile file (distance m, elevation m)")
+    s.add_argument("profile")
+    s.add_argument("--segment", type=_positive(), default=100.0, help="segment length, m")
+    s.set_defaults(func=cmd_iri)
+
+    s = sub.add_parser("report", help="metrics and plots of an MCAP file's estimates against its truth")
+    s.add_argument("mcap")
+    s.add_argument("--out", required=True, help="output directory")
+    s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("run", help="run a graph file")
+    s.add_argument("graph")
+    s.add_argument("--watch", action="store_true", help="hot-swap stages when the graph or plugin files change")
+    s.add_argument("--duration", type=_positive(), help="stop after this many seconds of stream time")
+    s.add_argument("--fast", action="store_true", help="as fast as possible instead of realtime")
+    s.add_argument("--vehicle-id")
+    s.set_defaults(func=lambda a: _core("cmd_run")(a.graph, watch=a.watch, duration=a.duration,
+                                                   fast=a.fast or None, vehicle_id=a.vehicle_id))
+
+    s = sub.add_parser("graph", help="validate a graph file and draw it as text")
+    s.add_argument("graph")
+    s.set_defaults(func=lambda a: _core("cmd_graph")(a.graph))
+
+    s = sub.add_parser("plugins", help="list the registered stages and their parameters")
+    s.set_defaults(func=lambda a: _core("cmd_plugins")())
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError, KeyError) as exc:
+        if os.environ.get("ROADSTREAM_DEBUG"):
+            raise
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"roadstream {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # noqa: BLE001 - last line of defence, reported as internal
+        if os.environ.get("ROADSTREAM_DEBUG"):
+            raise
+        print(f"roadstream {args.command}: internal error: {type(exc).__name__}: {exc} "
+              f"(set ROADSTREAM_DEBUG=1 for a traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

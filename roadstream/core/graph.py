@@ -1,0 +1,408 @@
+"""The graph file: load it safely, check it against the JSON Schema, then check its meaning.
+
+``load_graph`` turns YAML into a :class:`GraphSpec` (schema errors, overrides, relative
+paths resolved against the graph's folder). ``compile_graph`` turns a spec into a
+:class:`GraphPlan` -- plugin classes resolved, params built, ports wired and typed, a
+topological order -- without opening anything. Every error is a :class:`GraphError` that
+names the stage, the field and the value.
+
+Example graph (see ``config/`` for complete ones)::
+
+    # yaml-language-server: $schema=../roadstream/schemas/graph.schema.json
+    version: 1
+    vehicle: {id: car1, params: vehicle.yaml}
+    clock: fast
+    stages:
+      - {id: src, plugin: testing.counter, params: {n: 100}}
+      - id: smooth
+        plugin: testing.iir
+        params: {alpha: 0.2}
+        inputs: {in: {from: src.out, queue_size: 8, policy: drop_oldest}}
+      - {id: sink, plugin: testing.collect, inputs: {in: smooth.out}}
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import jsonschema
+import yaml
+
+from .errors import GraphError, ParamError, PluginError
+from .params import build_params
+from .registry import local_file_of, resolve
+from .stage import VARIADIC, Stage, ports_compatible
+
+__all__ = [
+    "InputSpec", "StageSpec", "ZenohSettings", "GraphSpec", "StagePlan", "GraphPlan",
+    "graph_schema", "load_graph", "parse_graph", "compile_graph", "validate_graph_file", "draw_graph",
+    "apply_overrides",
+]
+
+DEFAULT_QUEUE_SIZE = 16
+
+
+@lru_cache(maxsize=1)
+def graph_schema() -> dict[str, Any]:
+    """The JSON Schema of graph files (``roadstream/schemas/graph.schema.json``)."""
+    text = resources.files("roadstream").joinpath("schemas/graph.schema.json").read_text(encoding="utf-8")
+    return json.loads(text)
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """One input port: ``port`` of this stage is fed from ``stage.src_port`` through a bounded queue."""
+
+    port: str
+    stage: str
+    src_port: str
+    queue_size: int = DEFAULT_QUEUE_SIZE
+    policy: str = "block"  # "block" or "drop_oldest"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    id: str
+    plugin: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+    inputs: tuple[InputSpec, ...] = ()
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """The graph's ``zenoh`` section (see :mod:`roadstream.io.zenoh_session`)."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    scouting_multicast: bool = False
+    tls: Mapping[str, Any] = field(default_factory=dict)
+    status_period_s: float = 1.0
+    control: bool = True
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """A parsed, schema-valid graph file (not yet checked for meaning: see :func:`compile_graph`)."""
+
+    stages: tuple[StageSpec, ...]
+    version: int = 1
+    vehicle_id: str = "vehicle"
+    vehicle_params: Path | None = None
+    clock: str = "realtime"
+    batch_live_ms: int = 10
+    batch_replay_samples: int = 1000
+    zenoh: ZenohSettings | None = None
+    on_stage_error: str = "stop"
+    max_restarts: int = 3
+    path: Path | None = None
+    base_dir: Path = field(default_factory=Path.cwd)
+
+    def stage(self, stage_id: str) -> StageSpec:
+        for s in self.stages:
+            if s.id == stage_id:
+                return s
+        raise KeyError(stage_id)
+
+    @property
+    def name(self) -> str:
+        return str(self.path) if self.path else "<graph>"
+
+    def settings_key(self) -> tuple[Any, ...]:
+        """The graph-level settings a hot swap cannot change (they need a restart)."""
+        return (self.vehicle_id, self.vehicle_params, self.clock, self.batch_live_ms, self.batch_replay_samples,
+                self.zenoh)
+
+
+@dataclass
+class StagePlan:
+    """A stage ready to build: its class, built params, typed ports and role."""
+
+    spec: StageSpec
+    cls: type[Stage]
+    params: Any
+    in_ports: dict[str, str]
+    out_ports: dict[str, str]
+    local_file: Path | None = None
+
+    @property
+    def role(self) -> str:
+        return "source" if not self.in_ports else ("sink" if not self.out_ports else "operator")
+
+
+@dataclass
+class GraphPlan:
+    """A validated graph: stages in topological order (file order breaks ties)."""
+
+    spec: GraphSpec
+    stages: dict[str, StagePlan]
+    order: list[str]
+
+    def edges(self) -> Iterable[tuple[str, InputSpec]]:
+        for sid in self.order:
+            for inp in self.stages[sid].spec.inputs:
+                yield sid, inp
+
+    def local_files(self) -> list[Path]:
+        return sorted({p.local_file for p in self.stages.values() if p.local_file is not None})
+
+
+# ---- loading -----------------------------------------------------------------------------------
+def _schema_error_message(err: jsonschema.ValidationError, data: Any, name: str) -> str:
+    path = list(err.absolute_path)
+    value = err.instance
+    prefix = name
+    if len(path) >= 2 and path[0] == "stages" and isinstance(path[1], int):
+        stages = data.get("stages") or []
+        sid = stages[path[1]].get("id") if isinstance(stages[path[1]], Mapping) else None
+        prefix = f"{name}: stage {sid!r}" if sid else f"{name}: stages[{path[1]}]"
+        path = path[2:]
+    where = ".".join(str(p) for p in path) or "(top level)"
+    msg = err.message
+    if err.validator == "additionalProperties":
+        return f"{prefix}: field {where!r}: {msg}"
+    if err.validator == "oneOf" and isinstance(value, (str, Mapping)):
+        msg = "expected 'stage.port' or {from: 'stage.port', queue_size: N, policy: block|drop_oldest}"
+    return f"{prefix}: field {where!r} = {value!r}: {msg}"
+
+
+def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = None) -> GraphSpec:
+    """Check ``data`` (a mapping from YAML) against the schema and build a :class:`GraphSpec`."""
+    name = str(path) if path else "graph"
+    base_dir = (base_dir or (path.parent if path else Path.cwd())).resolve()
+    if not isinstance(data, Mapping):
+        raise GraphError(f"{name}: the top level must be a mapping, got {type(data).__name__}")
+    validator = jsonschema.Draft202012Validator(graph_schema())
+    errors = sorted(validator.iter_errors(data), key=lambda e: (len(list(e.absolute_path)), str(e.absolute_path)))
+    if errors:
+        best = jsonschema.exceptions.best_match(errors)
+        raise GraphError(_schema_error_message(best, data, name))
+
+    stages = []
+    for raw in data["stages"]:
+        inputs = []
+        for port, src in (raw.get("inputs") or {}).items():
+            if isinstance(src, str):
+                src = {"from": src}
+            st, _, sp = src["from"].partition(".")
+            inputs.append(InputSpec(port, st, sp, int(src.get("queue_size", DEFAULT_QUEUE_SIZE)),
+                                    src.get("policy", "block")))
+        stages.append(StageSpec(raw["id"], raw["plugin"], dict(raw.get("params") or {}), tuple(inputs)))
+
+    vehicle = data.get("vehicle") or {}
+    vparams = vehicle.get("params")
+    vpath = None
+    if vparams is not None:
+        vpath = Path(vparams).expanduser()
+        vpath = (vpath if vpath.is_absolute() else base_dir / vpath).resolve()
+    batch = data.get("batch") or {}
+    zenoh = None
+    if data.get("zenoh") is not None:
+        z = data["zenoh"]
+        tls = {}
+        for k, v in (z.get("tls") or {}).items():
+            if isinstance(v, str):
+                p = Path(v).expanduser()
+                v = str(p if p.is_absolute() else (base_dir / p).resolve())
+            tls[k] = v
+        zenoh = ZenohSettings(z.get("mode", "peer"), tuple(z.get("listen", ())), tuple(z.get("connect", ())),
+                              bool(z.get("scouting_multicast", False)), tls,
+                              float(z.get("status_period_s", 1.0)), bool(z.get("control", True)))
+    return GraphSpec(
+        stages=tuple(stages),
+        version=int(data["version"]),
+        vehicle_id=str(vehicle.get("id", "vehicle")),
+        vehicle_params=vpath,
+        clock=data.get("clock", "realtime"),
+        batch_live_ms=int(batch.get("live_ms", 10)),
+        batch_replay_samples=int(batch.get("replay_samples", 1000)),
+        zenoh=zenoh,
+        on_stage_error=data.get("on_stage_error", "stop"),
+        max_restarts=int(data.get("max_restarts", 3)),
+        path=path,
+        base_dir=base_dir,
+    )
+
+
+def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str] | None) -> GraphSpec:
+    """Override stage params: ``{"stage.param": value}`` or ``["stage.param=value", ...]`` (YAML values)."""
+    if not overrides:
+        return spec
+    items: list[tuple[str, Any]] = []
+    if isinstance(overrides, Mapping):
+        items = list(overrides.items())
+    else:
+        for text in overrides:
+            key, sep, value = text.partition("=")
+            if not sep:
+                raise GraphError(f"override {text!r}: expected 'stage.param=value'")
+            try:
+                items.append((key.strip(), yaml.safe_load(value)))
+            except yaml.YAMLError as exc:
+                raise GraphError(f"override {text!r}: value is not valid YAML: {exc}") from None
+    stages = {s.id: s for s in spec.stages}
+    for key, value in items:
+        sid, _, param = key.partition(".")
+        if sid not in stages or not param:
+            raise GraphError(f"override {key!r}: unknown stage {sid!r}; stages: {sorted(stages)}")
+        s = stages[sid]
+        stages[sid] = replace(s, params={**s.params, param: value})
+    return replace(spec, stages=tuple(stages[s.id] for s in spec.stages))
+
+
+def load_graph(path: str | Path, *, fast: bool | None = None, vehicle_id: str | None = None,
+               overrides: Mapping[str, Any] | Iterable[str] | None = None, text: str | None = None) -> GraphSpec:
+    """Read a graph file (``yaml.safe_load``), validate it against the schema, apply CLI overrides."""
+    path = Path(path).expanduser().resolve()
+    if text is None:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise GraphError(f"{path}: cannot read graph file: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise GraphError(f"{path}: invalid YAML: {exc}") from None
+    spec = parse_graph(data, path.parent, path)
+    if fast is not None:
+        spec = replace(spec, clock="fast" if fast else "realtime")
+    if vehicle_id is not None:
+        spec = replace(spec, vehicle_id=vehicle_id)
+    return apply_overrides(spec, overrides)
+
+
+# ---- meaning -----------------------------------------------------------------------------------
+def _find_cycle(ids: list[str], deps: dict[str, list[str]]) -> list[str]:
+    color: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        color[n] = 1
+        stack.append(n)
+        for m in deps[n]:
+            if color.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if color.get(m) is None:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        color[n] = 2
+        return None
+
+    for n in ids:
+        if color.get(n) is None:
+            found = visit(n)
+            if found:
+                return found
+    return []
+
+
+def compile_graph(spec: GraphSpec) -> GraphPlan:
+    """Check the graph's meaning; open nothing. Raises :class:`GraphError` naming stage, field and value."""
+    name = spec.name
+    if spec.vehicle_params is not None and not spec.vehicle_params.is_file():
+        raise GraphError(f"{name}: field 'vehicle.params' = {str(spec.vehicle_params)!r}: file does not exist")
+    seen: set[str] = set()
+    for s in spec.stages:
+        if s.id in seen:
+            raise GraphError(f"{name}: stage {s.id!r}: field 'id' = {s.id!r} is used twice")
+        seen.add(s.id)
+
+    plans: dict[str, StagePlan] = {}
+    for s in spec.stages:
+        try:
+            cls = resolve(s.plugin, spec.base_dir)
+        except PluginError as exc:
+            raise GraphError(f"{name}: stage {s.id!r}: field 'plugin' = {s.plugin!r}: {exc}") from None
+        try:
+            params = build_params(cls.Params, s.params, s.id, spec.base_dir)
+        except ParamError as exc:
+            raise ParamError(f"{name}: {exc}") from None
+        try:
+            ins, outs = cls.ports(params)
+        except Exception as exc:
+            raise GraphError(f"{name}: stage {s.id!r}: plugin {s.plugin!r} cannot list its ports: {exc}") from None
+        plans[s.id] = StagePlan(s, cls, params, ins, outs, local_file_of(s.plugin, spec.base_dir))
+
+    for s in spec.stages:
+        p = plans[s.id]
+        if not p.in_ports and s.inputs:
+            raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' = {[i.port for i in s.inputs]}: "
+                             f"plugin {s.plugin!r} is a source and takes no inputs")
+        for inp in s.inputs:
+            field_name = f"inputs.{inp.port}"
+            value = f"{inp.stage}.{inp.src_port}"
+            if inp.port not in p.in_ports and VARIADIC not in p.in_ports:
+                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r}: plugin {s.plugin!r} has no input "
+                                 f"port {inp.port!r}; ports: {sorted(p.in_ports)}")
+            if inp.stage not in plans:
+                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r} comes from unknown "
+                                 f"stage {inp.stage!r}; known: {sorted(plans)}")
+            src = plans[inp.stage]
+            if inp.src_port not in src.out_ports:
+                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: stage "
+                                 f"{inp.stage!r} ({src.spec.plugin}) has no output port {inp.src_port!r}; "
+                                 f"ports: {sorted(src.out_ports)}")
+            out_type = src.out_ports[inp.src_port]
+            in_type = p.in_ports.get(inp.port, p.in_ports.get(VARIADIC, "any"))
+            if not ports_compatible(out_type, in_type):
+                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: port type mismatch: "
+                                 f"{value} is {out_type!r}, {s.id}.{inp.port} expects {in_type!r}")
+        if p.in_ports and not s.inputs:
+            raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' is empty: plugin {s.plugin!r} needs "
+                             f"{sorted(p.in_ports)}")
+
+    ids = [s.id for s in spec.stages]
+    deps = {s.id: [i.stage for i in s.inputs] for s in spec.stages}
+    cycle = _find_cycle(ids, deps)
+    if cycle:
+        # deps point downstream -> upstream; show the data flow direction
+        flow = list(reversed(cycle))
+        raise GraphError(f"{name}: stage {flow[0]!r}: field 'inputs': cycle {' -> '.join(flow)}")
+    order: list[str] = []
+    placed: set[str] = set()
+    while len(order) < len(ids):
+        for sid in ids:
+            if sid not in placed and all(d in placed for d in deps[sid]):
+                order.append(sid)
+                placed.add(sid)
+                break
+    return GraphPlan(spec, plans, order)
+
+
+def validate_graph_file(path: str | Path, **kwargs: Any) -> GraphPlan:
+    """``compile_graph(load_graph(path, **kwargs))``."""
+    return compile_graph(load_graph(path, **kwargs))
+
+
+def draw_graph(plan: GraphPlan) -> str:
+    """The graph as text: settings, then one block per stage in topological order with its wiring."""
+    spec = plan.spec
+    lines = [f"graph {spec.name}",
+             f"  vehicle {spec.vehicle_id!r}  clock {spec.clock}  batch {spec.batch_live_ms} ms live / "
+             f"{spec.batch_replay_samples} samples replay  on_stage_error {spec.on_stage_error}"]
+    if spec.zenoh is not None:
+        z = spec.zenoh
+        lines.append(f"  zenoh {z.mode} listen {list(z.listen)} connect {list(z.connect)} "
+                     f"multicast {'on' if z.scouting_multicast else 'off'}")
+    consumers: dict[str, list[str]] = {}
+    for sid, inp in plan.edges():
+        consumers.setdefault(f"{inp.stage}.{inp.src_port}", []).append(f"{sid}.{inp.port}")
+    for sid in plan.order:
+        p = plan.stages[sid]
+        lines.append("")
+        lines.append(f"[{sid}] {p.spec.plugin} ({p.role}, {p.cls.__name__})")
+        for inp in p.spec.inputs:
+            t = p.in_ports.get(inp.port, p.in_ports.get(VARIADIC, "any"))
+            lines.append(f"   {inp.port:<10} <- {inp.stage}.{inp.src_port}  [{t}] queue {inp.queue_size} {inp.policy}")
+        for port, t in p.out_ports.items():
+            to = consumers.get(f"{sid}.{port}", [])
+            lines.append(f"   {port:<10} -> {', '.join(to) if to else '(unused)'}  [{t}]")
+    return "\n".join(lines)
+

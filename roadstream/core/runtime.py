@@ -1,0 +1,616 @@
+"""The runtime: a single-threaded, deterministic, cooperative scheduler over a validated graph.
+
+Why one thread: the stages are numpy-bound Python, the GIL serialises them anyway, and a
+fixed schedule makes live and replay runs give the same bits.
+
+One *tick*:
+
+1. each source (in graph order) is polled; with a realtime clock a batch is released when
+   its last sample time is due, and a late source releases every due batch (catch-up);
+   with a fast clock each source releases one batch per tick;
+2. each other stage, in topological order, takes at most one batch from every input queue
+   that has one and processes them in one call; the outputs go to the consumers' queues.
+
+Every edge is a bounded queue (``queue_size`` batches). ``block``: a stage (source or
+not) is not run while one of its ``block`` output queues is full -- nothing is lost, the
+upstream waits. ``drop_oldest``: the oldest batch is dropped and counted.
+
+Between ticks (a batch boundary) the runtime applies hot swaps (:mod:`.hotswap`), checks
+``stop()`` requests and publishes its status. On stop (end of stream, ``duration_s``,
+SIGINT/SIGTERM, a fatal stage error) sources are no longer polled, the queues drain, every
+stage is flushed in topological order (its flush output drains before the next flush) and
+closed.
+
+>>> from roadstream.core.graph import compile_graph, parse_graph
+>>> plan = compile_graph(parse_graph({"version": 1, "clock": "fast", "stages": [
+...     {"id": "src", "plugin": "testing.counter", "params": {"n": 50, "batch": 8}},
+...     {"id": "sink", "plugin": "testing.collect", "inputs": {"in": "src.out"}}]}))
+>>> rt = Runtime(plan)
+>>> summary = rt.run()
+>>> summary.reason, summary.stages["sink"]["samples_in"], len(rt.stage("sink").result())
+('end_of_stream', 50, 50)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import IO, Any, Callable, Iterator, Mapping
+
+from .batch import Batch
+from .clock import Clock, FastClock, RealtimeClock
+from .errors import RoadstreamError, StageError
+from .graph import GraphPlan, GraphSpec, InputSpec, StagePlan, compile_graph
+from .stage import Stage, StageContext, StageSnapshot
+
+__all__ = ["Edge", "Runtime", "RunSummary", "install_signal_handlers", "make_clock"]
+
+log = logging.getLogger("roadstream.runtime")
+
+CATCHUP_LIMIT = 64
+"""Most batches one realtime source may release in one tick when it is late."""
+
+MAX_IDLE_WAIT_S = 0.005
+"""Longest sleep between ticks, so swaps and stops are served promptly."""
+
+
+def make_clock(spec: GraphSpec) -> Clock:
+    return RealtimeClock() if spec.clock == "realtime" else FastClock()
+
+
+class Edge:
+    """A bounded queue from ``src.src_port`` to ``dst.dst_port`` with policy ``block`` or ``drop_oldest``.
+
+    >>> import numpy as np
+    >>> e = Edge(InputSpec("in", "a", "out", queue_size=2, policy="drop_oldest"), "b")
+    >>> for i in range(3):
+    ...     e.push(Batch(np.array([i]), {}))
+    >>> [int(b.t_ns[0]) for b in e.queue], e.dropped_batches, e.dropped_samples
+    ([1, 2], 1, 1)
+    """
+
+    def __init__(self, spec: InputSpec, dst: str) -> None:
+        self.spec = spec
+        self.dst = dst
+        self.queue: deque[Batch] = deque()
+        self.dropped_batches = 0
+        self.dropped_samples = 0
+        self.max_depth = 0
+
+    @property
+    def src(self) -> str:
+        return self.spec.stage
+
+    @property
+    def name(self) -> str:
+        return f"{self.spec.stage}.{self.spec.src_port} -> {self.dst}.{self.spec.port}"
+
+    def full(self) -> bool:
+        return len(self.queue) >= self.spec.queue_size
+
+    def blocks(self) -> bool:
+        """True when this queue holds its producer back."""
+        return self.spec.policy == "block" and self.full()
+
+    def push(self, batch: Batch) -> None:
+        self.queue.append(batch)
+        if self.spec.policy == "drop_oldest":
+            while len(self.queue) > self.spec.queue_size:
+                old = self.queue.popleft()
+                self.dropped_batches += 1
+                self.dropped_samples += len(old)
+        self.max_depth = max(self.max_depth, len(self.queue))
+
+    def pop(self) -> Batch:
+        return self.queue.popleft()
+
+    def clear(self) -> int:
+        """Discard the queue; returns how many samples were in it."""
+        n = sum(len(b) for b in self.queue)
+        self.queue.clear()
+        return n
+
+
+@dataclass
+class RunSummary:
+    """What :meth:`Runtime.run` returns. ``ok`` is False when a stage failed fatally."""
+
+    reason: str  # end_of_stream | duration | signal | stopped | error
+    wall_s: float
+    stream_s: float
+    stages: dict[str, dict[str, Any]]
+    drops: int
+    errors: list[dict[str, str]] = field(default_factory=list)
+    swaps: list[dict[str, Any]] = field(default_factory=list)
+    ok: bool = True
+
+    def format(self) -> str:
+        lines = [f"run ended ({self.reason}) after {self.stream_s:.2f} s of stream in {self.wall_s:.2f} s wall; "
+                 f"drops {self.drops}; errors {len(self.errors)}; swaps {len(self.swaps)}"]
+        for sid, c in self.stages.items():
+            lines.append(f"  {sid:<16} in {c['samples_in']:>9}  out {c['samples_out']:>9}  drops {c['drops']:>6}  "
+                         f"{c['ns_per_sample'] / 1000:8.2f} us/sample  errors {c['errors']}")
+        for e in self.errors:
+            lines.append(f"  error: {e['message']} ({e['action']})")
+        return "\n".join(lines)
+
+
+class Runtime:
+    """Runs a :class:`GraphPlan`. Build, then ``run()``; other threads may ``stop()`` and ``request_swap()``.
+
+    ``status_stream``: a text stream for a one-line status (``\\r``-refreshed) every
+    ``status_interval_s``; ``status_listeners``: callables given :meth:`status` as often
+    (the Zenoh status publisher is one). ``zenoh_provider`` opens the shared session lazily.
+    """
+
+    def __init__(self, plan: GraphPlan, *, clock: Clock | None = None, status_stream: IO[str] | None = None,
+                 status_interval_s: float = 1.0, zenoh_provider: Callable[[], Any] | None = None) -> None:
+        self.plan = plan
+        self.clock = clock if clock is not None else make_clock(plan.spec)
+        self.status_stream = status_stream
+        self.status_interval_s = status_interval_s
+        self.status_listeners: list[Callable[[dict[str, Any]], None]] = []
+        self.zenoh_provider = zenoh_provider
+        self.stages: dict[str, Stage] = {}
+        self.edges: dict[tuple[str, str], Edge] = {}
+        self.out_edges: dict[str, list[Edge]] = {}
+        self.in_edges: dict[str, list[Edge]] = {}
+        self.restarts: dict[str, int] = {}
+        self.lost: dict[str, int] = {}
+        self.errors: list[dict[str, str]] = []
+        self.swaps: list[dict[str, Any]] = []
+        self._pending: dict[str, dict[str, Batch]] = {}
+        self._done_sources: set[str] = set()
+        self._dead: set[str] = set()
+        self._last_snap: dict[str, StageSnapshot] = {}
+        self._wake = threading.Event()
+        self._stop_reason: str | None = None
+        self._control: queue.Queue[tuple[Callable[["Runtime"], Any], Future[Any]]] = queue.Queue()
+        self._opened = False
+        self._finished = False
+        self._t_first: int | None = None
+        self._t_last: int | None = None
+        self._duration_ns: int | None = None
+        self._wall0 = 0.0
+        self._last_status = 0.0
+        self.running = False
+        self.thread: threading.Thread | None = None
+
+    @classmethod
+    def from_spec(cls, spec: GraphSpec, **kwargs: Any) -> "Runtime":
+        return cls(compile_graph(spec), **kwargs)
+
+    # ---- construction ------------------------------------------------------------------
+    def make_context(self, sid: str, plan: GraphPlan | None = None) -> StageContext:
+        plan = plan or self.plan
+        spec = plan.spec
+        return StageContext(stage_id=sid, plugin=plan.stages[sid].spec.plugin, vehicle_id=spec.vehicle_id,
+                            vehicle_params_path=spec.vehicle_params, clock=self.clock,
+                            logger=logging.getLogger(f"roadstream.stage.{sid}"), base_dir=spec.base_dir,
+                            batch_live_ms=spec.batch_live_ms, batch_replay_samples=spec.batch_replay_samples,
+                            zenoh_provider=self.zenoh_provider)
+
+    def build_stage(self, sid: str, plan: GraphPlan, resume_state: StageSnapshot | None = None) -> Stage:
+        """Construct and open one stage of ``plan`` (errors name the stage)."""
+        p: StagePlan = plan.stages[sid]
+        try:
+            stage = p.cls(p.params, resume_state=resume_state, context=self.make_context(sid, plan))
+            stage.open()
+        except StageError:
+            raise
+        except Exception as exc:
+            raise StageError(f"stage {sid!r} ({p.spec.plugin}): failed to build: {type(exc).__name__}: {exc}",
+                             sid) from exc
+        return stage
+
+    def wire(self, plan: GraphPlan) -> None:
+        """(Re)build the edges for ``plan``, keeping the queue of every edge whose endpoints are unchanged."""
+        old = self.edges
+        edges: dict[tuple[str, str], Edge] = {}
+        for sid, inp in plan.edges():
+            key = (sid, inp.port)
+            e = old.get(key)
+            if e is not None and (e.spec.stage, e.spec.src_port) == (inp.stage, inp.src_port):
+                e.spec = inp  # queue size / policy may change; contents stay
+            else:
+                if e is not None:
+                    self.lost[sid] = self.lost.get(sid, 0) + e.clear()
+                e = Edge(inp, sid)
+            edges[key] = e
+        for key, e in old.items():
+            if key not in edges:
+                self.lost[e.dst] = self.lost.get(e.dst, 0) + e.clear()
+        self.edges = edges
+        self.out_edges = {sid: [] for sid in plan.order}
+        self.in_edges = {sid: [] for sid in plan.order}
+        for (sid, _port), e in edges.items():
+            self.in_edges[sid].append(e)
+            self.out_edges[e.src].append(e)
+
+    def open(self) -> None:
+        """Build and open every stage in topological order; on failure close what was opened."""
+        if self._opened:
+            return
+        try:
+            for sid in self.plan.order:
+                self.stages[sid] = self.build_stage(sid, self.plan)
+                self.restarts[sid] = 0
+                if self.plan.spec.on_stage_error == "restart":
+                    self._last_snap[sid] = self.stages[sid].snapshot()
+        except BaseException:
+            self._close_all()
+            raise
+        self.wire(self.plan)
+        self._opened = True
+
+    def stage(self, sid: str) -> Stage:
+        return self.stages[sid]
+
+    @property
+    def sources(self) -> list[str]:
+        return [sid for sid in self.plan.order if self.plan.stages[sid].role == "source"]
+
+    # ---- control from other threads ----------------------------------------------------
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the run to end: sources stop, queues drain, sinks flush and close. Thread-safe."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        self._wake.set()
+
+    def call_at_boundary(self, fn: Callable[["Runtime"], Any]) -> "Future[Any]":
+        """Run ``fn(runtime)`` in the runtime's thread between two ticks; returns a Future of its result."""
+        fut: Future[Any] = Future()
+        if self._finished:
+            fut.set_exception(RoadstreamError("the runtime is not running"))
+            return fut
+        self._control.put((fn, fut))
+        self._wake.set()
+        return fut
+
+    def request_swap(self, new: GraphSpec | GraphPlan) -> "Future[Any]":
+        """Validate ``new`` here, then swap at the next batch boundary; the Future gives a SwapResult."""
+        from .hotswap import SwapResult, swap_at_boundary
+
+        try:
+            plan = new if isinstance(new, GraphPlan) else compile_graph(new)
+        except RoadstreamError as exc:
+            fut: Future[Any] = Future()
+            fut.set_result(SwapResult.rejected(f"new graph rejected, old graph keeps running: {exc}"))
+            return fut
+        return self.call_at_boundary(lambda rt: swap_at_boundary(rt, plan))
+
+    def _service_control(self) -> None:
+        while True:
+            try:
+                fn, fut = self._control.get_nowait()
+            except queue.Empty:
+                return
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(self))
+            except BaseException as exc:  # reported to the caller, never kills the loop
+                fut.set_exception(exc)
+
+    # ---- failures ----------------------------------------------------------------------
+    def _fail(self, sid: str, exc: StageError, n_lost: int) -> None:
+        self.lost[sid] = self.lost.get(sid, 0) + n_lost
+        spec = self.plan.spec
+        if spec.on_stage_error == "restart" and self.restarts.get(sid, 0) < spec.max_restarts:
+            old = self.stages[sid]
+            with contextlib.suppress(Exception):
+                old.close()
+            try:
+                new = self.build_stage(sid, self.plan, self._last_snap.get(sid))
+            except RoadstreamError as exc2:
+                self.errors.append({"stage": sid, "message": str(exc), "action": "restart failed"})
+                self._kill(sid, StageError(f"{exc}; restart failed: {exc2}", sid))
+                return
+            new.counters = old.counters
+            self.stages[sid] = new
+            self.restarts[sid] = self.restarts.get(sid, 0) + 1
+            self.errors.append({"stage": sid, "message": str(exc),
+                                "action": f"restarted from last snapshot ({self.restarts[sid]}/{spec.max_restarts}), "
+                                          f"{n_lost} samples lost"})
+            log.warning("%s; restarted from its last snapshot", exc)
+            return
+        self.errors.append({"stage": sid, "message": str(exc), "action": "stopped the graph"})
+        self._kill(sid, exc)
+
+    def _kill(self, sid: str, exc: StageError) -> None:
+        log.error("%s; stopping the graph", exc)
+        self._dead.add(sid)
+        self._done_sources.add(sid)
+        self._pending.pop(sid, None)
+        for e in self.in_edges.get(sid, []):
+            self.lost[sid] = self.lost.get(sid, 0) + e.clear()
+        self.stop("error")
+
+    # ---- the schedule ------------------------------------------------------------------
+    def _emit(self, sid: str, out: Mapping[str, Batch]) -> None:
+        for e in self.out_edges.get(sid, []):
+            b = out.get(e.spec.src_port)
+            if b is not None and len(b):
+                self.edges[(e.dst, e.spec.port)].push(b)
+
+    def _blocked(self, sid: str) -> bool:
+        return any(e.blocks() for e in self.out_edges.get(sid, []))
+
+    def _cut_duration(self, sid: str, out: dict[str, Batch]) -> dict[str, Batch]:
+        if self._t_first is None:
+            firsts = [int(b.t_ns[0]) for b in out.values() if len(b)]
+            if firsts:
+                self._t_first = min(firsts)
+        if self._duration_ns is None or self._t_first is None:
+            return out
+        end = self._t_first + self._duration_ns
+        cut: dict[str, Batch] = {}
+        for port, b in out.items():
+            if len(b) and int(b.t_ns[-1]) >= end:
+                self._done_sources.add(sid)
+                b = b.slice(0, int((b.t_ns < end).sum()))
+            cut[port] = b
+        return cut
+
+    def _poll_source(self, sid: str) -> dict[str, Batch] | None:
+        stage = self.stages[sid]
+        try:
+            out = stage.poll()
+        except StageError as exc:
+            self._fail(sid, exc, 0)
+            return {}
+        if out is None:
+            return None
+        if self.plan.spec.on_stage_error == "restart":
+            self._last_snap[sid] = stage.snapshot()
+        return self._cut_duration(sid, out)
+
+    def _release(self, sid: str, out: dict[str, Batch]) -> None:
+        t_last = max(int(b.t_ns[-1]) for b in out.values() if len(b))
+        self.clock.advance(t_last)
+        self._t_last = t_last if self._t_last is None else max(self._t_last, t_last)
+        self._emit(sid, out)
+
+    def _tick_sources(self) -> bool:
+        progressed = False
+        for sid in self.sources:
+            if sid in self._done_sources and sid not in self._pending:
+                continue
+            for _ in range(CATCHUP_LIMIT if self.clock.realtime else 1):
+                out = self._pending.pop(sid, None)
+                if out is None:
+                    if sid in self._done_sources or self._blocked(sid):
+                        break
+                    out = self._poll_source(sid)
+                    if out is None:
+                        self._done_sources.add(sid)
+                        break
+                    if not any(len(b) for b in out.values()):
+                        break
+                elif self._blocked(sid):
+                    self._pending[sid] = out
+                    break
+                t_last = max(int(b.t_ns[-1]) for b in out.values() if len(b))
+                if self._stop_reason is None and not self.clock.due(t_last):
+                    self._pending[sid] = out
+                    break
+                self._release(sid, out)
+                progressed = True
+        return progressed
+
+    def _tick_stages(self) -> bool:
+        progressed = False
+        restart_mode = self.plan.spec.on_stage_error == "restart"
+        for sid in self.plan.order:
+            ins = self.in_edges.get(sid)
+            if not ins or sid in self._dead or self._blocked(sid):
+                continue
+            inputs = {e.spec.port: e.pop() for e in ins if e.queue}
+            if not inputs:
+                continue
+            stage = self.stages[sid]
+            try:
+                out = stage.process(inputs)
+            except StageError as exc:
+                self._fail(sid, exc, sum(len(b) for b in inputs.values()))
+                progressed = True
+                continue
+            if restart_mode:
+                self._last_snap[sid] = stage.snapshot()
+            self._emit(sid, out)
+            progressed = True
+        return progressed
+
+    def _queues_empty(self) -> bool:
+        return not any(e.queue for e in self.edges.values())
+
+    def _sources_done(self) -> bool:
+        return all(s in self._done_sources for s in self.sources) and not self._pending
+
+    def _drain(self) -> None:
+        while not self._queues_empty():
+            self._service_control()
+            if not self._tick_stages():
+                break
+
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        """Run until end of stream, ``duration_s`` of stream time, ``stop()`` or a fatal stage error."""
+        self.open()
+        self.running = True
+        self.thread = threading.current_thread()
+        self._duration_ns = None if duration_s is None else int(round(duration_s * 1e9))
+        self._wall0 = self._last_status = time.monotonic()
+        try:
+            while True:
+                self._service_control()
+                if self._stop_reason is not None and not self._stop_flagged():
+                    self._done_sources.update(self.sources)
+                progressed = self._tick_sources()
+                progressed = self._tick_stages() or progressed
+                self._status_tick()
+                if self._sources_done() and self._queues_empty():
+                    break
+                if not progressed:
+                    self._idle_wait()
+            self._finish()
+        finally:
+            self._service_control()
+            self._close_all()
+            self.running = False
+            self._finished = True
+            self._fail_pending_control()
+            self._status_tick(final=True)
+        return self.summary()
+
+    def _stop_flagged(self) -> bool:
+        return all(s in self._done_sources for s in self.sources)
+
+    def _idle_wait(self) -> None:
+        self._wake.clear()
+        if self._pending and self.clock.realtime:
+            t_next = min(max(int(b.t_ns[-1]) for b in out.values() if len(b)) for out in self._pending.values())
+            self.clock.wait_until(t_next, self._wake, MAX_IDLE_WAIT_S)
+        else:
+            self._wake.wait(0.001)
+
+    def _finish(self) -> None:
+        """End of stream: flush each stage in topological order, draining after each flush."""
+        self._drain()
+        for sid in list(self.plan.order):
+            if sid in self._dead:
+                continue
+            try:
+                out = self.stages[sid].flush()
+            except StageError as exc:
+                self.errors.append({"stage": sid, "message": str(exc), "action": "flush failed"})
+                log.error("%s", exc)
+                continue
+            self._emit(sid, out)
+            self._drain()
+
+    def _close_all(self) -> None:
+        for sid in self.plan.order:
+            st = self.stages.get(sid)
+            if st is None:
+                continue
+            try:
+                st.close()
+            except StageError as exc:
+                self.errors.append({"stage": sid, "message": str(exc), "action": "close failed"})
+                log.error("%s", exc)
+
+    def _fail_pending_control(self) -> None:
+        while True:
+            try:
+                _fn, fut = self._control.get_nowait()
+            except queue.Empty:
+                return
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(RoadstreamError("the runtime stopped before the request was served"))
+
+    # ---- status ------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """Counters per stage, queue depths and drops: what the status line and the Zenoh status show."""
+        stages: dict[str, dict[str, Any]] = {}
+        drops_total = 0
+        for sid in self.plan.order:
+            st = self.stages.get(sid)
+            c = st.counters.as_dict() if st is not None else {}
+            ins = self.in_edges.get(sid, [])
+            drops = sum(e.dropped_samples for e in ins)
+            drops_total += drops
+            stages[sid] = {"plugin": self.plan.stages[sid].spec.plugin, "role": self.plan.stages[sid].role, **c,
+                           "queue_depth": sum(len(e.queue) for e in ins),
+                           "drops": drops, "lost": self.lost.get(sid, 0), "restarts": self.restarts.get(sid, 0)}
+        t_first = self._t_first or 0
+        return {
+            "vehicle": self.plan.spec.vehicle_id,
+            "state": "running" if self.running else ("done" if self._finished else "ready"),
+            "clock": "realtime" if self.clock.realtime else "fast",
+            "stream_time_s": ((self._t_last or t_first) - t_first) / 1e9,
+            "wall_s": time.monotonic() - self._wall0 if self._wall0 else 0.0,
+            "drops": drops_total,
+            "errors": len(self.errors),
+            "swaps": len(self.swaps),
+            "stages": stages,
+        }
+
+    def status_line(self, status: dict[str, Any] | None = None) -> str:
+        s = status or self.status()
+        parts = [f"{s['vehicle']} t={s['stream_time_s']:.1f}s"]
+        for sid, c in s["stages"].items():
+            parts.append(f"{sid} {c.get('samples_out', 0) if c['role'] == 'source' else c.get('samples_in', 0)}"
+                         + (f" q{c['queue_depth']}" if c["queue_depth"] else "")
+                         + (f" drop{c['drops']}" if c["drops"] else ""))
+        return " | ".join(parts)
+
+    def _status_tick(self, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self._last_status < self.status_interval_s:
+            return
+        self._last_status = now
+        if not self.status_listeners and self.status_stream is None:
+            return
+        s = self.status()
+        if self.status_stream is not None:
+            with contextlib.suppress(Exception):
+                self.status_stream.write("\r" + self.status_line(s)[:200] + ("\n" if final else ""))
+                self.status_stream.flush()
+        for fn in list(self.status_listeners):
+            try:
+                fn(s)
+            except Exception as exc:  # a status consumer never stops the stream
+                log.warning("status listener failed: %s", exc)
+
+    def summary(self) -> RunSummary:
+        s = self.status()
+        reason = self._stop_reason or "end_of_stream"
+        if reason is None and self._duration_ns is not None:
+            reason = "duration"
+        if self._stop_reason is None and self._duration_ns is not None and self._t_last is not None \
+                and self._t_first is not None and self._t_last - self._t_first >= self._duration_ns - 10**9:
+            reason = "duration" if any(True for _ in [0]) and self._cut_happened() else reason
+        fatal = any(e["action"] in ("stopped the graph", "restart failed") for e in self.errors)
+        return RunSummary(reason=reason, wall_s=s["wall_s"], stream_s=s["stream_time_s"],
+                          stages={k: dict(v) for k, v in s["stages"].items()}, drops=s["drops"],
+                          errors=list(self.errors), swaps=list(self.swaps), ok=not fatal)
+
+    def _cut_happened(self) -> bool:
+        return self._duration_ns is not None and self._t_first is not None and self._t_last is not None and \
+            self._t_last + 1 >= self._t_first + self._duration_ns - 10**9
+
+
+@contextlib.contextmanager
+def install_signal_handlers(runtime: Runtime) -> Iterator[None]:
+    """SIGINT/SIGTERM -> ``runtime.stop("signal")`` (graceful: drain, flush, close); a second one is fatal."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: Any) -> None:
+        print(f"\nroadstream: {signal.Signals(signum).name}: stopping (drain, flush, close); "
+              f"again to abort", file=sys.stderr)
+        for sig, prev in previous.items():
+            signal.signal(sig, prev)
+        runtime.stop("signal")
+
+    for sig in previous:
+        signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, prev in previous.items():
+            signal.signal(sig, prev)
+
+
+_ = dataclasses  # re-exported helpers stay importable

@@ -1,0 +1,532 @@
+"""Square-root cubature Kalman filter (SCKF) of the quarter car and its road: numpy reference.
+
+Qian et al. 2024, Eq. 16-25 (Arasaratnam and Haykin's SCKF). This module holds the
+parameters, the state and the outputs shared by every SCKF kernel, the numpy reference
+(`sckf_run_numpy`) and a plain, non-square-root CKF (`ckf_run_numpy`) used to check it.
+The compiled twin with the same signature is `roadstream.kernels.sckf_numba.sckf_run`.
+
+Symbols:
+
+    x = [zs, zs', zu, zu', zr]   state (m, m/s, m, m/s, m), n = 5
+    z = [zs'', zu'']             measured accelerations (m/s^2), m = 2
+    S                            lower square-root factor of P (P = S S^T), positive diagonal
+    SQ, SR                       square-root factors of Q and R
+    xi_i = sqrt(n) [I, -I]_i     the 2n third-degree spherical-radial cubature points
+    f                            RK4 of the nonlinear quarter car (vehicle.py) over dt, with
+                                 the road mean decaying as dzr/dt = -2 pi nc v zr
+    h                            the car's accelerations (zs'', zu'') at the state
+    Tria(A)                      lower-triangular L with L L^T = A A^T (Householder QR of A^T)
+
+Time update (Eq. 16-19):
+
+    X_i = S xi_i + x                                   (Eq. 16)
+    X*_i = f(X_i)                                      (Eq. 17)
+    x- = (1/2n) sum X*_i                               (Eq. 18)
+    S- = Tria([X*c, SQ]),  X*c = (X* - x-) / sqrt(2n)  (Eq. 19)
+
+Measurement update (Eq. 20-25), the two Tria of the paper done as one (same P+):
+
+    X_i = S- xi_i + x-,  Z_i = h(X_i),  z- = (1/2n) sum Z_i     (Eq. 20-21)
+    Xc = (X - x-)/sqrt(2n),  Zc = (Z - z-)/sqrt(2n)
+    Tria([[Zc, SR], [Xc, 0]]) = [[Szz, 0], [Pxz Szz^-T, S+]]     (Eq. 22, 23, 25)
+    e = Szz^-1 (z - z-),  x+ = x- + (Pxz Szz^-T) e                (Eq. 24: K = Pxz Szz^-T Szz^-1)
+    NIS = e^T e  (normalised innovation squared, chi-square with m dof when consistent)
+
+Q is the Van Loan Q of road_model.py for Gq = 1 m^3 at the nearest tabulated speed, times
+the per-sample Gd(n0) input `gq` (Eq. 26-27: the PASCKF varies only this one scale), plus an
+optional diagonal model-error term q_model. R = diag(sigma_acc^2).
+
+Sensor bias. A constant offset b on the accelerations would integrate to metres in a model
+without a restoring force. Here the road is the mean-reverting Ornstein-Uhlenbeck process of
+Eq. 1 and the car is tied to it by springs, so the whole linear(ised) state model is
+asymptotically stable and the filter's response to a constant input is a bounded constant
+offset (a static deflection of the states), not a drift; the offset lies at DC, outside the
+0.5-30 m band. No extra bias state is carried (it would cost a 7-state filter, 2x the
+time, for DC that the accelerations cannot resolve anyway). tests/kernels/test_sckf.py checks
+that with 0.02 m/s^2 on both channels the in-band estimate equals the bias-free one and that
+nothing drifts.
+
+Hostile input (never NaN out):
+
+    * non-finite z, or |z| >= sat_limit (saturation, default 49 m/s^2) on either channel:
+      no update, predict only (flag INVALID);
+    * non-finite speed: the last valid speed is used; speeds are clipped to [0, v_max];
+      non-finite or non-positive gq: the nominal gq;
+    * timestamps: the sample is m = round((t - t_last)/dt) steps after the last one. m = 0
+      (repeated time stamp, or time going back): no predict, update only. 1 < m <= max_gap_s/dt:
+      m predict steps, the m - 1 missing samples predict only (flag GAP). Longer gaps
+      (default 1 s; so a 2 s gap): re-initialise at the new sample (flag REINIT), since after
+      that long the car's states are uncorrelated with the last estimate;
+    * divergence guard after each sample: a non-finite x or S, |position| > pos_bound,
+      |velocity| > vel_bound, or an EMA of NIS above div_nis re-initialises the filter
+      (flag REINIT); the divergence rule itself is documented in pasckf.py.
+
+>>> import numpy as np
+>>> p = SckfParams()
+>>> st = sckf_init(p)
+>>> t = np.arange(3, dtype=np.int64) * 10_000_000
+>>> st2, out = sckf_run_numpy(st, t, np.zeros((3, 2)), np.full(3, 10.0), p)
+>>> out.x.shape, bool(np.all(np.isfinite(out.x)))
+((3, 5), True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Callable
+
+import numpy as np
+from scipy.stats import chi2
+
+from roadstream.kernels.road_model import (
+    N0,
+    NC,
+    ROAD_CLASS_GQ,
+    ProcessNoiseTable,
+    process_noise_table,
+    stationary_std,
+)
+from roadstream.physics.vehicle import VehicleParams
+
+__all__ = [
+    "NX",
+    "NZ",
+    "FLAG_UPDATED",
+    "FLAG_INVALID",
+    "FLAG_GAP",
+    "FLAG_REINIT",
+    "FLAG_CONVERGED",
+    "SckfParams",
+    "SckfState",
+    "SckfOutputs",
+    "sckf_init",
+    "sckf_run_numpy",
+    "ckf_run_numpy",
+    "tria_numpy",
+]
+
+NX = 5
+NZ = 2
+
+FLAG_UPDATED = 1  # the measurement update ran
+FLAG_INVALID = 2  # NaN or saturated sample: predict only
+FLAG_GAP = 4  # more than one predict step before this sample
+FLAG_REINIT = 8  # the filter was re-initialised while processing this sample
+FLAG_CONVERGED = 16  # the convergence detector holds (see pasckf.py)
+
+# Indices of the packed float configuration passed to compiled kernels.
+C_DT, C_NSUB, C_AS, C_DV, C_MAXGAP, C_SAT, C_LAM, C_LO, C_HI, C_WARM, C_DIV = range(11)
+C_POSB, C_VELB, C_SR0, C_SR1, C_USEQM, C_GQNOM, C_VMAX = range(11, 18)
+N_CFG = 18
+
+
+@lru_cache(maxsize=16)
+def _cached_table(vehicle: VehicleParams, dt: float, v_max: float, dv: float, n0: float, nc: float) -> ProcessNoiseTable:
+    return process_noise_table(vehicle, dt=dt, v_max=v_max, dv=dv, n0=n0, nc=nc)
+
+
+@dataclass(frozen=True)
+class SckfParams:
+    """Filter configuration; derived arrays (Q table, packed config) are built once.
+
+    >>> p = SckfParams(sigma_acc=(0.03, 0.03))
+    >>> p.R.tolist()
+    [[0.0009, 0.0], [0.0, 0.0009]]
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    dt: float = 0.01  # nominal sample interval (s)
+    sigma_acc: tuple[float, float] = (0.001, 0.001)  # sensor noise std, R = diag(sigma^2) (m/s^2)
+    gq_nominal: float = ROAD_CLASS_GQ["C"]  # Gd(n0) used when no class estimate is given (m^3)
+    q_model: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # model-error std per step
+    n_sub: int = 2  # RK4 sub-steps per dt in f
+    p0_std: tuple[float, float, float, float, float] | None = None  # initial std; None: from gq_nominal
+    v_max: float = 60.0  # speeds are clipped here (m/s)
+    dv: float = 0.05  # speed grid of the Q table (m/s)
+    max_gap_s: float = 1.0  # longer gaps re-initialise (s)
+    sat_limit: float = 49.0  # |z| at or above this is treated as saturated (m/s^2)
+    nis_window: float = 100.0  # effective window of the NIS moving average, lambda = 1/window (samples)
+    conv_prob: float = 0.01  # two-sided probability of the chi-square bounds of the NIS average
+    conv_hi_scale: float = 1.0  # the upper bound is multiplied by this (model mismatch allowance)
+    div_nis: float = 1.0e4  # NIS average above this: divergence, re-initialise
+    pos_bound: float = 5.0  # |zs|, |zu|, |zr| above this (m): divergence
+    vel_bound: float = 50.0  # |zs'|, |zu'| above this (m/s): divergence
+    n0: float = N0
+    nc: float = NC
+
+    def __post_init__(self) -> None:
+        if self.dt <= 0 or not math.isfinite(self.dt):
+            raise ValueError(f"SckfParams.dt must be > 0, got {self.dt!r}")
+        if self.n_sub < 1:
+            raise ValueError(f"SckfParams.n_sub must be >= 1, got {self.n_sub!r}")
+        if len(self.sigma_acc) != NZ or min(self.sigma_acc) <= 0:
+            raise ValueError(f"SckfParams.sigma_acc must be 2 positive numbers, got {self.sigma_acc!r}")
+        if len(self.q_model) != NX:
+            raise ValueError(f"SckfParams.q_model must have 5 entries, got {len(self.q_model)}")
+        object.__setattr__(self, "sigma_acc", tuple(float(s) for s in self.sigma_acc))
+        object.__setattr__(self, "q_model", tuple(float(s) for s in self.q_model))
+
+    # --- derived -------------------------------------------------------------------------
+    @property
+    def table(self) -> ProcessNoiseTable:
+        return _cached_table(self.vehicle, self.dt, self.v_max, self.dv, self.n0, self.nc)
+
+    @property
+    def R(self) -> np.ndarray:
+        return np.diag(np.square(self.sigma_acc))
+
+    @property
+    def SR(self) -> np.ndarray:
+        return np.diag(np.asarray(self.sigma_acc, dtype=float))
+
+    @property
+    def nis_bounds(self) -> tuple[float, float]:
+        """(lo, hi) of the NIS EMA: the EMA of chi2(m) matched to c chi2(nu),
+        c = lam/(2 - lam), nu = m (2 - lam)/lam, bounds at conv_prob/2 and 1 - conv_prob/2."""
+        lam = 1.0 / self.nis_window
+        nu = NZ * (2.0 - lam) / lam
+        lo = NZ * float(chi2.ppf(self.conv_prob / 2.0, nu)) / nu
+        hi = NZ * float(chi2.ppf(1.0 - self.conv_prob / 2.0, nu)) / nu
+        return lo, hi * self.conv_hi_scale
+
+    def initial_std(self) -> np.ndarray:
+        if self.p0_std is not None:
+            return np.asarray(self.p0_std, dtype=float)
+        s_r = stationary_std(self.gq_nominal, self.n0, self.nc)
+        return np.array([s_r, 0.1, s_r, 0.3, s_r])
+
+    def packed(self) -> np.ndarray:
+        """Float configuration for the compiled kernels (indices C_*)."""
+        lo, hi = self.nis_bounds
+        c = np.zeros(N_CFG)
+        c[C_DT] = self.dt
+        c[C_NSUB] = self.n_sub
+        c[C_AS] = 2.0 * math.pi * self.nc
+        c[C_DV] = self.table.dv
+        c[C_MAXGAP] = math.floor(self.max_gap_s / self.dt + 0.5)
+        c[C_SAT] = self.sat_limit
+        c[C_LAM] = 1.0 / self.nis_window
+        c[C_LO] = lo
+        c[C_HI] = hi
+        c[C_WARM] = self.nis_window
+        c[C_DIV] = self.div_nis
+        c[C_POSB] = self.pos_bound
+        c[C_VELB] = self.vel_bound
+        c[C_SR0], c[C_SR1] = self.sigma_acc
+        c[C_USEQM] = 1.0 if any(q > 0 for q in self.q_model) else 0.0
+        c[C_GQNOM] = self.gq_nominal
+        c[C_VMAX] = (self.table.Q_unit.shape[0] - 1) * self.table.dv
+        return c
+
+
+@dataclass(frozen=True)
+class SckfState:
+    """Resume state of every SCKF kernel (immutable; chunked runs equal one pass).
+
+    x: posterior mean [zs, zs', zu, zu', zr]; S: lower factor of P; t_ns: time of the last
+    sample (valid when started); v_last: last valid speed (m/s); nis_ema: moving average of
+    NIS; n_since_init: samples since the last (re)initialisation; n_reinit: re-inits so far.
+    """
+
+    x: np.ndarray
+    S: np.ndarray
+    t_ns: int = 0
+    started: bool = False
+    v_last: float = 0.0
+    nis_ema: float = float(NZ)
+    n_since_init: int = 0
+    n_reinit: int = 0
+
+
+@dataclass(frozen=True)
+class SckfOutputs:
+    """Per-sample outputs (N rows).
+
+    x: posterior mean (N, 5); sigma_zr: posterior std of zr (N,); z_pred: predicted
+    measurement h(x-) of the cubature points (a_cal of Eq. 28) (N, 2); innov: z - z_pred
+    (0 where no update) (N, 2); nis: e^T e (0 where no update) (N,); nis_ema: its moving
+    average (N,); flags: FLAG_* bits (N,) uint8.
+    """
+
+    x: np.ndarray
+    sigma_zr: np.ndarray
+    z_pred: np.ndarray
+    innov: np.ndarray
+    nis: np.ndarray
+    nis_ema: np.ndarray
+    flags: np.ndarray
+
+    @staticmethod
+    def allocate(n: int) -> "SckfOutputs":
+        return SckfOutputs(
+            x=np.zeros((n, NX)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
+            nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8),
+        )
+
+    @staticmethod
+    def concat(parts: list["SckfOutputs"]) -> "SckfOutputs":
+        return SckfOutputs(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in SckfOutputs.__dataclass_fields__})
+
+    @property
+    def converged(self) -> np.ndarray:
+        return (self.flags & FLAG_CONVERGED) != 0
+
+
+def sckf_init(params: SckfParams, x0: np.ndarray | None = None) -> SckfState:
+    """Initial state: mean x0 (default zeros), S = diag(initial std)."""
+    x = np.zeros(NX) if x0 is None else np.array(x0, dtype=float).reshape(NX)
+    return SckfState(x=x, S=np.diag(params.initial_std()))
+
+
+def prepare_inputs(
+    t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float, params: SckfParams, gq: np.ndarray | float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Contiguous int64 / float64 arrays of the right shapes (one compiled specialisation)."""
+    t = np.ascontiguousarray(t_ns, dtype=np.int64).reshape(-1)
+    n = t.shape[0]
+    zz = np.ascontiguousarray(z, dtype=np.float64)
+    if zz.shape != (n, NZ):
+        raise ValueError(f"z must have shape ({n}, {NZ}) to match t_ns, got {zz.shape}")
+    v = np.ascontiguousarray(np.broadcast_to(np.asarray(speed, dtype=np.float64), (n,)))
+    g = params.gq_nominal if gq is None else gq
+    gg = np.ascontiguousarray(np.broadcast_to(np.asarray(g, dtype=np.float64), (n,)))
+    return t, zz, v, gg
+
+
+# ------------------------------------------------------------------------------------------
+# numpy reference
+# ------------------------------------------------------------------------------------------
+
+
+def tria_numpy(A: np.ndarray) -> np.ndarray:
+    """Lower-triangular L, positive diagonal, with L L^T = A A^T (QR of A^T)."""
+    R = np.linalg.qr(A.T, mode="r")
+    L = R.T.copy()
+    s = np.where(np.diag(L) < 0, -1.0, 1.0)
+    return L * s
+
+
+def _accel(veh: VehicleParams, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = X[0] - X[2]
+    w = X[1] - X[3]
+    fs = veh.ks_l * d + veh.ks_n * d * d * d
+    fd = veh.cs_l * w + veh.cs_n * np.sqrt(np.abs(w)) * np.sign(w) - veh.cs_a * np.abs(w)
+    ft = veh.kt * (X[2] - X[4])
+    return (-fs - fd) / veh.ms, (fs + fd - ft) / veh.mu
+
+
+def _deriv(veh: VehicleParams, X: np.ndarray, a_t: float) -> np.ndarray:
+    a_s, a_u = _accel(veh, X)
+    return np.stack([X[1], a_s, X[3], a_u, -a_t * X[4]])
+
+
+def f_numpy(veh: VehicleParams, X: np.ndarray, v: float, p: SckfParams) -> np.ndarray:
+    """RK4 of the car + road mean over dt, n_sub sub-steps; X is (5, k) (columns = points)."""
+    a_t = 2.0 * math.pi * p.nc * v
+    h = p.dt / p.n_sub
+    for _ in range(p.n_sub):
+        k1 = _deriv(veh, X, a_t)
+        k2 = _deriv(veh, X + 0.5 * h * k1, a_t)
+        k3 = _deriv(veh, X + 0.5 * h * k2, a_t)
+        k4 = _deriv(veh, X + h * k3, a_t)
+        X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return X
+
+
+def h_numpy(veh: VehicleParams, X: np.ndarray) -> np.ndarray:
+    a_s, a_u = _accel(veh, X)
+    return np.stack([a_s, a_u])
+
+
+def _xi() -> np.ndarray:
+    return math.sqrt(NX) * np.hstack([np.eye(NX), -np.eye(NX)])
+
+
+def _sq_total(p: SckfParams, v: float, gq: float) -> np.ndarray:
+    """[sqrt(gq) SQ_unit(v), diag(q_model)] (5 x 5 or 5 x 10)."""
+    tab = p.table
+    SQ = math.sqrt(gq) * tab.SQ_unit[tab.index(v)]
+    if any(q > 0 for q in p.q_model):
+        SQ = np.hstack([SQ, np.diag(p.q_model)])
+    return SQ
+
+
+def _sanitise(v_raw: float, v_last: float, gq_raw: float, p: SckfParams) -> tuple[float, float]:
+    v = v_raw if math.isfinite(v_raw) else v_last
+    v = min(abs(v), (p.table.Q_unit.shape[0] - 1) * p.table.dv)
+    gq = gq_raw if (math.isfinite(gq_raw) and gq_raw > 0) else p.gq_nominal
+    return v, gq
+
+
+class _SqrtForm:
+    """(x, S) square-root cubature steps, Eq. 16-25."""
+
+    @staticmethod
+    def to_internal(S: np.ndarray) -> np.ndarray:
+        return S
+
+    @staticmethod
+    def to_sqrt(S: np.ndarray) -> np.ndarray:
+        return S
+
+    @staticmethod
+    def predict(x: np.ndarray, S: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
+        X = x[:, None] + S @ _xi()  # Eq. 16
+        Xs = f_numpy(p.vehicle, X, v, p)  # Eq. 17
+        xm = Xs.mean(axis=1)  # Eq. 18
+        Xc = (Xs - xm[:, None]) / math.sqrt(2 * NX)
+        return xm, tria_numpy(np.hstack([Xc, _sq_total(p, v, gq)]))  # Eq. 19
+
+    @staticmethod
+    def predict_measurement(x: np.ndarray, S: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X = x[:, None] + S @ _xi()  # Eq. 20
+        Z = h_numpy(p.vehicle, X)  # Eq. 21
+        zm = Z.mean(axis=1)
+        return X, Z, zm
+
+    @staticmethod
+    def update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z: np.ndarray,
+               p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
+        c = 1.0 / math.sqrt(2 * NX)
+        Xc = (X - x[:, None]) * c
+        Zc = (Z - zm[:, None]) * c
+        M = np.zeros((NZ + NX, 2 * NX + NZ))
+        M[:NZ, : 2 * NX] = Zc
+        M[:NZ, 2 * NX:] = p.SR
+        M[NZ:, : 2 * NX] = Xc
+        L = tria_numpy(M)  # Eq. 22, 23, 25 in one triangularisation
+        Szz, G, S_post = L[:NZ, :NZ], L[NZ:, :NZ], L[NZ:, NZ:]
+        e = np.linalg.solve(np.tril(Szz), z - zm)
+        return x + G @ e, S_post.copy(), float(e @ e)  # Eq. 24
+
+
+class _CovForm:
+    """Plain (non-square-root) CKF with P, for cross-checks."""
+
+    @staticmethod
+    def to_internal(S: np.ndarray) -> np.ndarray:
+        return S @ S.T
+
+    @staticmethod
+    def to_sqrt(P: np.ndarray) -> np.ndarray:
+        return np.linalg.cholesky(P)
+
+    @staticmethod
+    def predict(x: np.ndarray, P: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
+        X = x[:, None] + np.linalg.cholesky(P) @ _xi()
+        Xs = f_numpy(p.vehicle, X, v, p)
+        xm = Xs.mean(axis=1)
+        D = Xs - xm[:, None]
+        SQ = _sq_total(p, v, gq)
+        return xm, D @ D.T / (2 * NX) + SQ @ SQ.T  # P- = sum w (X* - x-)(X* - x-)^T + Q
+
+    @staticmethod
+    def predict_measurement(x: np.ndarray, P: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X = x[:, None] + np.linalg.cholesky(P) @ _xi()
+        Z = h_numpy(p.vehicle, X)
+        return X, Z, Z.mean(axis=1)
+
+    @staticmethod
+    def update(x: np.ndarray, P: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z: np.ndarray,
+               p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
+        Dx = X - x[:, None]
+        Dz = Z - zm[:, None]
+        Pzz = Dz @ Dz.T / (2 * NX) + p.R  # Pzz = sum w (Z - z-)(Z - z-)^T + R
+        Pxz = Dx @ Dz.T / (2 * NX)
+        K = np.linalg.solve(Pzz, Pxz.T).T  # K = Pxz Pzz^-1
+        nu = z - zm
+        P_post = P - K @ Pzz @ K.T
+        return x + K @ nu, 0.5 * (P_post + P_post.T), float(nu @ np.linalg.solve(Pzz, nu))
+
+
+def _finite_ok(x: np.ndarray, S: np.ndarray, p: SckfParams) -> bool:
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(S))):
+        return False
+    if max(abs(x[0]), abs(x[2]), abs(x[4])) > p.pos_bound or max(abs(x[1]), abs(x[3])) > p.vel_bound:
+        return False
+    return True
+
+
+def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
+                params: SckfParams, gq: np.ndarray | float | None) -> tuple[SckfState, SckfOutputs]:
+    t, zz, vv, gg = prepare_inputs(t_ns, z, speed, params, gq)
+    n = t.shape[0]
+    out = SckfOutputs.allocate(n)
+    lo, hi = params.nis_bounds
+    lam = 1.0 / params.nis_window
+    max_gap = int(math.floor(params.max_gap_s / params.dt + 0.5))
+    dt_ns = params.dt * 1e9
+    x = state.x.copy()
+    P = form.to_internal(state.S.copy())
+    S0 = np.diag(params.initial_std())
+    started, t_last, v_last = state.started, state.t_ns, state.v_last
+    nis_ema, n_init, n_reinit = state.nis_ema, state.n_since_init, state.n_reinit
+
+    def reinit() -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(NX), form.to_internal(S0.copy())
+
+    for k in range(n):
+        flags = 0
+        v, g = _sanitise(float(vv[k]), v_last, float(gg[k]), params)
+        v_last = v
+        if started:
+            steps = int(math.floor((t[k] - t_last) / dt_ns + 0.5))
+            if steps > max_gap:
+                x, P = reinit()
+                flags |= FLAG_REINIT
+                n_reinit += 1
+                n_init = 0
+                nis_ema = float(NZ)
+            else:
+                if steps > 1:
+                    flags |= FLAG_GAP
+                for _ in range(max(steps, 0)):
+                    x, P = form.predict(x, P, v, g, params)
+        started = True
+        t_last = int(t[k])
+        X, Z, zm = form.predict_measurement(x, P, params)
+        out.z_pred[k] = zm
+        zk = zz[k]
+        if np.all(np.isfinite(zk)) and abs(zk[0]) < params.sat_limit and abs(zk[1]) < params.sat_limit:
+            x, P, nis = form.update(x, P, X, Z, zm, zk, params)
+            flags |= FLAG_UPDATED
+            out.innov[k] = zk - zm
+            out.nis[k] = nis
+            nis_ema = (1.0 - lam) * nis_ema + lam * nis  # EMA of NIS
+        else:
+            flags |= FLAG_INVALID
+        n_init += 1
+        S_chk = form.to_sqrt(P) if form is _SqrtForm else P
+        if not _finite_ok(x, S_chk, params) or not (nis_ema <= params.div_nis):
+            x, P = reinit()
+            flags |= FLAG_REINIT
+            n_reinit += 1
+            n_init = 0
+            nis_ema = float(NZ)
+        if n_init >= params.nis_window and lo <= nis_ema <= hi:
+            flags |= FLAG_CONVERGED
+        out.x[k] = x
+        out.sigma_zr[k] = math.sqrt(max(P[4, 4], 0.0)) if form is _CovForm else math.sqrt(float(P[4] @ P[4]))
+        out.nis_ema[k] = nis_ema
+        out.flags[k] = flags
+    new = SckfState(x=x.copy(), S=form.to_sqrt(P).copy(), t_ns=int(t_last), started=started, v_last=float(v_last),
+                    nis_ema=float(nis_ema), n_since_init=int(n_init), n_reinit=int(n_reinit))
+    return new, out
+
+
+def sckf_run_numpy(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
+                   params: SckfParams, gq: np.ndarray | float | None = None) -> tuple[SckfState, SckfOutputs]:
+    """Numpy reference SCKF over N samples: t_ns (N,) int ns, z (N, 2) m/s^2, speed (N,) m/s,
+    gq (N,) Gd(n0) in m^3 (None: params.gq_nominal). Returns the new state and the outputs."""
+    return _run_python(_SqrtForm, state, t_ns, z, speed, params, gq)
+
+
+def ckf_run_numpy(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
+                  params: SckfParams, gq: np.ndarray | float | None = None) -> tuple[SckfState, SckfOutputs]:
+    """Plain cubature Kalman filter (covariance form), same bookkeeping: the cross-check."""
+    return _run_python(_CovForm, state, t_ns, z, speed, params, gq)
+
+
+ForwardFn = Callable[..., tuple[SckfState, SckfOutputs]]

@@ -1,0 +1,403 @@
+"""Compiled SCKF (numba, whole loop compiled, hand-written Householder triangularisation).
+
+The same filter, equations (Eq. 16-25) and bookkeeping as the numpy reference in sckf.py
+(see its docstring for the symbol table, the hostile-input rules and the bias argument);
+the two agree to 1e-9 (tests/kernels/test_sckf.py). One compiled specialisation: every
+array is passed C-contiguous float64 (times int64), the trace arrays have length 0 when no
+trace is wanted.
+
+Tria(A), A of n x m (n <= m): Householder reflections applied from the right zero row i to
+the right of the diagonal (an LQ decomposition A = L Q); columns of L with a negative
+diagonal are flipped, so L is the unique Cholesky factor of A A^T when that is positive
+definite.
+
+>>> import numpy as np
+>>> from roadstream.kernels.sckf import SckfParams, sckf_init
+>>> p = SckfParams()
+>>> t = np.arange(4, dtype=np.int64) * 10_000_000
+>>> st, out = sckf_run(sckf_init(p), t, np.zeros((4, 2)), 10.0, p)
+>>> out.x.shape
+(4, 5)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from roadstream.kernels.sckf import (
+    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAM, C_LO, C_MAXGAP, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
+    C_USEQM, C_VELB, C_VMAX, C_WARM, FLAG_CONVERGED, FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED,
+    NX, NZ, SckfOutputs, SckfParams, SckfState, prepare_inputs,
+)
+
+__all__ = ["sckf_run", "sckf_run_traced", "SckfTrace", "tria_nb"]
+
+_NP = 2 * NX  # number of cubature points
+_SQRT_N = math.sqrt(NX)
+_C = 1.0 / math.sqrt(2 * NX)
+
+_jit = nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True)
+
+
+@_jit
+def tria_nb(W: np.ndarray, n: int, m: int, L: np.ndarray) -> None:
+    """L (n x n) lower, positive diagonal, L L^T = W W^T; W (n x m, rows used) is overwritten."""
+    for i in range(n):
+        nrm2 = 0.0
+        for j in range(i, m):
+            nrm2 += W[i, j] * W[i, j]
+        nrm = math.sqrt(nrm2)
+        if nrm > 0.0:
+            x0 = W[i, i]
+            alpha = -nrm if x0 > 0.0 else nrm  # reflect row i onto alpha e_i
+            v0 = x0 - alpha
+            vnorm2 = nrm2 - x0 * x0 + v0 * v0
+            if vnorm2 > 0.0:
+                beta = 2.0 / vnorm2
+                for r in range(i + 1, n):
+                    dot = W[r, i] * v0
+                    for j in range(i + 1, m):
+                        dot += W[r, j] * W[i, j]
+                    dot *= beta
+                    W[r, i] -= dot * v0
+                    for j in range(i + 1, m):
+                        W[r, j] -= dot * W[i, j]
+            W[i, i] = alpha
+            for j in range(i + 1, m):
+                W[i, j] = 0.0
+    for i in range(n):
+        sgn = -1.0 if W[i, i] < 0.0 else 1.0
+        for r in range(n):
+            L[r, i] = W[r, i] * sgn if r >= i else 0.0
+
+
+@_jit
+def _accel(veh: np.ndarray, zs: float, vs: float, zu: float, vu: float, zr: float) -> tuple[float, float]:
+    d = zs - zu
+    w = vs - vu
+    aw = abs(w)
+    sg = 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)
+    fs = veh[2] * d + veh[3] * d * d * d  # Fs = ks_l d + ks_n d^3
+    fd = veh[4] * w + veh[5] * math.sqrt(aw) * sg - veh[6] * aw  # Fd = cs_l w + cs_n sqrt|w| sgn w - cs_a |w|
+    ft = veh[7] * (zu - zr)  # Ft = kt (zu - zr)
+    return (-fs - fd) / veh[0], (fs + fd - ft) / veh[1]
+
+
+@_jit
+def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_sub: int, Y: np.ndarray) -> None:
+    """RK4 of the car + road mean for one point (column col of X) into column col of Y."""
+    s0 = X[0, col]
+    s1 = X[1, col]
+    s2 = X[2, col]
+    s3 = X[3, col]
+    s4 = X[4, col]
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(n_sub):
+        a1s, a1u = _accel(veh, s0, s1, s2, s3, s4)
+        k10, k11, k12, k13, k14 = s1, a1s, s3, a1u, -a_t * s4
+        t0 = s0 + hh * k10
+        t1 = s1 + hh * k11
+        t2 = s2 + hh * k12
+        t3 = s3 + hh * k13
+        t4 = s4 + hh * k14
+        a2s, a2u = _accel(veh, t0, t1, t2, t3, t4)
+        k20, k21, k22, k23, k24 = t1, a2s, t3, a2u, -a_t * t4
+        t0 = s0 + hh * k20
+        t1 = s1 + hh * k21
+        t2 = s2 + hh * k22
+        t3 = s3 + hh * k23
+        t4 = s4 + hh * k24
+        a3s, a3u = _accel(veh, t0, t1, t2, t3, t4)
+        k30, k31, k32, k33, k34 = t1, a3s, t3, a3u, -a_t * t4
+        t0 = s0 + h * k30
+        t1 = s1 + h * k31
+        t2 = s2 + h * k32
+        t3 = s3 + h * k33
+        t4 = s4 + h * k34
+        a4s, a4u = _accel(veh, t0, t1, t2, t3, t4)
+        k40, k41, k42, k43, k44 = t1, a4s, t3, a4u, -a_t * t4
+        s0 = s0 + h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
+        s1 = s1 + h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
+        s2 = s2 + h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
+        s3 = s3 + h6 * (k13 + 2.0 * k23 + 2.0 * k33 + k43)
+        s4 = s4 + h6 * (k14 + 2.0 * k24 + 2.0 * k34 + k44)
+    Y[0, col] = s0
+    Y[1, col] = s1
+    Y[2, col] = s2
+    Y[3, col] = s3
+    Y[4, col] = s4
+
+
+@_jit
+def _points(x: np.ndarray, S: np.ndarray, X: np.ndarray) -> None:
+    for i in range(NX):  # X_i = x + S xi_i, xi = sqrt(n) [I, -I]    (Eq. 16, 20)
+        for r in range(NX):
+            d = _SQRT_N * S[r, i]
+            X[r, i] = x[r] + d
+            X[r, i + NX] = x[r] - d
+
+
+@_jit
+def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarray, cfg: np.ndarray,
+               sq_tab: np.ndarray, qm: np.ndarray, X: np.ndarray, Y: np.ndarray, W: np.ndarray) -> None:
+    """Time update in place on x, S (Eq. 16-19)."""
+    _points(x, S, X)
+    n_sub = int(cfg[C_NSUB])
+    h = cfg[C_DT] / n_sub
+    a_t = cfg[C_AS] * v
+    for c in range(_NP):
+        _f_point(veh, X, c, a_t, h, n_sub, Y)  # Eq. 17
+    for r in range(NX):
+        s = 0.0
+        for c in range(_NP):
+            s += Y[r, c]
+        x[r] = s / _NP  # Eq. 18
+    iv = int(v / cfg[C_DV] + 0.5)
+    g = math.sqrt(gq)
+    use_qm = cfg[C_USEQM] > 0.0
+    m = _NP + NX + (NX if use_qm else 0)
+    for r in range(NX):
+        for c in range(_NP):
+            W[r, c] = (Y[r, c] - x[r]) * _C
+        for c in range(NX):
+            W[r, _NP + c] = g * sq_tab[iv, r, c]
+        if use_qm:
+            for c in range(NX):
+                W[r, _NP + NX + c] = qm[r] if r == c else 0.0
+    tria_nb(W, NX, m, S)  # Eq. 19
+
+
+@_jit
+def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray) -> None:
+    _points(x, S, X)  # Eq. 20
+    zm[0] = 0.0
+    zm[1] = 0.0
+    for c in range(_NP):
+        a_s, a_u = _accel(veh, X[0, c], X[1, c], X[2, c], X[3, c], X[4, c])  # Eq. 21
+        Z[0, c] = a_s
+        Z[1, c] = a_u
+        zm[0] += a_s
+        zm[1] += a_u
+    zm[0] /= _NP
+    zm[1] /= _NP
+
+
+@_jit
+def _update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z0: float, z1: float,
+            cfg: np.ndarray, W: np.ndarray, L: np.ndarray) -> float:
+    """Measurement update in place on x, S (Eq. 22-25); returns NIS."""
+    m = _NP + NZ
+    for r in range(NZ + NX):
+        for c in range(m):
+            W[r, c] = 0.0
+    for c in range(_NP):
+        W[0, c] = (Z[0, c] - zm[0]) * _C
+        W[1, c] = (Z[1, c] - zm[1]) * _C
+        for r in range(NX):
+            W[NZ + r, c] = (X[r, c] - x[r]) * _C
+    W[0, _NP] = cfg[C_SR0]
+    W[1, _NP + 1] = cfg[C_SR1]
+    tria_nb(W, NZ + NX, m, L)  # [[Szz, 0], [Pxz Szz^-T, S+]]
+    e0 = (z0 - zm[0]) / L[0, 0]  # e = Szz^-1 (z - z-)
+    e1 = (z1 - zm[1] - L[1, 0] * e0) / L[1, 1]
+    for r in range(NX):
+        x[r] += L[NZ + r, 0] * e0 + L[NZ + r, 1] * e1  # Eq. 24
+        for c in range(NX):
+            S[r, c] = L[NZ + r, NZ + c]  # Eq. 25
+    return e0 * e0 + e1 * e1
+
+
+@_jit
+def _state_ok(x: np.ndarray, S: np.ndarray, cfg: np.ndarray) -> bool:
+    for r in range(NX):
+        if not math.isfinite(x[r]):
+            return False
+        for c in range(NX):
+            if not math.isfinite(S[r, c]):
+                return False
+    pb = cfg[C_POSB]
+    vb = cfg[C_VELB]
+    if abs(x[0]) > pb or abs(x[2]) > pb or abs(x[4]) > pb or abs(x[1]) > vb or abs(x[3]) > vb:
+        return False
+    return True
+
+
+@_jit
+def _reinit(x: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
+    for r in range(NX):
+        x[r] = 0.0
+        for c in range(NX):
+            S[r, c] = S0[r, c]
+
+
+@_jit
+def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
+                t: np.ndarray, z: np.ndarray, speed: np.ndarray, gq: np.ndarray,
+                veh: np.ndarray, cfg: np.ndarray, sq_tab: np.ndarray, qm: np.ndarray, S0: np.ndarray,
+                o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_in: np.ndarray, o_nis: np.ndarray,
+                o_ema: np.ndarray, o_fl: np.ndarray,
+                tr_x: np.ndarray, tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
+    """The filter loop. State in place: x, S, ist = [started, t_last, n_since_init, n_reinit],
+    fst = [v_last, nis_ema]. Outputs o_*; trace tr_* when len(tr_link) == len(t)."""
+    n = t.shape[0]
+    trace = tr_link.shape[0] == n
+    X = np.empty((NX, _NP))
+    Y = np.empty((NX, _NP))
+    Z = np.empty((NZ, _NP))
+    zm = np.empty(NZ)
+    W = np.empty((NZ + NX, _NP + 2 * NX))
+    L = np.empty((NZ + NX, NZ + NX))
+    dt_ns = cfg[C_DT] * 1e9
+    max_gap = int(cfg[C_MAXGAP])
+    sat = cfg[C_SAT]
+    lam = cfg[C_LAM]
+    started = ist[0]
+    t_last = ist[1]
+    n_init = ist[2]
+    n_reinit = ist[3]
+    v_last = fst[0]
+    nis_ema = fst[1]
+    for k in range(n):
+        fl = 0
+        link = 0
+        v = speed[k]
+        if not math.isfinite(v):
+            v = v_last
+        v = min(abs(v), cfg[C_VMAX])
+        v_last = v
+        g = gq[k]
+        if not (math.isfinite(g) and g > 0.0):
+            g = cfg[C_GQNOM]
+        if started != 0:
+            steps = int(math.floor((t[k] - t_last) / dt_ns + 0.5))
+            if steps > max_gap:
+                _reinit(x, S, S0)
+                fl |= FLAG_REINIT
+                n_reinit += 1
+                n_init = 0
+                nis_ema = float(NZ)
+                link = -1
+            else:
+                if steps > 1:
+                    fl |= FLAG_GAP
+                if steps > 0:
+                    link = steps
+                for _ in range(steps):
+                    predict_nb(x, S, v, g, veh, cfg, sq_tab, qm, X, Y, W)
+        else:
+            link = -1
+        started = 1
+        t_last = t[k]
+        _measure(x, S, veh, X, Z, zm)
+        o_zp[k, 0] = zm[0]
+        o_zp[k, 1] = zm[1]
+        z0 = z[k, 0]
+        z1 = z[k, 1]
+        if math.isfinite(z0) and math.isfinite(z1) and abs(z0) < sat and abs(z1) < sat:
+            nis = _update(x, S, X, Z, zm, z0, z1, cfg, W, L)
+            fl |= FLAG_UPDATED
+            o_in[k, 0] = z0 - zm[0]
+            o_in[k, 1] = z1 - zm[1]
+            o_nis[k] = nis
+            nis_ema = (1.0 - lam) * nis_ema + lam * nis  # EMA of NIS
+        else:
+            fl |= FLAG_INVALID
+            o_in[k, 0] = 0.0
+            o_in[k, 1] = 0.0
+            o_nis[k] = 0.0
+        n_init += 1
+        if not _state_ok(x, S, cfg) or not (nis_ema <= cfg[C_DIV]):
+            _reinit(x, S, S0)
+            fl |= FLAG_REINIT
+            n_reinit += 1
+            n_init = 0
+            nis_ema = float(NZ)
+            link = -1
+        if n_init >= cfg[C_WARM] and cfg[C_LO] <= nis_ema <= cfg[C_HI]:
+            fl |= FLAG_CONVERGED
+        p44 = 0.0
+        for c in range(NX):
+            o_x[k, c] = x[c]
+            p44 += S[4, c] * S[4, c]
+        o_szr[k] = math.sqrt(p44)
+        o_ema[k] = nis_ema
+        o_fl[k] = fl
+        if trace:
+            for r in range(NX):
+                tr_x[k, r] = x[r]
+                for c in range(NX):
+                    tr_S[k, r, c] = S[r, c]
+            tr_link[k] = link
+            tr_v[k] = v
+            tr_gq[k] = g
+    ist[0] = started
+    ist[1] = t_last
+    ist[2] = n_init
+    ist[3] = n_reinit
+    fst[0] = v_last
+    fst[1] = nis_ema
+
+
+@dataclass(frozen=True)
+class SckfTrace:
+    """What the smoother needs from the forward pass, per sample k: the posterior x (N, 5)
+    and S (N, 5, 5); link[k] = number of predict steps from posterior k-1 to sample k
+    (0: none, -1: chain broken by a (re)initialisation); v, gq used by those predicts."""
+
+    x: np.ndarray
+    S: np.ndarray
+    link: np.ndarray
+    v: np.ndarray
+    gq: np.ndarray
+
+    @staticmethod
+    def concat(parts: list["SckfTrace"]) -> "SckfTrace":
+        return SckfTrace(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in SckfTrace.__dataclass_fields__})
+
+
+def _model_arrays(params: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    veh = np.ascontiguousarray(params.vehicle.as_array())
+    cfg = params.packed()
+    sq = np.ascontiguousarray(params.table.SQ_unit)
+    qm = np.ascontiguousarray(np.asarray(params.q_model, dtype=np.float64))
+    S0 = np.ascontiguousarray(np.diag(params.initial_std()))
+    return veh, cfg, sq, qm, S0
+
+
+def _run(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float, params: SckfParams,
+         gq: np.ndarray | float | None, traced: bool) -> tuple[SckfState, SckfOutputs, SckfTrace]:
+    t, zz, vv, gg = prepare_inputs(t_ns, z, speed, params, gq)
+    n = t.shape[0]
+    x = np.array(state.x, dtype=np.float64)
+    S = np.array(state.S, dtype=np.float64)
+    ist = np.array([int(state.started), state.t_ns, state.n_since_init, state.n_reinit], dtype=np.int64)
+    fst = np.array([state.v_last, state.nis_ema], dtype=np.float64)
+    out = SckfOutputs.allocate(n)
+    nt = n if traced else 0
+    tr = SckfTrace(x=np.zeros((nt, NX)), S=np.zeros((nt, NX, NX)), link=np.zeros(nt, np.int64),
+                   v=np.zeros(nt), gq=np.zeros(nt))
+    sckf_kernel(x, S, ist, fst, t, zz, vv, gg, *_model_arrays(params),
+                out.x, out.sigma_zr, out.z_pred, out.innov, out.nis, out.nis_ema, out.flags,
+                tr.x, tr.S, tr.link, tr.v, tr.gq)
+    new = SckfState(x=x, S=S, t_ns=int(ist[1]), started=bool(ist[0]), v_last=float(fst[0]),
+                    nis_ema=float(fst[1]), n_since_init=int(ist[2]), n_reinit=int(ist[3]))
+    return new, out, tr
+
+
+def sckf_run(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float, params: SckfParams,
+             gq: np.ndarray | float | None = None) -> tuple[SckfState, SckfOutputs]:
+    """Compiled SCKF over N samples (same contract as sckf.sckf_run_numpy)."""
+    new, out, _ = _run(state, t_ns, z, speed, params, gq, traced=False)
+    return new, out
+
+
+def sckf_run_traced(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
+                    params: SckfParams, gq: np.ndarray | float | None = None
+                    ) -> tuple[SckfState, SckfOutputs, SckfTrace]:
+    """sckf_run that also returns the per-sample posterior factors for the smoother."""
+    return _run(state, t_ns, z, speed, params, gq, traced=True)
