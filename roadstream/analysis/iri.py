@@ -197,7 +197,8 @@ def iri_segments(
     boundaries: a segment's IRI is the mean rectified slope over its length. This is what
     the reference tool for tests/data/real_profile_1_iri_reference.csv does (re-initialising
     per segment is 1.5-19 % off it; running from the first sample instead of start_m, up
-    to 1.2 %). An incomplete last segment is dropped.
+    to 1.2 %). An incomplete last segment is dropped; with dx < 0.25 m a segment needs
+    the 0.25 m of profile past its end that its last moving-average window reaches.
 
     >>> x = np.arange(0, 200.01, 0.25)
     >>> [s.iri_m_per_km for s in iri_segments(x, 0 * x, 100.0)]

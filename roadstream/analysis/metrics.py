@@ -378,7 +378,9 @@ def m4_iri_error(
     """M4: median absolute relative error of the standard IRI per segment.
 
     Both profiles go through iri.iri_segments on the same uniform grid (golden car started
-    at the first sample and run continuously).
+    at the first sample and run continuously). With dx < 0.25 m the 250 mm moving average
+    needs 0.25 m of profile beyond a segment's end, so a record of exactly k segments
+    yields k - 1.
 
     >>> x = np.arange(0, 200.01, 0.05)
     >>> y = np.cumsum(np.random.default_rng(0).normal(0, 1e-3, x.size))

@@ -136,6 +136,7 @@ def resample_to_distance(
     v_u = np.add.reduceat(v, starts) / counts
     if d_u.size < 2:
         raise ValueError(f"distance does not advance (all samples at {d[0]!r} m)")
-    n_pts = int(np.floor((d_u[-1] - d_u[0]) / dx + 1e-9)) + 1
+    # The tolerance keeps the last sample when dx is the float-rounded step of the input.
+    n_pts = int(np.floor((d_u[-1] - d_u[0]) / dx + 1e-6)) + 1
     grid = d_u[0] + dx * np.arange(n_pts)
     return grid, np.interp(grid, d_u, v_u)

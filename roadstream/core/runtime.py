@@ -34,7 +34,6 @@ closed.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import queue
 import signal
@@ -180,6 +179,7 @@ class Runtime:
         self._t_first: int | None = None
         self._t_last: int | None = None
         self._duration_ns: int | None = None
+        self._cut = False
         self._wall0 = 0.0
         self._last_status = 0.0
         self.running = False
@@ -357,6 +357,7 @@ class Runtime:
         for port, b in out.items():
             if len(b) and int(b.t_ns[-1]) >= end:
                 self._done_sources.add(sid)
+                self._cut = True
                 b = b.slice(0, int((b.t_ns < end).sum()))
             cut[port] = b
         return cut
@@ -452,7 +453,7 @@ class Runtime:
         try:
             while True:
                 self._service_control()
-                if self._stop_reason is not None and not self._stop_flagged():
+                if self._stop_reason is not None:
                     self._done_sources.update(self.sources)
                 progressed = self._tick_sources()
                 progressed = self._tick_stages() or progressed
@@ -470,9 +471,6 @@ class Runtime:
             self._fail_pending_control()
             self._status_tick(final=True)
         return self.summary()
-
-    def _stop_flagged(self) -> bool:
-        return all(s in self._done_sources for s in self.sources)
 
     def _idle_wait(self) -> None:
         self._wake.clear()
@@ -573,20 +571,11 @@ class Runtime:
 
     def summary(self) -> RunSummary:
         s = self.status()
-        reason = self._stop_reason or "end_of_stream"
-        if reason is None and self._duration_ns is not None:
-            reason = "duration"
-        if self._stop_reason is None and self._duration_ns is not None and self._t_last is not None \
-                and self._t_first is not None and self._t_last - self._t_first >= self._duration_ns - 10**9:
-            reason = "duration" if any(True for _ in [0]) and self._cut_happened() else reason
+        reason = self._stop_reason or ("duration" if self._cut else "end_of_stream")
         fatal = any(e["action"] in ("stopped the graph", "restart failed") for e in self.errors)
         return RunSummary(reason=reason, wall_s=s["wall_s"], stream_s=s["stream_time_s"],
                           stages={k: dict(v) for k, v in s["stages"].items()}, drops=s["drops"],
                           errors=list(self.errors), swaps=list(self.swaps), ok=not fatal)
-
-    def _cut_happened(self) -> bool:
-        return self._duration_ns is not None and self._t_first is not None and self._t_last is not None and \
-            self._t_last + 1 >= self._t_first + self._duration_ns - 10**9
 
 
 @contextlib.contextmanager
@@ -612,5 +601,3 @@ def install_signal_handlers(runtime: Runtime) -> Iterator[None]:
         for sig, prev in previous.items():
             signal.signal(sig, prev)
 
-
-_ = dataclasses  # re-exported helpers stay importable

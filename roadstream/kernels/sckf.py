@@ -7,14 +7,15 @@ The compiled twin with the same signature is `roadstream.kernels.sckf_numba.sckf
 
 Symbols:
 
-    x = [zs, zs', zu, zu', zr]   state (m, m/s, m, m/s, m), n = 5
-    z = [zs'', zu'']             measured accelerations (m/s^2), m = 2
+    x = [zs, zs', zu, zu', zr, bs, bu]   state (m, m/s, m, m/s, m, m/s^2, m/s^2), n = 7; without
+                                 bias estimation (estimate_bias=False) the first 5, n = 5
+    z = [zs'', zu''] + [bs, bu]  measured accelerations (m/s^2) with their sensor biases, m = 2
     S                            lower square-root factor of P (P = S S^T), positive diagonal
     SQ, SR                       square-root factors of Q and R
     xi_i = sqrt(n) [I, -I]_i     the 2n third-degree spherical-radial cubature points
     f                            RK4 of the nonlinear quarter car (vehicle.py) over dt, with
-                                 the road mean decaying as dzr/dt = -2 pi nc v zr
-    h                            the car's accelerations (zs'', zu'') at the state
+                                 the road mean decaying as dzr/dt = -2 pi nc v zr; biases constant
+    h                            the car's accelerations (zs'', zu'') at the state, plus bias
     Tria(A)                      lower-triangular L with L L^T = A A^T (Householder QR of A^T)
 
 Time update (Eq. 16-19):
@@ -34,17 +35,19 @@ Measurement update (Eq. 20-25), the two Tria of the paper done as one (same P+):
 
 Q is the Van Loan Q of road_model.py for Gq = 1 m^3 at the nearest tabulated speed, times
 the per-sample Gd(n0) input `gq` (Eq. 26-27: the PASCKF varies only this one scale), plus an
-optional diagonal model-error term q_model. R = diag(sigma_acc^2).
+optional diagonal model-error term q_model and the bias random walk. R = diag(sigma_acc^2).
 
-Sensor bias. A constant offset b on the accelerations would integrate to metres in a model
-without a restoring force. Here the road is the mean-reverting Ornstein-Uhlenbeck process of
-Eq. 1 and the car is tied to it by springs, so the whole linear(ised) state model is
-asymptotically stable and the filter's response to a constant input is a bounded constant
-offset (a static deflection of the states), not a drift; the offset lies at DC, outside the
-0.5-30 m band. No extra bias state is carried (it would cost a 7-state filter, 2x the
-time, for DC that the accelerations cannot resolve anyway). tests/kernels/test_sckf.py checks
-that with 0.02 m/s^2 on both channels the in-band estimate equals the bias-free one and that
-nothing drifts.
+Sensor bias: augmented bias states (default, estimate_bias=True). Measured: with the 5-state
+model a 0.02 m/s^2 offset on both channels (20 sigma of the paper noise) is believed: the
+common mode of [zs, zu, zr] is only weakly held by the Ornstein-Uhlenbeck mean reversion of
+the road (0.63 1/s at 10 m/s), and the estimate drifted by 2.9 m and 3 m/s in 120 s (in-band
+R^2 0.35). A high-pass on the inputs does not help either: its transient, integrated twice,
+is again metres. So two random-walk bias states bs, bu (initial std bias_std, 0.05 m/s^2;
+random walk bias_rw, m/s^2 per sqrt(s)) are added to the measurement model. A constant
+acceleration of the whole car is impossible under the road prior, so the bias is identified
+within seconds; the bias walk is slow enough to leave the 0.5-30 m band alone. Cost: 14
+instead of 10 cubature points. tests/kernels/test_sckf.py checks that with 0.02 m/s^2 on
+both channels the in-band estimate stays equal to the bias-free one and nothing drifts.
 
 Hostile input (never NaN out):
 
@@ -92,6 +95,7 @@ from roadstream.physics.vehicle import VehicleParams
 
 __all__ = [
     "NX",
+    "NB",
     "NZ",
     "FLAG_UPDATED",
     "FLAG_INVALID",
@@ -107,7 +111,8 @@ __all__ = [
     "tria_numpy",
 ]
 
-NX = 5
+NX = 5  # car + road states
+NB = 2  # bias states (when estimate_bias)
 NZ = 2
 
 FLAG_UPDATED = 1  # the measurement update ran
@@ -141,7 +146,10 @@ class SckfParams:
     sigma_acc: tuple[float, float] = (0.001, 0.001)  # sensor noise std, R = diag(sigma^2) (m/s^2)
     gq_nominal: float = ROAD_CLASS_GQ["C"]  # Gd(n0) used when no class estimate is given (m^3)
     q_model: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # model-error std per step
-    n_sub: int = 2  # RK4 sub-steps per dt in f
+    n_sub: int = 1  # RK4 sub-steps per dt in f
+    estimate_bias: bool = True  # augment the state with the two sensor biases
+    bias_std: float = 0.05  # initial std of the biases (m/s^2)
+    bias_rw: float = 1.0e-4  # random walk of the biases (m/s^2 per sqrt(s))
     p0_std: tuple[float, float, float, float, float] | None = None  # initial std; None: from gq_nominal
     v_max: float = 60.0  # speeds are clipped here (m/s)
     dv: float = 0.05  # speed grid of the Q table (m/s)
@@ -170,6 +178,18 @@ class SckfParams:
 
     # --- derived -------------------------------------------------------------------------
     @property
+    def nx(self) -> int:
+        """State dimension: 7 with bias states, else 5."""
+        return NX + NB if self.estimate_bias else NX
+
+    @property
+    def q_diag(self) -> np.ndarray:
+        """Std per step of the diagonal process noise: q_model, then the bias walk."""
+        q = list(self.q_model)
+        if self.estimate_bias:
+            q += [self.bias_rw * math.sqrt(self.dt)] * NB
+        return np.asarray(q, dtype=float)
+    @property
     def table(self) -> ProcessNoiseTable:
         return _cached_table(self.vehicle, self.dt, self.v_max, self.dv, self.n0, self.nc)
 
@@ -193,9 +213,13 @@ class SckfParams:
 
     def initial_std(self) -> np.ndarray:
         if self.p0_std is not None:
-            return np.asarray(self.p0_std, dtype=float)
-        s_r = stationary_std(self.gq_nominal, self.n0, self.nc)
-        return np.array([s_r, 0.1, s_r, 0.3, s_r])
+            p0 = np.asarray(self.p0_std, dtype=float)
+        else:
+            s_r = stationary_std(self.gq_nominal, self.n0, self.nc)
+            p0 = np.array([s_r, 0.1, s_r, 0.3, s_r])
+        if self.estimate_bias:
+            p0 = np.concatenate([p0, [self.bias_std] * NB])
+        return p0
 
     def packed(self) -> np.ndarray:
         """Float configuration for the compiled kernels (indices C_*)."""
@@ -215,7 +239,7 @@ class SckfParams:
         c[C_POSB] = self.pos_bound
         c[C_VELB] = self.vel_bound
         c[C_SR0], c[C_SR1] = self.sigma_acc
-        c[C_USEQM] = 1.0 if any(q > 0 for q in self.q_model) else 0.0
+        c[C_USEQM] = 1.0 if np.any(self.q_diag > 0) else 0.0
         c[C_GQNOM] = self.gq_nominal
         c[C_VMAX] = (self.table.Q_unit.shape[0] - 1) * self.table.dv
         return c
@@ -225,7 +249,7 @@ class SckfParams:
 class SckfState:
     """Resume state of every SCKF kernel (immutable; chunked runs equal one pass).
 
-    x: posterior mean [zs, zs', zu, zu', zr]; S: lower factor of P; t_ns: time of the last
+    x: posterior mean [zs, zs', zu, zu', zr(, bs, bu)]; S: lower factor of P; t_ns: time of the last
     sample (valid when started); v_last: last valid speed (m/s); nis_ema: moving average of
     NIS; n_since_init: samples since the last (re)initialisation; n_reinit: re-inits so far.
     """
@@ -244,7 +268,7 @@ class SckfState:
 class SckfOutputs:
     """Per-sample outputs (N rows).
 
-    x: posterior mean (N, 5); sigma_zr: posterior std of zr (N,); z_pred: predicted
+    x: posterior mean (N, nx); sigma_zr: posterior std of zr (N,); z_pred: predicted
     measurement h(x-) of the cubature points (a_cal of Eq. 28) (N, 2); innov: z - z_pred
     (0 where no update) (N, 2); nis: e^T e (0 where no update) (N,); nis_ema: its moving
     average (N,); flags: FLAG_* bits (N,) uint8.
@@ -259,9 +283,9 @@ class SckfOutputs:
     flags: np.ndarray
 
     @staticmethod
-    def allocate(n: int) -> "SckfOutputs":
+    def allocate(n: int, nx: int) -> "SckfOutputs":
         return SckfOutputs(
-            x=np.zeros((n, NX)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
+            x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
             nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8),
         )
 
@@ -276,7 +300,7 @@ class SckfOutputs:
 
 def sckf_init(params: SckfParams, x0: np.ndarray | None = None) -> SckfState:
     """Initial state: mean x0 (default zeros), S = diag(initial std)."""
-    x = np.zeros(NX) if x0 is None else np.array(x0, dtype=float).reshape(NX)
+    x = np.zeros(params.nx) if x0 is None else np.array(x0, dtype=float).reshape(params.nx)
     return SckfState(x=x, S=np.diag(params.initial_std()))
 
 
@@ -323,33 +347,40 @@ def _deriv(veh: VehicleParams, X: np.ndarray, a_t: float) -> np.ndarray:
 
 
 def f_numpy(veh: VehicleParams, X: np.ndarray, v: float, p: SckfParams) -> np.ndarray:
-    """RK4 of the car + road mean over dt, n_sub sub-steps; X is (5, k) (columns = points)."""
+    """RK4 of the car + road mean over dt, n_sub sub-steps; X is (nx, k) (columns = points).
+    The bias rows (5, 6) are constant."""
     a_t = 2.0 * math.pi * p.nc * v
     h = p.dt / p.n_sub
+    B = X[NX:]
+    X = X[:NX]
     for _ in range(p.n_sub):
         k1 = _deriv(veh, X, a_t)
         k2 = _deriv(veh, X + 0.5 * h * k1, a_t)
         k3 = _deriv(veh, X + 0.5 * h * k2, a_t)
         k4 = _deriv(veh, X + h * k3, a_t)
         X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return X
+    return np.vstack([X, B])
 
 
 def h_numpy(veh: VehicleParams, X: np.ndarray) -> np.ndarray:
     a_s, a_u = _accel(veh, X)
+    if X.shape[0] > NX:
+        return np.stack([a_s + X[NX], a_u + X[NX + 1]])
     return np.stack([a_s, a_u])
 
 
-def _xi() -> np.ndarray:
-    return math.sqrt(NX) * np.hstack([np.eye(NX), -np.eye(NX)])
+def _xi(n: int) -> np.ndarray:
+    return math.sqrt(n) * np.hstack([np.eye(n), -np.eye(n)])
 
 
 def _sq_total(p: SckfParams, v: float, gq: float) -> np.ndarray:
-    """[sqrt(gq) SQ_unit(v), diag(q_model)] (5 x 5 or 5 x 10)."""
+    """[sqrt(gq) SQ_unit(v) (padded to nx rows), diag(q_diag)] (nx x 5 or nx x (5 + nx))."""
     tab = p.table
-    SQ = math.sqrt(gq) * tab.SQ_unit[tab.index(v)]
-    if any(q > 0 for q in p.q_model):
-        SQ = np.hstack([SQ, np.diag(p.q_model)])
+    SQ = np.zeros((p.nx, NX))
+    SQ[:NX] = math.sqrt(gq) * tab.SQ_unit[tab.index(v)]
+    qd = p.q_diag
+    if np.any(qd > 0):
+        SQ = np.hstack([SQ, np.diag(qd)])
     return SQ
 
 
@@ -373,15 +404,15 @@ class _SqrtForm:
 
     @staticmethod
     def predict(x: np.ndarray, S: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
-        X = x[:, None] + S @ _xi()  # Eq. 16
+        X = x[:, None] + S @ _xi(x.shape[0])  # Eq. 16
         Xs = f_numpy(p.vehicle, X, v, p)  # Eq. 17
         xm = Xs.mean(axis=1)  # Eq. 18
-        Xc = (Xs - xm[:, None]) / math.sqrt(2 * NX)
+        Xc = (Xs - xm[:, None]) / math.sqrt(2 * x.shape[0])
         return xm, tria_numpy(np.hstack([Xc, _sq_total(p, v, gq)]))  # Eq. 19
 
     @staticmethod
     def predict_measurement(x: np.ndarray, S: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        X = x[:, None] + S @ _xi()  # Eq. 20
+        X = x[:, None] + S @ _xi(x.shape[0])  # Eq. 20
         Z = h_numpy(p.vehicle, X)  # Eq. 21
         zm = Z.mean(axis=1)
         return X, Z, zm
@@ -389,13 +420,14 @@ class _SqrtForm:
     @staticmethod
     def update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z: np.ndarray,
                p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
-        c = 1.0 / math.sqrt(2 * NX)
+        n = x.shape[0]
+        c = 1.0 / math.sqrt(2 * n)
         Xc = (X - x[:, None]) * c
         Zc = (Z - zm[:, None]) * c
-        M = np.zeros((NZ + NX, 2 * NX + NZ))
-        M[:NZ, : 2 * NX] = Zc
-        M[:NZ, 2 * NX:] = p.SR
-        M[NZ:, : 2 * NX] = Xc
+        M = np.zeros((NZ + n, 2 * n + NZ))
+        M[:NZ, : 2 * n] = Zc
+        M[:NZ, 2 * n:] = p.SR
+        M[NZ:, : 2 * n] = Xc
         L = tria_numpy(M)  # Eq. 22, 23, 25 in one triangularisation
         Szz, G, S_post = L[:NZ, :NZ], L[NZ:, :NZ], L[NZ:, NZ:]
         e = np.linalg.solve(np.tril(Szz), z - zm)
@@ -415,16 +447,16 @@ class _CovForm:
 
     @staticmethod
     def predict(x: np.ndarray, P: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
-        X = x[:, None] + np.linalg.cholesky(P) @ _xi()
+        X = x[:, None] + np.linalg.cholesky(P) @ _xi(x.shape[0])
         Xs = f_numpy(p.vehicle, X, v, p)
         xm = Xs.mean(axis=1)
         D = Xs - xm[:, None]
         SQ = _sq_total(p, v, gq)
-        return xm, D @ D.T / (2 * NX) + SQ @ SQ.T  # P- = sum w (X* - x-)(X* - x-)^T + Q
+        return xm, D @ D.T / (2 * x.shape[0]) + SQ @ SQ.T  # P- = sum w (X* - x-)(X* - x-)^T + Q
 
     @staticmethod
     def predict_measurement(x: np.ndarray, P: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        X = x[:, None] + np.linalg.cholesky(P) @ _xi()
+        X = x[:, None] + np.linalg.cholesky(P) @ _xi(x.shape[0])
         Z = h_numpy(p.vehicle, X)
         return X, Z, Z.mean(axis=1)
 
@@ -433,8 +465,8 @@ class _CovForm:
                p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
         Dx = X - x[:, None]
         Dz = Z - zm[:, None]
-        Pzz = Dz @ Dz.T / (2 * NX) + p.R  # Pzz = sum w (Z - z-)(Z - z-)^T + R
-        Pxz = Dx @ Dz.T / (2 * NX)
+        Pzz = Dz @ Dz.T / (2 * x.shape[0]) + p.R  # Pzz = sum w (Z - z-)(Z - z-)^T + R
+        Pxz = Dx @ Dz.T / (2 * x.shape[0])
         K = np.linalg.solve(Pzz, Pxz.T).T  # K = Pxz Pzz^-1
         nu = z - zm
         P_post = P - K @ Pzz @ K.T
@@ -453,7 +485,7 @@ def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, s
                 params: SckfParams, gq: np.ndarray | float | None) -> tuple[SckfState, SckfOutputs]:
     t, zz, vv, gg = prepare_inputs(t_ns, z, speed, params, gq)
     n = t.shape[0]
-    out = SckfOutputs.allocate(n)
+    out = SckfOutputs.allocate(n, params.nx)
     lo, hi = params.nis_bounds
     lam = 1.0 / params.nis_window
     max_gap = int(math.floor(params.max_gap_s / params.dt + 0.5))
@@ -465,7 +497,7 @@ def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, s
     nis_ema, n_init, n_reinit = state.nis_ema, state.n_since_init, state.n_reinit
 
     def reinit() -> tuple[np.ndarray, np.ndarray]:
-        return np.zeros(NX), form.to_internal(S0.copy())
+        return np.zeros(params.nx), form.to_internal(S0.copy())
 
     for k in range(n):
         flags = 0

@@ -34,8 +34,9 @@ def random_walk(length_m: float, dx: float, gd_n0: float, seed: int) -> np.ndarr
 def harmonics(length_m: float, dx: float, gd_n0: float, seed: int) -> np.ndarray:
     """ISO 8608 harmonic superposition: amplitude sqrt(2 Gd(n_i) dn), random phases."""
     rng = np.random.default_rng(seed)
-    dn = 0.005
-    n = np.arange(0.01, 4.0, dn) + rng.uniform(0, dn, 798)
+    dn = 0.01
+    n = np.arange(0.01, 2.5, dn)
+    n = n + rng.uniform(0, dn, n.size)  # one harmonic at a random place in each dn cell
     amp = np.sqrt(2 * gd_n0 * (n / N0) ** -2 * dn)
     phase = rng.uniform(0, 2 * math.pi, n.size)
     x = np.arange(int(round(length_m / dx))) * dx
@@ -184,3 +185,12 @@ def test_resample_averages_a_stop_and_rejects_going_backwards() -> None:
         resample_to_distance(np.array([0.0, 1.0, 0.5]), np.zeros(3), 0.1)
     with pytest.raises(ValueError, match="estimate has a non-finite value"):
         resample_to_distance(np.array([0.0, 1.0, 2.0]), np.array([0.0, np.nan, 0.0]), 0.1, name="estimate")
+
+
+def test_fit_ignores_a_road_grade() -> None:
+    # A 4 % grade is 4 m over a 100 m Welch segment; linear detrending keeps it out of the PSD.
+    x = np.arange(50000) * 0.02
+    y = random_walk(1000.0, 0.02, 64e-6, seed=5)
+    flat, graded = fit_gd_n0(y, 0.02), fit_gd_n0(y + 0.04 * x, 0.02)
+    assert graded.road_class == "B"
+    assert graded.gd_n0 == pytest.approx(flat.gd_n0, rel=0.01)

@@ -1,0 +1,236 @@
+"""Resampler: asynchronous sensor channels onto the 100 Hz estimation grid."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.signal import butter, sosfilt, sosfilt_zi
+
+from roadstream.core.batch import Batch
+from roadstream.core.stage import Stage
+
+NS = 1_000_000_000
+SUSP = ("acc_sprung", "acc_unsprung", "deflection")
+
+
+@dataclass(frozen=True)
+class ResamplerParams:
+    rate_hz: float = field(default=100.0, metadata={"unit": "Hz", "doc": "output grid rate", "min": 1.0,
+                                                    "max": 10000.0})
+    gap_s: float = field(default=0.1, metadata={"unit": "s", "doc": "a suspension gap longer than this is "
+                                                "flagged (gap = 1 on the first sample after it)", "min": 0.0})
+    antialias_hz: float = field(default=40.0, metadata={"unit": "Hz", "doc": "low-pass applied when the input is "
+                                                        "faster than 1.5 x the grid rate", "min": 1.0})
+    gps_timeout_s: float = field(default=2.0, metadata={"unit": "s", "doc": "stop waiting for GPS when it lags the "
+                                                        "suspension by more than this", "min": 0.0})
+    speed_timeout_s: float = field(default=1.0, metadata={"unit": "s", "doc": "stop waiting for speed when it lags "
+                                                          "by more than this (the last speed is held)", "min": 0.0})
+
+
+@dataclass(frozen=True)
+class ResamplerState:
+    pending: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]  # per port: samples not yet consumed
+    next_k: int | None  # next grid index (grid time = k / rate)
+    cut_ns: int | None  # last emitted grid time: older samples are late
+    distance: float
+    prev_speed: float | None
+    seen_gps: bool
+    fast_input: bool | None
+    zi: np.ndarray | None  # anti-alias filter state (fast input only)
+    counters: dict[str, int]
+
+
+def _copy_pending(p: dict) -> dict:
+    return {k: (v[0].copy(), {c: a.copy() for c, a in v[1].items()}) for k, v in p.items()}
+
+
+class Resampler(Stage):
+    """Aligns suspension (100 Hz or faster), speed (50 Hz) and GPS (10 Hz) onto one 100 Hz grid.
+
+    Inputs ``suspension``, ``speed`` (required) and ``gps`` (optional) may jitter, repeat
+    and arrive out of order: samples are sorted, exact duplicates dropped, samples at or
+    before what was already emitted dropped as late, all counted (``issues``, also in the snapshot).
+    Suspension faster than 1.5 x the grid rate is low-passed (4th-order Butterworth at
+    ``antialias_hz``) before interpolation. A grid point is emitted once every channel has
+    data at or past it (speed and GPS are waited for up to their timeouts, then held), so
+    the output does not depend on how the input was batched. Gaps in the suspension longer
+    than ``gap_s`` are not filled: the first sample after one has ``gap = 1``, which resets
+    the estimators downstream.
+
+    Output ``out`` (port type ``aligned``): acc_sprung, acc_unsprung, deflection (NaN if
+    absent), speed (m/s), distance (m, integrated speed), latitude, longitude (deg, NaN
+    before the first fix), gap (0/1).
+
+    >>> r = Resampler()
+    >>> t = np.arange(0, 30) * 10_000_000 + 3_000_000  # 100 Hz, 3 ms off the grid
+    >>> out = r.process({"suspension": Batch(t, {"acc_sprung": np.ones(30), "acc_unsprung": np.zeros(30)}),
+    ...                  "speed": Batch(t[::2], {"speed": np.full(15, 10.0)})})["out"]
+    >>> out.t_ns[:2].tolist(), float(out["speed"][0])
+    ([10000000, 20000000], 10.0)
+    """
+
+    Params = ResamplerParams
+    inputs = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
+    outputs = {"out": "aligned"}
+    optional_inputs = frozenset({"gps"})
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.scenarios import get_scenario, simulate
+
+        d = simulate(get_scenario("P2"), seed=7, duration_s=3.0)
+        return {"suspension": Batch(d.t_ns, dict(d.suspension)), "speed": Batch(d.speed_t_ns, {"speed": d.speed}),
+                "gps": Batch(d.gps_t_ns, dict(d.gps))}
+
+    def _init(self, state: ResamplerState | None) -> None:
+        if state is None:
+            state = ResamplerState({}, None, None, 0.0, None, False, None, None,
+                                   {"duplicates": 0, "late": 0, "out_of_order": 0, "gaps": 0})
+        self.pending = _copy_pending(state.pending)
+        self.next_k, self.cut_ns = state.next_k, state.cut_ns
+        self.distance, self.prev_speed = state.distance, state.prev_speed
+        self.seen_gps, self.fast_input = state.seen_gps, state.fast_input
+        self.zi = None if state.zi is None else state.zi.copy()
+        self.issues = dict(state.counters)
+        self.period_ns = NS / self.params.rate_hz
+
+    def _snapshot(self) -> ResamplerState:
+        return ResamplerState(_copy_pending(self.pending), self.next_k, self.cut_ns, self.distance, self.prev_speed,
+                              self.seen_gps, self.fast_input, None if self.zi is None else self.zi.copy(),
+                              dict(self.issues))
+
+    def _accept(self, port: str, batch: Batch) -> None:
+        if len(batch) == 0:
+            return
+        t = batch.t_ns
+        cols = {c: np.asarray(batch[c], float) for c in batch.columns}
+        self.issues["out_of_order"] += int(np.sum(np.diff(t) < 0))
+        order = np.argsort(t, kind="stable")
+        t, cols = t[order], {c: a[order] for c, a in cols.items()}
+        keep = np.ones(t.size, bool)
+        keep[1:] = t[1:] != t[:-1]
+        self.issues["duplicates"] += int(np.sum(~keep))
+        if self.cut_ns is not None:
+            late = t <= self.cut_ns
+            self.issues["late"] += int(np.sum(late & keep))
+            keep &= ~late
+        old = self.pending.get(port)
+        if old is not None and old[0].size:
+            dup = np.isin(t, old[0]) & keep
+            keep &= ~dup
+            self.issues["duplicates"] += int(np.sum(dup))
+        t, cols = t[keep], {c: a[keep] for c, a in cols.items()}
+        if port == "suspension":
+            cols = self._antialias(t, cols)
+        if port == "gps":
+            self.seen_gps = True
+        if old is not None and old[0].size:
+            t_all = np.concatenate([old[0], t])
+            merged = {}
+            for c in set(old[1]) | set(cols):
+                a = old[1].get(c, np.full(old[0].size, np.nan))
+                b = cols.get(c, np.full(t.size, np.nan))
+                merged[c] = np.concatenate([a, b])
+            order = np.argsort(t_all, kind="stable")
+            self.pending[port] = (t_all[order], {c: a[order] for c, a in merged.items()})
+        else:
+            self.pending[port] = (t, cols)
+
+    def _antialias(self, t: np.ndarray, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.fast_input is None and t.size >= 8:
+            self.fast_input = bool(np.median(np.diff(t)) < self.period_ns / 1.5)
+        if not self.fast_input or t.size == 0:
+            return cols
+        fs_in = NS / float(np.median(np.diff(t))) if t.size >= 2 else 2 * self.params.rate_hz
+        sos = butter(4, min(self.params.antialias_hz, 0.45 * fs_in), fs=fs_in, output="sos")
+        names = [c for c in ("acc_sprung", "acc_unsprung") if c in cols]
+        if self.zi is None:
+            self.zi = np.stack([sosfilt_zi(sos) * cols[c][0] for c in names])
+        out = dict(cols)
+        zi = self.zi.copy()
+        for i, c in enumerate(names):
+            out[c], zi[i] = sosfilt(sos, cols[c], zi=zi[i])
+        self.zi = zi
+        return out
+
+    def _process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        for port in ("suspension", "speed", "gps"):
+            if port in inputs:
+                self._accept(port, inputs[port])
+        return self._emit(final=False)
+
+    def _flush(self) -> dict[str, Batch]:
+        return self._emit(final=True)
+
+    def _last(self, port: str) -> int | None:
+        pend = self.pending.get(port)
+        return int(pend[0][-1]) if pend is not None and pend[0].size else None
+
+    def _emit(self, final: bool) -> dict[str, Batch]:
+        susp = self.pending.get("suspension")
+        if susp is None or susp[0].size == 0:
+            return {}
+        ts, sc = susp
+        if self.next_k is None:
+            self.next_k = int(np.ceil(ts[0] / self.period_ns))
+        horizon = int(ts[-1])
+        if not final:
+            for port, timeout in (("speed", self.params.speed_timeout_s), ("gps", self.params.gps_timeout_s)):
+                last = self._last(port)
+                if last is None:
+                    if port == "speed" and ts[-1] - ts[0] <= timeout * NS:
+                        return {}  # wait for the first speed sample
+                    continue
+                if ts[-1] - last <= timeout * NS:
+                    horizon = min(horizon, last)
+        k_end = int(np.floor(horizon / self.period_ns))
+        if k_end < self.next_k:
+            return {}
+        grid = np.round(np.arange(self.next_k, k_end + 1) * self.period_ns).astype(np.int64)
+        out = {c: np.interp(grid, ts, sc[c]) if c in sc else np.full(grid.size, np.nan) for c in SUSP}
+        # gaps: grid points between two suspension samples further apart than gap_s are not filled
+        idx = np.clip(np.searchsorted(ts, grid, side="left"), 0, ts.size - 1)
+        exact = ts[idx] == grid
+        lo = ts[np.clip(idx - 1, 0, ts.size - 1)]
+        inside = ~exact & ((ts[idx] - lo) > self.params.gap_s * NS)
+        inside |= grid < ts[0]
+        gap = np.zeros(grid.size)
+        if grid.size:
+            starts = np.flatnonzero(~inside[1:] & inside[:-1]) + 1
+            gap[starts] = 1.0
+            self.issues["gaps"] += int(starts.size)
+        spd = self._interp("speed", grid, "speed")
+        spd = np.where(np.isfinite(spd), spd, 0.0)
+        lat = self._interp("gps", grid, "latitude")
+        lon = self._interp("gps", grid, "longitude")
+        step = np.empty(grid.size)
+        step[0] = 0.0 if self.prev_speed is None else 0.5 * (self.prev_speed + spd[0]) / self.params.rate_hz
+        step[1:] = 0.5 * (spd[1:] + spd[:-1]) / self.params.rate_hz
+        dist = np.cumsum(np.concatenate([[self.distance], step]))[1:]  # sequential: chunked == one pass
+        self.distance, self.prev_speed = float(dist[-1]), float(spd[-1])
+        self.next_k, self.cut_ns = k_end + 1, int(grid[-1])
+        for port in ("suspension", "speed", "gps"):
+            self._consume(port, int(grid[-1]))
+        keep = ~inside
+        cols = {c: out[c][keep] for c in SUSP}
+        cols.update(speed=spd[keep], distance=dist[keep], latitude=lat[keep], longitude=lon[keep], gap=gap[keep])
+        return {"out": Batch(grid[keep], cols)}
+
+    def _consume(self, port: str, cut: int) -> None:
+        """Drop samples no longer needed: keep the newest one at or before ``cut`` to interpolate from."""
+        pend = self.pending.get(port)
+        if pend is None or pend[0].size == 0:
+            return
+        t, cols = pend
+        j = max(0, int(np.searchsorted(t, cut, side="right")) - 1)
+        self.pending[port] = (t[j:], {c: a[j:] for c, a in cols.items()})
+
+    def _interp(self, port: str, grid: np.ndarray, col: str) -> np.ndarray:
+        pend = self.pending.get(port)
+        if pend is None or pend[0].size == 0 or col not in pend[1]:
+            return np.full(grid.size, np.nan)
+        t, v = pend[0], pend[1][col]
+        res = np.interp(grid, t, v)  # holds the end values outside the known range
+        return res

@@ -1,0 +1,211 @@
+"""The functions behind the CLI (``roadstream run | graph | plugins | replay``).
+
+Each returns an exit code and prints errors as one line on stderr, never a traceback:
+
+* ``0`` success;
+* ``2`` bad input: the graph file is invalid, a plugin or file is missing, a param is wrong
+  (:class:`~roadstream.core.errors.ConfigError`) -- nothing was opened;
+* ``1`` internal failure: a stage failed while running, a session would not open, a bug.
+"""
+
+from __future__ import annotations
+
+
+import logging
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import IO, Any, Iterable, Mapping
+
+from .errors import ConfigError, RoadstreamError
+from .graph import GraphSpec, compile_graph, draw_graph, load_graph
+from .params import param_table
+from .registry import list_plugins
+
+__all__ = ["EXIT_OK", "EXIT_FAILURE", "EXIT_BAD_INPUT", "cmd_run", "cmd_graph", "cmd_plugins", "cmd_replay"]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+log = logging.getLogger("roadstream")
+
+
+def _err(message: str, stream: IO[str] | None = None) -> None:
+    print(f"roadstream: error: {message}", file=stream or sys.stderr)
+
+
+def _exit_code(exc: BaseException) -> int:
+    return EXIT_BAD_INPUT if isinstance(exc, ConfigError) else EXIT_FAILURE
+
+
+def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = None, duration: float | None = None,
+             status: bool | None = None, out: IO[str] | None = None) -> int:
+    """Run a loaded spec with its Zenoh services, optional file watch, signals; print the summary."""
+    from roadstream.io.zenoh_session import SharedSession, StatusPublisher
+
+    from .hotswap import ControlServer, GraphWatcher
+    from .runtime import Runtime, install_signal_handlers
+
+    err = out or sys.stderr
+    try:
+        plan = compile_graph(spec)
+    except ConfigError as exc:
+        _err(str(exc), err)
+        return EXIT_BAD_INPUT
+    provider = SharedSession(spec.zenoh) if spec.zenoh is not None else None
+    show = status if status is not None else bool(getattr(err, "isatty", lambda: False)())
+    interval = spec.zenoh.status_period_s if spec.zenoh is not None and spec.zenoh.status_period_s > 0 else 1.0
+    rt = Runtime(plan, status_stream=err if show else None, status_interval_s=interval, zenoh_provider=provider)
+    publisher = control = watcher = None
+    try:
+        rt.open()
+        if provider is not None and spec.zenoh is not None:
+            if spec.zenoh.status_period_s > 0:
+                publisher = StatusPublisher(provider(), spec.vehicle_id)
+                rt.status_listeners.append(publisher)
+            if spec.zenoh.control:
+                text_loader = None
+                if reload is not None:
+                    def text_loader(text: str) -> GraphSpec:
+                        return reload(text)
+                control = ControlServer(rt, provider(), spec_from_text=text_loader).start()
+        if watch_path is not None:
+            watcher = GraphWatcher(rt, watch_path, load=reload and (lambda: reload(None)),
+                                   report=lambda m: print(f"roadstream: {m}", file=err)).start()
+        with install_signal_handlers(rt):
+            summary = rt.run(duration)
+    except RoadstreamError as exc:
+        _err(str(exc), err)
+        return _exit_code(exc)
+    except Exception as exc:  # a bug: one line, and the traceback only in the debug log
+        log.debug("internal failure", exc_info=True)
+        _err(f"internal failure: {type(exc).__name__}: {exc}", err)
+        return EXIT_FAILURE
+    finally:
+        if watcher is not None:
+            watcher.stop()
+        if control is not None:
+            control.stop()
+        if publisher is not None:
+            publisher.close()
+        if provider is not None:
+            provider.close()
+    print(summary.format(), file=err)
+    if not summary.ok:
+        first = next(e for e in summary.errors if e["action"] in ("stopped the graph", "restart failed"))
+        _err(f"{first['message']}", err)
+        return EXIT_FAILURE
+    return EXIT_OK
+
+
+def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None = None, fast: bool | None = None,
+            vehicle_id: str | None = None, overrides: Mapping[str, Any] | Iterable[str] | None = None,
+            status: bool | None = None, out: IO[str] | None = None) -> int:
+    """``roadstream run GRAPH [--watch] [--duration S] [--fast] [--vehicle-id ID] [--set stage.param=value]``.
+
+    ``duration`` is in stream seconds (sample time); ``fast`` overrides the graph's clock;
+    ``status`` forces the status line on or off (default: on when stderr is a terminal).
+    """
+    path = Path(graph_path)
+
+    def reload(text: str | None) -> GraphSpec:
+        return load_graph(path, fast=fast, vehicle_id=vehicle_id, overrides=overrides, text=text)
+
+    try:
+        spec = reload(None)
+    except ConfigError as exc:
+        _err(str(exc), out)
+        return EXIT_BAD_INPUT
+    return run_spec(spec, watch_path=path if watch else None, reload=reload, duration=duration, status=status,
+                    out=out)
+
+
+def cmd_graph(graph_path: str | Path, out: IO[str] | None = None) -> int:
+    """``roadstream graph GRAPH``: validate, then draw the graph as text on stdout."""
+    try:
+        plan = compile_graph(load_graph(graph_path))
+    except ConfigError as exc:
+        _err(str(exc), out if out is not None else None)
+        return EXIT_BAD_INPUT
+    except Exception as exc:
+        _err(f"internal failure: {type(exc).__name__}: {exc}", out)
+        return EXIT_FAILURE
+    print(draw_graph(plan), file=out or sys.stdout)
+    print("graph is valid", file=out or sys.stdout)
+    return EXIT_OK
+
+
+def _fmt_default(v: Any) -> str:
+    text = repr(v) if not isinstance(v, str) else v
+    return text if len(text) < 30 else text[:27] + "..."
+
+
+def cmd_plugins(out: IO[str] | None = None) -> int:
+    """``roadstream plugins``: every stage with its ports and params; stages that fail to import are marked."""
+    stream = out or sys.stdout
+    rows = list_plugins()
+    for info in rows:
+        if info.cls is None:
+            print(f"{info.name:<20} UNAVAILABLE ({info.origin} {info.target}): {info.error}", file=stream)
+            continue
+        cls = info.cls
+        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else "(no docstring)"
+        try:
+            ins, outs = cls.ports(None)
+        except Exception:
+            ins, outs = dict(cls.inputs), dict(cls.outputs)
+        print(f"{info.name:<20} {doc}", file=stream)
+        print(f"    {info.origin}: {info.target}", file=stream)
+        ports = ", ".join([f"in {p}:{t}" for p, t in ins.items()] + [f"out {p}:{t}" for p, t in outs.items()])
+        print(f"    ports: {ports or '(none)'}", file=stream)
+        for row in param_table(cls.Params):
+            unit = f" [{row['unit']}]" if row["unit"] else ""
+            bounds = f" {row['bounds']}" if row["bounds"] else ""
+            print(f"    {row['name']}: {row['type']} = {_fmt_default(row['default'])}{unit}{bounds}  {row['doc']}",
+                  file=stream)
+    ok = sum(1 for r in rows if r.cls is not None)
+    print(f"{ok} of {len(rows)} plugins available", file=stream)
+    return EXIT_OK
+
+
+def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: str | Path | None = None,
+               status: bool | None = None, out: IO[str] | None = None) -> int:
+    """``roadstream replay IN.mcap [--out OUT.mcap] [--graph G]`` (fast clock).
+
+    Convention: the graph (default ``config/replay.yaml`` next to the package's config) has
+    stages with plugins ``mcap_source`` and ``mcap_sink``; their ``path`` params are set to
+    ``IN`` and ``OUT`` (default ``IN`` with ``.replay.mcap``).
+    """
+    in_path = Path(in_path).resolve()
+    if not in_path.is_file():
+        _err(f"replay: input file {str(in_path)!r} does not exist", out)
+        return EXIT_BAD_INPUT
+    out_file = Path(out_path).resolve() if out_path else in_path.with_suffix(".replay.mcap")
+    graph_path = Path(graph) if graph else Path(__file__).resolve().parents[2] / "config" / "replay.yaml"
+    try:
+        spec = load_graph(graph_path, fast=True)
+        stages = []
+        found = {"mcap_source": False, "mcap_sink": False}
+        for s in spec.stages:
+            if s.plugin == "mcap_source":
+                s = replace(s, params={**s.params, "path": str(in_path)})
+                found["mcap_source"] = True
+            elif s.plugin == "mcap_sink":
+                s = replace(s, params={**s.params, "path": str(out_file)})
+                found["mcap_sink"] = True
+            stages.append(s)
+        missing = [k for k, v in found.items() if not v]
+        if missing:
+            raise ConfigError(f"{graph_path}: replay graph needs stages with plugin {missing}")
+        spec = replace(spec, stages=tuple(stages))
+    except ConfigError as exc:
+        _err(str(exc), out)
+        return EXIT_BAD_INPUT
+    code = run_spec(spec, status=status if status is not None else True, out=out)
+    if code == EXIT_OK:
+        print(f"roadstream: replay written to {out_file}", file=out or sys.stderr)
+    return code
+
+
+

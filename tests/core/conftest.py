@@ -1,0 +1,1 @@
+from core_helpers import graph_file  # noqa: F401  (fixture)
