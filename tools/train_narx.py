@@ -218,8 +218,8 @@ def fit_norm(blocks: list[Block]) -> Norm:
 class Problem:
     """Residuals and Jacobians of one training mode over a list of blocks."""
 
-    def __init__(self, blocks: list[Block], norm: Norm, mode: str, n_h: int = N_HIDDEN):
-        self.blocks, self.norm, self.mode, self.n_h = blocks, norm, mode, n_h
+    def __init__(self, blocks: list[Block], norm: Norm, mode: str, n_h: int = N_HIDDEN, anchor: float = 0.0):
+        self.blocks, self.norm, self.mode, self.n_h, self.anchor = blocks, norm, mode, n_h, anchor
         self.acc_n = [np.ascontiguousarray((b.acc - norm.acc_mean) / norm.acc_std) for b in blocks]
         self.y_n = [(b.y - norm.out_mean) / norm.out_std for b in blocks]
         self.sos = band_sos()
@@ -236,6 +236,10 @@ class Problem:
             # each drive weighs the same: residual in units of its in-band target rms
             w = b.weight * self.norm.out_std
             if self.mode in ("closed", "static"):
+                if self.anchor > 0:  # a little of the full-band error pins the loop's low-frequency gain
+                    rs.append(self.anchor * w * e[WARMUP:])
+                    if want_jac:
+                        Js.append(self.anchor * w * J[WARMUP:])
                 e = signal.sosfiltfilt(self.sos, e)
                 if want_jac:
                     J = signal.sosfiltfilt(self.sos, J, axis=0)

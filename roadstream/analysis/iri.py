@@ -49,13 +49,13 @@ import numpy as np
 from scipy.linalg import expm
 
 __all__ = [
-    "GoldenCar",
     "GOLDEN_CAR",
+    "GoldenCar",
     "IriSegment",
     "golden_car_matrices",
+    "iri_continuous",
     "iri_cumulative",
     "iri_segments",
-    "iri_continuous",
     "iri_stroke",
 ]
 
@@ -136,14 +136,14 @@ def _as_profile(elevation: np.ndarray, dx: float, name: str = "elevation") -> np
 
 
 def _box_samples(dx: float) -> int:
-    return max(int(round(_BOX_LENGTH_M / dx)), 1)
+    return max(round(_BOX_LENGTH_M / dx), 1)
 
 
 def _rectified_slope(y: np.ndarray, dx: float, car: GoldenCar) -> np.ndarray:
     """|z1 - z3| (m/m) after each of the len(y) - b steps of the golden car."""
     base = _box_samples(dx)
     slope = (y[base:] - y[:-base]) / (base * dx)
-    i11 = min(int(round(_INIT_LENGTH_M / dx)), y.size - 1)
+    i11 = min(round(_INIT_LENGTH_M / dx), y.size - 1)
     s0 = (y[i11] - y[0]) / (i11 * dx)
     st, pr = golden_car_matrices(dx, car)
     z = np.array([s0, 0.0, s0, 0.0])
@@ -206,7 +206,7 @@ def iri_segments(
     """
     x, y, dx = _uniform(distance, elevation)
     _check_length(segment_length, "segment_length")
-    first = 0 if start_m is None else int(round((start_m - x[0]) / dx))
+    first = 0 if start_m is None else round((start_m - x[0]) / dx)
     if start_m is not None and not (0 <= first < x.size - 1):
         raise ValueError(f"start_m {start_m!r} is outside the profile [{x[0]}, {x[-1]}] m")
     return _windows(y[first:], dx, float(x[first]), segment_length, segment_length, car)
@@ -243,8 +243,8 @@ def _check_length(value: float, name: str) -> None:
 def _windows(
     y: np.ndarray, dx: float, x0: float, window: float, step: float, car: GoldenCar
 ) -> list[IriSegment]:
-    n_win = int(round(window / dx))
-    n_step = int(round(step / dx))
+    n_win = round(window / dx)
+    n_step = round(step / dx)
     if n_win < 1:
         raise ValueError(f"window {window!r} m is shorter than the sample interval {dx} m")
     if n_step < 1:

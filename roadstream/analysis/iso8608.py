@@ -50,12 +50,12 @@ from scipy import signal, stats
 from roadstream.analysis.psd import Psd, displacement_psd
 
 __all__ = [
-    "N0",
-    "DEFAULT_BAND",
     "CLASS_LETTERS",
+    "DEFAULT_BAND",
+    "N0",
     "GdFit",
-    "class_gd_n0",
     "class_bounds",
+    "class_gd_n0",
     "classify",
     "fit_gd_n0",
     "fit_gd_n0_psd",
@@ -106,7 +106,7 @@ def classify(gd_n0: float) -> str:
     if g < 32e-6:
         return "A"
     # 32e-6 * 4^(k-1) <= g < 32e-6 * 4^k  ->  class k; the rounding guard keeps exact bounds upper.
-    k = int(math.floor(math.log(g / 32e-6, 4.0) + 1e-12)) + 1
+    k = math.floor(math.log(g / 32e-6, 4.0) + 1e-12) + 1
     return CLASS_LETTERS[min(k, len(CLASS_LETTERS) - 1)]
 
 
@@ -161,9 +161,7 @@ def _relative_variance(psd: Psd, k_lo: int, k_hi: int) -> float:
     return total / (m * s) ** 2
 
 
-def fit_gd_n0_psd(
-    psd: Psd, band: tuple[float, float] = DEFAULT_BAND, waviness: float = 2.0
-) -> GdFit:
+def fit_gd_n0_psd(psd: Psd, band: tuple[float, float] = DEFAULT_BAND, waviness: float = 2.0) -> GdFit:
     """Fit Gd(n0) to a precomputed Welch PSD (see fit_gd_n0 and the module docstring).
 
     >>> y = np.random.default_rng(1).normal(0, 1e-3, 20000)

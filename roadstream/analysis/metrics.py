@@ -41,18 +41,18 @@ from roadstream.analysis.iso8608 import DEFAULT_BAND, fit_gd_n0
 from roadstream.analysis.psd import resample_to_distance
 
 __all__ = [
-    "PaperMetrics",
-    "InBandMetrics",
-    "ClassSegment",
     "ClassAccuracy",
-    "IriSegmentError",
+    "ClassSegment",
+    "InBandMetrics",
     "IriError",
-    "paper_metrics",
+    "IriSegmentError",
+    "PaperMetrics",
+    "bandpass_distance",
     "m1_paper",
     "m2_inband",
     "m3_class_accuracy",
     "m4_iri_error",
-    "bandpass_distance",
+    "paper_metrics",
 ]
 
 M2_WAVELENGTHS_M: tuple[float, float] = (0.5, 30.0)
@@ -207,14 +207,14 @@ def paper_metrics(truth: np.ndarray, estimate: np.ndarray) -> PaperMetrics:
     y = _array("truth", truth)
     yh = _array("estimate", estimate)
     if y.shape != yh.shape or y.size == 0:
-        raise ValueError(f"truth and estimate must be non-empty and of equal length, got {y.size} and {yh.size}")
+        raise ValueError(
+            f"truth and estimate must be non-empty and of equal length, got {y.size} and {yh.size}"
+        )
     e = yh - y
     sse = float(np.sum(e * e))
     sst = float(np.sum((y - y.mean()) ** 2))
     r2 = 1.0 - sse / sst if sst > 0 else (1.0 if sse == 0 else -math.inf)
-    return PaperMetrics(
-        rmse=math.sqrt(sse / y.size), mae=float(np.mean(np.abs(e))), r2=r2, n=int(y.size)
-    )
+    return PaperMetrics(rmse=math.sqrt(sse / y.size), mae=float(np.mean(np.abs(e))), r2=r2, n=int(y.size))
 
 
 def m1_paper(t: np.ndarray, truth: np.ndarray, estimate: np.ndarray, skip_s: float = 5.0) -> PaperMetrics:
@@ -293,7 +293,7 @@ def m2_inband(
     grid, y, yh, dx = _grid_pair(distance, truth, estimate, dx)
     yf = bandpass_distance(y, dx, wavelengths_m, order)
     yhf = bandpass_distance(yh, dx, wavelengths_m, order)
-    n_edge = int(round(edge_m / dx))
+    n_edge = round(edge_m / dx)
     if grid.size <= 2 * n_edge + 2:
         raise ValueError(
             f"record of {grid[-1] - grid[0]:.1f} m is too short for M2 with edge_m = {edge_m} m at each end"
@@ -335,7 +335,7 @@ def m3_class_accuracy(
     0.0
     """
     grid, y, yh, dx = _grid_pair(distance, truth, estimate, dx)
-    n_seg = int(round(segment_length / dx))
+    n_seg = round(segment_length / dx)
     segs: list[ClassSegment] = []
     for i in range(0, grid.size - n_seg + 1, n_seg):
         ft = fit_gd_n0(y[i : i + n_seg], dx, band=band)
@@ -400,7 +400,9 @@ def m4_iri_error(
             end_m=st.end_m,
             iri_truth=st.iri_m_per_km,
             iri_estimate=se.iri_m_per_km,
-            rel_error=(se.iri_m_per_km - st.iri_m_per_km) / st.iri_m_per_km if st.iri_m_per_km > 0 else math.inf,
+            rel_error=(se.iri_m_per_km - st.iri_m_per_km) / st.iri_m_per_km
+            if st.iri_m_per_km > 0
+            else math.inf,
         )
         for st, se in zip(seg_t, seg_e, strict=True)
     )

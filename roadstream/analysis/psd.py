@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 from scipy import signal
 
-__all__ = ["Psd", "displacement_psd", "resample_to_distance", "DEFAULT_WELCH_SEGMENT_M"]
+__all__ = ["DEFAULT_WELCH_SEGMENT_M", "Psd", "displacement_psd", "resample_to_distance"]
 
 #: Default Welch segment length (m): 0.01 cycles/m resolution, so the lowest bin of the
 #: default ISO fit band (0.05 cycles/m) is bin 5, clear of the window's leakage from DC.
@@ -84,9 +84,10 @@ def displacement_psd(
     seg = DEFAULT_WELCH_SEGMENT_M if segment_m is None else float(segment_m)
     if not (np.isfinite(seg) and seg > 0):
         raise ValueError(f"segment_m must be a positive number of metres, got {segment_m!r}")
-    nperseg = min(max(int(round(seg / dx)), 8), y.size)
+    nperseg = min(max(round(seg / dx), 8), y.size)
     noverlap = nperseg // 2
-    n, g = signal.welch(
+    # scipy-stubs spells the detrend literal 'literal' instead of 'linear'.
+    n, g = signal.welch(  # type: ignore[call-overload, unused-ignore]
         y,
         fs=1.0 / dx,
         window="hann",
@@ -97,7 +98,9 @@ def displacement_psd(
         return_onesided=True,
     )
     n_segments = 1 + (y.size - nperseg) // (nperseg - noverlap)
-    return Psd(n=n, g=g, dx=float(dx), nperseg=nperseg, noverlap=noverlap, n_segments=n_segments, window="hann")
+    return Psd(
+        n=n, g=g, dx=float(dx), nperseg=nperseg, noverlap=noverlap, n_segments=n_segments, window="hann"
+    )
 
 
 def resample_to_distance(

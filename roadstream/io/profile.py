@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ProfileError", "read_profile", "parse_profile"]
+__all__ = ["ProfileError", "parse_profile", "read_profile"]
 
 _SPLIT = re.compile(r"[,;\s]+")
 

@@ -149,7 +149,7 @@ class SckfParams:
     n_sub: int = 1  # RK4 sub-steps per dt in f
     estimate_bias: bool = True  # augment the state with the two sensor biases
     bias_std: float = 0.05  # initial std of the biases (m/s^2)
-    bias_rw: float = 1.0e-4  # random walk of the biases (m/s^2 per sqrt(s))
+    bias_rw: float = 1.0e-5  # random walk of the biases (m/s^2 per sqrt(s))
     p0_std: tuple[float, float, float, float, float] | None = None  # initial std; None: from gq_nominal
     v_max: float = 60.0  # speeds are clipped here (m/s)
     dv: float = 0.05  # speed grid of the Q table (m/s)

@@ -36,9 +36,6 @@ from roadstream.kernels.sckf import (
 
 __all__ = ["sckf_run", "sckf_run_traced", "SckfTrace", "tria_nb"]
 
-_NP = 2 * NX  # number of cubature points
-_SQRT_N = math.sqrt(NX)
-_C = 1.0 / math.sqrt(2 * NX)
 
 _jit = nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
@@ -131,93 +128,109 @@ def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_s
     Y[2, col] = s2
     Y[3, col] = s3
     Y[4, col] = s4
+    for r in range(NX, X.shape[0]):  # biases: constant
+        Y[r, col] = X[r, col]
 
 
 @_jit
 def _points(x: np.ndarray, S: np.ndarray, X: np.ndarray) -> None:
-    for i in range(NX):  # X_i = x + S xi_i, xi = sqrt(n) [I, -I]    (Eq. 16, 20)
-        for r in range(NX):
-            d = _SQRT_N * S[r, i]
+    n = x.shape[0]
+    sq_n = math.sqrt(n)
+    for i in range(n):  # X_i = x + S xi_i, xi = sqrt(n) [I, -I]    (Eq. 16, 20)
+        for r in range(n):
+            d = sq_n * S[r, i]
             X[r, i] = x[r] + d
-            X[r, i + NX] = x[r] - d
+            X[r, i + n] = x[r] - d
 
 
 @_jit
 def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarray, cfg: np.ndarray,
                sq_tab: np.ndarray, qm: np.ndarray, X: np.ndarray, Y: np.ndarray, W: np.ndarray) -> None:
     """Time update in place on x, S (Eq. 16-19)."""
+    n = x.shape[0]
+    n_pts = 2 * n
+    cc = 1.0 / math.sqrt(n_pts)
     _points(x, S, X)
     n_sub = int(cfg[C_NSUB])
     h = cfg[C_DT] / n_sub
     a_t = cfg[C_AS] * v
-    for c in range(_NP):
+    for c in range(n_pts):
         _f_point(veh, X, c, a_t, h, n_sub, Y)  # Eq. 17
-    for r in range(NX):
+    for r in range(n):
         s = 0.0
-        for c in range(_NP):
+        for c in range(n_pts):
             s += Y[r, c]
-        x[r] = s / _NP  # Eq. 18
+        x[r] = s / n_pts  # Eq. 18
     iv = int(v / cfg[C_DV] + 0.5)
     g = math.sqrt(gq)
     use_qm = cfg[C_USEQM] > 0.0
-    m = _NP + NX + (NX if use_qm else 0)
-    for r in range(NX):
-        for c in range(_NP):
-            W[r, c] = (Y[r, c] - x[r]) * _C
+    m = n_pts + NX + (n if use_qm else 0)
+    for r in range(n):
+        for c in range(n_pts):
+            W[r, c] = (Y[r, c] - x[r]) * cc
         for c in range(NX):
-            W[r, _NP + c] = g * sq_tab[iv, r, c]
+            W[r, n_pts + c] = g * sq_tab[iv, r, c] if r < NX else 0.0
         if use_qm:
-            for c in range(NX):
-                W[r, _NP + NX + c] = qm[r] if r == c else 0.0
-    tria_nb(W, NX, m, S)  # Eq. 19
+            for c in range(n):
+                W[r, n_pts + NX + c] = qm[r] if r == c else 0.0
+    tria_nb(W, n, m, S)  # Eq. 19
 
 
 @_jit
 def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray) -> None:
+    n = x.shape[0]
+    n_pts = 2 * n
     _points(x, S, X)  # Eq. 20
     zm[0] = 0.0
     zm[1] = 0.0
-    for c in range(_NP):
+    for c in range(n_pts):
         a_s, a_u = _accel(veh, X[0, c], X[1, c], X[2, c], X[3, c], X[4, c])  # Eq. 21
+        if n > NX:
+            a_s += X[NX, c]
+            a_u += X[NX + 1, c]
         Z[0, c] = a_s
         Z[1, c] = a_u
         zm[0] += a_s
         zm[1] += a_u
-    zm[0] /= _NP
-    zm[1] /= _NP
+    zm[0] /= n_pts
+    zm[1] /= n_pts
 
 
 @_jit
 def _update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z0: float, z1: float,
             cfg: np.ndarray, W: np.ndarray, L: np.ndarray) -> float:
     """Measurement update in place on x, S (Eq. 22-25); returns NIS."""
-    m = _NP + NZ
-    for r in range(NZ + NX):
+    n = x.shape[0]
+    n_pts = 2 * n
+    cc = 1.0 / math.sqrt(n_pts)
+    m = n_pts + NZ
+    for r in range(NZ + n):
         for c in range(m):
             W[r, c] = 0.0
-    for c in range(_NP):
-        W[0, c] = (Z[0, c] - zm[0]) * _C
-        W[1, c] = (Z[1, c] - zm[1]) * _C
-        for r in range(NX):
-            W[NZ + r, c] = (X[r, c] - x[r]) * _C
-    W[0, _NP] = cfg[C_SR0]
-    W[1, _NP + 1] = cfg[C_SR1]
-    tria_nb(W, NZ + NX, m, L)  # [[Szz, 0], [Pxz Szz^-T, S+]]
+    for c in range(n_pts):
+        W[0, c] = (Z[0, c] - zm[0]) * cc
+        W[1, c] = (Z[1, c] - zm[1]) * cc
+        for r in range(n):
+            W[NZ + r, c] = (X[r, c] - x[r]) * cc
+    W[0, n_pts] = cfg[C_SR0]
+    W[1, n_pts + 1] = cfg[C_SR1]
+    tria_nb(W, NZ + n, m, L)  # [[Szz, 0], [Pxz Szz^-T, S+]]
     e0 = (z0 - zm[0]) / L[0, 0]  # e = Szz^-1 (z - z-)
     e1 = (z1 - zm[1] - L[1, 0] * e0) / L[1, 1]
-    for r in range(NX):
+    for r in range(n):
         x[r] += L[NZ + r, 0] * e0 + L[NZ + r, 1] * e1  # Eq. 24
-        for c in range(NX):
+        for c in range(n):
             S[r, c] = L[NZ + r, NZ + c]  # Eq. 25
     return e0 * e0 + e1 * e1
 
 
 @_jit
 def _state_ok(x: np.ndarray, S: np.ndarray, cfg: np.ndarray) -> bool:
-    for r in range(NX):
+    n = x.shape[0]
+    for r in range(n):
         if not math.isfinite(x[r]):
             return False
-        for c in range(NX):
+        for c in range(n):
             if not math.isfinite(S[r, c]):
                 return False
     pb = cfg[C_POSB]
@@ -229,9 +242,10 @@ def _state_ok(x: np.ndarray, S: np.ndarray, cfg: np.ndarray) -> bool:
 
 @_jit
 def _reinit(x: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
-    for r in range(NX):
+    n = x.shape[0]
+    for r in range(n):
         x[r] = 0.0
-        for c in range(NX):
+        for c in range(n):
             S[r, c] = S0[r, c]
 
 
@@ -246,12 +260,13 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
     fst = [v_last, nis_ema]. Outputs o_*; trace tr_* when len(tr_link) == len(t)."""
     n = t.shape[0]
     trace = tr_link.shape[0] == n
-    X = np.empty((NX, _NP))
-    Y = np.empty((NX, _NP))
-    Z = np.empty((NZ, _NP))
+    nx = x.shape[0]
+    X = np.empty((nx, 2 * nx))
+    Y = np.empty((nx, 2 * nx))
+    Z = np.empty((NZ, 2 * nx))
     zm = np.empty(NZ)
-    W = np.empty((NZ + NX, _NP + 2 * NX))
-    L = np.empty((NZ + NX, NZ + NX))
+    W = np.empty((NZ + nx, 3 * nx + NX))
+    L = np.empty((NZ + nx, NZ + nx))
     dt_ns = cfg[C_DT] * 1e9
     max_gap = int(cfg[C_MAXGAP])
     sat = cfg[C_SAT]
@@ -321,16 +336,16 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
         if n_init >= cfg[C_WARM] and cfg[C_LO] <= nis_ema <= cfg[C_HI]:
             fl |= FLAG_CONVERGED
         p44 = 0.0
-        for c in range(NX):
+        for c in range(nx):
             o_x[k, c] = x[c]
             p44 += S[4, c] * S[4, c]
         o_szr[k] = math.sqrt(p44)
         o_ema[k] = nis_ema
         o_fl[k] = fl
         if trace:
-            for r in range(NX):
+            for r in range(nx):
                 tr_x[k, r] = x[r]
-                for c in range(NX):
+                for c in range(nx):
                     tr_S[k, r, c] = S[r, c]
             tr_link[k] = link
             tr_v[k] = v
@@ -345,8 +360,8 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
 
 @dataclass(frozen=True)
 class SckfTrace:
-    """What the smoother needs from the forward pass, per sample k: the posterior x (N, 5)
-    and S (N, 5, 5); link[k] = number of predict steps from posterior k-1 to sample k
+    """What the smoother needs from the forward pass, per sample k: the posterior x (N, nx)
+    and S (N, nx, nx); link[k] = number of predict steps from posterior k-1 to sample k
     (0: none, -1: chain broken by a (re)initialisation); v, gq used by those predicts."""
 
     x: np.ndarray
@@ -364,7 +379,7 @@ def _model_arrays(params: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarra
     veh = np.ascontiguousarray(params.vehicle.as_array())
     cfg = params.packed()
     sq = np.ascontiguousarray(params.table.SQ_unit)
-    qm = np.ascontiguousarray(np.asarray(params.q_model, dtype=np.float64))
+    qm = np.ascontiguousarray(params.q_diag)
     S0 = np.ascontiguousarray(np.diag(params.initial_std()))
     return veh, cfg, sq, qm, S0
 
@@ -377,9 +392,10 @@ def _run(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | 
     S = np.array(state.S, dtype=np.float64)
     ist = np.array([int(state.started), state.t_ns, state.n_since_init, state.n_reinit], dtype=np.int64)
     fst = np.array([state.v_last, state.nis_ema], dtype=np.float64)
-    out = SckfOutputs.allocate(n)
+    out = SckfOutputs.allocate(n, params.nx)
     nt = n if traced else 0
-    tr = SckfTrace(x=np.zeros((nt, NX)), S=np.zeros((nt, NX, NX)), link=np.zeros(nt, np.int64),
+    nx = params.nx
+    tr = SckfTrace(x=np.zeros((nt, nx)), S=np.zeros((nt, nx, nx)), link=np.zeros(nt, np.int64),
                    v=np.zeros(nt), gq=np.zeros(nt))
     sckf_kernel(x, S, ist, fst, t, zz, vv, gg, *_model_arrays(params),
                 out.x, out.sigma_zr, out.z_pred, out.innov, out.nis, out.nis_ema, out.flags,

@@ -41,7 +41,9 @@ def test_tp46_triangle_bump_every_value_within_1e_3() -> None:
 
 
 def _reference() -> np.ndarray:
-    return np.genfromtxt(DATA / "real_profile_1_iri_reference.csv", delimiter=",", comments="#", skip_header=3)
+    return np.genfromtxt(
+        DATA / "real_profile_1_iri_reference.csv", delimiter=",", comments="#", skip_header=3
+    )
 
 
 @pytest.mark.parametrize("segment_length", [20.0, 100.0])
@@ -81,14 +83,27 @@ def test_exact_discretisation_matches_a_fine_ode_solution() -> None:
     v = GOLDEN_CAR.speed_m_s
     x = np.arange(y.size) * dx
     s0 = (y[44] - y[0]) / 11.0
+
     # Displacement form, profile linear between samples, started in steady state on slope s0.
     def rhs(t: float, state: np.ndarray) -> np.ndarray:
         return a @ state + b * np.interp(v * t, x, y)
+
     x0 = np.array([y[0], s0 * v, y[0], s0 * v])
-    sol = solve_ivp(rhs, (0, x[-1] / v), x0, t_eval=x / v, rtol=1e-11, atol=1e-13, method="DOP853", max_step=dx / v / 4)
+    sol = solve_ivp(
+        rhs, (0, x[-1] / v), x0, t_eval=x / v, rtol=1e-11, atol=1e-13, method="DOP853", max_step=dx / v / 4
+    )
     stroke_rate = sol.y[1] - sol.y[3]
     # IRI = (1/L) integral |zs' - zu'| / V dx; trapezoid on the dense solution vs the discrete sum
-    dense = solve_ivp(rhs, (0, x[-1] / v), x0, dense_output=True, rtol=1e-11, atol=1e-13, method="DOP853", max_step=dx / v / 4)
+    dense = solve_ivp(
+        rhs,
+        (0, x[-1] / v),
+        x0,
+        dense_output=True,
+        rtol=1e-11,
+        atol=1e-13,
+        method="DOP853",
+        max_step=dx / v / 4,
+    )
     tt = np.linspace(0, x[-1] / v, 200001)
     st = dense.sol(tt)
     iri_ode = 1000 * np.trapezoid(np.abs(st[1] - st[3]), tt) / x[-1]

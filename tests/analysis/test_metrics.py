@@ -22,7 +22,7 @@ from roadstream.analysis.metrics import (
 def road(length_m: float, dx: float, gd_n0: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Random-walk road with one-sided PSD Gd(n0) (n/n0)^-2 (see test_psd_iso)."""
     rng = np.random.default_rng(seed)
-    n = int(round(length_m / dx)) + 1
+    n = round(length_m / dx) + 1
     q = 2 * math.pi**2 * N0**2 * gd_n0
     return np.arange(n) * dx, np.cumsum(rng.normal(0.0, math.sqrt(q * dx), n))
 

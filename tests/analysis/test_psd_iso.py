@@ -28,7 +28,7 @@ def random_walk(length_m: float, dx: float, gd_n0: float, seed: int) -> np.ndarr
     """
     rng = np.random.default_rng(seed)
     q = 2 * math.pi**2 * N0**2 * gd_n0
-    return np.cumsum(rng.normal(0.0, math.sqrt(q * dx), int(round(length_m / dx))))
+    return np.cumsum(rng.normal(0.0, math.sqrt(q * dx), round(length_m / dx)))
 
 
 def harmonics(length_m: float, dx: float, gd_n0: float, seed: int) -> np.ndarray:
@@ -39,7 +39,7 @@ def harmonics(length_m: float, dx: float, gd_n0: float, seed: int) -> np.ndarray
     n = n + rng.uniform(0, dn, n.size)  # one harmonic at a random place in each dn cell
     amp = np.sqrt(2 * gd_n0 * (n / N0) ** -2 * dn)
     phase = rng.uniform(0, 2 * math.pi, n.size)
-    x = np.arange(int(round(length_m / dx))) * dx
+    x = np.arange(round(length_m / dx)) * dx
     return np.sum(amp[:, None] * np.sin(2 * math.pi * n[:, None] * x[None, :] + phase[:, None]), axis=0)
 
 
@@ -179,7 +179,9 @@ def test_resample_time_series_to_distance_grid() -> None:
 
 
 def test_resample_averages_a_stop_and_rejects_going_backwards() -> None:
-    grid, y = resample_to_distance(np.array([0.0, 1.0, 1.0, 1.0, 2.0]), np.array([0.0, 1.0, 2.0, 3.0, 2.0]), 1.0)
+    grid, y = resample_to_distance(
+        np.array([0.0, 1.0, 1.0, 1.0, 2.0]), np.array([0.0, 1.0, 2.0, 3.0, 2.0]), 1.0
+    )
     assert grid.tolist() == [0.0, 1.0, 2.0] and y.tolist() == [0.0, 2.0, 2.0]
     with pytest.raises(ValueError, match="decreases at index 2"):
         resample_to_distance(np.array([0.0, 1.0, 0.5]), np.zeros(3), 0.1)
