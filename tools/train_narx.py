@@ -20,7 +20,8 @@ Training (docs/narx.md):
   2. parallel (closed loop): the net's own output is fed back; Jacobian by forward
      sensitivity through the loop; the residual is the closed-loop error band-passed
      zero-phase in time (0.25-25 Hz, the in-band part that M2 judges), per drive normalised
-     by its in-band target rms (each class weighs the same). Started from the better (in
+     by its in-band target rms (each class weighs the same), plus ANCHOR (0.01) x the
+     full-band error, which pins the loop's low-frequency gain (no slow drift). Started from the better (in
      validation loss) of: the stage-1 net, and a net holding the best linear closed-loop
      recursion in the linear region of its logsig units (physics-informed start).
 LM after MATLAB trainlm: mu = 1e-3, x0.1 on success, x10 on failure, stop at mu > 1e10,
@@ -54,6 +55,7 @@ FS = 100.0
 HP_HZ = 0.05
 DELAY = 1
 BAND_HZ = (0.25, 25.0)
+ANCHOR = 0.01  # weight of the full-band error beside the in-band one (closed-loop and BP loss)
 WARMUP = 100  # samples excluded from the loss at each block start
 SPLIT = (0.70, 0.15, 0.15)
 N_HIDDEN = 15
@@ -331,7 +333,11 @@ def linear_closed_loop_fit(blocks: list[Block], norm: Norm) -> np.ndarray:
         return signal.lfilter(w[0:3], A, blk.acc[:, 0]) + signal.lfilter(w[3:6], A, blk.acc[:, 1])
 
     def res(w: np.ndarray) -> np.ndarray:
-        return np.concatenate([blk.weight * signal.sosfiltfilt(sos, sim(w, blk) - blk.y)[WARMUP:] for blk in blocks])
+        out = []
+        for blk in blocks:
+            e = sim(w, blk) - blk.y
+            out += [blk.weight * signal.sosfiltfilt(sos, e)[WARMUP:], ANCHOR * blk.weight * e[WARMUP:]]
+        return np.concatenate(out)
 
     w = least_squares(res, w_phys, method="lm").x
     # physical -> normalised units: y_n = sum c_acc (acc - mean)/std ... (means ~0, folded into b)
@@ -342,7 +348,7 @@ def linear_closed_loop_fit(blocks: list[Block], norm: Norm) -> np.ndarray:
     return c
 
 
-def embed_linear(c: np.ndarray, n_h: int, rng: np.random.Generator, eps: float = 0.02) -> np.ndarray:
+def embed_linear(c: np.ndarray, n_h: int, rng: np.random.Generator, eps: float = 0.002) -> np.ndarray:
     """A net whose unit 0 carries y_n = c . x_n in logsig's linear region (logsig(z) ~ 1/2 + z/4);
     the other units start small and random, free to learn the nonlinear remainder."""
     n_in = c.size
@@ -415,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     # stage 1: series-parallel (the paper's open-loop training)
     tr_o, va_o = Problem(sets["train"], norm, "open"), Problem(sets["val"], norm, "open")
     th_open, hist_open = levenberg_marquardt(random_init(8, N_HIDDEN, rng), tr_o, va_o, epochs, tag="open-loop")
-    tr_c, va_c = Problem(sets["train"], norm, "closed"), Problem(sets["val"], norm, "closed")
+    tr_c, va_c = (Problem(sets["train"], norm, "closed", anchor=ANCHOR),
+                  Problem(sets["val"], norm, "closed", anchor=ANCHOR))
     # stage 2: parallel (closed loop, in-band loss), from the better start
     th_lin = embed_linear(linear_closed_loop_fit(sets["train"], norm), N_HIDDEN, rng)
     starts = {"open-loop net": th_open, "linear embedding": th_lin}
@@ -426,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     t_narx = time.perf_counter() - t0
 
     # BP baseline: static MLP on the same 6 acceleration inputs, same LM, same in-band loss
-    tr_s, va_s = Problem(sets["train"], norm, "static"), Problem(sets["val"], norm, "static")
+    tr_s, va_s = (Problem(sets["train"], norm, "static", anchor=ANCHOR),
+                  Problem(sets["val"], norm, "static", anchor=ANCHOR))
     th_bp, hist_bp = levenberg_marquardt(random_init(6, N_HIDDEN, rng), tr_s, va_s, epochs, tag="bp")
     t_all = time.perf_counter() - t0
 
@@ -434,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
         "drives": f"classes {classes} x noise {list(noises)} m/s^2, 30 km/h, {n} samples each (100 Hz)",
         "split": "time blocks 70/15/15 within each drive", "data_seeds": f"1000..{999 + len(classes) * len(noises)}",
         "target": f"zr high-passed in time, 2nd-order Butterworth {HP_HZ} Hz, {DELAY} sample late",
-        "loss_band_hz": list(BAND_HZ)}, "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
+        "loss_band_hz": list(BAND_HZ), "loss_full_band_weight": ANCHOR}, "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
         "n_hidden": N_HIDDEN}
     results = {}
     for name, theta, nfb, hist, extra in (

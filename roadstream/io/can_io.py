@@ -26,7 +26,7 @@ through the same DBC (format by extension), :func:`drive_frames` gives the frame
 >>> drive = simulate(get_scenario("P2"), seed=1, duration_s=1.0)
 >>> path = os.path.join(tempfile.mkdtemp(), "drive.asc")
 >>> write_can_log(drive, path)
-171
+174
 >>> s = CanLogReader(path).read()
 >>> len(s.suspension), float(abs(s.suspension["acc_sprung"] - drive.suspension["acc_sprung"]).max()) <= 5e-5
 (101, True)
@@ -472,18 +472,18 @@ def drive_frames(drive: "Drive", dbc: Any = None, *, start_time_s: float = 0.0,
     for t, _prio, i, kind in events:
         if kind == "susp":
             s = drive.suspension
-            sig = {"AccSprung": val(float(s["acc_sprung"][i]), "AccSprung", susp),
-                   "AccUnsprung": val(float(s["acc_unsprung"][i]), "AccUnsprung", susp),
-                   "Deflection": val(float(s["deflection"][i]), "Deflection", susp), "SuspCounter": counter}
+            sig = {"AccSprung": val(float(s["acc_sprung"][i])),
+                   "AccUnsprung": val(float(s["acc_unsprung"][i])),
+                   "Deflection": val(float(s["deflection"][i])), "SuspCounter": counter}
             counter = (counter + 1) % 16
             mdef = susp
         elif kind == "speed":
-            sig, mdef = {"VehicleSpeed": val(float(drive.speed[i]) * 3.6, "VehicleSpeed", spd)}, spd
+            sig, mdef = {"VehicleSpeed": val(float(drive.speed[i]) * 3.6)}, spd
         elif kind == "alt":
-            sig, mdef = {"Altitude": val(float(drive.gps["altitude"][i]), "Altitude", alt)}, alt
+            sig, mdef = {"Altitude": val(float(drive.gps["altitude"][i]))}, alt
         else:
-            sig = {"Latitude": val(float(drive.gps["latitude"][i]), "Latitude", pos),
-                   "Longitude": val(float(drive.gps["longitude"][i]), "Longitude", pos)}
+            sig = {"Latitude": val(float(drive.gps["latitude"][i])),
+                   "Longitude": val(float(drive.gps["longitude"][i]))}
             mdef = pos
         try:
             data = mdef.encode(sig, strict=True)

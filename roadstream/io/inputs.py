@@ -126,10 +126,11 @@ def seconds_to_ns(ts: float) -> int:
     """Float seconds -> int64 ns, rounded to the nearest nanosecond (half to even).
 
     The whole seconds are split off first so that epoch times (~1.7e9 s) keep every digit
-    the float holds: ``(ts - floor(ts))`` is exact in binary floating point.
+    the float holds: ``(ts - floor(ts))`` is exact in binary floating point. (An epoch time
+    as a float64 resolves ~0.24 us: ``1700000000.000001`` is stored as ``...0.000000954``.)
 
     >>> seconds_to_ns(0.01), seconds_to_ns(1700000000.000001)
-    (10000000, 1700000000000001001)
+    (10000000, 1700000000000000954)
     """
     sec = math.floor(ts)
     return int(sec) * 1_000_000_000 + int(round((ts - sec) * 1e9))
