@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from roadstream.analysis.metrics import m2_inband  # noqa: E402
-from roadstream.kernels.narx import NarxModel, aligned_estimate, narx_init_state, narx_run  # noqa: E402
+from roadstream.kernels.narx import NarxModel, NarxState, aligned_estimate, narx_init_state, narx_run  # noqa: E402
 from roadstream.scenarios import custom_scenario, get_scenario, simulate  # noqa: E402
 
 FS = 100.0
@@ -127,6 +127,11 @@ def _forward_jac(theta, n_h, acc_n, y_true_n, closed, want_jac):  # pragma: no c
     y1 = 0.0
     y2 = 0.0
     for k in range(N):
+        if closed and k < 2:  # the loop starts from the data's delay states (as MATLAB's closeloop)
+            out[k] = y_true_n[k]
+            y2 = y1
+            y1 = y_true_n[k]
+            continue
         for c in range(2):
             for j in range(3):
                 x[3 * c + j] = acc_n[k - j, c] if k - j >= 0 else 0.0
@@ -378,7 +383,12 @@ def residual_std(model: NarxModel, blocks: list[Block]) -> tuple[float, dict[str
     sos = band_sos()
     per: dict[str, list[np.ndarray]] = {}
     for b in blocks:
-        _, y = narx_run(model, narx_init_state(model), b.acc[:, 0], b.acc[:, 1])
+        y = np.array(b.y)
+        if model.n_feedback:  # start from the data's delay states, as in training
+            st = NarxState(np.array([[b.acc[1, 0], b.acc[0, 0]], [b.acc[1, 1], b.acc[0, 1]]]), np.array([b.y[1], b.y[0]]))
+            _, y[2:] = narx_run(model, st, b.acc[2:, 0], b.acc[2:, 1])
+        else:
+            _, y = narx_run(model, narx_init_state(model), b.acc[:, 0], b.acc[:, 1])
         e = signal.sosfiltfilt(sos, y - b.y)[WARMUP:]
         per.setdefault(b.road_class, []).append(e)
     allv = np.concatenate([np.concatenate(v) for v in per.values()])

@@ -20,7 +20,8 @@ FIELDS = ("x", "sigma_zr", "z_pred", "innov", "nis", "nis_ema")
 def close(a: SckfOutputs, b: SckfOutputs, tol: float = 1e-9) -> None:
     for k in FIELDS:
         u, v = getattr(a, k), getattr(b, k)
-        np.testing.assert_allclose(u, v, rtol=tol, atol=tol * max(1e-3, float(np.abs(v).max())) * 1e-3, err_msg=k)
+        # agreement relative to the field's scale (values near zero carry absolute rounding)
+        np.testing.assert_allclose(u, v, rtol=0, atol=tol * max(1e-12, float(np.abs(v).max())), err_msg=k)
     np.testing.assert_array_equal(a.flags, b.flags)
 
 
@@ -103,7 +104,8 @@ def test_sckf_equals_filterpy_ukf(c_road_paper) -> None:
         xs.append(ukf.x.copy())
         Ps.append(ukf.P.copy())
     _, out = sckf_run_numpy(st, d.t_ns[:n], d.z[:n], v, p)
-    np.testing.assert_allclose(out.x, np.array(xs), rtol=1e-9, atol=1e-12)
+    xs_a = np.array(xs)
+    np.testing.assert_allclose(out.x, xs_a, rtol=0, atol=1e-9 * np.abs(xs_a).max(axis=0))
     st2, _ = sckf_run_numpy(st, d.t_ns[:n], d.z[:n], v, p)
     np.testing.assert_allclose(st2.S @ st2.S.T, Ps[-1], rtol=1e-7, atol=1e-18)
     np.testing.assert_allclose(np.sqrt(np.array(Ps)[:, 4, 4]), out.sigma_zr, rtol=1e-7)
