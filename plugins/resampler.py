@@ -59,7 +59,7 @@ class Resampler(Stage):
     than ``gap_s`` are not filled: the first sample after one has ``gap = 1``, which resets
     the estimators downstream.
 
-    Output ``out`` (port type ``aligned``): acc_sprung, acc_unsprung, deflection (NaN if
+    Output ``out`` (port type ``road_estimate``, no estimate columns yet): acc_sprung, acc_unsprung, deflection (NaN if
     absent), speed (m/s), distance (m, integrated speed), latitude, longitude (deg, NaN
     before the first fix), gap (0/1).
 
@@ -73,7 +73,7 @@ class Resampler(Stage):
 
     Params = ResamplerParams
     inputs = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
-    outputs = {"out": "aligned"}
+    outputs = {"out": "road_estimate"}
     optional_inputs = frozenset({"gps"})
 
     @classmethod

@@ -14,12 +14,12 @@ stages that open devices or sessions). Checks:
 
 from __future__ import annotations
 
-import copy
+
 import dataclasses
 import itertools
 import pickle
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 import pytest
@@ -203,4 +203,4 @@ def test_the_suite_covers_the_testing_plugins():
     assert {"testing.counter", "testing.iir", "testing.merge", "testing.collect", "passthrough"} <= names
 
 
-_ = (copy, Any)
+
