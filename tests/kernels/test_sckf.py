@@ -96,6 +96,9 @@ def test_sckf_equals_filterpy_ukf(c_road_paper) -> None:
     ukf.P = st.S @ st.S.T
     ukf.Q = SQ @ SQ.T
     ukf.R = p.R
+    # filterpy's update() reuses sigmas_f, which are zeros until the first predict(): draw them
+    # from the initial (x, P) for the first update, as the SCKF does.
+    ukf.sigmas_f = pts.sigma_points(ukf.x, ukf.P)
     xs, Ps = [], []
     for k in range(n):
         if k > 0:
