@@ -121,8 +121,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=_positive(), help="stop after this many seconds of stream time")
     s.add_argument("--fast", action="store_true", help="as fast as possible instead of realtime")
     s.add_argument("--vehicle-id")
+    s.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                   help="override a stage parameter (value parsed as YAML); repeatable")
     s.set_defaults(func=lambda a: _core("cmd_run")(a.graph, watch=a.watch, duration=a.duration,
-                                                   fast=a.fast or None, vehicle_id=a.vehicle_id))
+                                                   fast=True if a.fast else None, vehicle_id=a.vehicle_id,
+                                                   overrides=a.set or None))
+
+    s = sub.add_parser("replay", help="reprocess a recording (MCAP, CAN log, CSV) through a graph")
+    s.add_argument("input", help="recording: .mcap, .asc, .blf, .log, .trc, .csv")
+    s.add_argument("--out", help="output MCAP (default: <input>.estimates.mcap)")
+    s.add_argument("--graph", help="graph file (default: config/replay.yaml)")
+    s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph))
 
     s = sub.add_parser("graph", help="validate a graph file and draw it as text")
     s.add_argument("graph")

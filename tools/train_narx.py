@@ -8,7 +8,9 @@ Data (the truth simulation, roadstream.scenarios): for each class A-E and each s
 (paper 0.001, realistic 0.03 m/s^2) one drive at 30 km/h of 5000 samples (50 s at 100 Hz):
 the paper's "5000 sets" read as 5000 input/target sample sets per drive. Each drive is split
 in time blocks 70/15/15 (train / validation / test), so no validation sample is a neighbour
-of a training sample. Seeds 1000 + i, never used by the evaluation (which uses seed 7).
+of a training sample. Seeds 1000 + i, never used by the evaluation (which uses seed 7). The validation set also
+holds one longer drive per class (4/3 x the samples, paper noise, seeds 1500 + j), run
+closed-loop as a whole, so early stopping sees a loop that goes unstable after a while.
 
 Target: the road elevation high-passed in time (2nd-order Butterworth, 0.05 Hz, causal),
 one sample late (the sensors' anti-alias filter delays the accelerations by ~10 ms).
@@ -102,6 +104,17 @@ def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0:
             cuts = np.round(np.cumsum([0, *SPLIT]) * n_samples).astype(int)
             for name, lo, hi in zip(("train", "val", "test"), cuts[:-1], cuts[1:]):
                 sets[name].append(Block(acc[lo:hi], y[lo:hi], w, cls, noise))
+    # plus, per class, one longer validation drive (60 s, paper noise, own seed) run closed-loop as a
+    # whole: 7.5 s blocks alone do not reveal a loop that goes unstable after a minute
+    for j, cls in enumerate(classes):
+        n_long = 4 * n_samples // 3
+        sc = custom_scenario(f"{cls}:{n_long / FS * 30 / 3.6 + 20:.0f}", speed_kmh=30.0, noise_sigma=noises[0])
+        d = simulate(sc, seed=seed0 + 500 + j, duration_s=n_long / FS)
+        acc = np.column_stack([d.suspension["acc_sprung"], d.suspension["acc_unsprung"]])[:n_long]
+        y = target_of(d.truth["elevation"])[:n_long]
+        h.update(acc.tobytes())
+        h.update(y.tobytes())
+        sets["val"].append(Block(acc, y, 1.0 / float(np.std(signal.sosfiltfilt(sos, y))), cls, noises[0]))
     return sets, h.hexdigest()
 
 
@@ -413,15 +426,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--samples", type=int, default=5000, help="samples per drive (the paper's 'sets')")
-    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--epochs", type=int, default=40, help="max LM epochs, closed-loop NARX and BP")
+    ap.add_argument("--epochs-open", type=int, default=15, help="max LM epochs, stage 1 (open loop)")
     ap.add_argument("--out", type=Path, default=ROOT / "roadstream" / "models")
     ap.add_argument("--quick", action="store_true", help="tiny run: 2 classes, 1500 samples, 5 epochs")
     ap.add_argument("--eval-seed", type=int, default=7)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    classes, noises, n, epochs = "ABCDE", (0.001, 0.03), args.samples, args.epochs
+    classes, noises, n, epochs, ep_open = "ABCDE", (0.001, 0.03), args.samples, args.epochs, args.epochs_open
     if args.quick:
-        classes, noises, n, epochs = "BD", (0.001,), 1500, 5
+        classes, noises, n, epochs, ep_open = "BD", (0.001,), 1500, 5, 5
     sets, data_hash = make_dataset(n, classes, noises, seed0=1000)
     norm = fit_norm(sets["train"])
     rng = np.random.default_rng(args.seed)
@@ -430,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # stage 1: series-parallel (the paper's open-loop training)
     tr_o, va_o = Problem(sets["train"], norm, "open"), Problem(sets["val"], norm, "open")
-    th_open, hist_open = levenberg_marquardt(random_init(8, N_HIDDEN, rng), tr_o, va_o, epochs, tag="open-loop")
+    th_open, hist_open = levenberg_marquardt(random_init(8, N_HIDDEN, rng), tr_o, va_o, ep_open, tag="open-loop")
     tr_c, va_c = (Problem(sets["train"], norm, "closed", anchor=ANCHOR),
                   Problem(sets["val"], norm, "closed", anchor=ANCHOR))
     # stage 2: parallel (closed loop, in-band loss), from the better start

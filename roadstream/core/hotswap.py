@@ -185,8 +185,10 @@ class GraphWatcher:
     """
 
     def __init__(self, runtime: "Runtime", path: str | Path, load: Callable[[], GraphSpec] | None = None,
-                 interval_s: float = 0.5, report: Callable[[str], None] | None = None) -> None:
+                 interval_s: float = 0.5, report: Callable[[str], None] | None = None,
+                 settle_s: float = 0.05) -> None:
         self.runtime = runtime
+        self.settle_s = settle_s
         self.path = Path(path).resolve()
         self.load = load or (lambda: load_graph(self.path))
         self.interval_s = interval_s
@@ -214,6 +216,13 @@ class GraphWatcher:
         stamps = self._read_stamps()
         if stamps == self._stamps:
             return None
+        # editors write in several steps: wait until the files stop changing
+        for _ in range(20):
+            time.sleep(self.settle_s)
+            again = self._read_stamps()
+            if again == stamps:
+                break
+            stamps = again
         self._stamps = stamps
         try:
             plan = compile_graph(self.load())

@@ -173,34 +173,46 @@ class Stage:
     resumed from a snapshot continues bit-identically, chunked processing (plus ``flush``)
     equals one pass.
 
-    Example -- a stateful running sum::
+    Example -- a stateful first-order smoother (sequential, so chunked == one pass to the bit)::
 
         @dataclass(frozen=True)
-        class SumParams:
-            column: str = field(default="x", metadata={"doc": "column to sum"})
+        class SmoothParams:
+            alpha: float = field(default=0.1, metadata={"unit": "1", "doc": "smoothing factor",
+                                                        "min": 0.0, "max": 1.0})
 
-        class RunningSum(Stage):
-            \"\"\"Cumulative sum of one column.\"\"\"
-            Params = SumParams
+        class Smooth(Stage):
+            \"\"\"Exponential smoothing of column ``x`` into ``y``.\"\"\"
+            Params = SmoothParams
             inputs = {"in": "any"}
             outputs = {"out": "any"}
 
             def _init(self, state):
-                self.total = 0.0 if state is None else state
+                self.y = 0.0 if state is None else state
 
             def _process_batch(self, batch):
-                c = self.total + np.cumsum(batch[self.params.column])
-                self.total = float(c[-1]) if len(c) else self.total
-                return Batch(batch.t_ns, {"sum": c})
+                out = np.empty(len(batch))
+                for k, x in enumerate(batch["x"]):
+                    self.y += self.params.alpha * (x - self.y)
+                    out[k] = self.y
+                return Batch(batch.t_ns, {"y": out})
 
             def _snapshot(self):
-                return self.total
+                return float(self.y)
 
-    >>> from plugins.testing import RunningSum
-    >>> s = RunningSum()
+            @classmethod
+            def example_input(cls):
+                return {"in": Batch(np.arange(100) * 10_000_000, {"x": np.sin(np.arange(100.0))})}
+
+    ``plugins.testing.Iir`` is this stage:
+
+    >>> from plugins.testing import Iir
+    >>> s = Iir({"alpha": 0.5})
     >>> out = s.process({"in": Batch(np.arange(3), {"x": np.ones(3)})})
-    >>> out["out"]["sum"].tolist(), s.snapshot().state
-    ([1.0, 2.0, 3.0], 3.0)
+    >>> out["out"]["y"].tolist(), s.snapshot().state
+    ([0.5, 0.75, 0.875], 0.875)
+    >>> Iir({"alpha": 0.5}, resume_state=s.snapshot()).process(
+    ...     {"in": Batch(np.arange(3, 4), {"x": np.ones(1)})})["out"]["y"].tolist()
+    [0.9375]
     """
 
     Params: ClassVar[type] = NoParams

@@ -34,7 +34,9 @@ def plan_of(data: dict[str, Any], base_dir: Path | None = None) -> GraphPlan:
 
 def write_graph(path: Path, data: dict[str, Any] | str) -> Path:
     text = data if isinstance(data, str) else yaml.safe_dump(data, sort_keys=False)
-    path.write_text(textwrap.dedent(text))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(textwrap.dedent(text))
+    tmp.replace(path)  # atomic, as a careful editor does (the watcher also waits for files to settle)
     return path
 
 

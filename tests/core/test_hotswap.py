@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import threading
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -266,4 +265,3 @@ def test_swap_after_the_run_ended_is_refused():
     with pytest.raises(Exception, match="not running"):
         rt.request_swap(plan_of(chain(n=10))).result(timeout=1)
     assert isinstance(SwapResult.rejected("x"), SwapResult)
-    _ = replace

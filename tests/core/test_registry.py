@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import os
-import time
 from importlib.metadata import EntryPoint
 
 import pytest
@@ -83,4 +82,3 @@ def test_local_file_plugin_and_reload_on_change(tmp_path):
     (tmp_path / "syntax.py").write_text("def (:\n")
     with pytest.raises(PluginError, match="failed to import: SyntaxError"):
         registry.resolve("syntax.py:X", tmp_path)
-    time.sleep(0)

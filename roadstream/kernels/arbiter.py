@@ -1,0 +1,138 @@
+"""Arbiter of the NARX-PASCKF hybrid (Qian et al. 2024, Sect. 4.2), and an uncertainty-weighted fusion.
+
+Paper mode (``mode="paper"``), per sample, t measured from the arbiter's first sample:
+
+    t < warmup_s (5 s)                                  -> NARX      (NARX_WARMUP)
+    PASCKF estimate, sigma or eta not finite            -> NARX      (NARX_INVALID)
+    t >= converge_timeout_s (10 s) and not converged    -> NARX      (NARX_UNCONVERGED)
+    eta < eta_threshold (0.1)                           -> PASCKF    (PASCKF)
+    otherwise (eta >= 0.1)                              -> NARX      (NARX_ETA)
+
+    eta = |a_cal - a_sen| / |a_sen|   (Eq. 28, computed and guarded by the PASCKF kernel)
+
+Between warmup_s and converge_timeout_s an unconverged PASCKF is still judged by eta alone:
+the paper gives the filter 10 s to converge.
+
+Fusion mode (``mode="fusion"``, ours), after the same warm-up, validity and convergence rules:
+
+    w = sigma_n^2 / (sigma_n^2 + sigma_p^2)       (inverse-variance weight of the PASCKF)
+    z = w z_p + (1 - w) z_n                       (FUSED; ``weight`` holds w)
+
+sigma_p is the PASCKF's own posterior sigma of zr; sigma_n the NARX error sigma (per sample, or
+the model file's validation residual, ``NarxModel.residual_std_m``). Both estimates must be of
+the same quantity (the NARX's high-passed, delay-aligned road); the caller aligns them.
+
+Every output sample carries ``source`` (an int code, names in SOURCE_NAMES) and ``weight``
+(the share of the PASCKF in the output: 0 or 1 in paper mode). The only state is the first
+sample's time, so chunked processing equals one pass.
+
+>>> p = ArbiterParams()
+>>> t = np.arange(0, 12_000_000_000, 1_000_000_000)
+>>> s, out = arbiter_run(p, arbiter_init_state(), t, np.zeros(12), np.ones(12), np.full(12, 1e-3),
+...                      np.full(12, 0.05), np.ones(12, bool))
+>>> [SOURCE_NAMES[c] for c in out.source[[0, 6]]]
+['narx_warmup', 'pasckf']
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
+           "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
+
+NARX_WARMUP = 0
+PASCKF = 1
+NARX_ETA = 2
+NARX_UNCONVERGED = 3
+NARX_INVALID = 4
+FUSED = 5
+SOURCE_NAMES = ("narx_warmup", "pasckf", "narx_eta", "narx_unconverged", "narx_invalid", "fused")
+
+
+@dataclass(frozen=True)
+class ArbiterParams:
+    mode: str = "paper"  # "paper" (Sect. 4.2) or "fusion"
+    warmup_s: float = 5.0
+    eta_threshold: float = 0.1
+    converge_timeout_s: float = 10.0
+    narx_sigma_m: float = math.nan  # fusion: NARX error sigma when no per-sample sigma is given
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("paper", "fusion"):
+            raise ValueError(f"arbiter: mode {self.mode!r} unknown; known: 'paper', 'fusion'")
+        if not (self.warmup_s >= 0 and self.converge_timeout_s >= 0 and self.eta_threshold > 0):
+            raise ValueError(f"arbiter: warmup_s, converge_timeout_s must be >= 0 and eta_threshold > 0, got {self!r}")
+
+
+@dataclass(frozen=True)
+class ArbiterState:
+    t0_ns: int = -1  # time of the first sample seen; -1 before it
+    started: bool = False
+
+
+@dataclass(frozen=True)
+class ArbiterOutput:
+    estimate: np.ndarray  # m
+    source: np.ndarray  # int8 codes, SOURCE_NAMES
+    weight: np.ndarray  # share of the PASCKF in the estimate, 0..1
+
+    def source_names(self) -> np.ndarray:
+        return np.array(SOURCE_NAMES, dtype=object)[self.source]
+
+
+def arbiter_init_state() -> ArbiterState:
+    return ArbiterState()
+
+
+def arbiter_run(params: ArbiterParams, state: ArbiterState, t_ns: np.ndarray, narx: np.ndarray,
+                pasckf: np.ndarray, pasckf_sigma: np.ndarray, eta: np.ndarray, converged: np.ndarray,
+                narx_sigma: np.ndarray | None = None) -> tuple[ArbiterState, ArbiterOutput]:
+    """Choose (or blend) the NARX and PASCKF estimates per sample; see the module docstring."""
+    t = np.asarray(t_ns)
+    if t.ndim != 1 or not (t.size == 0 or np.issubdtype(t.dtype, np.integer)):
+        raise ValueError(f"arbiter: t_ns must be 1-D integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
+    t = t.astype(np.int64)
+    arrays = {"narx": narx, "pasckf": pasckf, "pasckf_sigma": pasckf_sigma, "eta": eta}
+    if narx_sigma is not None:
+        arrays["narx_sigma"] = narx_sigma
+    cols = {k: np.asarray(v, float) for k, v in arrays.items()}
+    conv = np.asarray(converged, bool)
+    for k, v in [*cols.items(), ("converged", conv)]:
+        if v.shape != t.shape:
+            raise ValueError(f"arbiter: {k} has shape {v.shape}, t_ns has {t.shape}")
+    if t.size == 0:
+        return state, ArbiterOutput(np.empty(0), np.empty(0, np.int8), np.empty(0))
+    st = state if state.started else ArbiterState(int(t[0]), True)
+    el = t - st.t0_ns  # int ns since the first sample
+    warm = el < int(round(params.warmup_s * 1e9))
+    late = el >= int(round(params.converge_timeout_s * 1e9))
+    zn, zp, sp, e = cols["narx"], cols["pasckf"], cols["pasckf_sigma"], cols["eta"]
+    valid = np.isfinite(zp) & np.isfinite(e) & (np.isfinite(sp) if params.mode == "fusion" else True)
+
+    source = np.empty(t.size, np.int8)
+    weight = np.zeros(t.size)
+    unconv = late & ~conv
+    if params.mode == "paper":
+        use_p = e < params.eta_threshold
+        source[:] = np.where(use_p, PASCKF, NARX_ETA)
+        weight[:] = use_p
+    else:
+        sn = cols["narx_sigma"] if narx_sigma is not None else np.full(t.size, params.narx_sigma_m)
+        if not np.all(np.isfinite(sn[~warm & valid & ~unconv])):
+            raise ValueError("arbiter: fusion mode needs a finite NARX sigma (narx_sigma or params.narx_sigma_m)")
+        vn, vp = sn * sn, sp * sp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(vn + vp > 0, vn / (vn + vp), 0.5)
+        source[:] = FUSED
+        weight[:] = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
+    # precedence: warm-up, invalid PASCKF, unconverged after the timeout, then the rule above
+    for mask, code in ((unconv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
+        source[mask] = code
+        weight[mask] = 0.0
+    zp_safe = np.where(np.isfinite(zp), zp, 0.0)
+    est = np.where(weight >= 1.0, zp_safe, np.where(weight <= 0.0, zn, weight * zp_safe + (1.0 - weight) * zn))
+    return st, ArbiterOutput(est, source, weight)
