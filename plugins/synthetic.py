@@ -25,7 +25,15 @@ class SyntheticParams:
     route: str = field(default="", metadata={"doc": "custom route 'A:100,C:200' (class:metres); overrides scenario"})
     speed_kmh: float = field(default=0.0, metadata={"unit": "km/h", "doc": "speed override; 0 = the scenario's",
                                                     "min": 0.0})
-    seed: int = field(default=1, metadata={"doc": "random seed of road, noise and GPS"})
+    seed: int = field(default=1, metadata={"doc": "random seed of the sensors (noise, GPS) and, unless road_seed "
+                                           "is set, of the road"})
+    road_seed: int = field(default=-1, metadata={"doc": "random seed of the road; negative = seed (vehicles sharing "
+                                                 "a road share road_seed)"})
+    vehicle_scale: str = field(default="", metadata={"doc": "the simulated car differs from the graph's vehicle "
+                                                     "file, e.g. 'ms=1.2,kt=0.9' (model mismatch)"})
+    heading_deg: float = field(default=60.0, metadata={"unit": "deg", "doc": "GPS route heading from north"})
+    start_lat: float = field(default=48.1374, metadata={"unit": "deg", "doc": "GPS route start latitude"})
+    start_lon: float = field(default=11.5755, metadata={"unit": "deg", "doc": "GPS route start longitude"})
     duration_s: float = field(default=0.0, metadata={"unit": "s", "doc": "drive length; 0 = the route's", "min": 0.0})
     noise_sigma: float = field(default=-1.0, metadata={"unit": "m/s^2",
                                                        "doc": "accelerometer noise; negative = the scenario's"})
@@ -63,7 +71,21 @@ class SyntheticSource(Stage):
             sc = sc.with_(speeds_kmh=(p.speed_kmh,))
         if p.noise_sigma >= 0:
             sc = sc.with_(noise_sigma=p.noise_sigma)
-        self.drive = simulate(sc, seed=p.seed, duration_s=p.duration_s or None)
+        from roadstream.physics.sensors import GpsSpec
+
+        vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
+        truth = None
+        if p.vehicle_scale:
+            from roadstream.physics.vehicle import VehicleParams
+
+            factors = {}
+            for part in p.vehicle_scale.split(","):
+                name, _, val = part.partition("=")
+                factors[name.strip()] = float(val)
+            truth = (vehicle or VehicleParams()).scaled(**factors)
+        gps = GpsSpec(latitude=p.start_lat, longitude=p.start_lon, heading_deg=p.heading_deg)
+        self.drive = simulate(sc, seed=p.seed, duration_s=p.duration_s or None, vehicle=vehicle, gps=gps,
+                              road_seed=None if p.road_seed < 0 else p.road_seed, truth_vehicle=truth)
         self.t_next = 0 if state is None else int(state)  # stream time (ns) of the next batch's start
         d = self.drive
         self._streams = {

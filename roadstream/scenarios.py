@@ -137,12 +137,19 @@ def _load_profile(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = None,
-             vehicle: VehicleParams | None = None, gps: GpsSpec | None = None) -> Drive:
-    """Simulate ``scenario`` (seeded, reproducible). ``duration_s`` truncates or extends the route."""
+             vehicle: VehicleParams | None = None, gps: GpsSpec | None = None,
+             road_seed: int | None = None, truth_vehicle: VehicleParams | None = None) -> Drive:
+    """Simulate ``scenario`` (seeded, reproducible). ``duration_s`` truncates or extends the route.
+
+    ``seed`` seeds the sensors (noise, GPS) and, unless ``road_seed`` is given, the road too:
+    several vehicles on the same road share ``road_seed``. ``vehicle`` is what the estimator
+    is told; ``truth_vehicle`` (default: ``vehicle`` with the scenario's mismatch) is what drives.
+    """
     if duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0):
         raise ScenarioError(f"duration {duration_s!r} s: must be > 0")
     vehicle = vehicle or VehicleParams()
-    truth_vehicle = vehicle.scaled(**dict(scenario.truth_scale)) if scenario.truth_scale else vehicle
+    if truth_vehicle is None:
+        truth_vehicle = vehicle.scaled(**dict(scenario.truth_scale)) if scenario.truth_scale else vehicle
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
     speeds = np.asarray(scenario.speeds_kmh, float) * KMH
     v0 = float(speeds[0])
@@ -158,7 +165,8 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
             need = duration_s * float(speeds.max()) + 1.0 - scenario.length_m()
             if need > 0:
                 segments[-1] = Segment(segments[-1].road_class, segments[-1].length_m + need)
-        measured = generate_route(segments, seed=seed, method=scenario.road_method)
+        measured = generate_route(segments, seed=seed if road_seed is None else road_seed,
+                                  method=scenario.road_method)
     # lead-in: the road's first metres mirrored before distance 0, so the car enters the route
     # already moving and the road itself (a function of distance and seed only) never depends on speed
     pad = int(np.ceil(lead_m / measured.dx))

@@ -276,11 +276,16 @@ def narx_run_numpy(model: NarxModel, state: NarxState, acc_sprung: np.ndarray,
     for k in range(a.size):
         hs = [float(a[k])] + hs
         hu = [float(u[k])] + hu
-        x = np.array([*((np.array(hs[:3]) - model.acc_mean[0]) / model.acc_std[0]),
-                      *((np.array(hu[:3]) - model.acc_mean[1]) / model.acc_std[1]),
-                      *((np.array(yh) - model.out_mean) / model.out_std)])
-        h = 1.0 / (1.0 + np.exp(-(model.W1 @ x + model.b1)))
-        y = float(model.W2 @ h + model.b2) * model.out_std + model.out_mean
+        x = [(v - model.acc_mean[0]) / model.acc_std[0] for v in hs[:3]]
+        x += [(v - model.acc_mean[1]) / model.acc_std[1] for v in hu[:3]]
+        x += [(v - model.out_mean) / model.out_std for v in yh]
+        acc = model.b2
+        for i in range(model.n_hidden):  # same summation order as the compiled kernel
+            z = float(model.b1[i])
+            for j in range(model.n_inputs):
+                z += float(model.W1[i, j]) * x[j]
+            acc += float(model.W2[i]) / (1.0 + math.exp(-z))
+        y = acc * model.out_std + model.out_mean
         out[k] = y
         hs, hu = hs[:2], hu[:2]
         yh = ([y] + yh)[: model.n_feedback]

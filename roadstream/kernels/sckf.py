@@ -269,7 +269,8 @@ class SckfOutputs:
     """Per-sample outputs (N rows).
 
     x: posterior mean (N, nx); sigma_zr: posterior std of zr (N,); z_pred: predicted
-    measurement h(x-) of the cubature points (a_cal of Eq. 28) (N, 2); innov: z - z_pred
+    measurement of the cubature points of x- (one step ahead) (N, 2); z_post: h(x+), the
+    accelerations calculated from the posterior mean (a_cal of Eq. 28) (N, 2); innov: z - z_pred
     (0 where no update) (N, 2); nis: e^T e (0 where no update) (N,); nis_ema: its moving
     average (N,); flags: FLAG_* bits (N,) uint8.
     """
@@ -277,6 +278,7 @@ class SckfOutputs:
     x: np.ndarray
     sigma_zr: np.ndarray
     z_pred: np.ndarray
+    z_post: np.ndarray
     innov: np.ndarray
     nis: np.ndarray
     nis_ema: np.ndarray
@@ -285,7 +287,7 @@ class SckfOutputs:
     @staticmethod
     def allocate(n: int, nx: int) -> "SckfOutputs":
         return SckfOutputs(
-            x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
+            x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), z_post=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
             nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8),
         )
 
@@ -540,6 +542,7 @@ def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, s
         if n_init >= params.nis_window and lo <= nis_ema <= hi:
             flags |= FLAG_CONVERGED
         out.x[k] = x
+        out.z_post[k] = h_numpy(params.vehicle, x[:, None])[:, 0]
         out.sigma_zr[k] = math.sqrt(max(P[4, 4], 0.0)) if form is _CovForm else math.sqrt(float(P[4] @ P[4]))
         out.nis_ema[k] = nis_ema
         out.flags[k] = flags

@@ -253,7 +253,7 @@ def _reinit(x: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
 def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
                 t: np.ndarray, z: np.ndarray, speed: np.ndarray, gq: np.ndarray,
                 veh: np.ndarray, cfg: np.ndarray, sq_tab: np.ndarray, qm: np.ndarray, S0: np.ndarray,
-                o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_in: np.ndarray, o_nis: np.ndarray,
+                o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_zq: np.ndarray, o_in: np.ndarray, o_nis: np.ndarray,
                 o_ema: np.ndarray, o_fl: np.ndarray,
                 tr_x: np.ndarray, tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
     """The filter loop. State in place: x, S, ist = [started, t_last, n_since_init, n_reinit],
@@ -340,6 +340,12 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
             o_x[k, c] = x[c]
             p44 += S[4, c] * S[4, c]
         o_szr[k] = math.sqrt(p44)
+        a_s, a_u = _accel(veh, x[0], x[1], x[2], x[3], x[4])  # a_cal = h(x+)
+        if nx > NX:
+            a_s += x[NX]
+            a_u += x[NX + 1]
+        o_zq[k, 0] = a_s
+        o_zq[k, 1] = a_u
         o_ema[k] = nis_ema
         o_fl[k] = fl
         if trace:
@@ -398,7 +404,7 @@ def _run(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | 
     tr = SckfTrace(x=np.zeros((nt, nx)), S=np.zeros((nt, nx, nx)), link=np.zeros(nt, np.int64),
                    v=np.zeros(nt), gq=np.zeros(nt))
     sckf_kernel(x, S, ist, fst, t, zz, vv, gg, *_model_arrays(params),
-                out.x, out.sigma_zr, out.z_pred, out.innov, out.nis, out.nis_ema, out.flags,
+                out.x, out.sigma_zr, out.z_pred, out.z_post, out.innov, out.nis, out.nis_ema, out.flags,
                 tr.x, tr.S, tr.link, tr.v, tr.gq)
     new = SckfState(x=x, S=S, t_ns=int(ist[1]), started=bool(ist[0]), v_last=float(fst[0]),
                     nis_ema=float(fst[1]), n_since_init=int(ist[2]), n_reinit=int(ist[3]))

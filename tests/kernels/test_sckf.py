@@ -14,7 +14,7 @@ from roadstream.kernels.sckf import (
 )
 from roadstream.kernels.sckf_numba import sckf_run, tria_nb
 
-FIELDS = ("x", "sigma_zr", "z_pred", "innov", "nis", "nis_ema")
+FIELDS = ("x", "sigma_zr", "z_pred", "z_post", "innov", "nis", "nis_ema")
 
 
 def close(a: SckfOutputs, b: SckfOutputs, tol: float = 1e-9) -> None:
