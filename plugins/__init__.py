@@ -10,6 +10,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "synthetic": "plugins.synthetic:SyntheticSource",
     "mcap_source": "plugins.mcap_source:McapSource",
     "zenoh_source": "plugins.zenoh_source:ZenohSource",
+    "zenoh_link_in": "plugins.zenoh_link:ZenohLinkIn",
     "can_source": "plugins.can_source:CanSource",
     "csv_source": "plugins.csv_source:CsvSource",
     # operators
@@ -22,6 +23,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     # sinks
     "mcap_sink": "plugins.mcap_sink:McapSink",
     "zenoh_sink": "plugins.zenoh_sink:ZenohSink",
+    "zenoh_link_out": "plugins.zenoh_link:ZenohLinkOut",
     # small stages for wiring, tests and the conformance suite
     "passthrough": "plugins.passthrough:Passthrough",
     "testing.counter": "plugins.testing:CounterSource",

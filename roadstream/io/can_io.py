@@ -224,7 +224,7 @@ class CanDecoder:
 # -- log files -------------------------------------------------------------------------------
 
 _BENIGN = re.compile(r"^\s*($|//|;|\$|date\s|base\s|(no\s+)?internal\s+events|begin\s+triggerblock|"
-                     r"end\s+triggerblock|start\s+of\s+measurement|timestamp,arbitration_id)", re.IGNORECASE)
+                     r"end\s+triggerblock|([\d.]+\s+)?start\s+of\s+measurement|timestamp,arbitration_id)", re.IGNORECASE)
 
 
 class _LineTap:
@@ -250,6 +250,9 @@ class _LineTap:
 
     def replay_header(self) -> None:
         self._replay = list(self.header or [])
+
+    def close(self) -> None:  # the readers close their file when done; the owner closes the real one
+        pass
 
     def readline(self) -> str:  # some readers peek with readline()
         try:
@@ -295,6 +298,7 @@ class CanLogReader(SensorReader):
         cls = getattr(can, _TEXT_READERS[self.ext])
         with open(self.path, encoding="utf-8", errors="replace", newline=None) as fh:
             tap = _LineTap(fh)
+            last_fail = -1
             while True:
                 reader = cls(tap)  # type: ignore[arg-type]
                 try:
@@ -307,6 +311,12 @@ class CanLogReader(SensorReader):
                     self._skipped(tap, keep_last=False)
                     return
                 except Exception as exc:  # the reader choked on a line: report it, go on after it
+                    if tap.lineno == last_fail:  # no progress: the reader fails without reading (give up)
+                        self.issues.add(IssueKind.CORRUPT, f"{self.path}:{tap.lineno}: reader failed without "
+                                        f"progress ({type(exc).__name__}: {exc}); rest of file not read",
+                                        where=f"line {tap.lineno}")
+                        return
+                    last_fail = tap.lineno
                     bad = tap.since[-1] if tap.since else (tap.lineno, "")
                     tap.since = tap.since[:-1]
                     self._skipped(tap, keep_last=False)
@@ -501,10 +511,12 @@ def write_can_log(drive: "Drive", path: str | Path, dbc: Any = None, *, start_ti
     if p.suffix.lower() not in CAN_WRITE_EXTENSIONS:
         raise InputError(f"{p}: cannot write CAN logs of type {p.suffix!r}; use one of {CAN_WRITE_EXTENSIONS}")
     p.parent.mkdir(parents=True, exist_ok=True)
-    frames = list(drive_frames(drive, dbc, start_time_s=start_time_s))
+    # python-can's BLF writer truncates (t - start) to whole ns; half a ns more makes it round
+    nudge = 0.5e-9 if p.suffix.lower() == ".blf" else 0.0
     n = 0
     with can.Logger(str(p)) as writer:  # type: ignore[attr-defined]
-        for msg in frames:
+        for msg in drive_frames(drive, dbc, start_time_s=start_time_s):
+            msg.timestamp += nudge
             writer.on_message_received(msg)
             n += 1
     return n

@@ -23,7 +23,7 @@ count, so chunked processing equals one pass.
 >>> p = RoadClassParams()
 >>> s = road_class_init_state(p)
 >>> s, out = road_class_run(p, s, np.zeros(50), np.full(50, 10.0))
->>> out.class_index[:2].tolist(), out.gq[0]
+>>> out.class_index[:2].tolist(), float(out.gq[0])
 ([-1, -1], 0.000256)
 """
 

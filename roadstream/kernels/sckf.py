@@ -7,14 +7,17 @@ The compiled twin with the same signature is `roadstream.kernels.sckf_numba.sckf
 
 Symbols:
 
-    x = [zs, zs', zu, zu', zr, bs, bu]   state (m, m/s, m, m/s, m, m/s^2, m/s^2), n = 7; without
-                                 bias estimation (estimate_bias=False) the first 5, n = 5
+    x = [zs, zs', zu, zu', zr, bs, bu, zr_{k-1}, ..., zr_{k-L}]
+                                 state (m, m/s, m, m/s, m, m/s^2, m/s^2, m ...), n = 5 + 2 + L;
+                                 without bias estimation (estimate_bias=False) the bias pair is
+                                 absent (n = 5 + L); without lag (lag=0, default) no road history
     z = [zs'', zu''] + [bs, bu]  measured accelerations (m/s^2) with their sensor biases, m = 2
     S                            lower square-root factor of P (P = S S^T), positive diagonal
     SQ, SR                       square-root factors of Q and R
     xi_i = sqrt(n) [I, -I]_i     the 2n third-degree spherical-radial cubature points
     f                            RK4 of the nonlinear quarter car (vehicle.py) over dt, with
-                                 the road mean decaying as dzr/dt = -2 pi nc v zr; biases constant
+                                 the road mean decaying as dzr/dt = -2 pi nc v zr; biases constant;
+                                 the road history shifted by one (see "Fixed lag" below)
     h                            the car's accelerations (zs'', zu'') at the state, plus bias
     Tria(A)                      lower-triangular L with L L^T = A A^T (Householder QR of A^T)
 
@@ -36,6 +39,24 @@ Measurement update (Eq. 20-25), the two Tria of the paper done as one (same P+):
 Q is the Van Loan Q of road_model.py for Gq = 1 m^3 at the nearest tabulated speed, times
 the per-sample Gd(n0) input `gq` (Eq. 26-27: the PASCKF varies only this one scale), plus an
 optional diagonal model-error term q_model and the bias random walk. R = diag(sigma_acc^2).
+
+Fixed lag (lag = L > 0): a fixed-lag smoother by state augmentation. The state carries the
+L previous road values r_j = zr_{k-j}, j = 1..L, after the car, road and bias states:
+
+    x_k = [c_k, b_k, r_1, ..., r_L],  c = [zs, zs', zu, zu', zr],  b = [bs, bu] (if estimated)
+    f:  c_{k+1} = RK4(c_k),  b_{k+1} = b_k,  r_1 <- zr_k,  r_j <- r_{j-1} (j = 2..L)
+    Q_aug = blockdiag(Q_car+road, Q_bias, 0_L)       (the shift is deterministic: no noise)
+
+The cubature rule runs over the whole augmented state (2 n points, n = 5 (+2) + L); h does
+not involve r_j. The filtered r_L is then E[zr_{k-L} | z_1..z_k], the fixed-lag smoothed
+road L steps back (outputs zr_lag, sigma_zr_lag; zr_lag = x[:, 4] when L = 0). Why: the road
+increment of the last step (~4.5 mm per 10 ms at 36 km/h) has only begun to move the wheel
+when z_k is taken, so zr_k is only partly identifiable from z_1..z_k (causal in-band gain ~0.7
+at any Q, R); the next one or two samples show its effect. The shift counts predict steps
+(dt), not samples: after a propagated gap of m steps r_j is still zr at t_k - j dt; a repeated
+time stamp shifts nothing. Initial and re-initialised prior: r_j ~ N(0, p0[4]^2), independent
+(P0 stays positive definite). The divergence guard bounds |r_j| by pos_bound too. Cost: the
+points and the triangularisations grow as n and n^2 to n^3 (L = 2 costs about 1.5 x L = 0).
 
 Sensor bias: augmented bias states (default, estimate_bias=True). Measured: with the 5-state
 model a 0.02 m/s^2 offset on both channels (20 sigma of the paper noise) is believed: the
@@ -70,7 +91,7 @@ Hostile input (never NaN out):
 >>> t = np.arange(3, dtype=np.int64) * 10_000_000
 >>> st2, out = sckf_run_numpy(st, t, np.zeros((3, 2)), np.full(3, 10.0), p)
 >>> out.x.shape, bool(np.all(np.isfinite(out.x)))
-((3, 5), True)
+((3, 7), True)
 """
 
 from __future__ import annotations
@@ -123,8 +144,8 @@ FLAG_CONVERGED = 16  # the convergence detector holds (see pasckf.py)
 
 # Indices of the packed float configuration passed to compiled kernels.
 C_DT, C_NSUB, C_AS, C_DV, C_MAXGAP, C_SAT, C_LAM, C_LO, C_HI, C_WARM, C_DIV = range(11)
-C_POSB, C_VELB, C_SR0, C_SR1, C_USEQM, C_GQNOM, C_VMAX = range(11, 18)
-N_CFG = 18
+C_POSB, C_VELB, C_SR0, C_SR1, C_USEQM, C_GQNOM, C_VMAX, C_NLAG = range(11, 19)
+N_CFG = 19
 
 
 @lru_cache(maxsize=16)
@@ -161,6 +182,7 @@ class SckfParams:
     div_nis: float = 1.0e4  # NIS average above this: divergence, re-initialise
     pos_bound: float = 5.0  # |zs|, |zu|, |zr| above this (m): divergence
     vel_bound: float = 50.0  # |zs'|, |zu'| above this (m/s): divergence
+    lag: int = 0  # L: road history states, zr_lag = E[zr_{k-L} | z_1..k] (0: none, the causal filter)
     n0: float = N0
     nc: float = NC
 
@@ -173,18 +195,32 @@ class SckfParams:
             raise ValueError(f"SckfParams.sigma_acc must be 2 positive numbers, got {self.sigma_acc!r}")
         if len(self.q_model) != NX:
             raise ValueError(f"SckfParams.q_model must have 5 entries, got {len(self.q_model)}")
+        if int(self.lag) != self.lag or self.lag < 0:
+            raise ValueError(f"SckfParams.lag must be an integer >= 0, got {self.lag!r}")
+        object.__setattr__(self, "lag", int(self.lag))
         object.__setattr__(self, "sigma_acc", tuple(float(s) for s in self.sigma_acc))
         object.__setattr__(self, "q_model", tuple(float(s) for s in self.q_model))
 
     # --- derived -------------------------------------------------------------------------
     @property
-    def nx(self) -> int:
-        """State dimension: 7 with bias states, else 5."""
+    def n_core(self) -> int:
+        """Car, road and bias states (everything but the road history): 7 with bias states, else 5."""
         return NX + NB if self.estimate_bias else NX
 
     @property
+    def nx(self) -> int:
+        """State dimension: n_core + lag."""
+        return self.n_core + self.lag
+
+    @property
+    def i_lag(self) -> int:
+        """Index of zr_{k-L} in x (4, the current zr, when lag = 0)."""
+        return self.nx - 1 if self.lag > 0 else 4
+
+    @property
     def q_diag(self) -> np.ndarray:
-        """Std per step of the diagonal process noise: q_model, then the bias walk."""
+        """Std per step of the diagonal process noise: q_model, then the bias walk (n_core entries;
+        the road history has none)."""
         q = list(self.q_model)
         if self.estimate_bias:
             q += [self.bias_rw * math.sqrt(self.dt)] * NB
@@ -219,6 +255,8 @@ class SckfParams:
             p0 = np.array([s_r, 0.1, s_r, 0.3, s_r])
         if self.estimate_bias:
             p0 = np.concatenate([p0, [self.bias_std] * NB])
+        if self.lag > 0:
+            p0 = np.concatenate([p0, [p0[4]] * self.lag])
         return p0
 
     def packed(self) -> np.ndarray:
@@ -242,6 +280,7 @@ class SckfParams:
         c[C_USEQM] = 1.0 if np.any(self.q_diag > 0) else 0.0
         c[C_GQNOM] = self.gq_nominal
         c[C_VMAX] = (self.table.Q_unit.shape[0] - 1) * self.table.dv
+        c[C_NLAG] = self.lag
         return c
 
 
@@ -249,7 +288,7 @@ class SckfParams:
 class SckfState:
     """Resume state of every SCKF kernel (immutable; chunked runs equal one pass).
 
-    x: posterior mean [zs, zs', zu, zu', zr(, bs, bu)]; S: lower factor of P; t_ns: time of the last
+    x: posterior mean [zs, zs', zu, zu', zr(, bs, bu)(, zr_{k-1} .. zr_{k-L})]; S: lower factor of P; t_ns: time of the last
     sample (valid when started); v_last: last valid speed (m/s); nis_ema: moving average of
     NIS; n_since_init: samples since the last (re)initialisation; n_reinit: re-inits so far.
     """
@@ -272,7 +311,8 @@ class SckfOutputs:
     measurement of the cubature points of x- (one step ahead) (N, 2); z_post: h(x+), the
     accelerations calculated from the posterior mean (a_cal of Eq. 28) (N, 2); innov: z - z_pred
     (0 where no update) (N, 2); nis: e^T e (0 where no update) (N,); nis_ema: its moving
-    average (N,); flags: FLAG_* bits (N,) uint8.
+    average (N,); flags: FLAG_* bits (N,) uint8; zr_lag (N,): E[zr_{k-L} | z_1..k], the road L
+    steps before sample k (x[:, 4] when lag = 0), sigma_zr_lag (N,): its posterior std.
     """
 
     x: np.ndarray
@@ -283,12 +323,14 @@ class SckfOutputs:
     nis: np.ndarray
     nis_ema: np.ndarray
     flags: np.ndarray
+    zr_lag: np.ndarray
+    sigma_zr_lag: np.ndarray
 
     @staticmethod
     def allocate(n: int, nx: int) -> "SckfOutputs":
         return SckfOutputs(
             x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), z_post=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
-            nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8),
+            nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8), zr_lag=np.zeros(n), sigma_zr_lag=np.zeros(n),
         )
 
     @staticmethod
@@ -350,10 +392,12 @@ def _deriv(veh: VehicleParams, X: np.ndarray, a_t: float) -> np.ndarray:
 
 def f_numpy(veh: VehicleParams, X: np.ndarray, v: float, p: SckfParams) -> np.ndarray:
     """RK4 of the car + road mean over dt, n_sub sub-steps; X is (nx, k) (columns = points).
-    The bias rows (5, 6) are constant."""
+    The bias rows (5, 6) are constant; the road history rows shift: r_1 <- zr, r_j <- r_{j-1}."""
     a_t = 2.0 * math.pi * p.nc * v
     h = p.dt / p.n_sub
-    B = X[NX:]
+    nc = X.shape[0] - p.lag
+    B = X[NX:nc]
+    lagged = np.vstack([X[4:5], X[nc:nc + p.lag - 1]]) if p.lag > 0 else X[nc:]
     X = X[:NX]
     for _ in range(p.n_sub):
         k1 = _deriv(veh, X, a_t)
@@ -361,12 +405,14 @@ def f_numpy(veh: VehicleParams, X: np.ndarray, v: float, p: SckfParams) -> np.nd
         k3 = _deriv(veh, X + 0.5 * h * k2, a_t)
         k4 = _deriv(veh, X + h * k3, a_t)
         X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return np.vstack([X, B])
+    return np.vstack([X, B, lagged])
 
 
-def h_numpy(veh: VehicleParams, X: np.ndarray) -> np.ndarray:
+def h_numpy(veh: VehicleParams, X: np.ndarray, bias: bool | None = None) -> np.ndarray:
+    """Accelerations of the points X (nx, k), plus the biases when bias (None: nx > 5, i.e. no
+    road history)."""
     a_s, a_u = _accel(veh, X)
-    if X.shape[0] > NX:
+    if (X.shape[0] > NX) if bias is None else bias:
         return np.stack([a_s + X[NX], a_u + X[NX + 1]])
     return np.stack([a_s, a_u])
 
@@ -376,13 +422,16 @@ def _xi(n: int) -> np.ndarray:
 
 
 def _sq_total(p: SckfParams, v: float, gq: float) -> np.ndarray:
-    """[sqrt(gq) SQ_unit(v) (padded to nx rows), diag(q_diag)] (nx x 5 or nx x (5 + nx))."""
+    """[sqrt(gq) SQ_unit(v), diag(q_diag)] padded to nx rows (zero on the road history)
+    (nx x 5 or nx x (5 + n_core))."""
     tab = p.table
     SQ = np.zeros((p.nx, NX))
     SQ[:NX] = math.sqrt(gq) * tab.SQ_unit[tab.index(v)]
     qd = p.q_diag
     if np.any(qd > 0):
-        SQ = np.hstack([SQ, np.diag(qd)])
+        D = np.zeros((p.nx, qd.shape[0]))
+        D[: qd.shape[0]] = np.diag(qd)
+        SQ = np.hstack([SQ, D])
     return SQ
 
 
@@ -415,7 +464,7 @@ class _SqrtForm:
     @staticmethod
     def predict_measurement(x: np.ndarray, S: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X = x[:, None] + S @ _xi(x.shape[0])  # Eq. 20
-        Z = h_numpy(p.vehicle, X)  # Eq. 21
+        Z = h_numpy(p.vehicle, X, p.estimate_bias)  # Eq. 21
         zm = Z.mean(axis=1)
         return X, Z, zm
 
@@ -459,7 +508,7 @@ class _CovForm:
     @staticmethod
     def predict_measurement(x: np.ndarray, P: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X = x[:, None] + np.linalg.cholesky(P) @ _xi(x.shape[0])
-        Z = h_numpy(p.vehicle, X)
+        Z = h_numpy(p.vehicle, X, p.estimate_bias)
         return X, Z, Z.mean(axis=1)
 
     @staticmethod
@@ -479,6 +528,8 @@ def _finite_ok(x: np.ndarray, S: np.ndarray, p: SckfParams) -> bool:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(S))):
         return False
     if max(abs(x[0]), abs(x[2]), abs(x[4])) > p.pos_bound or max(abs(x[1]), abs(x[3])) > p.vel_bound:
+        return False
+    if p.lag > 0 and np.max(np.abs(x[p.n_core:])) > p.pos_bound:
         return False
     return True
 
@@ -542,8 +593,11 @@ def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, s
         if n_init >= params.nis_window and lo <= nis_ema <= hi:
             flags |= FLAG_CONVERGED
         out.x[k] = x
-        out.z_post[k] = h_numpy(params.vehicle, x[:, None])[:, 0]
+        out.z_post[k] = h_numpy(params.vehicle, x[:, None], params.estimate_bias)[:, 0]
         out.sigma_zr[k] = math.sqrt(max(P[4, 4], 0.0)) if form is _CovForm else math.sqrt(float(P[4] @ P[4]))
+        il = params.i_lag
+        out.zr_lag[k] = x[il]
+        out.sigma_zr_lag[k] = math.sqrt(max(P[il, il], 0.0)) if form is _CovForm else math.sqrt(float(P[il] @ P[il]))
         out.nis_ema[k] = nis_ema
         out.flags[k] = flags
     new = SckfState(x=x.copy(), S=form.to_sqrt(P).copy(), t_ns=int(t_last), started=started, v_last=float(v_last),

@@ -6,6 +6,13 @@ the two agree to 1e-9 (tests/kernels/test_sckf.py). One compiled specialisation:
 array is passed C-contiguous float64 (times int64), the trace arrays have length 0 when no
 trace is wanted.
 
+Fixed lag (SckfParams.lag = L, sckf.py docstring): the state is [car + road (5), biases (0 or
+2), zr_{k-1} .. zr_{k-L}]; n_core = nx - L (cfg[C_NLAG] = L). In f the history of each point
+shifts, r_1 <- zr (the point's zr before the step), r_j <- r_{j-1}; Q and the q_model columns
+are zero on those rows; h reads the biases at rows 5, 6 only when n_core > 5. The outputs
+zr_lag, sigma_zr_lag are row nx - 1 of x and S (row 4 when L = 0). With L = 0 every loop over
+the history is empty: the arithmetic is that of the filter without lag, bit for bit.
+
 Tria(A), A of n x m (n <= m): Householder reflections applied from the right zero row i to
 the right of the diagonal (an LQ decomposition A = L Q); columns of L with a negative
 diagonal are flipped, so L is the unique Cholesky factor of A A^T when that is positive
@@ -17,7 +24,7 @@ definite.
 >>> t = np.arange(4, dtype=np.int64) * 10_000_000
 >>> st, out = sckf_run(sckf_init(p), t, np.zeros((4, 2)), 10.0, p)
 >>> out.x.shape
-(4, 5)
+(4, 7)
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import numba as nb
 import numpy as np
 
 from roadstream.kernels.sckf import (
-    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAM, C_LO, C_MAXGAP, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
+    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAM, C_LO, C_MAXGAP, C_NLAG, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
     C_USEQM, C_VELB, C_VMAX, C_WARM, FLAG_CONVERGED, FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED,
     NX, NZ, SckfOutputs, SckfParams, SckfState, prepare_inputs,
 )
@@ -85,8 +92,10 @@ def _accel(veh: np.ndarray, zs: float, vs: float, zu: float, vu: float, zr: floa
 
 
 @_jit
-def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_sub: int, Y: np.ndarray) -> None:
-    """RK4 of the car + road mean for one point (column col of X) into column col of Y."""
+def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_sub: int, Y: np.ndarray,
+             n_core: int) -> None:
+    """RK4 of the car + road mean for one point (column col of X) into column col of Y; biases
+    (rows 5 .. n_core - 1) constant, road history (rows n_core ..) shifted by one."""
     s0 = X[0, col]
     s1 = X[1, col]
     s2 = X[2, col]
@@ -128,8 +137,13 @@ def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_s
     Y[2, col] = s2
     Y[3, col] = s3
     Y[4, col] = s4
-    for r in range(NX, X.shape[0]):  # biases: constant
+    for r in range(NX, n_core):  # biases: constant
         Y[r, col] = X[r, col]
+    n = X.shape[0]
+    if n > n_core:  # road history: r_1 <- zr, r_j <- r_{j-1}
+        Y[n_core, col] = X[4, col]
+        for r in range(n_core + 1, n):
+            Y[r, col] = X[r - 1, col]
 
 
 @_jit
@@ -154,8 +168,9 @@ def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarra
     n_sub = int(cfg[C_NSUB])
     h = cfg[C_DT] / n_sub
     a_t = cfg[C_AS] * v
+    n_core = n - int(cfg[C_NLAG])
     for c in range(n_pts):
-        _f_point(veh, X, c, a_t, h, n_sub, Y)  # Eq. 17
+        _f_point(veh, X, c, a_t, h, n_sub, Y, n_core)  # Eq. 17
     for r in range(n):
         s = 0.0
         for c in range(n_pts):
@@ -164,20 +179,22 @@ def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarra
     iv = int(v / cfg[C_DV] + 0.5)
     g = math.sqrt(gq)
     use_qm = cfg[C_USEQM] > 0.0
-    m = n_pts + NX + (n if use_qm else 0)
+    nq = qm.shape[0]  # n_core: no model noise on the road history
+    m = n_pts + NX + (nq if use_qm else 0)
     for r in range(n):
         for c in range(n_pts):
             W[r, c] = (Y[r, c] - x[r]) * cc
         for c in range(NX):
             W[r, n_pts + c] = g * sq_tab[iv, r, c] if r < NX else 0.0
         if use_qm:
-            for c in range(n):
+            for c in range(nq):
                 W[r, n_pts + NX + c] = qm[r] if r == c else 0.0
     tria_nb(W, n, m, S)  # Eq. 19
 
 
 @_jit
-def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray) -> None:
+def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray,
+             bias: bool) -> None:
     n = x.shape[0]
     n_pts = 2 * n
     _points(x, S, X)  # Eq. 20
@@ -185,7 +202,7 @@ def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np
     zm[1] = 0.0
     for c in range(n_pts):
         a_s, a_u = _accel(veh, X[0, c], X[1, c], X[2, c], X[3, c], X[4, c])  # Eq. 21
-        if n > NX:
+        if bias:
             a_s += X[NX, c]
             a_u += X[NX + 1, c]
         Z[0, c] = a_s
@@ -227,6 +244,7 @@ def _update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.n
 @_jit
 def _state_ok(x: np.ndarray, S: np.ndarray, cfg: np.ndarray) -> bool:
     n = x.shape[0]
+    n_core = n - int(cfg[C_NLAG])
     for r in range(n):
         if not math.isfinite(x[r]):
             return False
@@ -237,6 +255,9 @@ def _state_ok(x: np.ndarray, S: np.ndarray, cfg: np.ndarray) -> bool:
     vb = cfg[C_VELB]
     if abs(x[0]) > pb or abs(x[2]) > pb or abs(x[4]) > pb or abs(x[1]) > vb or abs(x[3]) > vb:
         return False
+    for r in range(n_core, n):
+        if abs(x[r]) > pb:
+            return False
     return True
 
 
@@ -254,13 +275,16 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
                 t: np.ndarray, z: np.ndarray, speed: np.ndarray, gq: np.ndarray,
                 veh: np.ndarray, cfg: np.ndarray, sq_tab: np.ndarray, qm: np.ndarray, S0: np.ndarray,
                 o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_zq: np.ndarray, o_in: np.ndarray, o_nis: np.ndarray,
-                o_ema: np.ndarray, o_fl: np.ndarray,
+                o_ema: np.ndarray, o_fl: np.ndarray, o_zl: np.ndarray, o_szl: np.ndarray,
                 tr_x: np.ndarray, tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
     """The filter loop. State in place: x, S, ist = [started, t_last, n_since_init, n_reinit],
     fst = [v_last, nis_ema]. Outputs o_*; trace tr_* when len(tr_link) == len(t)."""
     n = t.shape[0]
     trace = tr_link.shape[0] == n
     nx = x.shape[0]
+    n_lag = int(cfg[C_NLAG])
+    bias = nx - n_lag > NX
+    i_lag = nx - 1 if n_lag > 0 else 4
     X = np.empty((nx, 2 * nx))
     Y = np.empty((nx, 2 * nx))
     Z = np.empty((NZ, 2 * nx))
@@ -308,7 +332,7 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
             link = -1
         started = 1
         t_last = t[k]
-        _measure(x, S, veh, X, Z, zm)
+        _measure(x, S, veh, X, Z, zm, bias)
         o_zp[k, 0] = zm[0]
         o_zp[k, 1] = zm[1]
         z0 = z[k, 0]
@@ -336,12 +360,16 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
         if n_init >= cfg[C_WARM] and cfg[C_LO] <= nis_ema <= cfg[C_HI]:
             fl |= FLAG_CONVERGED
         p44 = 0.0
+        pll = 0.0
         for c in range(nx):
             o_x[k, c] = x[c]
             p44 += S[4, c] * S[4, c]
+            pll += S[i_lag, c] * S[i_lag, c]
         o_szr[k] = math.sqrt(p44)
+        o_zl[k] = x[i_lag]
+        o_szl[k] = math.sqrt(pll)
         a_s, a_u = _accel(veh, x[0], x[1], x[2], x[3], x[4])  # a_cal = h(x+)
-        if nx > NX:
+        if bias:
             a_s += x[NX]
             a_u += x[NX + 1]
         o_zq[k, 0] = a_s
@@ -405,7 +433,7 @@ def _run(state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | 
                    v=np.zeros(nt), gq=np.zeros(nt))
     sckf_kernel(x, S, ist, fst, t, zz, vv, gg, *_model_arrays(params),
                 out.x, out.sigma_zr, out.z_pred, out.z_post, out.innov, out.nis, out.nis_ema, out.flags,
-                tr.x, tr.S, tr.link, tr.v, tr.gq)
+                out.zr_lag, out.sigma_zr_lag, tr.x, tr.S, tr.link, tr.v, tr.gq)
     new = SckfState(x=x, S=S, t_ns=int(ist[1]), started=bool(ist[0]), v_last=float(fst[0]),
                     nis_ema=float(fst[1]), n_since_init=int(ist[2]), n_reinit=int(ist[3]))
     return new, out, tr

@@ -1,0 +1,110 @@
+"""Arbiter stage: which estimate to trust, per sample (Qian et al. 2024, Sect. 4.2), or a fusion of both."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.signal import butter, sosfilt
+
+from roadstream.core.batch import Batch
+from roadstream.core.stage import Stage
+from roadstream.kernels.arbiter import FUSED, PASCKF, ArbiterParams, ArbiterState, arbiter_init_state, arbiter_run
+
+# contract source codes (roadstream.io.contract.SOURCE_NAMES): 0 narx, 1 pasckf, 2 fused, 3 none
+_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)
+
+
+@dataclass(frozen=True)
+class ArbiterStageParams:
+    mode: str = field(default="paper", metadata={"doc": "'paper': Sect. 4.2 rules; 'fusion': inverse-variance "
+                                                 "blend of NARX and PASCKF (ours)", "choices": ["paper", "fusion"]})
+    warmup_s: float = field(default=5.0, metadata={"unit": "s", "doc": "NARX only before this", "min": 0.0})
+    eta_threshold: float = field(default=0.1, metadata={"doc": "PASCKF is used when eta (Eq. 28) is below this",
+                                                        "min": 0.0})
+    converge_timeout_s: float = field(default=10.0, metadata={"unit": "s", "doc": "NARX when the PASCKF has not "
+                                                              "converged by then", "min": 0.0})
+    highpass_hz: float = field(default=0.05, metadata={"unit": "Hz", "doc": "the PASCKF estimate is high-passed "
+                                                       "like the NARX target (2nd order, causal) so both estimate "
+                                                       "the same quantity", "min": 1e-4, "max": 5.0})
+
+
+@dataclass(frozen=True)
+class ArbiterStageState:
+    arbiter: ArbiterState
+    zi: np.ndarray
+
+
+class Arbiter(Stage):
+    """Picks the NARX or the PASCKF estimate per sample, and says which (``source``).
+
+    Input ``in`` (``road_estimate``) with the NARX and PASCKF columns. Output adds
+    ``elevation`` (m), ``sigma`` (m), ``source`` (0 narx, 1 pasckf, 2 fused, 3 none — the
+    /estimate/road contract), ``source_reason`` (the kernel's code: narx_warmup, pasckf,
+    narx_eta, narx_unconverged, narx_invalid, fused), ``weight`` (the PASCKF's share) and
+    ``road_class`` (the NARX class). Paper mode: NARX for the first 5 s, PASCKF when
+    eta < 0.1, NARX otherwise and when the PASCKF has not converged within 10 s. Fusion mode:
+    w = sigma_n^2 / (sigma_n^2 + sigma_p^2) after the same warm-up and validity rules.
+    """
+
+    Params = ArbiterStageParams
+    inputs = {"in": "road_estimate"}
+    outputs = {"out": "road_estimate"}
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        n = 1500
+        t = np.arange(n, dtype=np.int64) * 10_000_000
+        x = np.arange(n) * 0.1
+        road = 0.01 * np.sin(2 * np.pi * x / 7.0)
+        eta = 0.05 + 0.1 * (np.sin(np.arange(n) / 50.0) > 0.5)
+        return {"in": Batch(t, {"narx_elevation": road * 0.95, "narx_sigma": np.full(n, 2e-3),
+                                "pasckf_elevation": road * 1.02, "pasckf_sigma": np.full(n, 1e-3), "eta": eta,
+                                "converged": (np.arange(n) > 200).astype(float), "narx_class": np.full(n, 2.0)})}
+
+    def _init(self, state: ArbiterStageState | None) -> None:
+        p = self.params
+        self.kp = ArbiterParams(mode=p.mode, warmup_s=p.warmup_s, eta_threshold=p.eta_threshold,
+                                converge_timeout_s=p.converge_timeout_s)
+        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
+        if state is None:
+            self.state, self.zi = arbiter_init_state(), np.zeros((self.sos.shape[0], 2))
+        else:
+            self.state, self.zi = state.arbiter, state.zi.copy()
+
+    @classmethod
+    def can_resume(cls, snapshot: Any, params: Any = None) -> bool:
+        return super().can_resume(snapshot, params)  # the mode may change across a swap: same state layout
+
+    def _snapshot(self) -> ArbiterStageState:
+        return ArbiterStageState(self.state, self.zi.copy())
+
+    def _process_batch(self, batch: Batch) -> Batch | None:
+        n = len(batch)
+        if n == 0:
+            return None
+        zp_raw = batch["pasckf_elevation"]
+        okp = np.isfinite(zp_raw)
+        zp, self.zi = sosfilt(self.sos, np.where(okp, zp_raw, 0.0), zi=self.zi)
+        zp = np.where(okp, zp, np.nan)
+        zn = batch["narx_elevation"]
+        sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)
+        sp = batch["pasckf_sigma"]
+        self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, np.where(np.isfinite(zn), zn, 0.0), zp, sp,
+                                      batch["eta"], batch["converged"] > 0.5,
+                                      narx_sigma=np.where(np.isfinite(sn), sn, 1.0) if self.kp.mode == "fusion"
+                                      else None)
+        code = out.source.astype(int)
+        source = _CONTRACT[code]
+        sigma = np.where(code == PASCKF, sp, sn)
+        fused = code == FUSED
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sigma = np.where(fused, np.sqrt(1.0 / (1.0 / sn**2 + 1.0 / sp**2)), sigma)
+        est = out.estimate
+        none = ~np.isfinite(zn) & (out.weight < 1.0)
+        est = np.where(none, np.nan, est)
+        source = np.where(none, 3.0, source)
+        cls = batch["narx_class"] if "narx_class" in batch else np.full(n, np.nan)
+        return batch.with_columns(elevation=est, sigma=sigma, source=source, source_reason=code.astype(float),
+                                  weight=out.weight, road_class=cls)

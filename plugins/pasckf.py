@@ -1,0 +1,158 @@
+"""PASCKF and SCKF stages: the square-root cubature Kalman filter on the nonlinear quarter car."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.signal import butter, sosfilt
+
+from roadstream.core.batch import Batch
+from roadstream.core.stage import Stage
+from roadstream.kernels.pasckf import PasckfParams, pasckf_init, pasckf_run
+from roadstream.kernels.road_model import class_gq
+from roadstream.kernels.sckf import SckfParams, SckfState
+
+from ._delay import delay_merge, flush_held
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    sigma_acc: float = field(default=0.03, metadata={"unit": "m/s^2", "doc": "accelerometer noise sigma: "
+                                                     "R = sigma^2 I (paper sensors 0.001, realistic 0.03)",
+                                                     "min": 1e-6})
+    class_source: str = field(default="narx", metadata={"doc": "where the road class that scales Q comes from: "
+                                                        "'narx' (the narx_gq column) or 'fixed'",
+                                                        "choices": ["narx", "fixed"]})
+    road_class: str = field(default="C", metadata={"doc": "the class of Q when class_source is 'fixed' (and the "
+                                                   "nominal class gamma = 1)", "choices": list("ABCDEFGH")})
+    bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
+                                                    "of the inputs at highpass_hz), 'states' (two random-walk bias "
+                                                    "states in the filter) or 'none'",
+                                                    "choices": ["highpass", "states", "none"]})
+    highpass_hz: float = field(default=0.02, metadata={"unit": "Hz", "doc": "input high-pass corner", "min": 1e-4,
+                                                       "max": 5.0})
+    measurement_delay: int = field(default=1, metadata={"unit": "samples", "doc": "the sensors' anti-alias delay: "
+                                                        "sample k+1 is paired with the state at k", "min": 0,
+                                                        "max": 10})
+    lag: int = field(default=0, metadata={"unit": "samples", "doc": "fixed-lag smoothing: the estimate of each "
+                                          "sample uses this many later samples (0 = causal filter)", "min": 0,
+                                          "max": 50})
+    max_gap_s: float = field(default=1.0, metadata={"unit": "s", "doc": "longer gaps re-initialise the filter",
+                                                    "min": 0.02})
+
+
+@dataclass(frozen=True)
+class FilterStageState:
+    sckf: SckfState
+    hp_zi: np.ndarray | None
+    held: Batch | None
+
+
+class Pasckf(Stage):
+    """Process-noise-adaptive square-root cubature Kalman filter (Qian et al. 2024, Eq. 16-28).
+
+    Input ``in`` (``road_estimate``): acc_sprung, acc_unsprung, speed, and with
+    ``class_source: narx`` the NARX's ``narx_gq`` (which sets gamma = Gd(class)/Gd(nominal),
+    one factor of the correlated Q). Output adds ``pasckf_elevation`` (zr, m), ``pasckf_sigma``
+    (its posterior sigma, m), ``eta`` (Eq. 28), ``converged`` (the NIS detector, 0/1),
+    ``gamma`` and ``stroke_rate`` (zs' - zu', m/s, for the Eq. 2 IRI). The vehicle parameters
+    come from the graph's vehicle file. Rows are held back ``measurement_delay + lag``
+    samples so that every emitted row carries the estimate of its own instant.
+    """
+
+    Params = FilterParams
+    inputs = {"in": "road_estimate"}
+    outputs = {"out": "road_estimate"}
+    prefix = "pasckf"
+    adaptive = True
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.scenarios import get_scenario, simulate
+
+        d = simulate(get_scenario("P2"), seed=5, duration_s=4.0)
+        n = d.t_ns.size
+        return {"in": Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
+                                     "acc_unsprung": d.suspension["acc_unsprung"], "speed": d.truth["speed"],
+                                     "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
+
+    def _new_names(self) -> tuple[str, ...]:
+        base = (f"{self.prefix}_elevation", f"{self.prefix}_sigma")
+        return base + (("eta", "converged", "gamma", "stroke_rate") if self.adaptive else ())
+
+    def _init(self, state: FilterStageState | None) -> None:
+        p = self.params
+        vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
+        kwargs: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
+                                      estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
+        if vehicle is not None:
+            kwargs["vehicle"] = vehicle
+        if "lag" in {f.name for f in dataclasses.fields(SckfParams)}:
+            kwargs["lag"] = p.lag
+        elif p.lag:
+            raise ValueError(f"stage {self.stage_id!r}: param 'lag' = {p.lag}: this kernel build has no fixed-lag "
+                             "support")
+        self.kp = PasckfParams(sckf=SckfParams(**kwargs))
+        self.delay = p.measurement_delay + p.lag
+        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+        if state is None:
+            self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
+        else:
+            self.sckf, self.hp_zi, self.held = state.sckf, state.hp_zi, state.held
+
+    def _snapshot(self) -> FilterStageState:
+        return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held)
+
+    def _inputs(self, batch: Batch) -> np.ndarray:
+        z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
+        if self.sos is None:
+            return z
+        if self.hp_zi is None:
+            self.hp_zi = np.zeros((self.sos.shape[0], 2, 2))  # a high-pass starts from rest
+        bad = ~np.isfinite(z)
+        zf, self.hp_zi = sosfilt(self.sos, np.where(bad, 0.0, z), axis=0, zi=self.hp_zi)
+        zf[bad] = np.nan  # the filter still skips what was not measured
+        return zf
+
+    def _process_batch(self, batch: Batch) -> Batch | None:
+        if len(batch) == 0:
+            return None
+        z = self._inputs(batch)
+        if self.adaptive and self.params.class_source == "narx":
+            road_class: Any = batch["narx_gq"] if "narx_gq" in batch else self.params.road_class
+        else:
+            road_class = self.params.road_class
+        self.sckf, out = pasckf_run(self.sckf, batch.t_ns, z, batch["speed"], road_class, self.kp)
+        s = out.sckf
+        lagged = getattr(s, "zr_lag", None)
+        est = s.x[:, 4] if lagged is None or self.params.lag == 0 else lagged
+        sig = s.sigma_zr if lagged is None or self.params.lag == 0 else getattr(s, "sigma_zr_lag")
+        new = {f"{self.prefix}_elevation": est, f"{self.prefix}_sigma": sig}
+        if self.adaptive:
+            new.update(eta=out.eta, converged=out.converged.astype(float), gamma=out.gamma,
+                       stroke_rate=s.x[:, 1] - s.x[:, 3])
+        self.held, res = delay_merge(self.held, batch, new, self.delay)
+        return res if len(res) else None
+
+    def _flush(self) -> dict[str, Batch]:
+        out = flush_held(self.held, self._new_names())
+        self.held = None
+        return {} if out is None else {"out": out}
+
+
+class Sckf(Pasckf):
+    """The constant-Q square-root cubature Kalman filter (the paper's SCKF baseline, Eq. 16-25).
+
+    As :class:`Pasckf` with the process noise fixed at the class ``road_class``; outputs
+    ``sckf_elevation`` and ``sckf_sigma``.
+    """
+
+    prefix = "sckf"
+    adaptive = False
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"class_source": "fixed"}
