@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m roadstream simulate --scenario P2 --seed 1 --out out/demo.mcap
+	$(PY) -m roadstream run config/live.yaml --fast
 	$(PY) -m roadstream report out/demo.mcap --out out/report
+	@echo "wrote out/demo.mcap (inputs, truth, estimates, segments; open it in Foxglove) and out/report/ (metrics.md, PNGs);"
+	@echo "published on Zenoh at tcp/127.0.0.1:7447 under roadstream/@v1/vehicle/demo-car/** while it ran"
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -20,9 +20,11 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "sckf": "plugins.sckf:Sckf",
     "arbiter": "plugins.arbiter:Arbiter",
     "segments": "plugins.segments:SegmentAnalysis",
+    "truth_standin": "roadstream.fleet.standin:TruthStandin",  # STAND-IN estimator until the arbiter lands
     # sinks
     "mcap_sink": "plugins.mcap_sink:McapSink",
     "zenoh_sink": "plugins.zenoh_sink:ZenohSink",
+    "geojson_sink": "plugins.geojson_sink:GeoJsonSink",
     "zenoh_link_out": "plugins.zenoh_link:ZenohLinkOut",
     # small stages for wiring, tests and the conformance suite
     "passthrough": "plugins.passthrough:Passthrough",

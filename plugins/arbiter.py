@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter, sosfilt
+from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
@@ -33,7 +33,7 @@ class ArbiterStageParams:
 @dataclass(frozen=True)
 class ArbiterStageState:
     arbiter: ArbiterState
-    zi: np.ndarray
+    zi: np.ndarray | None  # high-pass state; None until the first valid PASCKF sample
 
 
 class Arbiter(Stage):
@@ -69,16 +69,16 @@ class Arbiter(Stage):
                                 converge_timeout_s=p.converge_timeout_s)
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
         if state is None:
-            self.state, self.zi = arbiter_init_state(), np.zeros((self.sos.shape[0], 2))
+            self.state, self.zi = arbiter_init_state(), None
         else:
-            self.state, self.zi = state.arbiter, state.zi.copy()
+            self.state, self.zi = state.arbiter, None if state.zi is None else state.zi.copy()
 
     @classmethod
     def can_resume(cls, snapshot: Any, params: Any = None) -> bool:
         return super().can_resume(snapshot, params)  # the mode may change across a swap: same state layout
 
     def _snapshot(self) -> ArbiterStageState:
-        return ArbiterStageState(self.state, self.zi.copy())
+        return ArbiterStageState(self.state, None if self.zi is None else self.zi.copy())
 
     def _process_batch(self, batch: Batch) -> Batch | None:
         n = len(batch)
@@ -86,8 +86,20 @@ class Arbiter(Stage):
             return None
         zp_raw = batch["pasckf_elevation"]
         okp = np.isfinite(zp_raw)
-        zp, self.zi = sosfilt(self.sos, np.where(okp, zp_raw, 0.0), zi=self.zi)
-        zp = np.where(okp, zp, np.nan)
+        if self.zi is None and okp.any():
+            # start in the steady state of the first value: the filter's absolute level (unobservable,
+            # metres off) must not ring through the high-pass
+            self.zi = sosfilt_zi(self.sos) * zp_raw[np.flatnonzero(okp)[0]]
+        if self.zi is None:
+            zp = np.full(n, np.nan)
+        else:
+            held = np.where(okp, zp_raw, np.nan)
+            idx = np.where(okp, np.arange(n), 0)
+            np.maximum.accumulate(idx, out=idx)
+            held = np.where(okp, zp_raw, held[idx])  # hold the last valid value through NaNs
+            held = np.where(np.isfinite(held), held, zp_raw[np.flatnonzero(okp)[0]] if okp.any() else 0.0)
+            zp, self.zi = sosfilt(self.sos, held, zi=self.zi)
+            zp = np.where(okp, zp, np.nan)
         zn = batch["narx_elevation"]
         sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)
         sp = batch["pasckf_sigma"]

@@ -111,7 +111,9 @@ class Pasckf(Stage):
         if self.sos is None:
             return z
         if self.hp_zi is None:
-            self.hp_zi = np.zeros((self.sos.shape[0], 2, 2))  # a high-pass starts from rest
+            # from rest: the first sample is signal, not offset (starting in its steady state would
+            # subtract it for seconds and integrate into metres)
+            self.hp_zi = np.zeros((self.sos.shape[0], 2, 2))
         bad = ~np.isfinite(z)
         zf, self.hp_zi = sosfilt(self.sos, np.where(bad, 0.0, z), axis=0, zi=self.hp_zi)
         zf[bad] = np.nan  # the filter still skips what was not measured

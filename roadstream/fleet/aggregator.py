@@ -36,8 +36,10 @@ Fusion per map segment (symbols)
     gq_n0      = exp(sum c_i log Gd_i / sum c_i)                 (confidence-weighted geometric mean)
 
 Passes flagged ``low_speed``, ``gap`` or ``short`` (``valid: false``) or without IRI or
-position are counted as rejected, never fused. A pass is identified by
-``(vehicle, log_time, start_distance)``; a pass seen twice (replay, redelivery) is fused once.
+position are counted as rejected, never fused. A pass is identified by the vehicle and a
+digest of its message (:func:`pass_digest`): a pass seen twice (a redelivery, a replayed
+recording of a drive that was already ingested live) is fused once; ``t_ns`` (the
+segment's log time, or the arrival time on Zenoh, whose messages carry none) only dates it.
 
 >>> agg = Aggregator()
 >>> seg = {"start": {"latitude": 48.0, "longitude": 11.0}, "end": {"latitude": 48.0009, "longitude": 11.0},
@@ -52,12 +54,14 @@ position are counted as rejected, never fused. A pass is identified by
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
 __all__ = ["Aggregator", "FusionParams", "MapCell", "IngestResult", "geohash", "heading_deg",
-           "haversine_m", "CLASS_LETTERS", "parse_segment_key"]
+           "haversine_m", "CLASS_LETTERS", "parse_segment_key", "pass_digest"]
 
 CLASS_LETTERS = "ABCDEFGH"
 EARTH_RADIUS_M = 6_371_008.8
@@ -108,6 +112,12 @@ def heading_deg(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     y = math.sin(dl) * math.cos(p2)
     x = math.cos(p1) * math.sin(p2) - math.sin(p1) * math.cos(p2) * math.cos(dl)
     return math.degrees(math.atan2(y, x)) % 360.0
+
+
+def pass_digest(msg: Mapping[str, Any]) -> str:
+    """A stable digest of a segment message (canonical JSON, SHA-1, 16 hex digits)."""
+    text = json.dumps(msg, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 def _angle_diff(a: float, b: float) -> float:
@@ -236,7 +246,7 @@ class IngestResult:
     key: str | None = None
     created: bool = False
     reason: str = ""
-    pass_row: tuple[Any, ...] | None = None  # (vehicle, t_ns, start_distance, key, iri, weight, class, confidence)
+    pass_row: tuple[Any, ...] | None = None  # (vehicle, digest, t_ns, start_distance, key, iri, weight, class, conf)
 
 
 def _finite(v: Any) -> bool:
@@ -254,7 +264,7 @@ class Aggregator:
         self.params = params or FusionParams()
         self.cells: dict[str, MapCell] = {}
         self._grid: dict[tuple[int, int], list[str]] = {}
-        self._seen: set[tuple[str, int, float]] = set()
+        self._seen: set[tuple[str, str]] = set()
         self.counts = {"fused": 0, "duplicate": 0, "rejected": 0, "created": 0}
         self._dlat = self.params.match_radius_m / (EARTH_RADIUS_M * math.pi / 180.0)
 
@@ -290,8 +300,8 @@ class Aggregator:
         self.cells[cell.key] = cell
         self._index(cell)
 
-    def mark_seen(self, vehicle: str, t_ns: int, start_distance: float) -> None:
-        self._seen.add((vehicle, int(t_ns), round(float(start_distance), 3)))
+    def mark_seen(self, vehicle: str, digest: str) -> None:
+        self._seen.add((vehicle, digest))
 
     # ---- fusion -------------------------------------------------------------------------
     def weight(self, iri: float, iri_sigma: Any) -> float:
@@ -323,7 +333,7 @@ class Aggregator:
             self.counts["rejected"] += 1
             return IngestResult("rejected", reason=reason)
         sd = float(msg.get("start_distance") or 0.0)
-        pid = (vehicle, int(t_ns), round(sd, 3))
+        pid = (vehicle, pass_digest(msg))
         if pid in self._seen:
             self.counts["duplicate"] += 1
             return IngestResult("duplicate")
@@ -359,7 +369,7 @@ class Aggregator:
         cell.last_ns = max(cell.last_ns, int(t_ns))
         cell.vehicles.add(vehicle)
         self.counts["fused"] += 1
-        row = (vehicle, int(t_ns), round(sd, 3), cell.key, x, w, letter if k >= 0 else "?",
+        row = (vehicle, pid[1], int(t_ns), round(sd, 3), cell.key, x, w, letter if k >= 0 else "?",
                float(conf) if _finite(conf) else None)
         return IngestResult("fused", cell.key, created, pass_row=row)
 

@@ -118,3 +118,24 @@ def write_geojson(path: str | Path, fc: Mapping[str, Any]) -> Path:
     tmp.write_text(json.dumps(fc, allow_nan=False, separators=(",", ":")), encoding="utf-8")
     os.replace(tmp, path)
     return path
+
+
+FOXGLOVE_TOPIC = "/map/segments"
+"""The MCAP topic of the ``foxglove.GeoJSON`` channel (Foxglove's Map panel lists it)."""
+
+
+def foxglove_geojson(fc: Mapping[str, Any]) -> bytes:
+    """A ``foxglove.GeoJSON`` JSON message: ``{"geojson": "<the FeatureCollection as a string>"}``."""
+    return json.dumps({"geojson": json.dumps(fc, allow_nan=False, separators=(",", ":"))},
+                      separators=(",", ":")).encode()
+
+
+def write_foxglove_geojson(writer: Any, t_ns: int, features: Iterable[Mapping[str, Any]],
+                           topic: str = FOXGLOVE_TOPIC) -> None:
+    """Add one ``foxglove.GeoJSON`` message to an open :class:`~roadstream.io.mcap_io.McapJsonWriter`.
+
+    Call it from any sink that holds a writer (e.g. plugins/mcap_sink.py after writing a
+    ``/segments`` row) with the features the Map panel should show at ``t_ns``: Foxglove
+    draws the latest message of a topic, so pass the whole drive (or a window), not one segment.
+    """
+    writer.write_encoded(topic, "foxglove.GeoJSON", int(t_ns), foxglove_geojson(feature_collection(features)))

@@ -7,9 +7,9 @@ Tables (schema version 1):
 * ``cells``: one row per map segment: key, geometry, heading, length and the running
   fusion sums of :class:`~roadstream.fleet.aggregator.MapCell` (the fused values derive
   from them exactly, so the reloaded map is bit-identical);
-* ``passes``: one row per fused pass ``(vehicle, t_ns, start_distance)`` (primary key,
-  so a pass ingested twice is fused once, also across restarts), with its key, IRI,
-  weight, class and confidence: the audit trail, and what a rebuild starts from.
+* ``passes``: one row per fused pass, primary key ``(vehicle, digest)`` (the digest of
+  its message, so a pass ingested twice is fused once, also across restarts), with its
+  time, start distance, key, IRI, weight, class and confidence: the audit trail.
 
 Every :meth:`MapStore.ingest` call is one transaction (WAL journal, ``synchronous=NORMAL``:
 a crashed process loses nothing committed; a power cut may lose the last transaction).
@@ -52,8 +52,8 @@ CREATE TABLE IF NOT EXISTS cells (
     first_ns INTEGER, last_ns INTEGER, vehicles TEXT, mid_lat REAL, mid_lon REAL);
 CREATE INDEX IF NOT EXISTS cells_mid ON cells (mid_lat, mid_lon);
 CREATE TABLE IF NOT EXISTS passes (
-    vehicle TEXT, t_ns INTEGER, start_distance REAL, key TEXT, iri REAL, weight REAL, road_class TEXT,
-    confidence REAL, PRIMARY KEY (vehicle, t_ns, start_distance));
+    vehicle TEXT, digest TEXT, t_ns INTEGER, start_distance REAL, key TEXT, iri REAL, weight REAL,
+    road_class TEXT, confidence REAL, PRIMARY KEY (vehicle, digest));
 CREATE INDEX IF NOT EXISTS passes_key ON passes (key);
 """
 
@@ -102,8 +102,8 @@ class MapStore:
             d["vehicles"] = set(json.loads(d["vehicles"]))
             agg.add_cell(MapCell(**d))
         n = 0
-        for vehicle, t_ns, sd in self._db.execute("SELECT vehicle, t_ns, start_distance FROM passes"):
-            agg.mark_seen(vehicle, t_ns, sd)
+        for vehicle, digest in self._db.execute("SELECT vehicle, digest FROM passes"):
+            agg.mark_seen(vehicle, digest)
             n += 1
         agg.counts["fused"] = n
         agg.counts["created"] = len(agg.cells)
@@ -127,7 +127,7 @@ class MapStore:
             try:
                 self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon) "
                                      f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 2))})", rows)
-                self._db.executemany("INSERT OR IGNORE INTO passes VALUES (?, ?, ?, ?, ?, ?, ?, ?)", passes)
+                self._db.executemany("INSERT OR IGNORE INTO passes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", passes)
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")

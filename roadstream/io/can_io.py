@@ -37,12 +37,23 @@ from __future__ import annotations
 import math
 import re
 import time
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
-from .inputs import (FIELDS, CheckConfig, InputError, IssueKind, IssueLog, RowJoiner, SensorReader,
-                     default_dbc_path, seconds_to_ns, unit_factor)
+from .inputs import (
+    FIELDS,
+    CheckConfig,
+    InputError,
+    IssueKind,
+    IssueLog,
+    RowJoiner,
+    SensorReader,
+    default_dbc_path,
+    seconds_to_ns,
+    unit_factor,
+)
 
 if TYPE_CHECKING:
     import can
@@ -51,8 +62,19 @@ if TYPE_CHECKING:
     from ..core.batch import Batch
     from ..scenarios import Drive
 
-__all__ = ["CanMapping", "DEFAULT_CAN_SIGNALS", "load_dbc", "CanDecoder", "CanLogReader", "CanBusConfig",
-           "open_can_bus", "CanBusSource", "drive_frames", "write_can_log", "CAN_LOG_EXTENSIONS"]
+__all__ = [
+    "CAN_LOG_EXTENSIONS",
+    "DEFAULT_CAN_SIGNALS",
+    "CanBusConfig",
+    "CanBusSource",
+    "CanDecoder",
+    "CanLogReader",
+    "CanMapping",
+    "drive_frames",
+    "load_dbc",
+    "open_can_bus",
+    "write_can_log",
+]
 
 CAN_LOG_EXTENSIONS = (".asc", ".blf", ".log", ".trc", ".csv")
 CAN_WRITE_EXTENSIONS = (".asc", ".blf", ".log", ".trc", ".csv")
@@ -81,7 +103,7 @@ class CanMapping:
     max_age_ns: int = 1_000_000_000  # a field from another frame older than this is missing
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "CanMapping":
+    def from_dict(cls, d: Mapping[str, Any]) -> CanMapping:
         """``{field: "MESSAGE.Signal" or [message, signal]}``, plus an optional ``max_age_ns``."""
         sig: dict[str, tuple[str, str]] = {}
         for name, v in d.items():
@@ -99,7 +121,7 @@ class CanMapping:
         return cls(sig, int(d.get("max_age_ns", 1_000_000_000)))
 
 
-def load_dbc(path: str | Path | None = None) -> "cantools.database.can.Database":
+def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
     """Load a DBC (default: the packaged vehicle.dbc). Errors name the file."""
     import cantools
 
@@ -108,14 +130,14 @@ def load_dbc(path: str | Path | None = None) -> "cantools.database.can.Database"
         db = cantools.database.load_file(str(p), strict=True)
     except FileNotFoundError:
         raise InputError(f"DBC {p}: no such file") from None
-    except Exception as exc:  # cantools raises several parser errors
+    except Exception as exc:  # noqa: BLE001 - cantools raises several parser errors
         raise InputError(f"DBC {p}: cannot be parsed: {exc}") from None
-    if not hasattr(db, "get_message_by_frame_id"):
+    if not isinstance(db, cantools.database.can.Database):
         raise InputError(f"DBC {p}: not a CAN database")
     return db
 
 
-def _as_db(dbc: Any) -> "cantools.database.can.Database":
+def _as_db(dbc: Any) -> cantools.database.can.Database:
     if dbc is None or isinstance(dbc, (str, Path)):
         return load_dbc(dbc)
     return dbc
@@ -134,7 +156,7 @@ class CanDecoder:
     [10.0]
     """
 
-    def __init__(self, db: "cantools.database.can.Database", issues: IssueLog,
+    def __init__(self, db: cantools.database.can.Database, issues: IssueLog,
                  mapping: CanMapping | None = None) -> None:
         self.db = db
         self.issues = issues
@@ -159,7 +181,7 @@ class CanDecoder:
         self.frames = 0
         self._unknown_ids: set[int] = set()
 
-    def feed(self, msg: "can.Message", where: str | None = None) -> None:
+    def feed(self, msg: can.Message, where: str | None = None) -> None:
         """Decode one frame; problems are counted in ``issues``, never raised."""
         self.frames += 1
         at = f" ({where})" if where else ""
@@ -195,11 +217,15 @@ class CanDecoder:
             return
         try:
             decoded = mdef.decode(data, decode_choices=True, scaling=True)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
             self.issues.add(IssueKind.MALFORMED_FRAME, f"{name} at t={t_ns} ns: cannot decode: {exc}{at}",
                             t_ns=t_ns, where=where)
             return
         values: dict[str, float] = {}
+        if not isinstance(decoded, dict):  # a container (multiplexed PDU) frame: not supported
+            self.issues.add(IssueKind.MALFORMED_FRAME, f"{name} at t={t_ns} ns: container frames are not supported{at}",
+                            t_ns=t_ns, where=where)
+            return
         for fld, sname, factor, lo, hi in fields:
             v = decoded.get(sname)
             if not isinstance(v, (int, float)):  # a named value: SNA or another choice
@@ -217,7 +243,7 @@ class CanDecoder:
             values[fld] = x * factor if factor != 1.0 else x
         self.joiner.push(t_ns, mdef.name, values)
 
-    def take(self, *, final: bool = False) -> dict[str, "Batch"]:
+    def take(self, *, final: bool = False) -> dict[str, Batch]:
         return self.joiner.take(final=final)
 
 
@@ -237,7 +263,7 @@ class _LineTap:
         self.header: list[str] | None = None  # lines before the first frame, replayed on a restart
         self._replay: list[str] = []
 
-    def __iter__(self) -> "_LineTap":
+    def __iter__(self) -> _LineTap:
         return self
 
     def __next__(self) -> str:
@@ -282,17 +308,15 @@ class CanLogReader(SensorReader):
         self.decoder = CanDecoder(_as_db(dbc), self.issues, mapping)
         self.chunk_size = max(1, int(chunk_size))
 
-    def _chunks(self) -> Iterator[Mapping[str, "Batch"]]:
+    def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         frames = self._frames_blf() if self.ext == ".blf" else self._frames_text()
-        n = 0
-        for msg, where in frames:
+        for n, (msg, where) in enumerate(frames, 1):
             self.decoder.feed(msg, where)
-            n += 1
             if n % self.chunk_size == 0:
                 yield self.decoder.take()
         yield self.decoder.take(final=True)
 
-    def _frames_text(self) -> Iterator[tuple["can.Message", str]]:
+    def _frames_text(self) -> Iterator[tuple[can.Message, str]]:
         import can
 
         cls = getattr(can, _TEXT_READERS[self.ext])
@@ -310,7 +334,7 @@ class CanLogReader(SensorReader):
                         yield msg, f"line {tap.lineno}"
                     self._skipped(tap, keep_last=False)
                     return
-                except Exception as exc:  # the reader choked on a line: report it, go on after it
+                except Exception as exc:  # the reader choked on a line: report it, go on after it  # noqa: BLE001 - bad input must not stop the stream
                     if tap.lineno == last_fail:  # no progress: the reader fails without reading (give up)
                         self.issues.add(IssueKind.CORRUPT, f"{self.path}:{tap.lineno}: reader failed without "
                                         f"progress ({type(exc).__name__}: {exc}); rest of file not read",
@@ -334,7 +358,7 @@ class CanLogReader(SensorReader):
                                 f"{text.strip()[:80]!r}", where=f"line {lineno}")
         tap.since = []
 
-    def _frames_blf(self) -> Iterator[tuple["can.Message", str]]:
+    def _frames_blf(self) -> Iterator[tuple[can.Message, str]]:
         import can
 
         with open(self.path, "rb") as fh:
@@ -345,7 +369,7 @@ class CanLogReader(SensorReader):
                     count += 1
                     last_t = msg.timestamp
                     yield msg, f"object {count}"
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
                 pos = fh.tell()
                 self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable at or before byte {pos} "
                                 f"({type(exc).__name__}: {exc or 'bad data'}); read {count} frames, the last at "
@@ -369,7 +393,7 @@ class CanBusConfig:
     filter_dbc_ids: bool = False
 
 
-def open_can_bus(config: CanBusConfig, dbc: Any = None) -> "can.BusABC":
+def open_can_bus(config: CanBusConfig, dbc: Any = None) -> can.BusABC:
     """Open the bus; errors say which interface and channel failed."""
     import can
 
@@ -386,7 +410,7 @@ def open_can_bus(config: CanBusConfig, dbc: Any = None) -> "can.BusABC":
                                   "extended": m.is_extended_frame} for m in db.messages]
     try:
         return can.Bus(**kwargs)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
         raise InputError(f"CAN bus interface={config.interface!r} channel={config.channel!r}: cannot open: "
                          f"{type(exc).__name__}: {exc}") from None
 
@@ -407,7 +431,7 @@ class CanBusSource(SensorReader):
     >>> bus.shutdown()
     """
 
-    def __init__(self, bus: "can.BusABC", dbc: Any = None, *, mapping: CanMapping | None = None,
+    def __init__(self, bus: can.BusABC, dbc: Any = None, *, mapping: CanMapping | None = None,
                  checks: CheckConfig | None = None, chunk_frames: int = 1000, chunk_timeout_s: float = 0.1,
                  idle_timeout_s: float | None = None, max_frames: int | None = None, owns_bus: bool = False) -> None:
         super().__init__(f"CAN bus {bus.channel_info}", checks=checks)
@@ -420,11 +444,11 @@ class CanBusSource(SensorReader):
         self._owns_bus = owns_bus
 
     @classmethod
-    def open(cls, config: CanBusConfig, dbc: Any = None, **options: Any) -> "CanBusSource":
+    def open(cls, config: CanBusConfig, dbc: Any = None, **options: Any) -> CanBusSource:
         db = _as_db(dbc)
         return cls(open_can_bus(config, db), db, owns_bus=True, **options)
 
-    def _chunks(self) -> Iterator[Mapping[str, "Batch"]]:
+    def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         n_chunk = 0
         idle_since = time.monotonic()  # the I/O edge: only used for timeouts, never for timestamps
         while not self._closed:
@@ -454,8 +478,8 @@ class CanBusSource(SensorReader):
 
 # -- writing ---------------------------------------------------------------------------------
 
-def drive_frames(drive: "Drive", dbc: Any = None, *, start_time_s: float = 0.0,
-                 channel: str | int | None = None) -> Iterator["can.Message"]:
+def drive_frames(drive: Drive, dbc: Any = None, *, start_time_s: float = 0.0,
+                 channel: str | int | None = None) -> Iterator[can.Message]:
     """The frames of a simulated drive through the DBC, in time order (GPS_ALTITUDE before GPS_POSITION).
 
     NaN values are sent as SNA. Values outside a signal's DBC range raise :class:`InputError`.
@@ -497,13 +521,13 @@ def drive_frames(drive: "Drive", dbc: Any = None, *, start_time_s: float = 0.0,
             mdef = pos
         try:
             data = mdef.encode(sig, strict=True)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
             raise InputError(f"drive sample {kind} {i} at t={t} ns does not fit frame {mdef.name}: {exc}") from None
         yield can.Message(timestamp=start_time_s + t / 1e9, arbitration_id=mdef.frame_id,
                           is_extended_id=mdef.is_extended_frame, data=data, channel=channel)
 
 
-def write_can_log(drive: "Drive", path: str | Path, dbc: Any = None, *, start_time_s: float = 0.0) -> int:
+def write_can_log(drive: Drive, path: str | Path, dbc: Any = None, *, start_time_s: float = 0.0) -> int:
     """Write a simulated drive as a CAN log (format by extension: .asc .blf .log .trc .csv); returns the frame count."""
     import can
 

@@ -33,7 +33,7 @@ What the readers clean, and what they only flag:
 >>> drive = simulate(get_scenario("P2"), seed=1, duration_s=1.0)
 >>> path = os.path.join(tempfile.mkdtemp(), "drive.csv")
 >>> from roadstream.io.csv_io import write_csv
->>> write_csv(drive, path)
+>>> _ = write_csv(drive, path)
 >>> streams = read_recording(path)
 >>> len(streams.suspension), len(streams.speed), streams.counts
 (101, 51, {})
@@ -45,12 +45,13 @@ import logging
 import math
 from abc import ABC, abstractmethod
 from collections import Counter
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 
@@ -62,9 +63,24 @@ if TYPE_CHECKING:
     from .mcap_source import McapMapping
 
 __all__ = [
-    "InputError", "IssueKind", "Issue", "IssueLog", "SensorStreams", "SensorReader", "CheckConfig",
-    "StreamChecker", "RowJoiner", "CHANNELS", "FIELDS", "UNITS", "unit_factor", "seconds_to_ns",
-    "default_dbc_path", "open_recording", "read_recording", "RECORDING_EXTENSIONS",
+    "CHANNELS",
+    "FIELDS",
+    "RECORDING_EXTENSIONS",
+    "UNITS",
+    "CheckConfig",
+    "InputError",
+    "Issue",
+    "IssueKind",
+    "IssueLog",
+    "RowJoiner",
+    "SensorReader",
+    "SensorStreams",
+    "StreamChecker",
+    "default_dbc_path",
+    "open_recording",
+    "read_recording",
+    "seconds_to_ns",
+    "unit_factor",
 ]
 
 log = logging.getLogger("roadstream.io")
@@ -133,7 +149,7 @@ def seconds_to_ns(ts: float) -> int:
     (10000000, 1700000000000000954)
     """
     sec = math.floor(ts)
-    return int(sec) * 1_000_000_000 + int(round((ts - sec) * 1e9))
+    return int(sec) * 1_000_000_000 + round((ts - sec) * 1e9)
 
 
 class IssueKind(Enum):
@@ -229,7 +245,7 @@ class SensorStreams:
     source: str = ""
 
     @classmethod
-    def empty(cls, source: str = "") -> "SensorStreams":
+    def empty(cls, source: str = "") -> SensorStreams:
         return cls(_empty("suspension"), _empty("speed"), _empty("gps"), source=source)
 
     def channel(self, name: str) -> Batch:
@@ -250,7 +266,7 @@ class SensorStreams:
         return f"{self.source}: " + " ".join(parts) + (f"; issues: {issues}" if issues else "; no issues")
 
     @staticmethod
-    def concat(chunks: Iterable["SensorStreams"], source: str = "") -> "SensorStreams":
+    def concat(chunks: Iterable[SensorStreams], source: str = "") -> SensorStreams:
         items = list(chunks)
         if not items:
             return SensorStreams.empty(source)
@@ -414,7 +430,7 @@ class StreamChecker:
     def _unit_check(self, w: Batch) -> None:
         t0 = int(w.t_ns[0])
         span = f"{t0}..{int(w.t_ns[-1])} ns"
-        a_s, a_u, d = w.data["acc_sprung"], w.data["acc_unsprung"], w.data["deflection"]
+        a_s, a_u = w.data["acc_sprung"], w.data["acc_unsprung"]
         for name, a in (("acc_sprung", a_s), ("acc_unsprung", a_u)):
             fin = a[np.isfinite(a)]
             if fin.size < 10:
@@ -581,7 +597,7 @@ class SensorReader(ABC):
     def close(self) -> None:
         self._closed = True
 
-    def __enter__(self) -> "SensorReader":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -605,13 +621,13 @@ def _is_can_csv(path: Path) -> bool:
 
 
 def open_recording(path: str | Path, *, dbc: str | Path | None = None,
-                   mapping: "McapMapping | CsvMapping | Mapping[str, Any] | None" = None,
+                   mapping: McapMapping | CsvMapping | Mapping[str, Any] | None = None,
                    checks: CheckConfig | None = None, chunk_size: int = 10_000) -> SensorReader:
     """A reader for ``path``, chosen by its extension.
 
     ``.mcap`` -> :class:`~roadstream.io.mcap_source.McapSource` (``mapping``: topics/fields);
     ``.asc .blf .log .trc`` and python-can ``.csv`` logs -> :class:`~roadstream.io.can_io.CanLogReader`
-    (``dbc`` defaults to the packaged vehicle.dbc); other ``.csv`` ->
+    (``dbc`` defaults to the packaged vehicle.dbc; ``mapping``: DBC signals); other ``.csv`` ->
     :class:`~roadstream.io.csv_io.CsvSource` (``mapping``: columns/units).
     ``chunk_size`` is in records (frames, messages, rows) per chunk.
     """
@@ -622,22 +638,30 @@ def open_recording(path: str | Path, *, dbc: str | Path | None = None,
     if ext == ".mcap":
         from .mcap_source import McapMapping, McapSource
 
-        mm = mapping if isinstance(mapping, McapMapping) or mapping is None else McapMapping.from_dict(mapping)
-        return McapSource(p, mm, checks=checks, chunk_size=chunk_size)  # type: ignore[arg-type]
+        if mapping is not None and not isinstance(mapping, (McapMapping, Mapping)):
+            raise InputError(f"{p}: an MCAP file takes a McapMapping or a dict, got {type(mapping).__name__}")
+        mm = McapMapping.from_dict(mapping) if isinstance(mapping, Mapping) else mapping
+        return McapSource(p, mm, checks=checks, chunk_size=chunk_size)
     if ext in (".asc", ".blf", ".log", ".trc") or (ext == ".csv" and _is_can_csv(p)):
-        from .can_io import CanLogReader
+        from .can_io import CanLogReader, CanMapping
 
-        return CanLogReader(p, dbc if dbc is not None else default_dbc_path(), checks=checks, chunk_size=chunk_size)
+        if mapping is not None and not isinstance(mapping, (CanMapping, Mapping)):
+            raise InputError(f"{p}: a CAN log takes a CanMapping or a dict, got {type(mapping).__name__}")
+        can_map = CanMapping.from_dict(mapping) if isinstance(mapping, Mapping) else mapping
+        return CanLogReader(p, dbc if dbc is not None else default_dbc_path(), mapping=can_map, checks=checks,
+                            chunk_size=chunk_size)
     if ext == ".csv":
         from .csv_io import CsvMapping, CsvSource
 
-        cm = mapping if isinstance(mapping, CsvMapping) or mapping is None else CsvMapping.from_dict(mapping)
-        return CsvSource(p, cm, checks=checks, chunk_size=chunk_size)  # type: ignore[arg-type]
+        if mapping is not None and not isinstance(mapping, (CsvMapping, Mapping)):
+            raise InputError(f"{p}: a CSV file takes a CsvMapping or a dict, got {type(mapping).__name__}")
+        cm = CsvMapping.from_dict(mapping) if isinstance(mapping, Mapping) else mapping
+        return CsvSource(p, cm, checks=checks, chunk_size=chunk_size)
     raise InputError(f"{p}: unknown recording format {ext!r}; supported: {', '.join(RECORDING_EXTENSIONS)}")
 
 
 def read_recording(path: str | Path, *, dbc: str | Path | None = None,
-                   mapping: "McapMapping | CsvMapping | Mapping[str, Any] | None" = None,
+                   mapping: McapMapping | CsvMapping | Mapping[str, Any] | None = None,
                    checks: CheckConfig | None = None, chunk_size: int = 10_000) -> SensorStreams:
     """``open_recording(...).read()``: the whole recording at once."""
     return open_recording(path, dbc=dbc, mapping=mapping, checks=checks, chunk_size=chunk_size).read()

@@ -38,16 +38,17 @@ import io
 import json
 import math
 import struct
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any
 
 from .inputs import FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
 
 if TYPE_CHECKING:
     from ..core.batch import Batch
 
-__all__ = ["FieldSource", "McapMapping", "V1_MAPPING", "McapSource", "available_decoders"]
+__all__ = ["V1_MAPPING", "FieldSource", "McapMapping", "McapSource", "available_decoders"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -94,7 +95,7 @@ class McapMapping:
     max_age_ns: int = 1_000_000_000  # for fields joined from another topic
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "McapMapping":
+    def from_dict(cls, d: Mapping[str, Any]) -> McapMapping:
         fields = dict(V1_MAPPING)
         for name, spec in d.items():
             if name == "max_age_ns":
@@ -135,7 +136,7 @@ def available_decoders() -> list[str]:
 
 
 def _factories() -> list[Any]:
-    out = []
+    out: list[Any] = []
     try:
         from mcap_protobuf.decoder import DecoderFactory as PbFactory
 
@@ -205,8 +206,8 @@ class McapSource(SensorReader):
 
     # -- scan -------------------------------------------------------------------------------
     def _scan(self, fh: Any, size: int) -> list[_Block]:
-        from mcap.records import Channel, Schema
         from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Schema
 
         blocks: list[_Block] = []
         pos = 8
@@ -243,7 +244,7 @@ class McapSource(SensorReader):
                     stream = ReadDataStream(io.BytesIO(fh.read(length)))
                     rec = Schema.read(stream) if op == _OP_SCHEMA else Channel.read(stream)
                     self._register(rec)
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
                     self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable schema/channel record at byte {pos}: "
                                     f"{exc}", where=f"byte {pos}")
             elif op == _OP_DATA_END:
@@ -281,7 +282,7 @@ class McapSource(SensorReader):
             if not block.is_chunk:
                 return [Message.read(stream, block.length)]
             records = breakup_chunk(Chunk.read(stream), validate_crc=True)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
             self.issues.add(IssueKind.CORRUPT, f"{self.path}: chunk at byte {block.offset} (log_time {block.start}.."
                             f"{block.end} ns) is damaged ({type(exc).__name__}: {exc}): its messages are skipped, "
                             "reading goes on after it", where=f"byte {block.offset}", t_ns=block.start)
@@ -322,7 +323,7 @@ class McapSource(SensorReader):
             for f in self._factories:
                 try:
                     dec = f.decoder_for(ch.message_encoding, schema)
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
                     self.issues.add(IssueKind.UNKNOWN_SCHEMA, f"{self.path}: topic {ch.topic!r}: schema "
                                     f"{getattr(schema, 'name', None)!r} cannot be loaded: {exc}")
                     dec = None
@@ -337,7 +338,7 @@ class McapSource(SensorReader):
         self._decoders[channel_id] = dec
         return dec
 
-    def _chunks(self) -> Iterator[Mapping[str, "Batch"]]:
+    def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         joiner = RowJoiner({n: s.topic for n, s in self.mapping.fields.items()}, self.issues,
                            max_age_ns=self.mapping.max_age_ns)
         seen_topics: set[str] = set()
@@ -360,7 +361,7 @@ class McapSource(SensorReader):
                 continue
             try:
                 msg = dec(m.data)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
                 self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: {ch.topic} message at log_time "
                                 f"{m.log_time} does not decode ({type(exc).__name__}: {exc}): skipped",
                                 t_ns=m.log_time)

@@ -55,8 +55,22 @@ when z_k is taken, so zr_k is only partly identifiable from z_1..z_k (causal in-
 at any Q, R); the next one or two samples show its effect. The shift counts predict steps
 (dt), not samples: after a propagated gap of m steps r_j is still zr at t_k - j dt; a repeated
 time stamp shifts nothing. Initial and re-initialised prior: r_j ~ N(0, p0[4]^2), independent
-(P0 stays positive definite). The divergence guard bounds |r_j| by pos_bound too. Cost: the
-points and the triangularisations grow as n and n^2 to n^3 (L = 2 costs about 1.5 x L = 0).
+(P0 stays positive definite). The divergence guard bounds |r_j| by pos_bound too.
+
+Where the points go (lag_points). "augmented" (default): the 2n points x +- sqrt(n) S e_i of
+the whole augmented state, n = n_core + L. Since S is lower triangular with the history last,
+its last L columns are zero on the core rows: those 2L points sit at the core mean, and the
+other points spread the core by sqrt(n) instead of sqrt(n_core) sigma. For a linear car that
+changes nothing (the core marginal equals the L = 0 filter to rounding); for the Table 2 car
+(|w| and sqrt|w| damper terms) it changes the filter: measured on P1, the in-band r of the lag
+estimate falls from 0.977 (L = 0) to 0.908 (L = 10). "core": the 2 n_core points
+x +- sqrt(n_core) S e_i, i < n_core, and the history-only columns S_h = S[:, n_core:] carried
+exactly (f is the linear shift J on them, h ignores them):
+
+    S- = Tria([X*c, J S_h, SQ]),  Tria([[Zc, SR, 0], [Xc, 0, S_h]]) = [[Szz, 0], [G, S+]]
+
+so the core estimate is that of the L = 0 filter and the history is its linear fixed-lag
+smoother. Cost: the triangularisations grow as n^2 to n^3; "core" keeps 2 n_core points.
 
 Sensor bias: augmented bias states (default, estimate_bias=True). Measured: with the 5-state
 model a 0.02 m/s^2 offset on both channels (20 sigma of the paper noise) is believed: the
@@ -144,8 +158,8 @@ FLAG_CONVERGED = 16  # the convergence detector holds (see pasckf.py)
 
 # Indices of the packed float configuration passed to compiled kernels.
 C_DT, C_NSUB, C_AS, C_DV, C_MAXGAP, C_SAT, C_LAM, C_LO, C_HI, C_WARM, C_DIV = range(11)
-C_POSB, C_VELB, C_SR0, C_SR1, C_USEQM, C_GQNOM, C_VMAX, C_NLAG = range(11, 19)
-N_CFG = 19
+C_POSB, C_VELB, C_SR0, C_SR1, C_USEQM, C_GQNOM, C_VMAX, C_NLAG, C_LAGCORE = range(11, 20)
+N_CFG = 20
 
 
 @lru_cache(maxsize=16)
@@ -183,6 +197,7 @@ class SckfParams:
     pos_bound: float = 5.0  # |zs|, |zu|, |zr| above this (m): divergence
     vel_bound: float = 50.0  # |zs'|, |zu'| above this (m/s): divergence
     lag: int = 0  # L: road history states, zr_lag = E[zr_{k-L} | z_1..k] (0: none, the causal filter)
+    lag_points: str = "augmented"  # cubature over the whole augmented state, or "core" only (see module doc)
     n0: float = N0
     nc: float = NC
 
@@ -198,6 +213,8 @@ class SckfParams:
         if int(self.lag) != self.lag or self.lag < 0:
             raise ValueError(f"SckfParams.lag must be an integer >= 0, got {self.lag!r}")
         object.__setattr__(self, "lag", int(self.lag))
+        if self.lag_points not in ("augmented", "core"):
+            raise ValueError(f"SckfParams.lag_points must be 'augmented' or 'core', got {self.lag_points!r}")
         object.__setattr__(self, "sigma_acc", tuple(float(s) for s in self.sigma_acc))
         object.__setattr__(self, "q_model", tuple(float(s) for s in self.q_model))
 
@@ -211,6 +228,11 @@ class SckfParams:
     def nx(self) -> int:
         """State dimension: n_core + lag."""
         return self.n_core + self.lag
+
+    @property
+    def n_points_dim(self) -> int:
+        """Dimension the cubature points span: nx ("augmented"), or n_core ("core"); 2x as many points."""
+        return self.n_core if self.lag_points == "core" else self.nx
 
     @property
     def i_lag(self) -> int:
@@ -281,6 +303,7 @@ class SckfParams:
         c[C_GQNOM] = self.gq_nominal
         c[C_VMAX] = (self.table.Q_unit.shape[0] - 1) * self.table.dv
         c[C_NLAG] = self.lag
+        c[C_LAGCORE] = 1.0 if self.lag_points == "core" else 0.0
         return c
 
 
@@ -435,6 +458,14 @@ def _sq_total(p: SckfParams, v: float, gq: float) -> np.ndarray:
     return SQ
 
 
+def _shift_history(B: np.ndarray, n_core: int) -> np.ndarray:
+    """The deterministic history shift applied to history-only columns B (nx x L', zero on the
+    core rows): r_1 <- zr (0 in these columns), r_j <- r_{j-1}."""
+    E = np.zeros_like(B)
+    E[n_core + 1:] = B[n_core:-1]
+    return E
+
+
 def _sanitise(v_raw: float, v_last: float, gq_raw: float, p: SckfParams) -> tuple[float, float]:
     v = v_raw if math.isfinite(v_raw) else v_last
     v = min(abs(v), (p.table.Q_unit.shape[0] - 1) * p.table.dv)
@@ -455,15 +486,22 @@ class _SqrtForm:
 
     @staticmethod
     def predict(x: np.ndarray, S: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
-        X = x[:, None] + S @ _xi(x.shape[0])  # Eq. 16
+        n, npt = x.shape[0], p.n_points_dim
+        if npt == n:
+            X = x[:, None] + S @ _xi(n)  # Eq. 16
+        else:  # lag_points "core": points along the core columns only
+            X = x[:, None] + S[:, :npt] @ _xi(npt)
         Xs = f_numpy(p.vehicle, X, v, p)  # Eq. 17
         xm = Xs.mean(axis=1)  # Eq. 18
-        Xc = (Xs - xm[:, None]) / math.sqrt(2 * x.shape[0])
-        return xm, tria_numpy(np.hstack([Xc, _sq_total(p, v, gq)]))  # Eq. 19
+        Xc = (Xs - xm[:, None]) / math.sqrt(2 * npt)
+        if npt == n:
+            return xm, tria_numpy(np.hstack([Xc, _sq_total(p, v, gq)]))  # Eq. 19
+        return xm, tria_numpy(np.hstack([Xc, _shift_history(S[:, npt:], npt), _sq_total(p, v, gq)]))
 
     @staticmethod
     def predict_measurement(x: np.ndarray, S: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        X = x[:, None] + S @ _xi(x.shape[0])  # Eq. 20
+        n, npt = x.shape[0], p.n_points_dim
+        X = x[:, None] + (S @ _xi(n) if npt == n else S[:, :npt] @ _xi(npt))  # Eq. 20
         Z = h_numpy(p.vehicle, X, p.estimate_bias)  # Eq. 21
         zm = Z.mean(axis=1)
         return X, Z, zm
@@ -472,13 +510,15 @@ class _SqrtForm:
     def update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray, z: np.ndarray,
                p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
         n = x.shape[0]
-        c = 1.0 / math.sqrt(2 * n)
+        npt = X.shape[1] // 2
+        c = 1.0 / math.sqrt(2 * npt)
         Xc = (X - x[:, None]) * c
         Zc = (Z - zm[:, None]) * c
-        M = np.zeros((NZ + n, 2 * n + NZ))
-        M[:NZ, : 2 * n] = Zc
-        M[:NZ, 2 * n:] = p.SR
-        M[NZ:, : 2 * n] = Xc
+        M = np.zeros((NZ + n, 2 * npt + NZ + (n - npt)))
+        M[:NZ, : 2 * npt] = Zc
+        M[:NZ, 2 * npt:2 * npt + NZ] = p.SR
+        M[NZ:, : 2 * npt] = Xc
+        M[NZ:, 2 * npt + NZ:] = S[:, npt:]  # lag_points "core": the history-only columns, untouched by h
         L = tria_numpy(M)  # Eq. 22, 23, 25 in one triangularisation
         Szz, G, S_post = L[:NZ, :NZ], L[NZ:, :NZ], L[NZ:, NZ:]
         e = np.linalg.solve(np.tril(Szz), z - zm)
@@ -498,16 +538,24 @@ class _CovForm:
 
     @staticmethod
     def predict(x: np.ndarray, P: np.ndarray, v: float, gq: float, p: SckfParams) -> tuple[np.ndarray, np.ndarray]:
-        X = x[:, None] + np.linalg.cholesky(P) @ _xi(x.shape[0])
+        n, npt = x.shape[0], p.n_points_dim
+        C = np.linalg.cholesky(P)
+        X = x[:, None] + (C @ _xi(n) if npt == n else C[:, :npt] @ _xi(npt))
         Xs = f_numpy(p.vehicle, X, v, p)
         xm = Xs.mean(axis=1)
         D = Xs - xm[:, None]
         SQ = _sq_total(p, v, gq)
-        return xm, D @ D.T / (2 * x.shape[0]) + SQ @ SQ.T  # P- = sum w (X* - x-)(X* - x-)^T + Q
+        Pm = D @ D.T / (2 * npt) + SQ @ SQ.T  # P- = sum w (X* - x-)(X* - x-)^T + Q
+        if npt < n:  # lag_points "core": + the shifted history-only part
+            E = _shift_history(C[:, npt:], npt)
+            Pm = Pm + E @ E.T
+        return xm, Pm
 
     @staticmethod
     def predict_measurement(x: np.ndarray, P: np.ndarray, p: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        X = x[:, None] + np.linalg.cholesky(P) @ _xi(x.shape[0])
+        n, npt = x.shape[0], p.n_points_dim
+        C = np.linalg.cholesky(P)
+        X = x[:, None] + (C @ _xi(n) if npt == n else C[:, :npt] @ _xi(npt))
         Z = h_numpy(p.vehicle, X, p.estimate_bias)
         return X, Z, Z.mean(axis=1)
 
@@ -516,8 +564,8 @@ class _CovForm:
                p: SckfParams) -> tuple[np.ndarray, np.ndarray, float]:
         Dx = X - x[:, None]
         Dz = Z - zm[:, None]
-        Pzz = Dz @ Dz.T / (2 * x.shape[0]) + p.R  # Pzz = sum w (Z - z-)(Z - z-)^T + R
-        Pxz = Dx @ Dz.T / (2 * x.shape[0])
+        Pzz = Dz @ Dz.T / X.shape[1] + p.R  # Pzz = sum w (Z - z-)(Z - z-)^T + R
+        Pxz = Dx @ Dz.T / X.shape[1]
         K = np.linalg.solve(Pzz, Pxz.T).T  # K = Pxz Pzz^-1
         nu = z - zm
         P_post = P - K @ Pzz @ K.T

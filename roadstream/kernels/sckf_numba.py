@@ -12,6 +12,9 @@ shifts, r_1 <- zr (the point's zr before the step), r_j <- r_{j-1}; Q and the q_
 are zero on those rows; h reads the biases at rows 5, 6 only when n_core > 5. The outputs
 zr_lag, sigma_zr_lag are row nx - 1 of x and S (row 4 when L = 0). With L = 0 every loop over
 the history is empty: the arithmetic is that of the filter without lag, bit for bit.
+lag_points "core" (cfg[C_LAGCORE] = 1): the points span the first npt = n_core columns of S
+only, and the history-only columns enter the two triangularisations directly (shifted by J in
+the time update), as in sckf.py.
 
 Tria(A), A of n x m (n <= m): Householder reflections applied from the right zero row i to
 the right of the diagonal (an LQ decomposition A = L Q); columns of L with a negative
@@ -36,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from roadstream.kernels.sckf import (
-    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAM, C_LO, C_MAXGAP, C_NLAG, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
+    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAGCORE, C_LAM, C_LO, C_MAXGAP, C_NLAG, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
     C_USEQM, C_VELB, C_VMAX, C_WARM, FLAG_CONVERGED, FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED,
     NX, NZ, SckfOutputs, SckfParams, SckfState, prepare_inputs,
 )
@@ -147,14 +150,19 @@ def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_s
 
 
 @_jit
-def _points(x: np.ndarray, S: np.ndarray, X: np.ndarray) -> None:
+def _points(x: np.ndarray, S: np.ndarray, X: np.ndarray, npt: int) -> None:
     n = x.shape[0]
-    sq_n = math.sqrt(n)
-    for i in range(n):  # X_i = x + S xi_i, xi = sqrt(n) [I, -I]    (Eq. 16, 20)
+    sq_n = math.sqrt(npt)
+    for i in range(npt):  # X_i = x + S xi_i, xi = sqrt(npt) [I, -I], npt = n or n_core  (Eq. 16, 20)
         for r in range(n):
             d = sq_n * S[r, i]
             X[r, i] = x[r] + d
-            X[r, i + n] = x[r] - d
+            X[r, i + npt] = x[r] - d
+
+
+@_jit
+def _npt(n: int, cfg: np.ndarray) -> int:
+    return n - int(cfg[C_NLAG]) if cfg[C_LAGCORE] > 0.0 else n
 
 
 @_jit
@@ -162,9 +170,11 @@ def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarra
                sq_tab: np.ndarray, qm: np.ndarray, X: np.ndarray, Y: np.ndarray, W: np.ndarray) -> None:
     """Time update in place on x, S (Eq. 16-19)."""
     n = x.shape[0]
-    n_pts = 2 * n
+    npt = _npt(n, cfg)
+    n_pts = 2 * npt
+    n_h = n - npt  # history-only columns carried exactly ("core")
     cc = 1.0 / math.sqrt(n_pts)
-    _points(x, S, X)
+    _points(x, S, X, npt)
     n_sub = int(cfg[C_NSUB])
     h = cfg[C_DT] / n_sub
     a_t = cfg[C_AS] * v
@@ -180,24 +190,25 @@ def predict_nb(x: np.ndarray, S: np.ndarray, v: float, gq: float, veh: np.ndarra
     g = math.sqrt(gq)
     use_qm = cfg[C_USEQM] > 0.0
     nq = qm.shape[0]  # n_core: no model noise on the road history
-    m = n_pts + NX + (nq if use_qm else 0)
+    m = n_pts + n_h + NX + (nq if use_qm else 0)
     for r in range(n):
         for c in range(n_pts):
             W[r, c] = (Y[r, c] - x[r]) * cc
+        for c in range(n_h):  # J S_h: r_1 <- zr (0 here), r_j <- r_{j-1}
+            W[r, n_pts + c] = S[r - 1, npt + c] if r > n_core else 0.0
         for c in range(NX):
-            W[r, n_pts + c] = g * sq_tab[iv, r, c] if r < NX else 0.0
+            W[r, n_pts + n_h + c] = g * sq_tab[iv, r, c] if r < NX else 0.0
         if use_qm:
             for c in range(nq):
-                W[r, n_pts + NX + c] = qm[r] if r == c else 0.0
+                W[r, n_pts + n_h + NX + c] = qm[r] if r == c else 0.0
     tria_nb(W, n, m, S)  # Eq. 19
 
 
 @_jit
 def _measure(x: np.ndarray, S: np.ndarray, veh: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.ndarray,
-             bias: bool) -> None:
-    n = x.shape[0]
-    n_pts = 2 * n
-    _points(x, S, X)  # Eq. 20
+             bias: bool, npt: int) -> None:
+    n_pts = 2 * npt
+    _points(x, S, X, npt)  # Eq. 20
     zm[0] = 0.0
     zm[1] = 0.0
     for c in range(n_pts):
@@ -218,9 +229,10 @@ def _update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.n
             cfg: np.ndarray, W: np.ndarray, L: np.ndarray) -> float:
     """Measurement update in place on x, S (Eq. 22-25); returns NIS."""
     n = x.shape[0]
-    n_pts = 2 * n
+    npt = _npt(n, cfg)
+    n_pts = 2 * npt
     cc = 1.0 / math.sqrt(n_pts)
-    m = n_pts + NZ
+    m = n_pts + NZ + (n - npt)
     for r in range(NZ + n):
         for c in range(m):
             W[r, c] = 0.0
@@ -231,6 +243,9 @@ def _update(x: np.ndarray, S: np.ndarray, X: np.ndarray, Z: np.ndarray, zm: np.n
             W[NZ + r, c] = (X[r, c] - x[r]) * cc
     W[0, n_pts] = cfg[C_SR0]
     W[1, n_pts + 1] = cfg[C_SR1]
+    for c in range(n - npt):  # "core": history-only columns, h ignores them
+        for r in range(n):
+            W[NZ + r, n_pts + NZ + c] = S[r, npt + c]
     tria_nb(W, NZ + n, m, L)  # [[Szz, 0], [Pxz Szz^-T, S+]]
     e0 = (z0 - zm[0]) / L[0, 0]  # e = Szz^-1 (z - z-)
     e1 = (z1 - zm[1] - L[1, 0] * e0) / L[1, 1]
@@ -285,6 +300,7 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
     n_lag = int(cfg[C_NLAG])
     bias = nx - n_lag > NX
     i_lag = nx - 1 if n_lag > 0 else 4
+    npt = _npt(nx, cfg)
     X = np.empty((nx, 2 * nx))
     Y = np.empty((nx, 2 * nx))
     Z = np.empty((NZ, 2 * nx))
@@ -332,7 +348,7 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
             link = -1
         started = 1
         t_last = t[k]
-        _measure(x, S, veh, X, Z, zm, bias)
+        _measure(x, S, veh, X, Z, zm, bias, npt)
         o_zp[k, 0] = zm[0]
         o_zp[k, 1] = zm[1]
         z0 = z[k, 0]

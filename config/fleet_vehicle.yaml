@@ -1,0 +1,40 @@
+# yaml-language-server: $schema=../roadstream/schemas/graph.schema.json
+# One fleet vehicle: synthetic car -> resampler -> estimate -> segments -> Zenoh (+ GeoJSON file).
+# Run an aggregator first:   roadstream fleet --db out/fleet/map.sqlite --listen tcp/127.0.0.1:7447
+# then:                      roadstream run config/fleet_vehicle.yaml --vehicle-id car1
+# STAND-IN: the `estimate` stage is `truth_standin` (the truth road plus an emulated error) until
+# the estimators land; replace it with the arbiter (same output columns: elevation, sigma).
+version: 1
+clock: fast
+batch: {replay_samples: 1000}
+vehicle:
+  id: car1
+  params: vehicle.yaml
+zenoh:
+  mode: peer
+  connect: ["tcp/127.0.0.1:7447"]
+  scouting_multicast: false
+  status_period_s: 0
+  control: false
+stages:
+  - id: car
+    plugin: synthetic
+    params: {route: "A:300,B:400,C:500,D:400,C:200,B:200", speed_kmh: 45, seed: 7}
+  - id: grid
+    plugin: resampler
+    inputs: {suspension: car.suspension, speed: car.speed, gps: car.gps}
+  - id: estimate            # STAND-IN for narx -> pasckf -> arbiter
+    plugin: truth_standin
+    params: {noise_m: 0.0001, gain_sigma: 0.03, sigma_m: 0.0005, seed: 1}
+    inputs: {in: grid.out, truth: car.truth}
+  - id: segments
+    plugin: segments
+    inputs: {in: estimate.out}
+  - id: publish
+    plugin: zenoh_sink
+    params: {topics: ["/segments"]}
+    inputs: {segments: segments.out}
+  - id: map
+    plugin: geojson_sink
+    params: {path: ../out/fleet/car1.geojson, mcap_path: ../out/fleet/car1.map.mcap}
+    inputs: {segments: segments.out}

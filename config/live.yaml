@@ -1,0 +1,46 @@
+# yaml-language-server: $schema=../roadstream/schemas/graph.schema.json
+# The main job: the synthetic vehicle on the joint road A-B-D-C-E through the full estimator
+# chain, recorded to MCAP and published on Zenoh (peer mode, loopback only, no scouting).
+#   roadstream run config/live.yaml            # live, paced at 100 Hz
+#   roadstream run config/live.yaml --fast     # as fast as possible (what `make demo` does)
+version: 1
+vehicle: {id: demo-car, params: vehicle.yaml}
+clock: realtime
+batch: {live_ms: 10, replay_samples: 1000}
+zenoh:
+  mode: peer
+  listen: ["tcp/127.0.0.1:7447"]
+  connect: []
+  scouting_multicast: false
+  status_period_s: 1.0
+  control: true
+stages:
+  - id: vehicle
+    plugin: synthetic
+    params: {scenario: P2, seed: 1}
+  - id: align
+    plugin: resampler
+    inputs: {suspension: vehicle.suspension, speed: vehicle.speed, gps: vehicle.gps}
+  - id: narx
+    plugin: narx
+    inputs: {in: align.out}
+  - id: pasckf
+    plugin: pasckf
+    params: {sigma_acc: 0.001}   # the P2 scenario's sensors (paper noise)
+    inputs: {in: narx.out}
+  - id: arbiter
+    plugin: arbiter
+    params: {mode: paper}
+    inputs: {in: pasckf.out}
+  - id: segments
+    plugin: segments
+    params: {length_m: 100.0}
+    inputs: {in: arbiter.out}
+  - id: record
+    plugin: mcap_sink
+    params: {path: ../out/demo.mcap}
+    inputs: {estimate: arbiter.out, segments: segments.out, truth: vehicle.truth,
+             suspension: vehicle.suspension, speed: vehicle.speed, gps: vehicle.gps}
+  - id: publish
+    plugin: zenoh_sink
+    inputs: {estimate: arbiter.out, segments: segments.out}

@@ -1,0 +1,32 @@
+# yaml-language-server: $schema=../roadstream/schemas/graph.schema.json
+# Offline reprocessing: an MCAP recording of the v1 input contract in, estimates out.
+#   roadstream replay drive.mcap --out est.mcap     (sets the source's and sink's paths)
+version: 1
+vehicle: {id: replay, params: vehicle.yaml}
+clock: fast
+batch: {live_ms: 10, replay_samples: 2000}
+stages:
+  - id: source
+    plugin: mcap_source
+    params: {path: ../out/demo.mcap}
+  - id: align
+    plugin: resampler
+    inputs: {suspension: source.suspension, speed: source.speed, gps: source.gps}
+  - id: narx
+    plugin: narx
+    inputs: {in: align.out}
+  - id: pasckf
+    plugin: pasckf
+    params: {sigma_acc: 0.001}
+    inputs: {in: narx.out}
+  - id: arbiter
+    plugin: arbiter
+    params: {mode: paper}
+    inputs: {in: pasckf.out}
+  - id: segments
+    plugin: segments
+    inputs: {in: arbiter.out}
+  - id: record
+    plugin: mcap_sink
+    params: {path: ../out/replay.mcap}
+    inputs: {estimate: arbiter.out, segments: segments.out, truth: source.truth}

@@ -1,0 +1,129 @@
+"""Fleet roughness maps: fusion of many vehicles' segments, persistence, Zenoh service, exports.
+
+Modules: :mod:`.aggregator` (spatial keys + fusion), :mod:`.store` (SQLite),
+:mod:`.service` (the ``roadstream fleet`` Zenoh service), :mod:`.geojson`,
+:mod:`.mapplot` (offline PNG), :mod:`.demo` (``roadstream fleet-demo``),
+:mod:`.batch_replay` (``roadstream replay A.mcap B.mcap --workers N``),
+:mod:`.standin` (STAND-IN estimator until the arbiter lands). docs/fleet.md has the details.
+
+CLI wiring (roadstream/cli.py calls these; nothing here imports zenoh or numpy eagerly)::
+
+    from .fleet import add_fleet_commands, add_replay_batch_args, cmd_replay_any
+    add_fleet_commands(sub)               # adds `fleet` and `fleet-demo`
+    add_replay_batch_args(replay_parser)  # `replay` takes many inputs and --workers/--engine/...
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+__all__ = ["add_fleet_commands", "add_replay_batch_args", "cmd_fleet", "cmd_fleet_demo", "cmd_replay_batch",
+           "cmd_replay_any"]
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    """``roadstream fleet --db map.sqlite --listen tcp/0.0.0.0:7447 [--geojson map.geojson]``."""
+    from .service import run_service
+
+    if args.export_geojson:
+        from .geojson import write_geojson
+        from .service import map_geojson, parse_bbox
+        from .store import MapStore
+
+        with MapStore(args.db) as store:
+            bbox = parse_bbox(args.bbox) if args.bbox else None
+            write_geojson(args.export_geojson, map_geojson(store, bbox))
+            print(f"roadstream fleet: {store.stats()['cells']} map segments -> {args.export_geojson}")
+        if args.png:
+            from .mapplot import plot_map
+
+            with MapStore(args.db) as store:
+                plot_map([c.to_message() for c in store.cells()], args.png)
+        return 0
+    return run_service(args.db, listen=tuple(args.listen), connect=tuple(args.connect), mode=args.mode,
+                       geojson=args.geojson, export_every_s=args.export_every, multicast=args.multicast)
+
+
+def cmd_fleet_demo(args: argparse.Namespace) -> int:
+    """``roadstream fleet-demo --vehicles K --out DIR``."""
+    from .demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, run_demo
+
+    run_demo(args.vehicles, args.out, route=args.route or DEFAULT_ROUTE,
+             road_seed=DEFAULT_ROAD_SEED if args.road_seed is None else args.road_seed, seed=args.seed,
+             png=not args.no_png)
+    return 0
+
+
+def cmd_replay_batch(args: argparse.Namespace) -> int:
+    """``roadstream replay logs/*.mcap --workers N [--engine dask --scheduler ADDR] [--map DB] [--geojson OUT]``."""
+    from .batch_replay import replay_files
+
+    store = None
+    if args.map:
+        from .store import MapStore
+
+        store = MapStore(args.map)
+    try:
+        report = replay_files(args.input, workers=args.workers or 2, engine=args.engine, scheduler=args.scheduler,
+                              graph=args.graph, store=store, geojson=args.geojson)
+    finally:
+        if store is not None:
+            store.close()
+    print(report.format(), file=sys.stderr)
+    if args.geojson:
+        print(f"roadstream replay: merged map -> {args.geojson}", file=sys.stderr)
+    return 0 if not report.failed else 1
+
+
+def cmd_replay_any(args: argparse.Namespace) -> int:
+    """One input and no batch option: the single-file ``cmd_replay``; otherwise the batch replay."""
+    batch = len(args.input) > 1 or args.workers or args.engine != "process" or args.map or args.geojson
+    if not batch:
+        from roadstream.core.commands import cmd_replay
+
+        return int(cmd_replay(args.input[0], out_path=args.out, graph=args.graph))
+    return cmd_replay_batch(args)
+
+
+def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
+    """Turn the ``replay`` subparser's single ``input`` into many, and add the batch options."""
+    for action in s._actions:  # noqa: SLF001 - argparse has no public way to change nargs
+        if action.dest == "input":
+            action.nargs = "+"
+            action.help = "recordings (.mcap, ...); several files or --workers: batch reprocessing into one map"
+    s.add_argument("--workers", type=int, default=0, help="parallel jobs (local processes or Dask workers)")
+    s.add_argument("--engine", choices=["process", "dask"], default="process",
+                   help="process pool (default) or Dask (pip install 'roadstream[dask]')")
+    s.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
+    s.add_argument("--map", help="fuse into this map store (SQLite) as well")
+    s.add_argument("--geojson", help="write the merged map as GeoJSON")
+    s.set_defaults(func=cmd_replay_any)
+
+
+def add_fleet_commands(sub: Any) -> None:
+    """Add ``fleet`` and ``fleet-demo`` to the ``roadstream`` subparsers."""
+    s = sub.add_parser("fleet", help="the fleet aggregator: fuse vehicles' segments into one map, serve it on Zenoh")
+    s.add_argument("--db", default="fleet/map.sqlite", help="map store (SQLite; created if missing)")
+    s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. a router (repeatable)")
+    s.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    s.add_argument("--multicast", action="store_true", help="turn multicast scouting on (off by default)")
+    s.add_argument("--geojson", help="keep this GeoJSON file up to date while running")
+    s.add_argument("--export-every", type=float, default=5.0, metavar="S", help="GeoJSON rewrite period, s")
+    s.add_argument("--export-geojson", metavar="OUT", help="do not serve: write the stored map to OUT and exit")
+    s.add_argument("--bbox", help="with --export-geojson: min_lon,min_lat,max_lon,max_lat")
+    s.add_argument("--png", help="with --export-geojson: also an offline PNG map")
+    s.set_defaults(func=cmd_fleet)
+
+    s = sub.add_parser("fleet-demo", help="K synthetic vehicles build one map over Zenoh; writes DIR/map.geojson")
+    s.add_argument("--vehicles", type=int, default=5, metavar="K")
+    s.add_argument("--out", required=True, metavar="DIR")
+    s.add_argument("--route", help="route 'A:300,B:400,...' (class:metres); default: a 2 km mixed road")
+    s.add_argument("--road-seed", type=int, help="seed of the road all vehicles drive (default 7)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the vehicles' own noise")
+    s.add_argument("--no-png", action="store_true", help="skip DIR/map.png")
+    s.set_defaults(func=cmd_fleet_demo)
