@@ -7,7 +7,7 @@ clock: fast
 batch: {live_ms: 10, replay_samples: 2000}
 stages:
   - id: source
-    plugin: mcap_source
+    plugin: recording
     params: {path: ../out/demo.mcap}
   - id: align
     plugin: resampler

@@ -8,11 +8,13 @@ graph validator with that error.
 BUILTIN_PLUGINS: dict[str, str] = {
     # sources
     "synthetic": "plugins.synthetic:SyntheticSource",
-    "mcap_source": "plugins.mcap_source:McapSource",
+    "recording": "plugins.recording_source:RecordingSource",
+    "mcap_source": "plugins.recording_source:RecordingSource",
     "zenoh_source": "plugins.zenoh_source:ZenohSource",
     "zenoh_link_in": "plugins.zenoh_link:ZenohLinkIn",
-    "can_source": "plugins.can_source:CanSource",
-    "csv_source": "plugins.csv_source:CsvSource",
+    "can_source": "plugins.recording_source:RecordingSource",
+    "can_bus": "plugins.recording_source:CanBusSource",
+    "csv_source": "plugins.recording_source:RecordingSource",
     # operators
     "resampler": "plugins.resampler:Resampler",
     "narx": "plugins.narx:Narx",

@@ -47,6 +47,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     fmt = args.format or _format_from_suffix(args.out)
     if fmt == "mcap":
         n = write_drive(drive, args.out, truth=not args.no_truth)
+    elif fmt == "csv":
+        from .io.csv_io import write_csv
+
+        n = write_csv(drive, args.out)
     else:
         from .io.can_io import write_can_log  # CAN log formats share the DBC
 
@@ -58,7 +62,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def _format_from_suffix(path: str) -> str:
     suffix = Path(path).suffix.lower()
-    return {".mcap": "mcap", ".asc": "asc", ".blf": "blf", ".log": "candump"}.get(suffix, "mcap")
+    return {".mcap": "mcap", ".asc": "asc", ".blf": "blf", ".log": "candump", ".trc": "trc",
+            ".csv": "csv"}.get(suffix, "mcap")
 
 
 def cmd_iri(args: argparse.Namespace) -> int:
@@ -97,8 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--speed", type=_positive(), help="speed in km/h (overrides the scenario's)")
     s.add_argument("--noise", type=float, help="accelerometer noise sigma, m/s^2")
     s.add_argument("--bias", type=float, default=0.0, help="accelerometer bias, m/s^2")
-    s.add_argument("--out", required=True, help="output file (.mcap, .asc, .blf, .log)")
-    s.add_argument("--format", choices=["mcap", "asc", "blf", "candump"], help="default: from the file suffix")
+    s.add_argument("--out", required=True, help="output file (.mcap, .asc, .blf, .log, .trc, .csv)")
+    s.add_argument("--format", choices=["mcap", "asc", "blf", "candump", "trc", "csv"],
+                   help="default: from the file suffix (CAN formats go through the DBC)")
     s.add_argument("--dbc", help="DBC for CAN formats (default: the packaged vehicle.dbc)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--duration", type=_positive(), help="seconds (truncates or extends the route)")

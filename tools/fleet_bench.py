@@ -88,6 +88,8 @@ def main() -> int:
 
         from roadstream.core.graph import ZenohSettings
         from roadstream.fleet.service import FleetService, query_map
+        import zenoh
+
         from roadstream.io.zenoh_session import open_session
 
         zmsgs = messages(a.zenoh_segments, seed=1)
@@ -110,10 +112,19 @@ def main() -> int:
         for v, p in payloads:
             pub = pubs.get(v)
             if pub is None:
-                pub = pubs[v] = cli.declare_publisher(f"roadstream/@v1/vehicle/{v}/segments")
+                pub = pubs[v] = cli.declare_publisher(f"roadstream/@v1/vehicle/{v}/segments",
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
             pub.put(p)
-        ok = svc.wait_for(len(payloads), timeout=120)
-        zen = svc.handled / (time.perf_counter() - t)
+        # BLOCK: a burst this fast would otherwise be thinned by zenoh (DROP is the default)
+        last_n, last_t = -1, time.perf_counter()
+        while svc.handled < len(payloads):
+            time.sleep(0.2)
+            if svc.handled != last_n:
+                last_n, last_t = svc.handled, time.perf_counter()
+            elif time.perf_counter() - last_t > 2.0:
+                break
+        ok = svc.handled == len(payloads)
+        zen = svc.handled / (last_t - t)
         svc.stop()
         cli.close()
         srv.close()

@@ -173,9 +173,10 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
                status: bool | None = None, out: IO[str] | None = None) -> int:
     """``roadstream replay IN.mcap [--out OUT.mcap] [--graph G]`` (fast clock).
 
-    Convention: the graph (default ``config/replay.yaml`` next to the package's config) has
-    stages with plugins ``mcap_source`` and ``mcap_sink``; their ``path`` params are set to
-    ``IN`` and ``OUT`` (default ``IN`` with ``.replay.mcap``).
+    Convention: the graph (default ``config/replay.yaml`` next to the package's config) has a
+    recording source stage (plugin ``recording``, or its aliases ``mcap_source``, ``can_source``,
+    ``csv_source``) and an ``mcap_sink``; their ``path`` params are set to ``IN`` (any supported
+    recording, by extension) and ``OUT`` (default ``IN`` with ``.replay.mcap``).
     """
     in_path = Path(in_path).resolve()
     if not in_path.is_file():
@@ -188,8 +189,8 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
         stages = []
         found = {"mcap_source": False, "mcap_sink": False}
         for s in spec.stages:
-            if s.plugin == "mcap_source":
-                s = replace(s, params={**s.params, "path": str(in_path)})
+            if s.plugin in ("mcap_source", "recording", "can_source", "csv_source"):
+                s = replace(s, plugin="recording", params={**s.params, "path": str(in_path)})
                 found["mcap_source"] = True
             elif s.plugin == "mcap_sink":
                 s = replace(s, params={**s.params, "path": str(out_file)})

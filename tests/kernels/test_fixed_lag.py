@@ -40,6 +40,8 @@ def test_dimensions_and_lag0_outputs(estimate_bias: bool) -> None:
             assert np.array_equal(o.zr_lag, o.x[:, -1])
     with pytest.raises(ValueError):
         SckfParams(lag=-1)
+    with pytest.raises(ValueError):
+        SckfParams(lag=1, lag_points="bogus")
 
 
 def test_history_is_a_shift_without_measurements() -> None:
@@ -58,10 +60,14 @@ def test_history_is_a_shift_without_measurements() -> None:
             np.testing.assert_allclose(o.x[lag:, NX - 1 + j], o.x[lag - j:n - j, 4], rtol=0, atol=1e-15)
 
 
+RULES = ["augmented", "core"]
+
+
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("estimate_bias", [True, False])
-def test_numba_equals_numpy_lag(estimate_bias: bool) -> None:
+def test_numba_equals_numpy_lag(estimate_bias: bool, rule: str) -> None:
     t, z, v = hostile()
-    p = SckfParams(estimate_bias=estimate_bias, q_model=(0, 1e-6, 0, 1e-6, 0), lag=2)
+    p = SckfParams(estimate_bias=estimate_bias, q_model=(0, 1e-6, 0, 1e-6, 0), lag=2, lag_points=rule)
     sa, a = sckf_run_numpy(sckf_init(p), t, z, v, p)
     sb, b = sckf_run(sckf_init(p), t, z, v, p)
     close_lag(a, b)
@@ -69,19 +75,21 @@ def test_numba_equals_numpy_lag(estimate_bias: bool) -> None:
     assert (sa.t_ns, sa.n_reinit, sa.n_since_init) == (sb.t_ns, sb.n_reinit, sb.n_since_init)
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("estimate_bias", [True, False])
-def test_sckf_equals_plain_ckf_lag(c_road_paper, estimate_bias: bool) -> None:
+def test_sckf_equals_plain_ckf_lag(c_road_paper, estimate_bias: bool, rule: str) -> None:
     d, n = c_road_paper, 300
-    p = SckfParams(estimate_bias=estimate_bias, lag=2)
+    p = SckfParams(estimate_bias=estimate_bias, lag=2, lag_points=rule)
     _, a = sckf_run_numpy(sckf_init(p), d.t_ns[:n], d.z[:n], d.speed, p)
     _, b = ckf_run_numpy(sckf_init(p), d.t_ns[:n], d.z[:n], d.speed, p)
     close_lag(a, b)
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("run", [sckf_run, sckf_run_numpy])
-def test_chunked_equals_one_pass_bitwise_lag(run) -> None:
+def test_chunked_equals_one_pass_bitwise_lag(run, rule: str) -> None:
     t, z, v = hostile()
-    p = SckfParams(lag=2)
+    p = SckfParams(lag=2, lag_points=rule)
     s1, whole = run(sckf_init(p), t, z, v, p)
     st, parts = sckf_init(p), []
     for a, b in [(0, 1), (1, 77), (77, 301), (301, 302), (302, 451), (451, 600)]:
@@ -93,10 +101,11 @@ def test_chunked_equals_one_pass_bitwise_lag(run) -> None:
     assert np.array_equal(s1.x, st.x) and np.array_equal(s1.S, st.S)
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("estimate_bias", [True, False])
-def test_hostile_input_never_nan_lag(estimate_bias: bool) -> None:
+def test_hostile_input_never_nan_lag(estimate_bias: bool, rule: str) -> None:
     t, z, v = hostile()
-    p = SckfParams(lag=2, estimate_bias=estimate_bias)
+    p = SckfParams(lag=2, estimate_bias=estimate_bias, lag_points=rule)
     _, o = sckf_run(sckf_init(p), t, z, v, p)
     for k in LAG_FIELDS:
         assert np.all(np.isfinite(getattr(o, k))), k
@@ -131,6 +140,19 @@ def test_linear_model_augmentation_is_exact() -> None:
         np.testing.assert_allclose(b.sigma_zr, a.sigma_zr, rtol=1e-7)
         # std of zr_{k-L} given z_1..k <= given z_1..k-L
         assert np.all(b.sigma_zr_lag[lag:] <= a.sigma_zr[:-lag] * (1 + 1e-9))
+
+
+@pytest.mark.parametrize("estimate_bias", [True, False])
+def test_core_rule_leaves_the_filter_unchanged(estimate_bias: bool) -> None:
+    # lag_points="core": the car + road + bias estimate is the L = 0 filter's, bit for bit, on
+    # hostile input too; only the history is added
+    t, z, v = hostile()
+    p0 = SckfParams(estimate_bias=estimate_bias, q_model=(0, 1e-6, 0, 1e-6, 0))
+    _, a = sckf_run(sckf_init(p0), t, z, v, p0)
+    p = SckfParams(estimate_bias=estimate_bias, q_model=(0, 1e-6, 0, 1e-6, 0), lag=3, lag_points="core")
+    _, b = sckf_run(sckf_init(p), t, z, v, p)
+    assert np.array_equal(b.x[:, : p.n_core], a.x) and np.array_equal(b.flags, a.flags)
+    assert np.array_equal(b.sigma_zr, a.sigma_zr) and np.array_equal(b.nis, a.nis)
 
 
 def test_smoother_runs_on_a_lagged_trace() -> None:

@@ -1,0 +1,1211 @@
+"""``tools/bench.py`` / ``roadstream bench``: the speed benchmarks of issue 6, measured in one run.
+
+Every figure is a rate or a ratio against a reference measured side by side in the same
+process run (EVALUATION.md section 5: never a lone absolute time). The tool prints a table
+and writes ``docs/BENCHMARKS.md`` (machine, command, figures, targets); that file is only
+ever written by this tool. A machine-readable copy of every figure sits at its end in an
+HTML comment (``<!-- bench-json ... -->``), which the smoke test reads.
+
+Cases (``--case NAME``, repeatable; ``--quick`` shrinks every case to a few seconds):
+
+    filter   us/step of the compiled SCKF, the numpy SCKF and filterpy's UKF (cubature
+             rule: alpha 1, beta 0, kappa 0) on the same data; the 5-state configuration
+             (the pasckf stage's) is the comparable one
+    narx     us/sample of narx_run against a bare compiled loop of the same I/O size
+    replay   MCAP in -> MCAP out through config/replay.yaml, against a bare loop that only
+             reads the same input messages and writes as many output messages (same mcap
+             library, JSON decode / encode)
+    live     realtime run of a config/live.yaml-like graph with a Zenoh subscriber in the
+             same process: sample release -> estimate on Zenoh and -> MCAP sink
+    fleet    N vehicles in one process (1, 10, 100, 1000): vehicle-steps/s, p99 tick time
+    memory   RSS at the start and the end of a replay (1 h; quick 10 min), in a subprocess
+    startup  ``roadstream run`` (subprocess) to the first estimate on Zenoh, cold and warm numba cache
+
+Code that other work is still adding (the ``mcap_source`` plugin, ``sckf_run_batched``)
+is imported lazily; a case whose code is missing reports "not available yet (reason)" or
+runs its documented fallback and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import contextlib
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+__all__ = ["main", "CASES", "run_cases", "CaseResult"]
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = REPO / "docs" / "BENCHMARKS.md"
+CONFIG = REPO / "config"
+
+
+# ------------------------------------------------------------------------------------------
+# results
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Row:
+    """One figure: ``value`` (``unit``), with the reference it is compared to in the same run."""
+
+    name: str
+    value: float
+    unit: str
+    ref: str = ""
+    ratio: float | None = None  # value / reference, or reference / value (the text says which)
+    ratio_text: str = ""
+
+
+@dataclass
+class Target:
+    what: str
+    target: str
+    measured: str
+    met: bool | None  # None: not measured
+
+
+@dataclass
+class CaseResult:
+    case: str
+    title: str
+    status: str = "ok"  # ok | unavailable | error
+    reason: str = ""
+    rows: list[Row] = field(default_factory=list)
+    targets: list[Target] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    extra_md: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def add(self, name: str, value: float, unit: str, ref: str = "", ratio: float | None = None,
+            ratio_text: str = "") -> None:
+        self.rows.append(Row(name, float(value), unit, ref, None if ratio is None else float(ratio), ratio_text))
+
+    def figures(self) -> dict[str, float]:
+        out = {r.name: r.value for r in self.rows}
+        out.update({f"{r.name} [ratio]": r.ratio for r in self.rows if r.ratio is not None})
+        return out
+
+
+def _median_time(fn: Callable[[], Any], repeats: int = 3) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def _pct(x: Sequence[float] | np.ndarray, q: float) -> float:
+    a = np.asarray(x, dtype=float)
+    return float(np.percentile(a, q)) if a.size else math.nan
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _drive(duration_s: float, seed: int = 1) -> Any:
+    from roadstream.scenarios import get_scenario, simulate
+
+    return simulate(get_scenario("P2"), seed, duration_s=duration_s)
+
+
+def _filter_inputs(d: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.asarray(d.t_ns, np.int64)
+    z = np.stack([d.suspension["acc_sprung"], d.suspension["acc_unsprung"]], axis=1).astype(float)
+    v = np.interp(t, d.speed_t_ns, d.speed)
+    return t, z, v
+
+
+def _stage_params() -> tuple[Any, str]:
+    """The SckfParams the pasckf stage builds with config/live.yaml's params (sigma_acc 0.001)."""
+    try:
+        from plugins.pasckf import Pasckf
+
+        return Pasckf({"sigma_acc": 0.001}).kp.sckf, "built by plugins/pasckf.py with live.yaml's params"
+    except Exception as exc:  # noqa: BLE001 - the stage may be mid-edit; the same params by hand
+        from roadstream.kernels.road_model import class_gq
+        from roadstream.kernels.sckf import SckfParams
+
+        return (SckfParams(sigma_acc=(0.001, 0.001), gq_nominal=class_gq("C"), estimate_bias=False, lag=0),
+                f"built by hand (plugins.pasckf failed: {type(exc).__name__}: {exc})")
+
+
+# ------------------------------------------------------------------------------------------
+# 1. filter kernel
+# ------------------------------------------------------------------------------------------
+
+
+def case_filter(quick: bool) -> CaseResult:
+    """Compiled SCKF vs numpy SCKF vs filterpy UKF (cubature rule), same data, median of 3."""
+    from roadstream.kernels.sckf import SckfParams, _sq_total, f_numpy, h_numpy, sckf_init, sckf_run_numpy
+    from roadstream.kernels.sckf_numba import sckf_run
+
+    r = CaseResult("filter", "Filter kernel (SCKF step)")
+    n_c = 20_000
+    n_py = 1_000 if quick else 20_000
+    d = _drive(n_c / 100.0 + 1.0)
+    t, z, v = _filter_inputs(d)
+    t, z, v = t[:n_c], z[:n_c], v[:n_c]
+    p, how = _stage_params()
+    r.notes.append(f"Comparable configuration: the pasckf stage's SckfParams ({how}): nx = {p.nx} "
+                   f"(estimate_bias={p.estimate_bias}, lag={p.lag}), sigma_acc={p.sigma_acc}; the stage's "
+                   "default bias handling is 'highpass', so its default filter *is* this 5-state one.")
+    r.notes.append(f"Data: simulated P2 drive (seed 1); compiled over {n_c} steps, numpy and filterpy over "
+                   f"the first {n_py} steps of the same data; median of 3 repeats each.")
+    s0 = sckf_init(p)
+    sckf_run(s0, t[:5], z[:5], v[:5], p)  # compile / load the cache
+    out_c: dict[str, Any] = {}
+
+    def comp() -> None:
+        out_c["o"] = sckf_run(s0, t, z, v, p)[1]
+
+    t_c = _median_time(comp) / n_c
+    out_n: dict[str, Any] = {}
+
+    def nump() -> None:
+        out_n["o"] = sckf_run_numpy(s0, t[:n_py], z[:n_py], v[:n_py], p)[1]
+
+    t_n = _median_time(nump) / n_py
+    r.add("compiled SCKF (5 states)", t_c * 1e6, "us/step", "itself")
+    r.add("numpy SCKF (5 states)", t_n * 1e6, "us/step", "compiled SCKF", t_n / t_c, "numpy / compiled")
+
+    t_u = math.nan
+    try:
+        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+        veh = p.vehicle
+        gq = p.gq_nominal
+        Qs = []
+        for k in range(n_py):
+            SQ = _sq_total(p, float(min(abs(v[k]), p.v_max)), gq)
+            Qs.append(SQ @ SQ.T)
+        S0 = np.asarray(s0.S)
+
+        def fx(x: np.ndarray, dt: float, v: float = 0.0) -> np.ndarray:
+            return f_numpy(veh, x.reshape(-1, 1), v, p)[:, 0]
+
+        def hx(x: np.ndarray) -> np.ndarray:
+            return h_numpy(veh, x.reshape(-1, 1), False)[:, 0]
+
+        xs = np.zeros((n_py, p.nx))
+
+        def ukf_run() -> None:
+            pts = MerweScaledSigmaPoints(p.nx, alpha=1.0, beta=0.0, kappa=0.0)
+            ukf = UnscentedKalmanFilter(dim_x=p.nx, dim_z=2, dt=p.dt, hx=hx, fx=fx, points=pts)
+            ukf.x = np.array(s0.x, float)
+            ukf.P = S0 @ S0.T
+            ukf.R = p.R
+            for k in range(n_py):
+                if k:
+                    ukf.Q = Qs[k]
+                    ukf.predict(v=float(v[k]))
+                ukf.update(z[k])
+                xs[k] = ukf.x
+
+        t_u = _median_time(ukf_run) / n_py
+        r.add("filterpy UKF, alpha 1 beta 0 kappa 0 (5 states)", t_u * 1e6, "us/step", "compiled SCKF",
+              t_u / t_c, "UKF / compiled")
+        diff_u = float(np.max(np.abs(xs[:, 4] - out_c["o"].x[:n_py, 4])))
+        r.add("agreement |zr UKF - zr compiled| max", diff_u * 1e3, "mm", "same data")
+    except Exception as exc:  # noqa: BLE001
+        r.notes.append(f"filterpy UKF not measured: {type(exc).__name__}: {exc}")
+    diff_n = float(np.max(np.abs(out_n["o"].x[:, 4] - out_c["o"].x[:n_py, 4])))
+    r.add("agreement |zr numpy - zr compiled| max", diff_n * 1e3, "mm", "same data")
+
+    # the live path: one sample per call (10 ms batches at 100 Hz)
+    n1 = 300 if quick else 2000
+    st = s0
+
+    def one_by_one() -> None:
+        nonlocal st
+        st = s0
+        for k in range(n1):
+            st, _ = sckf_run(st, t[k:k + 1], z[k:k + 1], v[k:k + 1], p)
+
+    t_1 = _median_time(one_by_one) / n1
+    r.add("compiled SCKF, one sample per call (live 10 ms batches)", t_1 * 1e6, "us/call", "compiled, bulk",
+          t_1 / t_c, "per-call / bulk")
+    # the kernel's own default (bias states: 7 states)
+    pk = SckfParams()
+    sk = sckf_init(pk)
+    sckf_run(sk, t[:5], z[:5], v[:5], pk)
+    t_k = _median_time(lambda: sckf_run(sk, t, z, v, pk)) / n_c
+    r.add(f"compiled SCKF, kernel default SckfParams() ({pk.nx} states)", t_k * 1e6, "us/step",
+          "compiled, 5 states", t_k / t_c, "7-state / 5-state")
+    ratio = t_u / t_c if math.isfinite(t_u) else math.nan
+    r.targets.append(Target("filter step", "<= 2 us/step", f"{t_c * 1e6:.2f} us/step", t_c * 1e6 <= 2.0))
+    r.targets.append(Target("filter vs filterpy UKF", ">= 150x", f"{ratio:.0f}x",
+                            None if not math.isfinite(ratio) else ratio >= 150))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 2. NARX step
+# ------------------------------------------------------------------------------------------
+
+_BARE: dict[str, Any] = {}
+
+
+def _bare_kernels() -> dict[str, Any]:
+    if not _BARE:
+        import numba as nb
+
+        @nb.njit(cache=False, nogil=True)
+        def bare_io(a: np.ndarray, u: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+            out = np.empty(a.shape[0])
+            y1 = 0.0
+            for k in range(a.shape[0]):
+                y1 = 0.5 * a[k] + 0.25 * u[k] + 0.125 * y1  # a recursion, so it is not vectorised away
+                out[k] = y1
+            return out
+
+        @nb.njit(cache=False, nogil=True)
+        def exp_floor(a: np.ndarray, u: np.ndarray, n_h: int) -> np.ndarray:  # pragma: no cover - compiled
+            out = np.empty(a.shape[0])
+            y1 = 0.0
+            for k in range(a.shape[0]):
+                acc = 0.0
+                zz = a[k] + u[k] + 0.1 * y1
+                for i in range(n_h):
+                    acc += 1.0 / (1.0 + math.exp(-(zz + i)))
+                y1 = acc
+                out[k] = acc
+            return out
+
+        _BARE["io"] = bare_io
+        _BARE["exp"] = exp_floor
+    return _BARE
+
+
+def case_narx(quick: bool) -> CaseResult:
+    from roadstream.kernels.narx import load_model, narx_init_state, narx_run
+
+    r = CaseResult("narx", "NARX step")
+    n = 200_000 if quick else 2_000_000
+    rng = np.random.default_rng(0)
+    a = rng.normal(0, 0.5, n)
+    u = rng.normal(0, 3.0, n)
+    m = load_model()
+    s0 = narx_init_state(m)
+    narx_run(m, s0, a[:10], u[:10])
+    k = _bare_kernels()
+    k["io"](a[:10], u[:10])
+    k["exp"](a[:10], u[:10], m.n_hidden)
+    t_n = _median_time(lambda: narx_run(m, s0, a, u)) / n
+    t_b = _median_time(lambda: k["io"](a, u)) / n
+    t_e = _median_time(lambda: k["exp"](a, u, m.n_hidden)) / n
+    r.notes.append(f"{n} samples per call, median of 3. Net: {m.n_inputs} inputs, {m.n_hidden} logsig units. "
+                   "Bare loop: the same 2 inputs in / 1 output out with a one-tap recursion (so it is not "
+                   f"vectorised away); exp floor: only the {m.n_hidden} math.exp + divide per sample.")
+    r.add("narx_run", t_n * 1e6, "us/sample", "bare compiled loop, same I/O", t_n / t_b, "narx / bare")
+    r.add("bare compiled loop (2 in, 1 out)", t_b * 1e6, "us/sample", "itself")
+    r.add(f"exp floor ({m.n_hidden} logsig / sample)", t_e * 1e6, "us/sample", "narx_run", t_n / t_e,
+          "narx / exp floor")
+    n1 = 500 if quick else 5000
+    st = s0
+
+    def one() -> None:
+        nonlocal st
+        for i in range(n1):
+            st, _ = narx_run(m, st, a[i:i + 1], u[i:i + 1])
+
+    t_1 = _median_time(one) / n1
+    r.add("narx_run, one sample per call (live 10 ms batches)", t_1 * 1e6, "us/call", "narx_run bulk",
+          t_1 / t_n, "per-call / bulk")
+    r.targets.append(Target("NARX step", "<= 0.5 us/sample", f"{t_n * 1e6:.3f} us/sample", t_n * 1e6 <= 0.5))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 3. replay end to end, and the bare I/O loop
+# ------------------------------------------------------------------------------------------
+
+
+def _plugin_error(name: str) -> str | None:
+    """None when the plugin imports, else why not."""
+    try:
+        from roadstream.core.registry import resolve
+
+        resolve(name)
+        return None
+    except Exception as exc:  # noqa: BLE001
+        return f"{type(exc).__name__}: {exc}"
+
+
+def _graph_yaml(base: Path, mutate: Callable[[dict], None], dest: Path) -> Path:
+    import yaml
+
+    data = yaml.safe_load(base.read_text())
+    veh = data.get("vehicle", {})
+    if isinstance(veh, dict) and veh.get("params"):
+        veh["params"] = str((base.parent / veh["params"]).resolve())
+    mutate(data)
+    dest.write_text(yaml.safe_dump(data, sort_keys=False))
+    return dest
+
+
+def _replay_graph(in_path: Path, out_path: Path, tmp: Path, duration_s: float) -> tuple[Path, str]:
+    """The replay graph: config/replay.yaml with its paths set, or (mcap_source missing) the same chain
+    from the synthetic source of the same drive, fast clock."""
+    err = _plugin_error("mcap_source")
+
+    def mutate(data: dict) -> None:
+        data["clock"] = "fast"
+        for s in data["stages"]:
+            if s["plugin"] == "mcap_source":
+                if err is None:
+                    s["params"] = {**(s.get("params") or {}), "path": str(in_path)}
+                else:
+                    s["plugin"] = "synthetic"
+                    s["params"] = {"scenario": "P2", "seed": 1, "duration_s": duration_s}
+            elif s["plugin"] == "mcap_sink":
+                s["params"] = {**(s.get("params") or {}), "path": str(out_path)}
+
+    g = _graph_yaml(CONFIG / "replay.yaml", mutate, tmp / "replay_bench.yaml")
+    how = ("config/replay.yaml (mcap_source -> ... -> mcap_sink)" if err is None else
+           f"FALLBACK: mcap_source not available yet ({err}); the config/replay.yaml chain fed by the synthetic "
+           "source (the same P2 drive, simulated at open, not timed), fast clock")
+    return g, how
+
+
+def _run_graph(graph: Path, *, timed_open: bool) -> tuple[Any, float, float]:
+    """(RunSummary, open_s, run_s) of a graph run in this process (no status, no control)."""
+    from roadstream.core.graph import compile_graph, load_graph
+    from roadstream.core.runtime import Runtime
+
+    spec = load_graph(graph)
+    rt = Runtime(compile_graph(spec))
+    t0 = time.perf_counter()
+    rt.open()
+    t1 = time.perf_counter()
+    summary = rt.run()
+    t2 = time.perf_counter()
+    if not summary.ok:
+        raise RuntimeError(f"graph run failed: {summary.errors}")
+    return summary, t1 - t0, t2 - t1
+
+
+def _output_profile(path: Path, keep: int = 500) -> dict[str, tuple[int, str, list[dict]]]:
+    """{topic: (count, schema, first `keep` decoded messages)} of an MCAP file."""
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    schemas: dict[str, str] = {}
+    samples: dict[str, list[dict]] = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for schema, ch, msg in reader.iter_messages():
+            c = counts.get(ch.topic, 0)
+            counts[ch.topic] = c + 1
+            if c < keep:
+                schemas[ch.topic] = schema.name if schema is not None else ""
+                samples.setdefault(ch.topic, []).append(json.loads(msg.data))
+    return {k: (counts[k], schemas[k], samples[k]) for k in counts}
+
+
+def _bare_io(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]], tmp: Path) -> dict[str, float]:
+    """Read every input message (mcap reader, json.loads) and write as many output messages per topic
+    (mcap writer, zstd, 1 MiB chunks, json.dumps of payloads of the same shape); times each half."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from roadstream.io.schemas import schema_bytes
+
+    t0 = time.perf_counter()
+    n_in = 0
+    with open(in_path, "rb") as fh:
+        for _s, _c, msg in make_reader(fh).iter_messages(log_time_order=True):
+            json.loads(msg.data)
+            n_in += 1
+    t1 = time.perf_counter()
+    n_out = 0
+    with open(tmp / "bare_out.mcap", "wb") as fo:
+        w = Writer(fo, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bench")
+        for topic, (count, schema, samples) in out_profile.items():
+            try:
+                data = schema_bytes(schema)
+            except Exception:  # noqa: BLE001
+                data = b"{}"
+            sid = w.register_schema(name=schema, encoding="jsonschema", data=data)
+            cid = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            ns = len(samples)
+            for i in range(count):
+                t = i * 10_000_000
+                w.add_message(channel_id=cid, log_time=t, publish_time=t,
+                              data=json.dumps(samples[i % ns], allow_nan=False).encode(), sequence=i)
+                n_out += 1
+        w.finish()
+    t2 = time.perf_counter()
+    return {"read_s": t1 - t0, "write_s": t2 - t1, "n_in": n_in, "n_out": n_out}
+
+
+def _stage_table(summary: Any, n_samples: int, wall_s: float) -> list[str]:
+    lines = ["| stage | samples in | us/sample (stage's own counter) | share of wall |", "|---|---:|---:|---:|"]
+    for sid, c in summary.stages.items():
+        us = c.get("ns_per_sample", 0.0) / 1000.0
+        n = c.get("samples_in", 0) or c.get("samples_out", 0)
+        busy = us * 1e-6 * n
+        lines.append(f"| {sid} | {n} | {us:.2f} | {100 * busy / wall_s:.0f} % |")
+    return lines
+
+
+def case_replay(quick: bool) -> CaseResult:
+    from roadstream.io.drive_mcap import write_drive
+
+    r = CaseResult("replay", "Replay end to end (MCAP in -> MCAP out)")
+    dur = 300.0 if quick else 3600.0
+    with tempfile.TemporaryDirectory(prefix="rs-bench-replay-") as td:
+        tmp = Path(td)
+        d = _drive(dur)
+        in_path = tmp / "drive.mcap"
+        n_msgs = write_drive(d, in_path)
+        n_samples = int(d.t_ns.size)
+        del d
+        out_path = tmp / "replay_out.mcap"
+        graph, how = _replay_graph(in_path, out_path, tmp, dur)
+        r.notes.append(f"Graph: {how}. Input: write_drive of a simulated P2 drive, {dur / 60:.0f} min, "
+                       f"{n_samples} suspension samples, {n_msgs} messages (suspension, speed, gps, truth).")
+        summary, t_open, t_run = _run_graph(graph, timed_open=True)
+        fallback = "FALLBACK" in how
+        wall = t_run if fallback else t_open + t_run
+        prof = _output_profile(out_path)
+        n_out = sum(c for c, _s, _m in prof.values())
+        bare = _bare_io(in_path, prof, tmp)
+        bare_s = bare["read_s"] + bare["write_s"]
+        rtf = dur / wall
+        r.add("replay", n_samples / wall, "samples/s", "bare I/O loop", wall / bare_s, "replay wall / bare wall")
+        r.add("replay real-time factor", rtf, "x real time", "bare I/O loop's real-time factor",
+              (dur / bare_s) / rtf, "bare RTF / replay RTF")
+        r.add("bare I/O loop real-time factor (the ceiling)", dur / bare_s, "x real time", "itself")
+        r.add("mcap reader + json.loads", bare["n_in"] / bare["read_s"], "messages/s", "input file")
+        r.add("mcap writer + json.dumps", bare["n_out"] / bare["write_s"], "messages/s", "as many as the replay wrote")
+        r.notes.append(f"Replay wrote {n_out} messages on {len(prof)} topics "
+                       f"({', '.join(f'{k} {c}' for k, (c, _s, _m) in sorted(prof.items()))}); the bare loop "
+                       f"read {bare['n_in']} and wrote {bare['n_out']}. Replay wall {'excludes' if fallback else 'includes'} "
+                       f"opening the graph ({t_open:.2f} s{', the simulation' if fallback else ''}).")
+        r.extra_md.append("Where the replay's time goes (each stage's own ns/sample counter, same run):")
+        r.extra_md.append("")
+        r.extra_md.extend(_stage_table(summary, n_samples, wall))
+        r.targets.append(Target("replay real-time factor", ">= 500x", f"{rtf:.0f}x", rtf >= 500))
+        r.targets.append(Target("replay vs bare I/O loop", "<= 1.5x", f"{wall / bare_s:.2f}x", wall / bare_s <= 1.5))
+        if fallback:
+            r.notes.append("Not the MCAP-in replay of the issue: mcap_source is missing, so the input side of "
+                           "this replay is the synthetic source's array slicing, not the mcap decoder.")
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 4. live latency
+# ------------------------------------------------------------------------------------------
+
+
+def _zenoh_pair(port: int) -> tuple[Any, Any]:
+    """Two hermetic sessions: A listens on tcp/127.0.0.1:port, B connects to it; no scouting."""
+    from roadstream.core.graph import ZenohSettings
+    from roadstream.io.zenoh_session import open_session
+
+    a = open_session(ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), connect=()))
+    b = open_session(ZenohSettings(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",)))
+    return a, b
+
+
+def _zenoh_floor(n: int) -> np.ndarray:
+    """One-way latency (us) of small puts between two sessions in this process, 1 ms apart."""
+    a, b = _zenoh_pair(_free_port())
+    lat: list[float] = []
+    try:
+        def cb(sample: Any) -> None:
+            lat.append((time.monotonic_ns() - int(bytes(sample.attachment.to_bytes()).decode())) / 1000.0)
+
+        sub = b.declare_subscriber("bench/ping", cb)
+        pub = a.declare_publisher("bench/ping")
+        time.sleep(0.3)
+        payload = b'{"t_ns": 0, "elevation": 0.001, "sigma": 0.0001, "source": "pasckf"}'
+        for _ in range(n):
+            pub.put(payload, attachment=str(time.monotonic_ns()).encode())
+            time.sleep(0.001)
+        time.sleep(0.2)
+        sub.undeclare()
+        pub.undeclare()
+    finally:
+        b.close()
+        a.close()
+    return np.asarray(lat[10:] if len(lat) > 20 else lat)
+
+
+def case_live(quick: bool) -> CaseResult:
+    from roadstream.core.graph import compile_graph, load_graph
+    from roadstream.core.runtime import Runtime
+
+    r = CaseResult("live", "Live latency (realtime clock, Zenoh out, MCAP sink)")
+    dur = 8.0 if quick else 60.0
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="rs-bench-live-") as td:
+        tmp = Path(td)
+
+        def mutate(data: dict) -> None:
+            data["clock"] = "realtime"
+            data["zenoh"] = {**data.get("zenoh", {}), "listen": [f"tcp/127.0.0.1:{port}"], "connect": [],
+                             "scouting_multicast": False, "control": False}
+            for s in data["stages"]:
+                if s["plugin"] == "synthetic":
+                    s["params"] = {**(s.get("params") or {}), "duration_s": dur + 1.0}
+                if s["plugin"] == "mcap_sink":
+                    s["params"] = {**(s.get("params") or {}), "path": str(tmp / "live.mcap")}
+
+        graph = _graph_yaml(CONFIG / "live.yaml", mutate, tmp / "live_bench.yaml")
+        spec = load_graph(graph)
+        from roadstream.io.zenoh_session import SharedSession
+
+        provider = SharedSession(spec.zenoh)
+        rel_mono: list[int] = []
+        rel_t: list[int] = []
+
+        class TimedRuntime(Runtime):
+            def _release(self, sid: str, out: dict) -> None:  # noqa: ANN001
+                b = out.get("suspension")
+                if b is not None and len(b):
+                    rel_mono.append(time.monotonic_ns())
+                    rel_t.append(int(b.t_ns[-1]))
+                super()._release(sid, out)
+
+        rt = TimedRuntime(compile_graph(spec), zenoh_provider=provider)
+        sink_log: dict[str, list[tuple[np.ndarray, int, int]]] = {"publish": [], "record": []}
+        recv: list[tuple[int, int]] = []
+        sub_sess = None
+        try:
+            rt.open()
+            for sid, st in rt.stages.items():
+                plugin = rt.plan.stages[sid].spec.plugin
+                key = "publish" if plugin == "zenoh_sink" else "record" if plugin == "mcap_sink" else None
+                if key is None:
+                    continue
+
+                def wrap(orig: Callable, log: list) -> Callable:
+                    def proc(inputs: Any) -> Any:
+                        trig = len(rel_mono) - 1
+                        res = orig(inputs)
+                        done = time.monotonic_ns()
+                        b = inputs.get("estimate")
+                        if b is not None and len(b):
+                            log.append((np.asarray(b.t_ns).copy(), trig, done))
+                        return res
+                    return proc
+
+                st.process = wrap(st.process, sink_log[key])
+            from roadstream.core.graph import ZenohSettings
+            from roadstream.io.zenoh_session import open_session
+
+            sub_sess = open_session(ZenohSettings(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",)))
+
+            def cb(sample: Any) -> None:
+                now = time.monotonic_ns()
+                try:
+                    recv.append((now, int(bytes(sample.attachment.to_bytes()).decode())))
+                except Exception:  # noqa: BLE001
+                    pass
+
+            sub = sub_sess.declare_subscriber(f"roadstream/@v1/vehicle/{spec.vehicle_id}/estimate/road", cb)
+            time.sleep(0.5)
+            summary = rt.run(dur)
+            time.sleep(0.2)
+            sub.undeclare()
+        finally:
+            if sub_sess is not None:
+                sub_sess.close()
+            provider.close()
+        if not summary.ok:
+            raise RuntimeError(f"live graph failed: {summary.errors}")
+    trig_of: dict[int, tuple[int, int]] = {}
+    for ts, trig, done in sink_log["publish"]:
+        for t in ts.tolist():
+            trig_of[t] = (trig, done)
+    z_proc, z_age, lateness = [], [], []
+    warm = 100  # the first second (numba loads, Zenoh routes) is left out
+    for now, t in recv:
+        tr = trig_of.get(t)
+        i_own = bisect.bisect_left(rel_t, t)
+        if tr is None or tr[0] < warm or i_own >= len(rel_t):
+            continue
+        z_proc.append((now - rel_mono[tr[0]]) / 1e6)
+        z_age.append((now - rel_mono[i_own]) / 1e6)
+    m_proc = [(done - rel_mono[trig]) / 1e6 for ts, trig, done in sink_log["record"] if trig >= warm]
+    clock = rt.clock
+    if getattr(clock, "_t0", None) is not None:
+        w0, t0, sp = clock._wall0, clock._t0, getattr(clock, "speed", 1.0)
+        lateness = [(m - (w0 + (t - t0) / sp)) / 1e6 for m, t in zip(rel_mono[warm:], rel_t[warm:])]
+    floor = _zenoh_floor(300 if quick else 2000) / 1000.0
+    n_rel = len(rel_mono)
+    r.notes.append(
+        f"{dur:.0f} s of config/live.yaml at 100 Hz, realtime clock (10 ms batches: one sample each), Zenoh peer "
+        f"on tcp/127.0.0.1:{port} with scouting off, a subscriber session in the same process connected to it, "
+        f"control/status services off. {n_rel} batches released, {len(recv)} /estimate/road messages received, "
+        f"the first {warm} batches (1 s) left out. All times from time.monotonic_ns in one process.")
+    r.notes.append(
+        "Definitions. *release*: the runtime hands the source's batch to the graph (the instant a sample "
+        "'arrives' in a live system). *input -> Zenoh*: from the release of the newest input whose tick "
+        "produced the estimate to its receipt by the subscriber (software latency: the runtime tick, every "
+        "stage, JSON encode, Zenoh). *sample age on Zenoh*: from the release of the estimate's own sample to "
+        "its receipt; it adds the estimator's alignment hold (pasckf measurement_delay = 1 sample: the estimate "
+        "of sample k needs sample k+1, so >= 10 ms by design). *input -> MCAP sink*: release to the sink's "
+        "write call returning (into the chunk buffer; the file write is at chunk flush).")
+    ok = len(z_proc) > 10
+    if ok:
+        r.add("input -> Zenoh p50", _pct(z_proc, 50), "ms", "bare Zenoh put->callback p50",
+              _pct(z_proc, 50) / _pct(floor, 50), "pipeline / bare Zenoh")
+        r.add("input -> Zenoh p99", _pct(z_proc, 99), "ms", "bare Zenoh put->callback p99",
+              _pct(z_proc, 99) / _pct(floor, 99), "pipeline / bare Zenoh")
+        r.add("sample age on Zenoh p50", _pct(z_age, 50), "ms", "sample period 10 ms", _pct(z_age, 50) / 10.0,
+              "age / sample period")
+        r.add("sample age on Zenoh p99", _pct(z_age, 99), "ms", "sample period 10 ms", _pct(z_age, 99) / 10.0,
+              "age / sample period")
+    else:
+        r.notes.append(f"too few estimates matched on Zenoh ({len(z_proc)}): no Zenoh latency figure")
+    if m_proc:
+        r.add("input -> MCAP sink p50", _pct(m_proc, 50), "ms", "input -> Zenoh p50",
+              _pct(m_proc, 50) / _pct(z_proc, 50) if ok else None, "MCAP / Zenoh")
+        r.add("input -> MCAP sink p99", _pct(m_proc, 99), "ms", "input -> Zenoh p99",
+              _pct(m_proc, 99) / _pct(z_proc, 99) if ok else None, "MCAP / Zenoh")
+    r.add("bare Zenoh one-way p50", _pct(floor, 50), "ms", "itself")
+    r.add("bare Zenoh one-way p99", _pct(floor, 99), "ms", "itself")
+    if lateness:
+        r.add("source release lateness p99 (release - due)", _pct(lateness, 99), "ms", "sample period 10 ms",
+              _pct(lateness, 99) / 10.0, "lateness / period")
+    p99 = _pct(z_proc, 99) if ok else math.nan
+    r.targets.append(Target("live latency p99, sample in -> Zenoh out", "<= 5 ms",
+                            f"{p99:.2f} ms (input -> Zenoh); sample age p99 {_pct(z_age, 99) if ok else math.nan:.1f} ms",
+                            None if not ok else p99 <= 5.0))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 5. fleet mode
+# ------------------------------------------------------------------------------------------
+
+
+def _batched_adapter(p: Any, n_veh: int) -> tuple[Callable | None, str]:
+    """A tick function ``step(k_rows) -> None`` over sckf_run_batched, or (None, why not)."""
+    try:
+        import importlib
+
+        mod = importlib.import_module("roadstream.kernels.sckf_batched")
+    except Exception as exc:  # noqa: BLE001
+        return None, f"roadstream.kernels.sckf_batched not available yet ({type(exc).__name__}: {exc})"
+    fn = getattr(mod, "sckf_run_batched", None)
+    if fn is None:
+        return None, "roadstream.kernels.sckf_batched has no sckf_run_batched yet"
+    init = next((getattr(mod, n) for n in ("sckf_init_batched", "batched_init", "init_batched", "sckf_batched_init")
+                 if hasattr(mod, n)), None)
+    return ("module", mod, fn, init), "sckf_run_batched"  # type: ignore[return-value]
+
+
+def _try_batched(mod_info: Any, p: Any, t: np.ndarray, z: np.ndarray, v: np.ndarray, n_veh: int,
+                 ) -> Callable[[int], None] | None:
+    """Find a calling convention of sckf_run_batched that runs one tick (one sample per vehicle)."""
+    import inspect
+
+    _k, mod, fn, init = mod_info
+    from roadstream.kernels.sckf import sckf_init
+
+    L = t.shape[0]
+    idx0 = (np.arange(n_veh) * 37) % (L - 1000)
+
+    def cols(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        i = idx0 + k
+        return np.full(n_veh, t[k], np.int64), z[i], v[i]
+
+    cands: list[Any] = []
+    if init is not None:
+        for args in ((p, n_veh), (n_veh, p)):
+            try:
+                cands.append(init(*args))
+                break
+            except Exception:  # noqa: BLE001
+                pass
+    cands.append([sckf_init(p) for _ in range(n_veh)])
+    for st0 in cands:
+        for layout in ("TN", "NT"):
+            try:
+                tk, zk, vk = cols(0)
+                if layout == "TN":
+                    res = fn(st0, tk[None, :] if False else tk[:1].repeat(1), zk[None, :, :], vk[None, :], p)
+                else:
+                    res = fn(st0, np.broadcast_to(tk[:, None], (n_veh, 1)).copy(), zk[:, None, :], vk[:, None], p)
+                state = [res[0] if isinstance(res, tuple) else st0]
+
+                def step(k: int, layout: str = layout, state: list = state) -> None:
+                    tk, zk, vk = cols(k)
+                    if layout == "TN":
+                        out = fn(state[0], tk[:1], zk[None, :, :], vk[None, :], p)
+                    else:
+                        out = fn(state[0], np.broadcast_to(tk[:, None], (n_veh, 1)).copy(), zk[:, None, :],
+                                 vk[:, None], p)
+                    state[0] = out[0] if isinstance(out, tuple) else state[0]
+                step(1)
+                return step
+            except Exception:  # noqa: BLE001
+                continue
+    try:
+        _try_batched.last_sig = str(inspect.signature(fn))  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001
+        pass
+    return None
+
+
+def case_fleet(quick: bool) -> CaseResult:
+    from roadstream.kernels.sckf import sckf_init
+    from roadstream.kernels.sckf_numba import sckf_run
+
+    r = CaseResult("fleet", "Fleet mode (N vehicles in one process, 100 Hz each)")
+    p, how = _stage_params()
+    d = _drive(60.0)
+    t, z, v = _filter_inputs(d)
+    L = t.shape[0]
+    sckf_run(sckf_init(p), t[:5], z[:5], v[:5], p)
+    bulk = _median_time(lambda: sckf_run(sckf_init(p), t[:20000], z[:20000], v[:20000], p)) / 20000
+    info, why = _batched_adapter(p, 1)
+    r.notes.append(f"Filter: the pasckf stage's 5-state SckfParams ({how}). Each vehicle filters its own "
+                   "window of a simulated P2 drive; one tick = one new sample for every vehicle (10 ms at 100 "
+                   "Hz); the first tick is left out. Kernel only: no Zenoh ingest, decode or NARX (the "
+                   "issue's end-to-end fleet target includes Zenoh ingest).")
+    if (REPO / "tools" / "fleet_bench.py").exists():
+        r.notes.append("tools/fleet_bench.py exists: it is the end-to-end fleet benchmark (not run here).")
+    rate_best = 0.0
+    for n_veh in (1, 10, 100, 1000):
+        budget = 4_000 if quick else 60_000
+        n_ticks = int(max(4, min(200 if quick else 2000, budget // n_veh)))
+        step = None
+        if info is not None:
+            step = _try_batched(info, p, t, z, v, n_veh)
+            if step is None:
+                why = (f"sckf_run_batched present, but no known calling convention worked "
+                       f"(signature {getattr(_try_batched, 'last_sig', '?')})")
+        kind = "sckf_run_batched" if step is not None else "N x sckf_run"
+        if step is None:
+            states = [sckf_init(p) for _ in range(n_veh)]
+            idx0 = (np.arange(n_veh) * 37) % (L - n_ticks - 2)
+
+            def step(k: int) -> None:  # noqa: F811
+                for i in range(n_veh):
+                    j = int(idx0[i]) + k
+                    states[i], _ = sckf_run(states[i], t[j:j + 1], z[j:j + 1], v[j:j + 1], p)
+        ticks = []
+        for k in range(n_ticks + 1):
+            t0 = time.perf_counter()
+            step(k + 2)
+            ticks.append(time.perf_counter() - t0)
+        ticks = ticks[1:]
+        rate = n_veh * len(ticks) / sum(ticks)
+        rate_best = max(rate_best, rate)
+        p99 = _pct(ticks, 99) * 1e3
+        r.add(f"N={n_veh} ({kind}) throughput", rate, "vehicle-steps/s", "compiled single-vehicle bulk rate",
+              rate * bulk, "fleet / bulk")
+        r.add(f"N={n_veh} p99 tick", p99, "ms", "10 ms tick budget", p99 / 10.0,
+              f"p99 / 10 ms, {len(ticks)} ticks")
+    if info is None or "no known" in why:
+        r.notes.append(f"Batched kernel: {why}; measured with N separate sckf_run calls instead.")
+    r.notes.append(f"Reference: the compiled single-vehicle kernel in bulk does {1 / bulk:,.0f} steps/s.")
+    r.targets.append(Target("fleet throughput", ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
+                            f"{rate_best:,.0f} vehicle-steps/s (kernel only)", rate_best >= 100_000))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 6. memory
+# ------------------------------------------------------------------------------------------
+
+
+def _memory_child(graph: str) -> None:
+    """Runs in a subprocess: RSS before, during and after one graph run; prints JSON."""
+    import psutil
+
+    proc = psutil.Process()
+    rss0 = proc.memory_info().rss
+    from roadstream.core.graph import compile_graph, load_graph
+    from roadstream.core.runtime import Runtime
+
+    rt = Runtime(compile_graph(load_graph(graph)))
+    rt.open()
+    samples: list[tuple[float, int]] = []
+    stop = threading.Event()
+
+    def sampler() -> None:
+        while not stop.is_set():
+            samples.append((time.perf_counter(), proc.memory_info().rss))
+            stop.wait(0.1)
+
+    rss_start = proc.memory_info().rss
+    th = threading.Thread(target=sampler, daemon=True)
+    t0 = time.perf_counter()
+    th.start()
+    summary = rt.run()
+    t1 = time.perf_counter()
+    stop.set()
+    th.join()
+    rss_end = proc.memory_info().rss
+    half = [s for s in samples if s[0] >= t0 + 0.5 * (t1 - t0)]
+    slope = math.nan
+    if len(half) > 5:
+        x = np.array([s[0] for s in half])
+        y = np.array([s[1] for s in half], float)
+        slope = float(np.polyfit(x - x[0], y, 1)[0])  # bytes per wall second
+    print(json.dumps({"rss_import": rss0, "rss_start": rss_start, "rss_end": rss_end,
+                      "rss_peak": max([s[1] for s in samples] + [rss_end]), "wall_s": t1 - t0,
+                      "stream_s": summary.stream_s, "slope_b_per_s": slope, "ok": summary.ok}))
+
+
+def case_memory(quick: bool) -> CaseResult:
+    from roadstream.io.drive_mcap import write_drive
+
+    r = CaseResult("memory", "Memory (RSS over a replay)")
+    dur = 600.0 if quick else 3600.0
+    with tempfile.TemporaryDirectory(prefix="rs-bench-mem-") as td:
+        tmp = Path(td)
+        in_path = tmp / "drive.mcap"
+        if _plugin_error("mcap_source") is None:
+            write_drive(_drive(dur), in_path)
+        graph, how = _replay_graph(in_path, tmp / "out.mcap", tmp, dur)
+        cp = subprocess.run([sys.executable, "-c", f"from roadstream.bench import _memory_child; "
+                             f"_memory_child({str(graph)!r})"], capture_output=True, text=True, timeout=3000,
+                            cwd=str(REPO))
+        if cp.returncode != 0:
+            raise RuntimeError(f"memory child failed: {cp.stderr.strip().splitlines()[-1:]}")
+        m = json.loads(cp.stdout.strip().splitlines()[-1])
+    mb = 1 / (1024 * 1024)
+    growth = (m["rss_end"] - m["rss_start"]) * mb
+    per_h = growth * 3600.0 / max(m["stream_s"], 1e-9)
+    r.notes.append(f"Graph: {how}. {dur / 60:.0f} min drive ({m['stream_s']:.0f} s of stream) replayed in a "
+                   f"fresh subprocess in {m['wall_s']:.1f} s; RSS sampled every 0.1 s (psutil). Start = after "
+                   "the graph opened (imports, numba, source ready), end = after the run (stages flushed, "
+                   "closed).")
+    r.add("RSS after imports", m["rss_import"] * mb, "MB", "")
+    r.add("RSS at start of run", m["rss_start"] * mb, "MB", "RSS after imports", m["rss_start"] / m["rss_import"],
+          "start / imports")
+    r.add("RSS at end of run", m["rss_end"] * mb, "MB", "RSS at start", m["rss_end"] / m["rss_start"], "end / start")
+    r.add("RSS peak", m["rss_peak"] * mb, "MB", "RSS at start", m["rss_peak"] / m["rss_start"], "peak / start")
+    r.add("RSS growth over the run", growth, "MB", f"{m['stream_s'] / 60:.0f} min of stream")
+    r.add("RSS growth per hour of stream", per_h, "MB/h", "extrapolated linearly" if dur < 3600 else "measured")
+    if math.isfinite(m["slope_b_per_s"]):
+        r.add("RSS slope, second half of run", m["slope_b_per_s"] * mb * m["wall_s"] / max(m["stream_s"], 1) * 3600,
+              "MB/h of stream", "linear fit")
+    r.targets.append(Target("RSS growth over a 1 h replay", "<= 10 MB",
+                            f"{per_h:.1f} MB/h" + (" (from 10 min, extrapolated)" if dur < 3600 else ""),
+                            per_h <= 10.0))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# 7. start-up
+# ------------------------------------------------------------------------------------------
+
+
+def _first_estimate_s(graph: Path, env: dict[str, str], sub_sess: Any, vehicle_id: str, timeout: float = 60.0
+                      ) -> float:
+    got = threading.Event()
+    stamp: list[float] = []
+
+    def cb(sample: Any) -> None:
+        if not stamp:
+            stamp.append(time.perf_counter())
+            got.set()
+
+    sub = sub_sess.declare_subscriber(f"roadstream/@v1/vehicle/{vehicle_id}/estimate/**", cb)
+    try:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "roadstream", "run", str(graph), "--duration", "30"],
+                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=str(REPO))
+        try:
+            ok = got.wait(timeout)
+            if not ok:
+                raise RuntimeError(f"no estimate within {timeout} s")
+            return stamp[0] - t0
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+    finally:
+        sub.undeclare()
+
+
+def case_startup(quick: bool) -> CaseResult:
+    from roadstream.core.graph import ZenohSettings
+    from roadstream.io.zenoh_session import open_session
+
+    r = CaseResult("startup", "Start-up (roadstream run -> first estimate)")
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="rs-bench-start-") as td:
+        tmp = Path(td)
+        vid = "bench-start"
+
+        def mutate(data: dict) -> None:
+            data["vehicle"]["id"] = vid
+            data["zenoh"] = {**data.get("zenoh", {}), "listen": [], "connect": [f"tcp/127.0.0.1:{port}"],
+                             "scouting_multicast": False, "control": False}
+            for s in data["stages"]:
+                if s["plugin"] == "mcap_sink":
+                    s["params"] = {**(s.get("params") or {}), "path": str(tmp / "start.mcap")}
+
+        graph = _graph_yaml(CONFIG / "live.yaml", mutate, tmp / "start.yaml")
+        sess = open_session(ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), connect=()))
+        try:
+            cache = tmp / "numba_cache"
+            cache.mkdir()
+            env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONDONTWRITEBYTECODE": "0"}
+            env.pop("ROADSTREAM_DEBUG", None)
+            cold = _first_estimate_s(graph, env, sess, vid)
+            warm = [_first_estimate_s(graph, env, sess, vid) for _ in range(1 if quick else 3)]
+        finally:
+            sess.close()
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import numpy, scipy.signal, numba, zenoh, mcap, yaml, jsonschema"],
+                       check=True, cwd=str(REPO))
+        t_imp = time.perf_counter() - t0
+    w = statistics.median(warm)
+    r.notes.append("Subprocess `python -m roadstream run <config/live.yaml with its Zenoh peer connected to this "
+                   "process's listener>` (realtime clock); the clock stops at the first "
+                   "roadstream/@v1/vehicle/<id>/estimate/** sample received here. Cold: NUMBA_CACHE_DIR an empty "
+                   "temp dir; warm: the same dir again (filled by the cold run)"
+                   + ("" if quick else ", median of 3") + ". Reference: a subprocess that only imports numpy, "
+                   "scipy.signal, numba, zenoh, mcap, yaml, jsonschema.")
+    r.add("first estimate, cold numba cache", cold, "s", "import-only subprocess", cold / t_imp, "cold / imports")
+    r.add("first estimate, warm numba cache", w, "s", "import-only subprocess", w / t_imp, "warm / imports")
+    r.add("import-only subprocess", t_imp, "s", "itself")
+    r.targets.append(Target("first estimate, warm", "<= 5 s", f"{w:.2f} s (cold {cold:.2f} s)", w <= 5.0))
+    return r
+
+
+# ------------------------------------------------------------------------------------------
+# driver, table, markdown
+# ------------------------------------------------------------------------------------------
+
+CASES: dict[str, Callable[[bool], CaseResult]] = {
+    "filter": case_filter,
+    "narx": case_narx,
+    "replay": case_replay,
+    "live": case_live,
+    "fleet": case_fleet,
+    "memory": case_memory,
+    "startup": case_startup,
+}
+
+_MISSING_HINTS = ("No module named", "not available", "cannot import")
+
+
+def run_cases(names: Sequence[str], quick: bool, echo: Callable[[str], None] = print) -> list[CaseResult]:
+    results = []
+    for name in names:
+        echo(f"bench: {name}{' (quick)' if quick else ''} ...")
+        t0 = time.perf_counter()
+        try:
+            res = CASES[name](quick)
+        except Exception as exc:  # noqa: BLE001 - one broken case never stops the others
+            text = f"{type(exc).__name__}: {exc}"
+            status = "unavailable" if any(h in text for h in _MISSING_HINTS) or isinstance(exc, ImportError) \
+                else "error"
+            res = CaseResult(name, name, status=status, reason=text)
+        res.wall_s = time.perf_counter() - t0
+        echo(f"bench: {name} {res.status} in {res.wall_s:.1f} s" + (f" ({res.reason})" if res.reason else ""))
+        results.append(res)
+    return results
+
+
+def _fmt(x: float | None) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    ax = abs(x)
+    if ax >= 10000:
+        return f"{x:,.0f}"
+    if ax >= 100:
+        return f"{x:.0f}"
+    if ax >= 10:
+        return f"{x:.1f}"
+    if ax >= 0.1:
+        return f"{x:.2f}"
+    return f"{x:.3g}"
+
+
+def machine_info() -> dict[str, str]:
+    info: dict[str, str] = {}
+    cpu = platform.processor() or ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    info["CPU"] = cpu or "unknown"
+    try:
+        import psutil
+
+        info["cores"] = (f"{len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()} "
+                         f"usable ({psutil.cpu_count(logical=False)} physical, {psutil.cpu_count()} logical)")
+        info["RAM"] = f"{psutil.virtual_memory().total / 2**30:.1f} GiB"
+    except Exception:  # noqa: BLE001
+        info["cores"] = str(os.cpu_count())
+    info["OS"] = platform.platform()
+    info["Python"] = platform.python_version()
+    for mod in ("numpy", "numba", "scipy", "mcap", "zenoh", "filterpy"):
+        try:
+            from importlib.metadata import version
+
+            info[mod] = version({"zenoh": "eclipse-zenoh"}.get(mod, mod))
+        except Exception:  # noqa: BLE001
+            info[mod] = "not installed"
+    return info
+
+
+def table_text(results: Sequence[CaseResult]) -> str:
+    rows = [("case", "figure", "value", "unit", "vs (same run)", "ratio")]
+    for res in results:
+        if res.status != "ok":
+            rows.append((res.case, "not available yet" if res.status == "unavailable" else "ERROR", "-", "-",
+                         res.reason[:70], "-"))
+            continue
+        for r in res.rows:
+            rows.append((res.case, r.name, _fmt(r.value), r.unit, r.ref,
+                         "" if r.ratio is None else f"{_fmt(r.ratio)} ({r.ratio_text})"))
+    widths = [min(max(len(str(row[i])) for row in rows), 60) for i in range(len(rows[0]))]
+    lines = []
+    for j, row in enumerate(rows):
+        lines.append("  ".join(str(c)[:60].ljust(widths[i]) for i, c in enumerate(row)))
+        if j == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def targets_of(results: Sequence[CaseResult]) -> list[Target]:
+    order = [("filter", "filter step"), ("filter", "filter vs filterpy UKF"), ("narx", "NARX step"),
+             ("replay", "replay real-time factor"), ("replay", "replay vs bare I/O loop"),
+             ("live", "live latency p99, sample in -> Zenoh out"), ("fleet", "fleet throughput"),
+             ("memory", "RSS growth over a 1 h replay"), ("startup", "first estimate, warm")]
+    targets_default = {"filter step": "<= 2 us/step", "filter vs filterpy UKF": ">= 150x",
+                       "NARX step": "<= 0.5 us/sample", "replay real-time factor": ">= 500x",
+                       "replay vs bare I/O loop": "<= 1.5x",
+                       "live latency p99, sample in -> Zenoh out": "<= 5 ms",
+                       "fleet throughput": ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
+                       "RSS growth over a 1 h replay": "<= 10 MB", "first estimate, warm": "<= 5 s"}
+    by = {res.case: res for res in results}
+    out = []
+    for case, what in order:
+        res = by.get(case)
+        t = next((t for t in res.targets if t.what == what), None) if res is not None else None
+        if t is None:
+            why = "not run" if res is None else (res.reason or res.status)
+            t = Target(what, targets_default[what], f"not measured ({why[:80]})", None)
+        out.append(t)
+    return out
+
+
+def _status(t: Target) -> str:
+    return "-" if t.met is None else ("met" if t.met else "MISSED")
+
+
+def markdown(results: Sequence[CaseResult], command: str, quick: bool, total_s: float) -> str:
+    m = machine_info()
+    L = ["# Benchmarks", "",
+         "<!-- Written by tools/bench.py (roadstream bench); do not edit by hand: rerun the tool. -->", "",
+         f"Command: `{command}`{' (quick mode: small inputs, short runs)' if quick else ''}; "
+         f"written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {total_s:.0f} s.", "",
+         "Every figure is a rate or a ratio against a reference measured in the same run "
+         "(EVALUATION.md section 5); absolute times are only meaningful next to their reference.", "",
+         "## Machine", "", "| | |", "|---|---|"]
+    L += [f"| {k} | {v} |" for k, v in m.items()]
+    L += ["", "## Targets (issue 6) and where we stand", "", "| what | target | measured | status |",
+          "|---|---|---|---|"]
+    L += [f"| {t.what} | {t.target} | {t.measured} | {_status(t)} |" for t in targets_of(results)]
+    L += ["", "## Figures", ""]
+    for res in results:
+        L.append(f"### {res.title} (`--case {res.case}`, {res.wall_s:.1f} s)")
+        L.append("")
+        if res.status != "ok":
+            L.append(("**Not available yet**: " if res.status == "unavailable" else "**Error**: ") + res.reason)
+            L.append("")
+            continue
+        L += ["| figure | value | unit | reference (same run) | ratio |", "|---|---:|---|---|---|"]
+        for r in res.rows:
+            L.append(f"| {r.name} | {_fmt(r.value)} | {r.unit} | {r.ref} | "
+                     f"{'' if r.ratio is None else _fmt(r.ratio) + ' (' + r.ratio_text + ')'} |")
+        L.append("")
+        for n in res.notes:
+            L += [f"- {n}"]
+        if res.notes:
+            L.append("")
+        if res.extra_md:
+            L += res.extra_md + [""]
+    payload = {"command": command, "quick": quick, "machine": m,
+               "cases": {res.case: {"status": res.status, "reason": res.reason, "wall_s": res.wall_s,
+                                    "figures": res.figures()} for res in results}}
+    L += [f"<!-- bench-json {json.dumps(payload, default=float, allow_nan=True)} -->", ""]
+    return "\n".join(L)
+
+
+def read_json(md_text: str) -> dict[str, Any]:
+    """The machine-readable figures embedded in a BENCHMARKS.md written by this tool."""
+    start = md_text.index("<!-- bench-json ") + len("<!-- bench-json ")
+    return json.loads(md_text[start:md_text.index(" -->", start)])
+
+
+def build_parser(prog: str = "tools/bench.py") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="roadstream speed benchmarks (issue 6)")
+    add_arguments(ap)
+    return ap
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The bench options (shared by tools/bench.py and the ``roadstream bench`` subparser)."""
+    ap.add_argument("--quick", action="store_true", help="small inputs: every case in a few seconds")
+    ap.add_argument("--case", action="append", choices=list(CASES), metavar="NAME",
+                    help=f"run only this case (repeatable): {', '.join(CASES)}")
+    ap.add_argument("--out", default=str(DEFAULT_OUT), help="markdown report (default docs/BENCHMARKS.md)")
+    ap.add_argument("--no-write", action="store_true", help="print the table only")
+
+
+def run_from_args(args: argparse.Namespace, command: str) -> int:
+    names = args.case or list(CASES)
+    t0 = time.perf_counter()
+    results = run_cases(names, args.quick, echo=lambda s: print(s, file=sys.stderr, flush=True))
+    total = time.perf_counter() - t0
+    print(table_text(results))
+    print()
+    for t in targets_of([r for r in results]):
+        print(f"target  {t.what:<42} {t.target:<24} {t.measured:<48} {_status(t)}")
+    if not args.no_write:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(markdown(results, command, args.quick, total))
+        print(f"\nwrote {out}", file=sys.stderr)
+    return 1 if any(r.status == "error" for r in results) else 0
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "tools/bench.py") -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(prog).parse_args(argv)
+    return run_from_args(args, " ".join(["python", prog] + argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
