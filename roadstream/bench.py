@@ -163,7 +163,8 @@ def case_filter(quick: bool) -> CaseResult:
 
     r = CaseResult("filter", "Filter kernel (SCKF step)")
     n_c = 20_000
-    n_py = 1_000 if quick else 20_000
+    n_py = 500 if quick else 20_000
+    n_ukf = 300 if quick else 20_000
     d = _drive(n_c / 100.0 + 1.0)
     t, z, v = _filter_inputs(d)
     t, z, v = t[:n_c], z[:n_c], v[:n_c]
@@ -172,7 +173,7 @@ def case_filter(quick: bool) -> CaseResult:
                    f"(estimate_bias={p.estimate_bias}, lag={p.lag}), sigma_acc={p.sigma_acc}; the stage's "
                    "default bias handling is 'highpass', so its default filter *is* this 5-state one.")
     r.notes.append(f"Data: simulated P2 drive (seed 1); compiled over {n_c} steps, numpy and filterpy over "
-                   f"the first {n_py} steps of the same data; median of 3 repeats each.")
+                   f"the first {n_py} (numpy) / {n_ukf} (filterpy) steps of the same data; median of 3 repeats each.")
     s0 = sckf_init(p)
     sckf_run(s0, t[:5], z[:5], v[:5], p)  # compile / load the cache
     out_c: dict[str, Any] = {}
@@ -197,7 +198,7 @@ def case_filter(quick: bool) -> CaseResult:
         veh = p.vehicle
         gq = p.gq_nominal
         Qs = []
-        for k in range(n_py):
+        for k in range(n_ukf):
             SQ = _sq_total(p, float(min(abs(v[k]), p.v_max)), gq)
             Qs.append(SQ @ SQ.T)
         S0 = np.asarray(s0.S)
@@ -208,7 +209,7 @@ def case_filter(quick: bool) -> CaseResult:
         def hx(x: np.ndarray) -> np.ndarray:
             return h_numpy(veh, x.reshape(-1, 1), False)[:, 0]
 
-        xs = np.zeros((n_py, p.nx))
+        xs = np.zeros((n_ukf, p.nx))
 
         def ukf_run() -> None:
             pts = MerweScaledSigmaPoints(p.nx, alpha=1.0, beta=0.0, kappa=0.0)
@@ -216,17 +217,17 @@ def case_filter(quick: bool) -> CaseResult:
             ukf.x = np.array(s0.x, float)
             ukf.P = S0 @ S0.T
             ukf.R = p.R
-            for k in range(n_py):
+            for k in range(n_ukf):
                 if k:
                     ukf.Q = Qs[k]
                     ukf.predict(v=float(v[k]))
                 ukf.update(z[k])
                 xs[k] = ukf.x
 
-        t_u = _median_time(ukf_run) / n_py
+        t_u = _median_time(ukf_run) / n_ukf
         r.add("filterpy UKF, alpha 1 beta 0 kappa 0 (5 states)", t_u * 1e6, "us/step", "compiled SCKF",
               t_u / t_c, "UKF / compiled")
-        diff_u = float(np.max(np.abs(xs[:, 4] - out_c["o"].x[:n_py, 4])))
+        diff_u = float(np.max(np.abs(xs[:, 4] - out_c["o"].x[:n_ukf, 4])))
         r.add("agreement |zr UKF - zr compiled| max", diff_u * 1e3, "mm", "same data")
     except Exception as exc:  # noqa: BLE001
         r.notes.append(f"filterpy UKF not measured: {type(exc).__name__}: {exc}")
@@ -365,16 +366,32 @@ def _graph_yaml(base: Path, mutate: Callable[[dict], None], dest: Path) -> Path:
     return dest
 
 
+_RECORDING_PLUGINS = ("recording", "mcap_source", "can_source", "csv_source")
+
+
+def _recording_error() -> str | None:
+    """None when a recording (MCAP replay) source plugin imports, else why not."""
+    errs = []
+    for name in ("recording", "mcap_source"):
+        e = _plugin_error(name)
+        if e is None:
+            return None
+        errs.append(f"{name}: {e}")
+    return "; ".join(errs)
+
+
 def _replay_graph(in_path: Path, out_path: Path, tmp: Path, duration_s: float) -> tuple[Path, str]:
-    """The replay graph: config/replay.yaml with its paths set, or (mcap_source missing) the same chain
-    from the synthetic source of the same drive, fast clock."""
-    err = _plugin_error("mcap_source")
+    """The replay graph as ``roadstream replay`` builds it (config/replay.yaml, the recording source's and
+    the mcap sink's paths set), or, while no recording source imports, the same chain fed by the
+    synthetic source with the same drive, fast clock."""
+    err = _recording_error()
 
     def mutate(data: dict) -> None:
         data["clock"] = "fast"
         for s in data["stages"]:
-            if s["plugin"] == "mcap_source":
+            if s["plugin"] in _RECORDING_PLUGINS:
                 if err is None:
+                    s["plugin"] = "recording" if _plugin_error("recording") is None else "mcap_source"
                     s["params"] = {**(s.get("params") or {}), "path": str(in_path)}
                 else:
                     s["plugin"] = "synthetic"
@@ -383,8 +400,9 @@ def _replay_graph(in_path: Path, out_path: Path, tmp: Path, duration_s: float) -
                 s["params"] = {**(s.get("params") or {}), "path": str(out_path)}
 
     g = _graph_yaml(CONFIG / "replay.yaml", mutate, tmp / "replay_bench.yaml")
-    how = ("config/replay.yaml (mcap_source -> ... -> mcap_sink)" if err is None else
-           f"FALLBACK: mcap_source not available yet ({err}); the config/replay.yaml chain fed by the synthetic "
+    how = ("config/replay.yaml as `roadstream replay` runs it (recording source -> resampler -> narx -> pasckf "
+           "-> arbiter -> segments -> mcap_sink), fast clock" if err is None else
+           f"FALLBACK: no MCAP replay source yet ({err}); the config/replay.yaml chain fed by the synthetic "
            "source (the same P2 drive, simulated at open, not timed), fast clock")
     return g, how
 
@@ -884,7 +902,7 @@ def case_memory(quick: bool) -> CaseResult:
     with tempfile.TemporaryDirectory(prefix="rs-bench-mem-") as td:
         tmp = Path(td)
         in_path = tmp / "drive.mcap"
-        if _plugin_error("mcap_source") is None:
+        if _recording_error() is None:
             write_drive(_drive(dur), in_path)
         graph, how = _replay_graph(in_path, tmp / "out.mcap", tmp, dur)
         cp = subprocess.run([sys.executable, "-c", f"from roadstream.bench import _memory_child; "

@@ -48,9 +48,11 @@ def test_standin_chunked_equals_one_pass_and_error_depends_on_distance_only():
     parts = []
     n = len(ex["in"])
     for a, b in [(0, 7), (7, 150), (150, n)]:
-        out = s.process({"in": ex["in"].slice(a, b), "truth": ex["truth"].slice(a, b)})
+        tb = b if b < n else len(ex["truth"])
+        out = s.process({"in": ex["in"].slice(a, b), "truth": ex["truth"].slice(a, tb)})
         parts += [out["out"]] if out else []
-    parts += [s.flush()["out"]] if s.flush() else []
+    tail = s.flush()
+    parts += [tail["out"]] if tail else []
     joined = Batch.concat(parts)
     assert joined.equals(whole)
     err = whole["elevation"] - np.interp(whole.t_ns, ex["truth"].t_ns, ex["truth"]["elevation"])
