@@ -101,7 +101,7 @@ class ZenohLinkOut(Stage):
 
     def _wait_matching(self, want: bool, timeout_s: float) -> bool:
         deadline = self.monotonic() + timeout_s
-        while bool(self._pub.matching_status) != want:
+        while self._pub.matching_status.matching != want:
             if self.monotonic() >= deadline:
                 return False
             time.sleep(0.005)

@@ -163,7 +163,7 @@ class ZenohSink(Stage):
             wait = self.params.wait_for_subscriber_s
             if wait > 0:
                 deadline = self.monotonic() + wait
-                while not pub.matching_status and self.monotonic() < deadline:
+                while not pub.matching_status.matching and self.monotonic() < deadline:
                     time.sleep(0.005)
         return pub
 

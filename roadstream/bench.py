@@ -104,6 +104,14 @@ class CaseResult:
         return out
 
 
+_MODE = {"quick": False, "tiny": False}
+
+
+def _pick(full: Any, quick: Any, tiny: Any) -> Any:
+    """The size of a case for the current mode (``--tiny``: smoke-test sizes, figures not meaningful)."""
+    return tiny if _MODE["tiny"] else quick if _MODE["quick"] else full
+
+
 def _median_time(fn: Callable[[], Any], repeats: int = 3) -> float:
     ts = []
     for _ in range(repeats):
@@ -163,8 +171,8 @@ def case_filter(quick: bool) -> CaseResult:
 
     r = CaseResult("filter", "Filter kernel (SCKF step)")
     n_c = 20_000
-    n_py = 500 if quick else 20_000
-    n_ukf = 300 if quick else 20_000
+    n_py = _pick(20_000, 500, 100)
+    n_ukf = _pick(20_000, 300, 60)
     d = _drive(n_c / 100.0 + 1.0)
     t, z, v = _filter_inputs(d)
     t, z, v = t[:n_c], z[:n_c], v[:n_c]
@@ -303,7 +311,7 @@ def case_narx(quick: bool) -> CaseResult:
     from roadstream.kernels.narx import load_model, narx_init_state, narx_run
 
     r = CaseResult("narx", "NARX step")
-    n = 200_000 if quick else 2_000_000
+    n = _pick(2_000_000, 200_000, 50_000)
     rng = np.random.default_rng(0)
     a = rng.normal(0, 0.5, n)
     u = rng.normal(0, 3.0, n)
@@ -493,7 +501,7 @@ def case_replay(quick: bool) -> CaseResult:
     from roadstream.io.drive_mcap import write_drive
 
     r = CaseResult("replay", "Replay end to end (MCAP in -> MCAP out)")
-    dur = 300.0 if quick else 3600.0
+    dur = _pick(3600.0, 300.0, 30.0)
     with tempfile.TemporaryDirectory(prefix="rs-bench-replay-") as td:
         tmp = Path(td)
         d = _drive(dur)
@@ -539,38 +547,30 @@ def case_replay(quick: bool) -> CaseResult:
 # ------------------------------------------------------------------------------------------
 
 
-def _zenoh_pair(port: int) -> tuple[Any, Any]:
-    """Two hermetic sessions: A listens on tcp/127.0.0.1:port, B connects to it; no scouting."""
+def _subscriber_child(port: int, key: str) -> None:
+    """Runs in a subprocess: subscribe to ``key`` and bench/ping, stamp each receipt with
+    CLOCK_MONOTONIC; print "ready", wait for stdin to close, print the receipts as JSON."""
     from roadstream.core.graph import ZenohSettings
     from roadstream.io.zenoh_session import open_session
 
-    a = open_session(ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), connect=()))
-    b = open_session(ZenohSettings(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",)))
-    return a, b
+    sess = open_session(ZenohSettings(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",)))
+    got: list[tuple[str, int, str]] = []
 
+    def cb(kind: str) -> Callable[[Any], None]:
+        def f(sample: Any) -> None:
+            now = time.monotonic_ns()
+            att = sample.attachment
+            got.append((kind, now, bytes(att.to_bytes()).decode() if att is not None else "0"))
+        return f
 
-def _zenoh_floor(n: int) -> np.ndarray:
-    """One-way latency (us) of small puts between two sessions in this process, 1 ms apart."""
-    a, b = _zenoh_pair(_free_port())
-    lat: list[float] = []
-    try:
-        def cb(sample: Any) -> None:
-            lat.append((time.monotonic_ns() - int(bytes(sample.attachment.to_bytes()).decode())) / 1000.0)
-
-        sub = b.declare_subscriber("bench/ping", cb)
-        pub = a.declare_publisher("bench/ping")
-        time.sleep(0.3)
-        payload = b'{"t_ns": 0, "elevation": 0.001, "sigma": 0.0001, "source": "pasckf"}'
-        for _ in range(n):
-            pub.put(payload, attachment=str(time.monotonic_ns()).encode())
-            time.sleep(0.001)
-        time.sleep(0.2)
+    subs = [sess.declare_subscriber(key, cb("est")), sess.declare_subscriber("bench/ping", cb("ping"))]
+    print("ready", flush=True)
+    sys.stdin.read()
+    time.sleep(0.2)
+    for sub in subs:
         sub.undeclare()
-        pub.undeclare()
-    finally:
-        b.close()
-        a.close()
-    return np.asarray(lat[10:] if len(lat) > 20 else lat)
+    sess.close()
+    print(json.dumps(got))
 
 
 def case_live(quick: bool) -> CaseResult:
@@ -578,7 +578,7 @@ def case_live(quick: bool) -> CaseResult:
     from roadstream.core.runtime import Runtime
 
     r = CaseResult("live", "Live latency (realtime clock, Zenoh out, MCAP sink)")
-    dur = 8.0 if quick else 60.0
+    dur = _pick(60.0, 8.0, 3.0)
     port = _free_port()
     with tempfile.TemporaryDirectory(prefix="rs-bench-live-") as td:
         tmp = Path(td)
@@ -612,7 +612,7 @@ def case_live(quick: bool) -> CaseResult:
         rt = TimedRuntime(compile_graph(spec), zenoh_provider=provider)
         sink_log: dict[str, list[tuple[np.ndarray, int, int]]] = {"publish": [], "record": []}
         recv: list[tuple[int, int]] = []
-        sub_sess = None
+        sub_proc: Any = None
         try:
             rt.open()
             for sid, st in rt.stages.items():
@@ -633,35 +633,54 @@ def case_live(quick: bool) -> CaseResult:
                     return proc
 
                 st.process = wrap(st.process, sink_log[key])
-            from roadstream.core.graph import ZenohSettings
-            from roadstream.io.zenoh_session import open_session
-
-            sub_sess = open_session(ZenohSettings(mode="peer", listen=(), connect=(f"tcp/127.0.0.1:{port}",)))
-
-            def cb(sample: Any) -> None:
-                now = time.monotonic_ns()
-                try:
-                    recv.append((now, int(bytes(sample.attachment.to_bytes()).decode())))
-                except Exception:  # noqa: BLE001
-                    pass
-
-            sub = sub_sess.declare_subscriber(f"roadstream/@v1/vehicle/{spec.vehicle_id}/estimate/road", cb)
+            key = f"roadstream/@v1/vehicle/{spec.vehicle_id}/estimate/road"
+            sub_proc = subprocess.Popen(
+                [sys.executable, "-c", f"from roadstream.bench import _subscriber_child; "
+                 f"_subscriber_child({port}, {key!r})"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True, cwd=str(REPO))
+            line = sub_proc.stdout.readline() if sub_proc.stdout else ""
+            if not line.startswith("ready"):
+                raise RuntimeError(f"subscriber process did not start: {line!r}")
             time.sleep(0.5)
+            # the bare reference on the same link: small puts from the runtime's own session, 1 ms apart
+            pub = provider().declare_publisher("bench/ping")
+            payload = b'{"t_ns": 0, "elevation": 0.001, "sigma": 0.0001, "source": "pasckf"}'
+            for _ in range(_pick(2000, 300, 100)):
+                pub.put(payload, attachment=str(time.monotonic_ns()).encode())
+                time.sleep(0.001)
+            pub.undeclare()
             summary = rt.run(dur)
-            time.sleep(0.2)
-            sub.undeclare()
+            time.sleep(0.3)
+            out_text, _err = sub_proc.communicate(timeout=30)
+            sub_proc = None
+            got = json.loads(out_text.strip().splitlines()[-1])
+            recv = [(int(now), int(t)) for kind, now, t in got if kind == "est"]
+            floor = np.array([(int(now) - int(t)) / 1e6 for kind, now, t in got if kind == "ping"][10:])
         finally:
-            if sub_sess is not None:
-                sub_sess.close()
+            if sub_proc is not None:
+                sub_proc.kill()
+                sub_proc.wait(5)
             provider.close()
         if not summary.ok:
             raise RuntimeError(f"live graph failed: {summary.errors}")
+    clock = rt.clock
+    late_all: list[float] = []
+    if getattr(clock, "_t0", None) is not None:
+        w0, t0, sp = clock._wall0, clock._t0, getattr(clock, "speed", 1.0)
+        late_all = [(m - (w0 + (t - t0) / sp)) / 1e6 for m, t in zip(rel_mono, rel_t)]
+    warm = 100  # at least the first second (numba loads, the Q table is built, Zenoh routes) is left out
+    while warm < len(late_all) and late_all[warm] > 10.0:
+        warm += 1  # ... and the catch-up after it: steady state starts when releases are on time again
+    caught_up = warm < len(late_all) - 50
+    if not caught_up:
+        warm = min(100, len(late_all) // 2)  # never on time again: measure everything after the first second
+    stall = max(late_all[:warm]) if late_all[:warm] else math.nan
+    lateness = late_all[warm:]
     trig_of: dict[int, tuple[int, int]] = {}
     for ts, trig, done in sink_log["publish"]:
         for t in ts.tolist():
             trig_of[t] = (trig, done)
-    z_proc, z_age, lateness = [], [], []
-    warm = 100  # the first second (numba loads, Zenoh routes) is left out
+    z_proc, z_age = [], []
     for now, t in recv:
         tr = trig_of.get(t)
         i_own = bisect.bisect_left(rel_t, t)
@@ -670,17 +689,18 @@ def case_live(quick: bool) -> CaseResult:
         z_proc.append((now - rel_mono[tr[0]]) / 1e6)
         z_age.append((now - rel_mono[i_own]) / 1e6)
     m_proc = [(done - rel_mono[trig]) / 1e6 for ts, trig, done in sink_log["record"] if trig >= warm]
-    clock = rt.clock
-    if getattr(clock, "_t0", None) is not None:
-        w0, t0, sp = clock._wall0, clock._t0, getattr(clock, "speed", 1.0)
-        lateness = [(m - (w0 + (t - t0) / sp)) / 1e6 for m, t in zip(rel_mono[warm:], rel_t[warm:])]
-    floor = _zenoh_floor(300 if quick else 2000) / 1000.0
+    put_done = [(done - rel_mono[trig]) / 1e6 for ts, trig, done in sink_log["publish"] if trig >= warm]
+    done_of = {t: done for ts, trig, done in sink_log["publish"] for t in ts.tolist()}
+    wire = [(now - done_of[t]) / 1e6 for now, t in recv if t in done_of and trig_of[t][0] >= warm]
     n_rel = len(rel_mono)
     r.notes.append(
         f"{dur:.0f} s of config/live.yaml at 100 Hz, realtime clock (10 ms batches: one sample each), Zenoh peer "
-        f"on tcp/127.0.0.1:{port} with scouting off, a subscriber session in the same process connected to it, "
-        f"control/status services off. {n_rel} batches released, {len(recv)} /estimate/road messages received, "
-        f"the first {warm} batches (1 s) left out. All times from time.monotonic_ns in one process.")
+        f"on tcp/127.0.0.1:{port} with scouting off; the subscriber is a separate process (an in-process one "
+        f"measures the GIL: its callback waits for the runtime thread), connected to it; control/status "
+        f"services off. {n_rel} batches released, {len(recv)} /estimate/road messages received; the first "
+        f"{warm} batches are left out (1 s, plus the catch-up after the start-up stall: releases up to "
+        f"{stall:.0f} ms late). Times: CLOCK_MONOTONIC (time.monotonic_ns), system-wide, so comparable "
+        f"across the two processes.")
     r.notes.append(
         "Definitions. *release*: the runtime hands the source's batch to the graph (the instant a sample "
         "'arrives' in a live system). *input -> Zenoh*: from the release of the newest input whose tick "
@@ -689,6 +709,9 @@ def case_live(quick: bool) -> CaseResult:
         "its receipt; it adds the estimator's alignment hold (pasckf measurement_delay = 1 sample: the estimate "
         "of sample k needs sample k+1, so >= 10 ms by design). *input -> MCAP sink*: release to the sink's "
         "write call returning (into the chunk buffer; the file write is at chunk flush).")
+    if not caught_up:
+        r.notes.append("The source never got back on time after the start (releases stayed > 10 ms late): the "
+                       "pipeline does not keep up with 100 Hz on this machine in this run; figures after 1 s.")
     ok = len(z_proc) > 10
     if ok:
         r.add("input -> Zenoh p50", _pct(z_proc, 50), "ms", "bare Zenoh put->callback p50",
@@ -706,8 +729,16 @@ def case_live(quick: bool) -> CaseResult:
               _pct(m_proc, 50) / _pct(z_proc, 50) if ok else None, "MCAP / Zenoh")
         r.add("input -> MCAP sink p99", _pct(m_proc, 99), "ms", "input -> Zenoh p99",
               _pct(m_proc, 99) / _pct(z_proc, 99) if ok else None, "MCAP / Zenoh")
-    r.add("bare Zenoh one-way p50", _pct(floor, 50), "ms", "itself")
-    r.add("bare Zenoh one-way p99", _pct(floor, 99), "ms", "itself")
+    if put_done:
+        r.add("input -> zenoh_sink puts returned p50", _pct(put_done, 50), "ms", "input -> Zenoh p50",
+              _pct(put_done, 50) / _pct(z_proc, 50) if ok else None, "put-returned / received")
+        r.add("input -> zenoh_sink puts returned p99", _pct(put_done, 99), "ms", "input -> Zenoh p99",
+              _pct(put_done, 99) / _pct(z_proc, 99) if ok else None, "put-returned / received")
+    if wire:
+        r.add("puts returned -> subscriber callback p99", max(_pct(wire, 99), 1e-6), "ms", "bare Zenoh one-way p99",
+              max(_pct(wire, 99), 1e-6) / _pct(floor, 99), "pipeline's / bare")
+    r.add("bare Zenoh one-way p50 (same link, same processes)", _pct(floor, 50), "ms", "itself")
+    r.add("bare Zenoh one-way p99 (same link, same processes)", _pct(floor, 99), "ms", "itself")
     if lateness:
         r.add("source release lateness p99 (release - due)", _pct(lateness, 99), "ms", "sample period 10 ms",
               _pct(lateness, 99) / 10.0, "lateness / period")
@@ -723,73 +754,18 @@ def case_live(quick: bool) -> CaseResult:
 # ------------------------------------------------------------------------------------------
 
 
-def _batched_adapter(p: Any, n_veh: int) -> tuple[Callable | None, str]:
-    """A tick function ``step(k_rows) -> None`` over sckf_run_batched, or (None, why not)."""
+def _batched_kernel() -> tuple[Any, Any, str]:
+    """(sckf_run_batched, batch_init or None, why-not text) -- imported lazily."""
     try:
         import importlib
 
         mod = importlib.import_module("roadstream.kernels.sckf_batched")
     except Exception as exc:  # noqa: BLE001
-        return None, f"roadstream.kernels.sckf_batched not available yet ({type(exc).__name__}: {exc})"
+        return None, None, f"roadstream.kernels.sckf_batched not available yet ({type(exc).__name__}: {exc})"
     fn = getattr(mod, "sckf_run_batched", None)
     if fn is None:
-        return None, "roadstream.kernels.sckf_batched has no sckf_run_batched yet"
-    init = next((getattr(mod, n) for n in ("sckf_init_batched", "batched_init", "init_batched", "sckf_batched_init")
-                 if hasattr(mod, n)), None)
-    return ("module", mod, fn, init), "sckf_run_batched"  # type: ignore[return-value]
-
-
-def _try_batched(mod_info: Any, p: Any, t: np.ndarray, z: np.ndarray, v: np.ndarray, n_veh: int,
-                 ) -> Callable[[int], None] | None:
-    """Find a calling convention of sckf_run_batched that runs one tick (one sample per vehicle)."""
-    import inspect
-
-    _k, mod, fn, init = mod_info
-    from roadstream.kernels.sckf import sckf_init
-
-    L = t.shape[0]
-    idx0 = (np.arange(n_veh) * 37) % (L - 1000)
-
-    def cols(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        i = idx0 + k
-        return np.full(n_veh, t[k], np.int64), z[i], v[i]
-
-    cands: list[Any] = []
-    if init is not None:
-        for args in ((p, n_veh), (n_veh, p)):
-            try:
-                cands.append(init(*args))
-                break
-            except Exception:  # noqa: BLE001
-                pass
-    cands.append([sckf_init(p) for _ in range(n_veh)])
-    for st0 in cands:
-        for layout in ("TN", "NT"):
-            try:
-                tk, zk, vk = cols(0)
-                if layout == "TN":
-                    res = fn(st0, tk[None, :] if False else tk[:1].repeat(1), zk[None, :, :], vk[None, :], p)
-                else:
-                    res = fn(st0, np.broadcast_to(tk[:, None], (n_veh, 1)).copy(), zk[:, None, :], vk[:, None], p)
-                state = [res[0] if isinstance(res, tuple) else st0]
-
-                def step(k: int, layout: str = layout, state: list = state) -> None:
-                    tk, zk, vk = cols(k)
-                    if layout == "TN":
-                        out = fn(state[0], tk[:1], zk[None, :, :], vk[None, :], p)
-                    else:
-                        out = fn(state[0], np.broadcast_to(tk[:, None], (n_veh, 1)).copy(), zk[:, None, :],
-                                 vk[:, None], p)
-                    state[0] = out[0] if isinstance(out, tuple) else state[0]
-                step(1)
-                return step
-            except Exception:  # noqa: BLE001
-                continue
-    try:
-        _try_batched.last_sig = str(inspect.signature(fn))  # type: ignore[attr-defined]
-    except Exception:  # noqa: BLE001
-        pass
-    return None
+        return None, None, "roadstream.kernels.sckf_batched has no sckf_run_batched yet"
+    return fn, getattr(mod, "batch_init", None), ""
 
 
 def case_fleet(quick: bool) -> CaseResult:
@@ -803,36 +779,62 @@ def case_fleet(quick: bool) -> CaseResult:
     L = t.shape[0]
     sckf_run(sckf_init(p), t[:5], z[:5], v[:5], p)
     bulk = _median_time(lambda: sckf_run(sckf_init(p), t[:20000], z[:20000], v[:20000], p)) / 20000
-    info, why = _batched_adapter(p, 1)
-    r.notes.append(f"Filter: the pasckf stage's 5-state SckfParams ({how}). Each vehicle filters its own "
-                   "window of a simulated P2 drive; one tick = one new sample for every vehicle (10 ms at 100 "
-                   "Hz); the first tick is left out. Kernel only: no Zenoh ingest, decode or NARX (the "
-                   "issue's end-to-end fleet target includes Zenoh ingest).")
+    fn, binit, why = _batched_kernel()
+    r.notes.append(f"Filter: the pasckf stage's 5-state SckfParams ({how}). Vehicle i filters its own window "
+                   "(offset 37 i samples) of a simulated P2 drive, all vehicles stamped with the same tick time; one "
+                   "tick = one new sample for every vehicle (10 ms at 100 Hz), one kernel call per tick; the first "
+                   "tick is left out. Kernel only: no Zenoh ingest, decode, resampler or NARX (the issue's "
+                   "end-to-end fleet target includes Zenoh ingest).")
+    if fn is None:
+        r.notes.append(f"Batched kernel: {why}; measured with N separate sckf_run calls per tick instead.")
     if (REPO / "tools" / "fleet_bench.py").exists():
-        r.notes.append("tools/fleet_bench.py exists: it is the end-to-end fleet benchmark (not run here).")
+        r.notes.append("tools/fleet_bench.py exists: the fleet aggregator's own benchmark (segments/s through "
+                       "Aggregator, SQLite and Zenoh); not run here.")
     rate_best = 0.0
     for n_veh in (1, 10, 100, 1000):
-        budget = 4_000 if quick else 60_000
-        n_ticks = int(max(4, min(200 if quick else 2000, budget // n_veh)))
-        step = None
-        if info is not None:
-            step = _try_batched(info, p, t, z, v, n_veh)
-            if step is None:
-                why = (f"sckf_run_batched present, but no known calling convention worked "
-                       f"(signature {getattr(_try_batched, 'last_sig', '?')})")
-        kind = "sckf_run_batched" if step is not None else "N x sckf_run"
-        if step is None:
-            states = [sckf_init(p) for _ in range(n_veh)]
-            idx0 = (np.arange(n_veh) * 37) % (L - n_ticks - 2)
+        budget = _pick(100_000, 4_000, 1_000)
+        n_ticks = int(max(4, min(200 if quick else 3000, budget // n_veh)))
+        idx0 = (np.arange(n_veh) * 37) % (L - n_ticks - 8)
 
-            def step(k: int) -> None:  # noqa: F811
-                for i in range(n_veh):
-                    j = int(idx0[i]) + k
-                    states[i], _ = sckf_run(states[i], t[j:j + 1], z[j:j + 1], v[j:j + 1], p)
+        def inputs(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            j = idx0 + k
+            return t[k:k + 1], z[j][None, :, :], v[j][None, :]
+
+        loop_states = [sckf_init(p) for _ in range(n_veh)]
+
+        def loop_step(k: int) -> np.ndarray:
+            tk, zk, vk = inputs(k)
+            zr = np.empty(n_veh)
+            for i in range(n_veh):
+                loop_states[i], o = sckf_run(loop_states[i], tk, zk[0, i:i + 1], vk[0, i:i + 1], p)
+                zr[i] = o.x[0, 4]
+            return zr
+
+        kind = "N x sckf_run"
+        step = loop_step
+        if fn is not None:
+            bstate = [binit(p, n_veh) if binit is not None else [sckf_init(p) for _ in range(n_veh)]]
+
+            def batched_step(k: int) -> np.ndarray:
+                tk, zk, vk = inputs(k)
+                bstate[0], o = fn(bstate[0], tk, zk, vk, p)
+                return o.x[0, :, 4]
+
+            # agreement with N separate sckf_run calls over the first ticks (fresh states both)
+            n_chk = min(n_veh, 100)
+            diff = 0.0
+            for k in range(3):
+                zb = batched_step(k)
+                zl = loop_step(k)
+                diff = max(diff, float(np.max(np.abs(zb[:n_chk] - zl[:n_chk]))))
+            if n_veh == 1000:
+                r.add("agreement |zr batched - zr sckf_run| max (3 ticks)", diff * 1e3, "mm", "same inputs")
+            kind = "sckf_run_batched"
+            step = batched_step
         ticks = []
-        for k in range(n_ticks + 1):
+        for k in range(3, n_ticks + 4):
             t0 = time.perf_counter()
-            step(k + 2)
+            step(k)
             ticks.append(time.perf_counter() - t0)
         ticks = ticks[1:]
         rate = n_veh * len(ticks) / sum(ticks)
@@ -842,11 +844,21 @@ def case_fleet(quick: bool) -> CaseResult:
               rate * bulk, "fleet / bulk")
         r.add(f"N={n_veh} p99 tick", p99, "ms", "10 ms tick budget", p99 / 10.0,
               f"p99 / 10 ms, {len(ticks)} ticks")
-    if info is None or "no known" in why:
-        r.notes.append(f"Batched kernel: {why}; measured with N separate sckf_run calls instead.")
-    r.notes.append(f"Reference: the compiled single-vehicle kernel in bulk does {1 / bulk:,.0f} steps/s.")
+        if fn is not None and n_veh in (100, 1000):
+            n_l = max(4, min(50, 2000 // n_veh))
+            tl = []
+            for k in range(n_l):
+                t0 = time.perf_counter()
+                loop_step(k + 3)
+                tl.append(time.perf_counter() - t0)
+            rate_l = n_veh * len(tl) / sum(tl)
+            r.add(f"N={n_veh} (N x sckf_run) throughput", rate_l, "vehicle-steps/s", "sckf_run_batched, same N",
+                  rate / rate_l, "batched / loop")
+    r.notes.append(f"Reference: the compiled single-vehicle kernel in bulk (20 000 samples per call) does "
+                   f"{1 / bulk:,.0f} steps/s.")
     r.targets.append(Target("fleet throughput", ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
-                            f"{rate_best:,.0f} vehicle-steps/s (kernel only)", rate_best >= 100_000))
+                            f"{rate_best:,.0f} vehicle-steps/s (filter kernel only, 1 sample/vehicle/tick)",
+                            rate_best >= 100_000))
     return r
 
 
@@ -898,7 +910,7 @@ def case_memory(quick: bool) -> CaseResult:
     from roadstream.io.drive_mcap import write_drive
 
     r = CaseResult("memory", "Memory (RSS over a replay)")
-    dur = 600.0 if quick else 3600.0
+    dur = _pick(3600.0, 600.0, 60.0)
     with tempfile.TemporaryDirectory(prefix="rs-bench-mem-") as td:
         tmp = Path(td)
         in_path = tmp / "drive.mcap"
@@ -918,9 +930,9 @@ def case_memory(quick: bool) -> CaseResult:
                    f"fresh subprocess in {m['wall_s']:.1f} s; RSS sampled every 0.1 s (psutil). Start = after "
                    "the graph opened (imports, numba, source ready), end = after the run (stages flushed, "
                    "closed).")
-    r.add("RSS after imports", m["rss_import"] * mb, "MB", "")
-    r.add("RSS at start of run", m["rss_start"] * mb, "MB", "RSS after imports", m["rss_start"] / m["rss_import"],
-          "start / imports")
+    r.add("RSS of the bare interpreter (python + psutil)", m["rss_import"] * mb, "MB", "itself")
+    r.add("RSS at start of run", m["rss_start"] * mb, "MB", "bare interpreter", m["rss_start"] / m["rss_import"],
+          "start / bare")
     r.add("RSS at end of run", m["rss_end"] * mb, "MB", "RSS at start", m["rss_end"] / m["rss_start"], "end / start")
     r.add("RSS peak", m["rss_peak"] * mb, "MB", "RSS at start", m["rss_peak"] / m["rss_start"], "peak / start")
     r.add("RSS growth over the run", growth, "MB", f"{m['stream_s'] / 60:.0f} min of stream")
@@ -1035,12 +1047,13 @@ _MISSING_HINTS = ("No module named", "not available", "cannot import")
 
 
 def run_cases(names: Sequence[str], quick: bool, echo: Callable[[str], None] = print) -> list[CaseResult]:
+    _MODE["quick"] = bool(quick or _MODE["tiny"])
     results = []
     for name in names:
         echo(f"bench: {name}{' (quick)' if quick else ''} ...")
         t0 = time.perf_counter()
         try:
-            res = CASES[name](quick)
+            res = CASES[name](quick or _MODE['tiny'])
         except Exception as exc:  # noqa: BLE001 - one broken case never stops the others
             text = f"{type(exc).__name__}: {exc}"
             status = "unavailable" if any(h in text for h in _MISSING_HINTS) or isinstance(exc, ImportError) \
@@ -1146,7 +1159,7 @@ def markdown(results: Sequence[CaseResult], command: str, quick: bool, total_s: 
     m = machine_info()
     L = ["# Benchmarks", "",
          "<!-- Written by tools/bench.py (roadstream bench); do not edit by hand: rerun the tool. -->", "",
-         f"Command: `{command}`{' (quick mode: small inputs, short runs)' if quick else ''}; "
+         f"Command: `{command}`{(' (TINY smoke-test sizes: figures NOT meaningful)' if _MODE['tiny'] else ' (quick mode: small inputs, short runs)') if quick else ''}; "
          f"written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {total_s:.0f} s.", "",
          "Every figure is a rate or a ratio against a reference measured in the same run "
          "(EVALUATION.md section 5); absolute times are only meaningful next to their reference.", "",
@@ -1199,11 +1212,17 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--case", action="append", choices=list(CASES), metavar="NAME",
                     help=f"run only this case (repeatable): {', '.join(CASES)}")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="markdown report (default docs/BENCHMARKS.md)")
+    ap.add_argument("--tiny", action="store_true",
+                    help="smoke-test sizes (the unit test): every code path, figures not meaningful")
     ap.add_argument("--no-write", action="store_true", help="print the table only")
 
 
 def run_from_args(args: argparse.Namespace, command: str) -> int:
     names = args.case or list(CASES)
+    _MODE["tiny"] = bool(args.tiny)
+    _MODE["quick"] = bool(args.quick or args.tiny)
+    if args.tiny:
+        args.quick = True
     t0 = time.perf_counter()
     results = run_cases(names, args.quick, echo=lambda s: print(s, file=sys.stderr, flush=True))
     total = time.perf_counter() - t0

@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="output MCAP (default: <input>.estimates.mcap)")
     s.add_argument("--graph", help="graph file (default: config/replay.yaml)")
     s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph))
+    from .fleet import add_fleet_commands, add_replay_batch_args
+
+    add_replay_batch_args(s)  # several recordings / --workers: batch reprocessing into one map
 
     s = sub.add_parser("graph", help="validate a graph file and draw it as text")
     s.add_argument("graph")
@@ -145,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("plugins", help="list the registered stages and their parameters")
     s.set_defaults(func=lambda a: _core("cmd_plugins")())
+
+    add_fleet_commands(sub)
     return p
 
 

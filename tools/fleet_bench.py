@@ -86,10 +86,10 @@ def main() -> int:
         store.close()
         print(f"fusion + SQLite ({a.batch}/tx): {sql:10.0f} segments/s = {sql / NEEDED:7.1f} x needed")
 
-        from roadstream.core.graph import ZenohSettings
-        from roadstream.fleet.service import FleetService, query_map
         import zenoh
 
+        from roadstream.core.graph import ZenohSettings
+        from roadstream.fleet.service import FleetService, query_map
         from roadstream.io.zenoh_session import open_session
 
         zmsgs = messages(a.zenoh_segments, seed=1)

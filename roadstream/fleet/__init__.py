@@ -19,10 +19,33 @@ import argparse
 import sys
 from typing import Any
 
-__all__ = ["add_fleet_commands", "add_replay_batch_args", "cmd_fleet", "cmd_fleet_demo", "cmd_replay_batch",
-           "cmd_replay_any"]
+__all__ = [
+    "add_fleet_commands",
+    "add_replay_batch_args",
+    "cmd_fleet",
+    "cmd_fleet_demo",
+    "cmd_replay_any",
+    "cmd_replay_batch",
+]
 
 
+def _config_errors(fn: Any) -> Any:
+    """Report a ConfigError as one line with exit code 2 (cli.main only knows ValueError & co)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(args: argparse.Namespace) -> int:
+        from roadstream.core.errors import ConfigError
+
+        try:
+            return int(fn(args))
+        except ConfigError as exc:
+            print(f"roadstream {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+    return wrapper
+
+
+@_config_errors
 def cmd_fleet(args: argparse.Namespace) -> int:
     """``roadstream fleet --db map.sqlite --listen tcp/0.0.0.0:7447 [--geojson map.geojson]``."""
     from .service import run_service
@@ -46,16 +69,18 @@ def cmd_fleet(args: argparse.Namespace) -> int:
                        geojson=args.geojson, export_every_s=args.export_every, multicast=args.multicast)
 
 
+@_config_errors
 def cmd_fleet_demo(args: argparse.Namespace) -> int:
     """``roadstream fleet-demo --vehicles K --out DIR``."""
     from .demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, run_demo
 
     run_demo(args.vehicles, args.out, route=args.route or DEFAULT_ROUTE,
              road_seed=DEFAULT_ROAD_SEED if args.road_seed is None else args.road_seed, seed=args.seed,
-             png=not args.no_png)
+             png=not args.no_png, estimator="standin" if args.standin else "chain")
     return 0
 
 
+@_config_errors
 def cmd_replay_batch(args: argparse.Namespace) -> int:
     """``roadstream replay logs/*.mcap --workers N [--engine dask --scheduler ADDR] [--map DB] [--geojson OUT]``."""
     from .batch_replay import replay_files
@@ -89,7 +114,7 @@ def cmd_replay_any(args: argparse.Namespace) -> int:
 
 def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
     """Turn the ``replay`` subparser's single ``input`` into many, and add the batch options."""
-    for action in s._actions:  # noqa: SLF001 - argparse has no public way to change nargs
+    for action in s._actions:
         if action.dest == "input":
             action.nargs = "+"
             action.help = "recordings (.mcap, ...); several files or --workers: batch reprocessing into one map"
@@ -126,4 +151,6 @@ def add_fleet_commands(sub: Any) -> None:
     s.add_argument("--road-seed", type=int, help="seed of the road all vehicles drive (default 7)")
     s.add_argument("--seed", type=int, default=0, help="seed of the vehicles' own noise")
     s.add_argument("--no-png", action="store_true", help="skip DIR/map.png")
+    s.add_argument("--standin", action="store_true",
+                   help="replace the estimators by the truth plus an emulated error (tests the fusion alone)")
     s.set_defaults(func=cmd_fleet_demo)

@@ -57,11 +57,22 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any
 
-__all__ = ["Aggregator", "FusionParams", "MapCell", "IngestResult", "geohash", "heading_deg",
-           "haversine_m", "CLASS_LETTERS", "parse_segment_key", "pass_digest"]
+__all__ = [
+    "CLASS_LETTERS",
+    "Aggregator",
+    "FusionParams",
+    "IngestResult",
+    "MapCell",
+    "geohash",
+    "haversine_m",
+    "heading_deg",
+    "parse_segment_key",
+    "pass_digest",
+]
 
 CLASS_LETTERS = "ABCDEFGH"
 EARTH_RADIUS_M = 6_371_008.8
@@ -75,7 +86,8 @@ def geohash(lat: float, lon: float, precision: int = 9) -> str:
     'u4pruydqqvj'
     """
     lat_lo, lat_hi, lon_lo, lon_hi = -90.0, 90.0, -180.0, 180.0
-    out, bits, ch, even = [], 0, 0, True
+    out: list[str] = []
+    bits, ch, even = 0, 0, True
     while len(out) < precision:
         if even:
             mid = (lon_lo + lon_hi) / 2
@@ -318,10 +330,13 @@ class Aggregator:
 
     def ingest(self, vehicle: str, t_ns: int, msg: Mapping[str, Any]) -> IngestResult:
         """Fuse one ``roadstream.Segment`` message of ``vehicle`` published at ``t_ns``."""
-        start, end = msg.get("start") or {}, msg.get("end") or {}
-        lat0, lon0 = start.get("latitude"), start.get("longitude")
-        lat1, lon1 = end.get("latitude"), end.get("longitude")
-        iri = msg.get("iri")
+        start: Mapping[str, Any] = msg.get("start") or {}
+        end: Mapping[str, Any] = msg.get("end") or {}
+        lat0: Any = start.get("latitude")
+        lon0: Any = start.get("longitude")
+        lat1: Any = end.get("latitude")
+        lon1: Any = end.get("longitude")
+        iri: Any = msg.get("iri")
         reason = ""
         if msg.get("valid") is False or msg.get("flags"):
             reason = "flagged " + ",".join(msg.get("flags") or ["invalid"])
@@ -356,10 +371,10 @@ class Aggregator:
         cell.swxx += w * x * x
         letter = msg.get("road_class")
         k = CLASS_LETTERS.find(letter) if isinstance(letter, str) and len(letter) == 1 else -1
-        conf = msg.get("confidence")
+        conf: Any = msg.get("confidence")
         if k >= 0:
             cell.votes[k] += self.vote(conf)
-        gq = msg.get("gq_n0")
+        gq: Any = msg.get("gq_n0")
         if _finite(gq) and gq > 0:
             c = min(max(float(conf) if _finite(conf) else self.params.default_confidence,
                         self.params.min_confidence), self.params.max_confidence)

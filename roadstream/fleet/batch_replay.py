@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import json
 import traceback
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
-__all__ = ["ReplayReport", "FileResult", "segments_from_mcap", "segments_from_graph", "replay_files", "run_job"]
+__all__ = ["FileResult", "ReplayReport", "replay_files", "run_job", "segments_from_graph", "segments_from_mcap"]
 
 Item = tuple[str, int, dict[str, Any]]
 
@@ -111,7 +112,7 @@ def segments_from_graph(path: str, graph: str) -> list[Item]:
     summary = rt.run()
     if not summary.ok:
         raise RuntimeError("; ".join(e["message"] for e in summary.errors))
-    batch = rt.stage("_collect").result()
+    batch = rt.stage("_collect").result()  # type: ignore[attr-defined]
     return [(spec.vehicle_id, t, json.loads(d)) for _topic, t, d in encode("segments", batch)] if len(batch) else []
 
 
@@ -155,7 +156,7 @@ def _run_process(paths: Sequence[str], workers: int, graph: str | None,
 def _run_dask(paths: Sequence[str], workers: int, graph: str | None, job: Callable[[str], list[Item]] | None,
               scheduler: str | None) -> dict[str, FileResult]:
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client, LocalCluster  # type: ignore[import-not-found]
     except ImportError:
         raise ImportError("--engine dask needs dask.distributed: pip install 'roadstream[dask]'") from None
     cluster = None

@@ -41,8 +41,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DemoVehicle", "make_fleet", "vehicle_graph", "truth_segments", "evaluate", "run_demo",
-           "DEFAULT_ROUTE", "DEFAULT_ROAD_SEED"]
+__all__ = [
+    "DEFAULT_ROAD_SEED",
+    "DEFAULT_ROUTE",
+    "DemoVehicle",
+    "evaluate",
+    "make_fleet",
+    "run_demo",
+    "truth_segments",
+    "vehicle_graph",
+]
 
 DEFAULT_ROUTE = "A:300,B:400,C:500,D:400,C:200,B:200"
 DEFAULT_ROAD_SEED = 7
@@ -80,8 +88,13 @@ def _route_length(route: str) -> float:
     return float(sum(s.length_m for s in parse_route(route)))
 
 
-def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, params_file: str) -> dict[str, Any]:
-    """The vehicle's graph as a mapping (what ``graph.yaml`` holds)."""
+def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, params_file: str,
+                  estimator: str = "chain") -> dict[str, Any]:
+    """The vehicle's graph as a mapping (what ``graph.yaml`` holds).
+
+    ``estimator="chain"`` (default) runs the real estimators (narx -> pasckf -> arbiter);
+    ``"standin"`` replaces them with the truth road plus an emulated error, to test the fusion alone.
+    """
     from plugins.synthetic import SyntheticParams
 
     src: dict[str, Any] = {"route": route, "speed_kmh": v.speed_kmh, "seed": road_seed}
@@ -98,14 +111,23 @@ def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, par
             {"id": "car", "plugin": "synthetic", "params": src},
             {"id": "grid", "plugin": "resampler",
              "inputs": {"suspension": "car.suspension", "speed": "car.speed", "gps": "car.gps"}},
-            # STAND-IN for the estimator chain (narx -> pasckf -> arbiter): replace with the arbiter
-            {"id": "estimate", "plugin": "truth_standin", "params": v.standin_params(),
-             "inputs": {"in": "grid.out", "truth": "car.truth"}},
+            *(_chain() if estimator == "chain" else [
+                # STAND-IN for the estimator chain: the truth road with an emulated error
+                {"id": "estimate", "plugin": "truth_standin", "params": v.standin_params(),
+                 "inputs": {"in": "grid.out", "truth": "car.truth"}}]),
             {"id": "segments", "plugin": "segments", "inputs": {"in": "estimate.out"}},
             {"id": "publish", "plugin": "zenoh_sink", "params": {"topics": ["/segments"], "liveliness": False},
              "inputs": {"segments": "segments.out"}},
         ],
     }
+
+
+def _chain() -> list[dict[str, Any]]:
+    return [
+        {"id": "narx", "plugin": "narx", "inputs": {"in": "grid.out"}},
+        {"id": "pasckf", "plugin": "pasckf", "params": {"sigma_acc": 0.001}, "inputs": {"in": "narx.out"}},
+        {"id": "estimate", "plugin": "arbiter", "params": {"mode": "paper"}, "inputs": {"in": "pasckf.out"}},
+    ]
 
 
 @dataclass(frozen=True)
@@ -186,9 +208,13 @@ def _free_port() -> int:
 
 
 def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road_seed: int = DEFAULT_ROAD_SEED,
-             seed: int = 0, port: int | None = None, png: bool = True, log: Any = print) -> dict[str, Any]:
-    """Run the demo; returns the summary (also written to ``DIR/summary.json``)."""
-    import yaml
+             seed: int = 0, port: int | None = None, png: bool = True, log: Any = print,
+             estimator: str = "chain") -> dict[str, Any]:
+    """Run the demo; returns the summary (also written to ``DIR/summary.json``).
+
+    ``estimator``: "chain" (the real narx -> pasckf -> arbiter) or "standin" (see vehicle_graph).
+    """
+    import yaml  # type: ignore[import-untyped]
 
     from roadstream.core.graph import ZenohSettings, compile_graph, parse_graph
     from roadstream.core.runtime import Runtime
@@ -217,13 +243,13 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
             vdir.mkdir(parents=True, exist_ok=True)
             (vdir / "vehicle.yaml").write_text(yaml.safe_dump(VehicleParams().scaled(**v.scale).to_dict(),
                                                               sort_keys=False))
-            g = vehicle_graph(v, route, road_seed, endpoint, "vehicle.yaml")
+            g = vehicle_graph(v, route, road_seed, endpoint, "vehicle.yaml", estimator=estimator)
             (vdir / "graph.yaml").write_text(yaml.safe_dump(g, sort_keys=False))
             plan = compile_graph(parse_graph(g, base_dir=vdir, path=vdir / "graph.yaml"))
             session = open_session(ZenohSettings(mode="peer", connect=(endpoint,)))
             try:
                 _handshake(session, query_map)
-                rt = Runtime(plan, zenoh_provider=lambda s=session: s)
+                rt = Runtime(plan, zenoh_provider=_provider(session))
                 summary = rt.run()
                 n = int(summary.stages["segments"]["samples_out"])
                 expected += n
@@ -243,9 +269,9 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         from .mapplot import plot_map
 
         plot_map(fc["features"], out / "map.png", title=f"roadstream fleet-demo: {vehicles} vehicles")
-    result = {"vehicles": runs, "map": store.stats(), "evaluation": evaluate(store, route, road_seed),
+    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": evaluate(store, route, road_seed),
               "route": route, "road_seed": road_seed, "endpoint": endpoint,
-              "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "truth_standin (STAND-IN)"}
+              "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "narx -> pasckf -> arbiter" if estimator == "chain" else "truth_standin (STAND-IN)"}
     store.close()
     (out / "summary.json").write_text(json.dumps(result, indent=2, default=str))
     ev = result["evaluation"]
@@ -253,6 +279,11 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         f"{ev['fused']['class_accuracy']:.3f} (best single {ev['best_single_class_accuracy']:.3f}), fused IRI "
         f"median error {ev['fused']['iri_median_abs_rel_error']:.4f} (best single {ev['best_single_iri_error']:.4f})")
     return result
+
+
+def _provider(session: Any) -> Any:
+    """The vehicle graph's Zenoh provider: the session already handshaken with the aggregator."""
+    return lambda: session
 
 
 def _handshake(session: Any, query_map: Any, timeout: float = 10.0) -> None:

@@ -19,11 +19,19 @@ import datetime as _dt
 import json
 import math
 import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
-__all__ = ["IRI_COLORS", "iri_color", "segment_feature", "cell_feature", "feature_collection", "write_geojson",
-           "iso_time"]
+__all__ = [
+    "IRI_COLORS",
+    "cell_feature",
+    "feature_collection",
+    "iri_color",
+    "iso_time",
+    "segment_feature",
+    "write_geojson",
+]
 
 IRI_COLORS: tuple[tuple[float, str], ...] = (
     (2.0, "#1a9850"),   # < 2 m/km: very good
@@ -53,7 +61,7 @@ def iri_color(iri: float | None) -> str:
 
 def iso_time(t_ns: int) -> str:
     """Integer nanoseconds since the Unix epoch -> ISO 8601 UTC with milliseconds."""
-    t = _dt.datetime.fromtimestamp(t_ns // 1_000_000_000, tz=_dt.timezone.utc)
+    t = _dt.datetime.fromtimestamp(t_ns // 1_000_000_000, tz=_dt.UTC)
     return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{(t_ns % 1_000_000_000) // 1_000_000:03d}Z"
 
 

@@ -9,8 +9,9 @@ metres to the right of travel so both stay visible.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from .geojson import IRI_COLORS, iri_color
 

@@ -34,15 +34,16 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from roadstream.core.errors import ConfigError
 
 from .geojson import cell_feature, feature_collection, write_geojson
 from .store import MapStore
 
-__all__ = ["FleetService", "MAP_PREFIX", "SEGMENTS_KEY", "parse_bbox", "map_geojson", "query_map"]
+__all__ = ["MAP_PREFIX", "SEGMENTS_KEY", "FleetService", "map_geojson", "parse_bbox", "query_map"]
 
 log = logging.getLogger("roadstream.fleet")
 
@@ -97,7 +98,7 @@ class FleetService:
         self._stopped = False
 
     # ---- lifecycle ----------------------------------------------------------------------
-    def start(self) -> "FleetService":
+    def start(self) -> FleetService:
         self._worker = threading.Thread(target=self._work, name="fleet-ingest", daemon=True)
         self._worker.start()
         # the subscriber first: a peer that sees the queryable also has the subscriber's route
@@ -120,7 +121,7 @@ class FleetService:
             self._worker.join(timeout=30)
         self.export()
 
-    def __enter__(self) -> "FleetService":
+    def __enter__(self) -> FleetService:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -26,8 +26,8 @@ this plugin; the arbiter will take its place with the same output columns.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
 
 import numpy as np
 

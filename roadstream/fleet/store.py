@@ -30,14 +30,15 @@ from __future__ import annotations
 import json
 import sqlite3
 import threading
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from roadstream.core.errors import ConfigError
 
 from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell
 
-__all__ = ["MapStore", "SCHEMA_VERSION"]
+__all__ = ["SCHEMA_VERSION", "MapStore"]
 
 SCHEMA_VERSION = 1
 
@@ -118,10 +119,10 @@ class MapStore:
         """Fuse ``(vehicle, log_time_ns, segment message)`` items and commit them in one transaction."""
         with self._lock:
             results = self.aggregator.ingest_many(items)
-            touched = {r.key for r in results if r.status == "fused"}
+            touched = {r.key for r in results if r.status == "fused" and r.key is not None}
             if not touched:
                 return results
-            rows = [self._cell_row(self.aggregator.cells[k]) for k in sorted(touched) if k is not None]
+            rows = [self._cell_row(self.aggregator.cells[k]) for k in sorted(touched)]
             passes = [r.pass_row for r in results if r.pass_row is not None]
             self._db.execute("BEGIN")
             try:
@@ -167,7 +168,7 @@ class MapStore:
             self._closed = True
             self._db.close()
 
-    def __enter__(self) -> "MapStore":
+    def __enter__(self) -> MapStore:
         return self
 
     def __exit__(self, *exc: object) -> None:

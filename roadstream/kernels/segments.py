@@ -80,6 +80,8 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
     y = np.interp(x, d, z)
     i_start = int(np.searchsorted(x, start))
     i_end = min(int(np.searchsorted(x, end)), x.size - 1)
+    if i_end - i_start < 2:
+        return row  # too little of the segment left to say anything (flagged short)
     iri = _iri_between(y, spec.dx, i_start, i_end)
     row["iri"] = iri
     sx = np.interp(x, d, np.where(np.isfinite(s), s, 0.0))
@@ -93,7 +95,7 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
             draws.append(_iri_between(y + sx * e, spec.dx, i_start, i_end))
         row["iri_sigma"] = float(np.std(draws, ddof=1))
     segz = y[i_start:i_end]
-    if segz.size * spec.dx >= 0.5 * spec.length:
+    if segz.size >= 2 and segz.size * spec.dx >= 0.5 * spec.length:
         fit = fit_gd_n0(segz - np.mean(segz), spec.dx)
         row["gq_n0"] = fit.gd_n0
         row["class_index"] = float(CLASS_LETTERS.index(fit.road_class))
@@ -104,6 +106,8 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
         lo, hi = classify(row["gq_n0"] * np.exp(-rel)), classify(row["gq_n0"] * np.exp(rel))
         if lo != hi:
             row["confidence"] *= 1.0 / (1.0 + rel)
+    if i_end - i_start < 2:
+        return row
     win = iri_continuous(y[i_start:i_end + 1], spec.dx, window=spec.event_window, step=1.0, start_m=float(x[i_start]))
     if win:
         worst = max(win, key=lambda w: w.iri_m_per_km)

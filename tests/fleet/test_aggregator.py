@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from fleet_helpers import segment
+
 from roadstream.fleet.aggregator import Aggregator, FusionParams, geohash, parse_segment_key
 
 

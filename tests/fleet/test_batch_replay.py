@@ -6,8 +6,8 @@ import importlib.util
 import json
 
 import pytest
-
 from fleet_helpers import flaky_job, segment
+
 from roadstream.fleet.batch_replay import replay_files
 from roadstream.fleet.store import MapStore
 from roadstream.io.mcap_io import McapJsonWriter

@@ -1,7 +1,10 @@
 """fleet-demo: 5 vehicles over Zenoh; the fused map beats the best single vehicle; a restart serves the same map.
 
-The estimates come from the STAND-IN estimator (roadstream/fleet/standin.py) until the
-estimators land, so this measures the fusion, not the estimators.
+The estimates come from the STAND-IN estimator (roadstream/fleet/standin.py: the truth road
+with an emulated, vehicle-dependent error), so this measures the fusion, not the estimators,
+and runs in seconds. `roadstream fleet-demo` itself runs the real estimator chain; with it the
+NARX's amplitude gain (~0.9) is a bias common to every vehicle, which fusing passes cannot
+remove (docs/fleet.md).
 """
 
 from __future__ import annotations
@@ -9,22 +12,21 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from fleet_helpers import free_port
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.core.graph import ZenohSettings  # noqa: E402
-from roadstream.fleet.demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, evaluate, run_demo  # noqa: E402
-from roadstream.fleet.service import FleetService, query_map  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
-from roadstream.io.zenoh_session import open_session  # noqa: E402
+from roadstream.core.graph import ZenohSettings
+from roadstream.fleet.demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, evaluate, run_demo
+from roadstream.fleet.service import FleetService, query_map
+from roadstream.fleet.store import MapStore
+from roadstream.io.zenoh_session import open_session
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("fleet_demo")
-    return out, run_demo(5, out, png=True, log=lambda *_: None)
+    return out, run_demo(5, out, png=True, log=lambda *_: None, estimator="standin")
 
 
 def test_every_vehicle_published_and_the_map_covers_the_route(demo):

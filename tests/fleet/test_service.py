@@ -5,15 +5,14 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from fleet_helpers import free_port, segment
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.core.graph import ZenohSettings  # noqa: E402
-from roadstream.fleet.service import FleetService, query_map  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
-from roadstream.io.zenoh_session import open_session  # noqa: E402
+from roadstream.core.graph import ZenohSettings
+from roadstream.fleet.service import FleetService, query_map
+from roadstream.fleet.store import MapStore
+from roadstream.io.zenoh_session import open_session
 
 
 def test_service_fuses_published_segments_and_answers_queries(tmp_path):

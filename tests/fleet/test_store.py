@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
 from fleet_helpers import segment
+
 from roadstream.core.errors import ConfigError
 from roadstream.fleet.aggregator import FusionParams
 from roadstream.fleet.geojson import cell_feature
