@@ -2,12 +2,10 @@
 #
 # The cloud half of one graph split over a Zenoh link (the vehicle half: split_vehicle.yaml).
 #
-#   (vehicle) ... ==== Zenoh link "main" ====> zenoh_link_in -> segments -> mcap_sink
+#   (vehicle) ... ==== Zenoh link "main" ====> zenoh_link_in -> narx -> pasckf -> arbiter -> segments -> mcap_sink
 #
 # Start this half first: it listens, subscribes to roadstream/@v1/vehicle/car1/link/main and
-# ends when the vehicle half sends its end frame. Until the estimator stages land, the
-# segment analysis runs on the resampled suspension deflection as a stand-in profile; the
-# full chain will read `link.estimate -> narx -> pasckf -> arbiter -> segments`.
+# ends when the vehicle half sends its end frame.
 version: 1
 vehicle: {id: car1, params: vehicle.yaml}
 clock: fast
@@ -26,14 +24,26 @@ stages:
       ports: {estimate: road_estimate, suspension: suspension, speed: speed, gps: gps, truth: truth}
       idle_timeout_s: 0      # end only on the vehicle's end frame
       on_gap: fail           # a lost frame would make the halves differ from one process: stop
+  - id: narx
+    plugin: narx
+    inputs: {in: link.estimate}
+  - id: pasckf
+    plugin: pasckf
+    params: {sigma_acc: 0.001}   # the P2 scenario's sensors (paper noise)
+    inputs: {in: narx.out}
+  - id: arbiter
+    plugin: arbiter
+    params: {mode: paper}
+    inputs: {in: pasckf.out}
   - id: seg
     plugin: segments
-    params: {elevation_column: deflection, uncertainty_draws: 0}
-    inputs: {in: link.estimate}
+    params: {length_m: 100.0}
+    inputs: {in: arbiter.out}
   - id: rec
     plugin: mcap_sink
     params: {path: ../out/split_cloud.mcap}
     inputs:
+      estimate: arbiter.out
       segments: seg.out
       suspension: link.suspension
       speed: link.speed

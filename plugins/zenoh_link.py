@@ -12,8 +12,9 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, ClassVar
 
 from roadstream.core.batch import Batch
 from roadstream.core.errors import StageError
@@ -21,7 +22,7 @@ from roadstream.core.stage import ANY, VARIADIC, Stage
 from roadstream.io.contract import zenoh_key
 from roadstream.io.zenoh_codec import FRAME_SCHEMA, Frame, FrameError, decode_frame, encode_frame
 
-__all__ = ["ZenohLinkOut", "ZenohLinkIn", "link_key"]
+__all__ = ["ZenohLinkIn", "ZenohLinkOut", "link_key"]
 
 
 def link_key(vehicle_id: str, name: str) -> str:
@@ -67,13 +68,14 @@ class ZenohLinkOut(Stage):
     """
 
     Params = ZenohLinkOutParams
-    inputs = {VARIADIC: ANY}
-    outputs: Mapping[str, str] = {}
+    inputs: ClassVar[Mapping[str, str]] = {VARIADIC: ANY}
+    outputs: ClassVar[Mapping[str, str]] = {}
     conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh_split.py"
 
-    monotonic: Callable[[], float] = staticmethod(time.monotonic)  # I/O timeouts only, never stream time
 
     def _init(self, state: int | None) -> None:
+        # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
+        self.monotonic: Callable[[], float] = time.monotonic
         self.seq = 0 if state is None else int(state)
         self.frames_sent = 0
         self._pub: Any = None
@@ -170,17 +172,18 @@ class ZenohLinkIn(Stage):
     """
 
     Params = ZenohLinkInParams
-    inputs: Mapping[str, str] = {}
-    outputs: Mapping[str, str] = {}
+    inputs: ClassVar[Mapping[str, str]] = {}
+    outputs: ClassVar[Mapping[str, str]] = {}
     conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh_split.py"
 
-    monotonic: Callable[[], float] = staticmethod(time.monotonic)  # I/O timeouts only, never stream time
 
     @classmethod
     def ports(cls, params: Any = None) -> tuple[dict[str, str], dict[str, str]]:
         return {}, dict(params.ports) if params is not None else {}
 
     def _init(self, state: ZenohLinkInState | None) -> None:
+        # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
+        self.monotonic: Callable[[], float] = time.monotonic
         self.next_seq = 0 if state is None else state.next_seq
         self.stats = {"frames": 0, "lost": 0, "duplicates": 0, "malformed": 0}
         if state is not None:

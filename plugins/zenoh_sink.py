@@ -6,15 +6,16 @@ import json
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, ClassVar
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.io.contract import TOPIC_SCHEMAS, encode, zenoh_key
 from roadstream.io.zenoh_codec import encode_time
 
-__all__ = ["ZenohSink", "STATE_SCHEMA"]
+__all__ = ["STATE_SCHEMA", "ZenohSink"]
 
 STATE_SCHEMA = "roadstream.VehicleState"
 """Schema name declared on the state queryable's reply."""
@@ -40,18 +41,18 @@ class _VehicleServices:
     whose reply merges what every sink published.
     """
 
-    _registry: dict[tuple[int, str], "_VehicleServices"] = {}
+    _registry: ClassVar[dict[tuple[int, str], _VehicleServices]] = {}
     _registry_lock = threading.Lock()
 
     def __init__(self, session: Any, vehicle_id: str) -> None:
         self.session = session
         self.vehicle_id = vehicle_id
-        self.sinks: list["ZenohSink"] = []
+        self.sinks: list[ZenohSink] = []
         self.token: Any = None
         self.queryable: Any = None
 
     @classmethod
-    def attach(cls, session: Any, vehicle_id: str, sink: "ZenohSink") -> "_VehicleServices":
+    def attach(cls, session: Any, vehicle_id: str, sink: ZenohSink) -> _VehicleServices:
         key = (id(session), vehicle_id)
         with cls._registry_lock:
             svc = cls._registry.get(key)
@@ -64,7 +65,7 @@ class _VehicleServices:
             svc.sinks.append(sink)
             return svc
 
-    def detach(self, sink: "ZenohSink") -> None:
+    def detach(self, sink: ZenohSink) -> None:
         with self._registry_lock:
             if sink in self.sinks:
                 self.sinks.remove(sink)
@@ -122,14 +123,16 @@ class ZenohSink(Stage):
     """
 
     Params = ZenohSinkParams
-    inputs = {"estimate": "road_estimate", "segments": "segments", "suspension": "suspension", "speed": "speed",
-              "gps": "gps", "truth": "truth"}
-    outputs: Mapping[str, str] = {}
+    inputs: ClassVar[Mapping[str, str]] = {
+        "estimate": "road_estimate", "segments": "segments", "suspension": "suspension", "speed": "speed",
+        "gps": "gps", "truth": "truth"}
+    outputs: ClassVar[Mapping[str, str]] = {}
     conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh.py"
 
-    monotonic: Callable[[], float] = staticmethod(time.monotonic)  # I/O timeouts only, never stream time
 
     def _init(self, state: Any) -> None:
+        # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
+        self.monotonic: Callable[[], float] = time.monotonic
         self.latest: dict[str, tuple[int, str]] = {}
         self.recent: deque[tuple[int, str]] = deque(maxlen=self.params.recent_segments)
         if state is not None:

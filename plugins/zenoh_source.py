@@ -6,8 +6,9 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -66,14 +67,14 @@ class ZenohSource(Stage):
     """
 
     Params = ZenohSourceParams
-    inputs: Mapping[str, str] = {}
-    outputs = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
+    inputs: ClassVar[Mapping[str, str]] = {}
+    outputs: ClassVar[Mapping[str, str]] = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
     conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh.py"
 
-    # An I/O timeout, not stream time: the only wall-clock read, injectable for tests.
-    monotonic: Callable[[], float] = staticmethod(time.monotonic)
 
     def _init(self, state: ZenohSourceState | None) -> None:
+        # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
+        self.monotonic: Callable[[], float] = time.monotonic
         self.stats: dict[str, int] = {"received": 0, "malformed": 0, "dropped": 0, "unknown_key": 0,
                                       "after_end": 0}
         if state is not None:
@@ -116,7 +117,7 @@ class ZenohSource(Stage):
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
-        kind = key[len(self.prefix):] if key.startswith(self.prefix) else key
+        kind = key.removeprefix(self.prefix)
         if kind == END_KEY:
             self._end_seen = True
             self._put((END_KEY, 0, {}))

@@ -150,6 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=lambda a: _core("cmd_plugins")())
 
     add_fleet_commands(sub)
+
+    s = sub.add_parser("bench", help="speed benchmarks: print a table and write docs/BENCHMARKS.md")
+    from .bench import add_arguments as _bench_arguments
+
+    _bench_arguments(s)
+    s.set_defaults(func=lambda a: __import__("roadstream.bench", fromlist=["run_from_args"]).run_from_args(
+        a, " ".join(["roadstream"] + sys.argv[1:])))
     return p
 
 

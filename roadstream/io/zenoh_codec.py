@@ -42,15 +42,29 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from ..core.batch import Batch
 
-__all__ = ["FRAME_MAGIC", "FRAME_SCHEMA", "Frame", "FrameError", "RawError", "RAW_KINDS", "RAW_SCHEMAS",
-           "encode_frame", "decode_frame", "encode_time", "decode_time", "decode_raw", "raw_columns"]
+__all__ = [
+    "FRAME_MAGIC",
+    "FRAME_SCHEMA",
+    "RAW_KINDS",
+    "RAW_SCHEMAS",
+    "Frame",
+    "FrameError",
+    "RawError",
+    "decode_frame",
+    "decode_raw",
+    "decode_time",
+    "encode_frame",
+    "encode_time",
+    "raw_columns",
+]
 
 FRAME_MAGIC = b"RSL1"
 FRAME_SCHEMA = "roadstream.LinkFrame"

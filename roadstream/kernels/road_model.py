@@ -174,16 +174,22 @@ def process_noise_table(
 ) -> ProcessNoiseTable:
     """Van Loan Q (and a square-root factor) for Gq = 1 m^3 at speeds 0, dv, ..., v_max."""
     n_speed = int(math.floor(v_max / dv + 0.5)) + 1
-    Q_unit = np.zeros((n_speed, 5, 5))
-    SQ_unit = np.zeros((n_speed, 5, 5))
     _, b_s = ou_coefficients(1.0, n0, nc)
-    for i in range(n_speed):
-        v = i * dv
-        Qc = np.zeros((5, 5))
-        Qc[4, 4] = b_s * b_s * v  # q_t = b_s^2 v
-        _, Q = van_loan(continuous_jacobian(vehicle, v, nc), Qc, dt)
-        Q_unit[i] = Q
-        SQ_unit[i] = _psd_sqrt(Q)
+    # all speeds in one stacked matrix exponential (the same Van Loan blocks as van_loan(), vectorised:
+    # the table is built when a filter starts, so its cost is start-up latency)
+    v = np.arange(n_speed) * dv
+    A = np.broadcast_to(continuous_jacobian(vehicle, 0.0, nc), (n_speed, 5, 5)).copy()
+    A[:, 4, 4] = -2.0 * math.pi * nc * v
+    M = np.zeros((n_speed, 10, 10))
+    M[:, :5, :5] = -A
+    M[:, 4, 9] = b_s * b_s * v  # Qc[4, 4] = b_s^2 v, in the upper-right block
+    M[:, 5:, 5:] = np.transpose(A, (0, 2, 1))
+    E = expm(M * dt)
+    F = np.transpose(E[:, 5:, 5:], (0, 2, 1))
+    Q = F @ E[:, :5, 5:]
+    Q_unit = 0.5 * (Q + np.transpose(Q, (0, 2, 1)))
+    lam, V = np.linalg.eigh(Q_unit)
+    SQ_unit = np.ascontiguousarray(V * np.sqrt(np.clip(lam, 0.0, None))[:, None, :])
     return ProcessNoiseTable(dt=dt, dv=dv, Q_unit=Q_unit, SQ_unit=SQ_unit)
 
 

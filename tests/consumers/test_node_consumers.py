@@ -36,7 +36,7 @@ def node() -> str:
     if not STAMP.is_file() or STAMP.read_text().strip() != lock:
         # --ignore-scripts: the reader needs no install scripts; --prefer-offline: use the npm cache first
         proc = subprocess.run([npm_bin, "ci", "--ignore-scripts", "--no-audit", "--no-fund", "--prefer-offline"],
-                              cwd=HERE, capture_output=True, text=True, timeout=600)
+                              cwd=HERE, capture_output=True, text=True, timeout=600, check=False)
         if proc.returncode != 0:
             pytest.fail(f"npm ci failed in {HERE} (no registry and an empty npm cache?):\n{proc.stderr[-2000:]}")
         STAMP.write_text(lock)
@@ -45,7 +45,7 @@ def node() -> str:
 
 def validate(node_bin: str, *paths: Path) -> tuple[int, dict, str]:
     proc = subprocess.run([node_bin, str(HERE / "validate_mcap.mjs"), *map(str, paths)], cwd=HERE,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
     report = json.loads(proc.stdout) if proc.stdout.strip() else {}
     return proc.returncode, report, proc.stderr
 
@@ -67,7 +67,7 @@ def recordings(tmp_path_factory) -> list[Path]:
     tmp = tmp_path_factory.mktemp("consumers")
     sim = tmp / "simulate.mcap"
     proc = subprocess.run([sys.executable, "-m", "roadstream", "simulate", "--scenario", "P2", "--duration", "5",
-                           "--out", str(sim)], cwd=REPO, capture_output=True, text=True, timeout=120)
+                           "--out", str(sim)], cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     graph_out = tmp / "graph.mcap"
     g = {"version": 1, "clock": "fast", "vehicle": {"id": "car1"}, "stages": [

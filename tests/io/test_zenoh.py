@@ -24,12 +24,19 @@ from roadstream.core.batch import Batch
 from roadstream.core.graph import ZenohSettings, compile_graph, parse_graph
 from roadstream.core.runtime import Runtime
 from roadstream.io.contract import TOPIC_SCHEMAS, encode, zenoh_key
-from roadstream.io.zenoh_codec import (FrameError, RawError, decode_frame, decode_raw, encode_frame, encode_time,
-                                       raw_columns)
+from roadstream.io.zenoh_codec import (
+    FrameError,
+    RawError,
+    decode_frame,
+    decode_raw,
+    encode_frame,
+    encode_time,
+    raw_columns,
+)
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.io.zenoh_session import SharedSession, open_session  # noqa: E402
+from roadstream.io.zenoh_session import SharedSession, open_session
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -28,9 +28,9 @@ from roadstream.core.stage import StageContext
 
 zenoh = pytest.importorskip("zenoh")
 
-from plugins.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key  # noqa: E402
-from roadstream.io.zenoh_codec import encode_frame  # noqa: E402
-from roadstream.io.zenoh_session import SharedSession, open_session  # noqa: E402
+from plugins.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
+from roadstream.io.zenoh_codec import encode_frame
+from roadstream.io.zenoh_session import SharedSession, open_session
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "config"
@@ -143,7 +143,7 @@ def test_two_process_split_graph_equals_the_single_process_graph(tmp_path):
     assert "did not confirm" not in veh_err, veh_err  # the cloud half got the end frame
 
     one, two = mcap_messages(tmp_path / "single.mcap"), mcap_messages(tmp_path / "split.mcap")
-    assert set(one) == {"/segments", "/vehicle/suspension", "/vehicle/speed", "/vehicle/gps", "/truth/road"}
+    assert set(one) >= {"/estimate/road", "/estimate/narx", "/estimate/pasckf", "/segments", "/vehicle/suspension", "/vehicle/speed", "/vehicle/gps", "/truth/road"}
     assert set(two) == set(one)
     for topic in one:
         assert len(two[topic]) == len(one[topic]), topic
