@@ -27,7 +27,7 @@ stages:
     inputs: {suspension: sim.suspension, speed: sim.speed, gps: sim.gps}
   - id: link
     plugin: zenoh_link_out
-    params: {name: main, wait_for_subscriber_s: 10.0, linger_s: 5.0}
+    params: {name: main, wait_for_subscriber_s: 10.0, linger_s: 30.0}
     # every input port is carried to the cloud half under its own name
     inputs:
       estimate: resample.out

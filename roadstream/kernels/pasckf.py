@@ -25,6 +25,11 @@ exceeds div_nis (1e4: innovations a hundred sigma off for about a second). The
 re-initialised filter restarts from the prior (x = 0, S = diag(initial std)), so no NaN ever
 leaves the filter.
 
+Fixed lag: with SckfParams(lag=L) the PASCKF is the same filter on the augmented state
+(sckf.py, "Fixed lag"); out.sckf.zr_lag / sigma_zr_lag hold E[zr_{k-L} | z_1..k]. gamma scales
+only the car + road block of Q (the history has no process noise); eta is computed from
+z_post = h(x+) of the current sample, which the history does not enter.
+
 eta (Eq. 28), on the two channels together:
 
     eta_k = ||a_cal,k - a_sen,k|| / max(||a_sen,k||, eta_floor)

@@ -193,6 +193,7 @@ class SckfParams:
     nis_window: float = 100.0  # effective window of the NIS moving average, lambda = 1/window (samples)
     conv_prob: float = 0.01  # two-sided probability of the chi-square bounds of the NIS average
     conv_hi_scale: float = 1.0  # the upper bound is multiplied by this (model mismatch allowance)
+    conv_two_sided: bool = False  # also require NIS EMA >= the lower bound (see nis_bounds)
     div_nis: float = 1.0e4  # NIS average above this: divergence, re-initialise
     pos_bound: float = 5.0  # |zs|, |zu|, |zr| above this (m): divergence
     vel_bound: float = 50.0  # |zs'|, |zu'| above this (m/s): divergence
@@ -262,10 +263,17 @@ class SckfParams:
     @property
     def nis_bounds(self) -> tuple[float, float]:
         """(lo, hi) of the NIS EMA: the EMA of chi2(m) matched to c chi2(nu),
-        c = lam/(2 - lam), nu = m (2 - lam)/lam, bounds at conv_prob/2 and 1 - conv_prob/2."""
+        c = lam/(2 - lam), nu = m (2 - lam)/lam, bounds at conv_prob/2 and 1 - conv_prob/2.
+
+        One-sided by default (lo = 0): innovations *smaller* than predicted mean a conservative
+        filter, not an unconverged one. Measured on the realistic and the twin protocol, the
+        NIS EMA of this filter sits at ~1.05 (expected 2), below the two-sided lower bound
+        (~1.6) at all times, so a two-sided detector never reported convergence and the
+        arbiter's rule "NARX when the PASCKF has not converged within 10 s" then always fired.
+        """
         lam = 1.0 / self.nis_window
         nu = NZ * (2.0 - lam) / lam
-        lo = NZ * float(chi2.ppf(self.conv_prob / 2.0, nu)) / nu
+        lo = NZ * float(chi2.ppf(self.conv_prob / 2.0, nu)) / nu if self.conv_two_sided else 0.0
         hi = NZ * float(chi2.ppf(1.0 - self.conv_prob / 2.0, nu)) / nu
         return lo, hi * self.conv_hi_scale
 

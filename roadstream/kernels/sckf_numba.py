@@ -32,6 +32,8 @@ definite.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass
 
@@ -425,7 +427,10 @@ class SckfTrace:
         return SckfTrace(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in SckfTrace.__dataclass_fields__})
 
 
+@functools.lru_cache(maxsize=64)
 def _model_arrays(params: SckfParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    # cached per (frozen, hashable) params: packing costs ~0.3 ms (chi-square quantiles), which a
+    # live graph calling the kernel every 10 ms must not pay per call. The kernel only reads them.
     veh = np.ascontiguousarray(params.vehicle.as_array())
     cfg = params.packed()
     sq = np.ascontiguousarray(params.table.SQ_unit)
