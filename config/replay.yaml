@@ -21,7 +21,7 @@ stages:
     inputs: {in: narx.out}
   - id: arbiter
     plugin: arbiter
-    params: {mode: paper}
+    params: {mode: fusion}   # ours, calibrated per class; 'paper' is Sect. 4.2 as published (docs/RESULTS.md)
     inputs: {in: pasckf.out}
   - id: segments
     plugin: segments

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -25,6 +27,10 @@ class ArbiterStageParams:
                                                         "min": 0.0})
     converge_timeout_s: float = field(default=10.0, metadata={"unit": "s", "doc": "NARX when the PASCKF has not "
                                                               "converged by then", "min": 0.0})
+    fusion_model: Path | None = field(default=None, metadata={"doc": "fusion mode: per-class weights and in-band "
+                                                              "error sigmas (default: the packaged "
+                                                              "roadstream/models/fusion_v1.json, made by "
+                                                              "tools/calibrate_fusion.py)"})
     highpass_hz: float = field(default=0.05, metadata={"unit": "Hz", "doc": "the PASCKF estimate is high-passed "
                                                        "like the NARX target (2nd order, causal) so both estimate "
                                                        "the same quantity", "min": 1e-4, "max": 5.0})
@@ -44,8 +50,11 @@ class Arbiter(Stage):
     /estimate/road contract), ``source_reason`` (the kernel's code: narx_warmup, pasckf,
     narx_eta, narx_unconverged, narx_invalid, fused), ``weight`` (the PASCKF's share) and
     ``road_class`` (the NARX class). Paper mode: NARX for the first 5 s, PASCKF when
-    eta < 0.1, NARX otherwise and when the PASCKF has not converged within 10 s. Fusion mode:
-    w = sigma_n^2 / (sigma_n^2 + sigma_p^2) after the same warm-up and validity rules.
+    eta < 0.1, NARX otherwise and when the PASCKF has not converged within 10 s. Fusion mode
+    (ours): after the same warm-up and validity rules, w p + (1 - w) n with w the variance-
+    minimising weight of the two in-band errors for the current NARX class (calibrated by
+    tools/calibrate_fusion.py; measured: w ~ 0 on classes A-D, where the NARX is far better,
+    ~0.5 on E, where both err by ~2 cm).
     """
 
     Params = ArbiterStageParams
@@ -68,6 +77,18 @@ class Arbiter(Stage):
         self.kp = ArbiterParams(mode=p.mode, warmup_s=p.warmup_s, eta_threshold=p.eta_threshold,
                                 converge_timeout_s=p.converge_timeout_s)
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
+        self.w_class = self.s_fused = None
+        if p.mode == "fusion":
+            path = p.fusion_model
+            if path is None:
+                from importlib import resources
+
+                text = (resources.files("roadstream") / "models" / "fusion_v1.json").read_text()
+            else:
+                text = Path(path).read_text()
+            classes = json.loads(text)["classes"]
+            self.w_class = np.array([classes.get(c, classes["E"])["w_pasckf"] for c in "ABCDEFGH"])
+            self.s_fused = np.array([classes.get(c, classes["E"])["sigma_fused_m"] for c in "ABCDEFGH"])
         if state is None:
             self.state, self.zi = arbiter_init_state(), None
         else:
@@ -103,20 +124,20 @@ class Arbiter(Stage):
         zn = batch["narx_elevation"]
         sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)
         sp = batch["pasckf_sigma"]
+        cls = batch["narx_class"] if "narx_class" in batch else np.full(n, 2.0)
+        ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
+        w = None if self.w_class is None else self.w_class[ci]
         self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, np.where(np.isfinite(zn), zn, 0.0), zp, sp,
-                                      batch["eta"], batch["converged"] > 0.5,
-                                      narx_sigma=np.where(np.isfinite(sn), sn, 1.0) if self.kp.mode == "fusion"
-                                      else None)
+                                      batch["eta"], batch["converged"] > 0.5, pasckf_weight=w)
         code = out.source.astype(int)
         source = _CONTRACT[code]
         sigma = np.where(code == PASCKF, sp, sn)
         fused = code == FUSED
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sigma = np.where(fused, np.sqrt(1.0 / (1.0 / sn**2 + 1.0 / sp**2)), sigma)
+        if self.s_fused is not None:
+            sigma = np.where(fused, self.s_fused[ci], sigma)  # the calibrated in-band error of the blend
         est = out.estimate
         none = ~np.isfinite(zn) & (out.weight < 1.0)
         est = np.where(none, np.nan, est)
         source = np.where(none, 3.0, source)
-        cls = batch["narx_class"] if "narx_class" in batch else np.full(n, np.nan)
         return batch.with_columns(elevation=est, sigma=sigma, source=source, source_reason=code.astype(float),
                                   weight=out.weight, road_class=cls)

@@ -19,7 +19,12 @@ Fusion mode (``mode="fusion"``, ours), after the same warm-up, validity and conv
     z = w z_p + (1 - w) z_n                       (FUSED; ``weight`` holds w)
 
 sigma_p is the PASCKF's own posterior sigma of zr; sigma_n the NARX error sigma (per sample, or
-the model file's validation residual, ``NarxModel.residual_std_m``). Both estimates must be of
+the model file's validation residual, ``NarxModel.residual_std_m``). A caller may instead pass
+``pasckf_weight`` per sample: the variance-minimising weight of two correlated estimates,
+w = (s_n^2 - rho s_n s_p) / (s_n^2 + s_p^2 - 2 rho s_n s_p), calibrated per road class on the
+in-band errors (the arbiter stage does, from roadstream/models/fusion_v1.json). The filter's own
+posterior sigma is full-band (it holds the unobservable long wavelengths) and far larger than
+its in-band error, so inverse-variance weights from it leave the PASCKF out almost entirely. Both estimates must be of
 the same quantity (the NARX's high-passed, delay-aligned road); the caller aligns them.
 
 Every output sample carries ``source`` (an int code, names in SOURCE_NAMES) and ``weight``
@@ -90,7 +95,8 @@ def arbiter_init_state() -> ArbiterState:
 
 def arbiter_run(params: ArbiterParams, state: ArbiterState, t_ns: np.ndarray, narx: np.ndarray,
                 pasckf: np.ndarray, pasckf_sigma: np.ndarray, eta: np.ndarray, converged: np.ndarray,
-                narx_sigma: np.ndarray | None = None) -> tuple[ArbiterState, ArbiterOutput]:
+                narx_sigma: np.ndarray | None = None,
+                pasckf_weight: np.ndarray | None = None) -> tuple[ArbiterState, ArbiterOutput]:
     """Choose (or blend) the NARX and PASCKF estimates per sample; see the module docstring."""
     t = np.asarray(t_ns)
     if t.ndim != 1 or not (t.size == 0 or np.issubdtype(t.dtype, np.integer)):
@@ -120,6 +126,14 @@ def arbiter_run(params: ArbiterParams, state: ArbiterState, t_ns: np.ndarray, na
         use_p = e < params.eta_threshold
         source[:] = np.where(use_p, PASCKF, NARX_ETA)
         weight[:] = use_p
+    elif pasckf_weight is not None:
+        # calibrated weight per sample (e.g. per road class, from the estimators' in-band error
+        # variances and their correlation: tools/calibrate_fusion.py)
+        w = np.asarray(pasckf_weight, float)
+        if w.shape != t.shape:
+            raise ValueError(f"arbiter: pasckf_weight has shape {w.shape}, t_ns has {t.shape}")
+        source[:] = FUSED
+        weight[:] = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
     else:
         sn = cols["narx_sigma"] if narx_sigma is not None else np.full(t.size, params.narx_sigma_m)
         if not np.all(np.isfinite(sn[~warm & valid & ~unconv])):

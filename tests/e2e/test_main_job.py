@@ -55,7 +55,9 @@ def test_demo_graph_30_s_estimates_the_road(tmp_path: Path) -> None:
     narx = read_columns(mcap, "/estimate/narx", ["elevation"])
     okn = np.isfinite(narx["elevation"])
     assert m2_inband(truth["distance"][okn], truth["elevation"][okn], narx["elevation"][okn]).r2 > 0.9
-    assert set(est["source"].tolist()) <= {"narx", "pasckf", "fused"}
+    src = est["source"].tolist()
+    assert set(src) <= {"narx", "pasckf", "fused", "none"}
+    assert src.count("none") <= 2  # only the last samples, which no later data could estimate
     seg = read_columns(mcap, "/segments", ["start_distance", "iri", "road_class"])
     assert seg["start_distance"].tolist()[:2] == [0.0, 100.0]
     assert np.all(np.isfinite(seg["iri"][:2]))
