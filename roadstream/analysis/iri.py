@@ -43,8 +43,10 @@ IRI. It is not the standard IRI (a different car, a different speed).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from scipy.linalg import expm
 
@@ -111,10 +113,32 @@ def golden_car_matrices(dx: float, car: GoldenCar = GOLDEN_CAR) -> tuple[np.ndar
     ((4, 4), (4,))
     """
     _check_dx(dx)
+    st, pr = _matrices(float(dx), car)
+    return st.copy(), pr.copy()
+
+
+@lru_cache(maxsize=32)
+def _matrices(dx: float, car: GoldenCar) -> tuple[np.ndarray, np.ndarray]:
     a, b = car.state_space()
     st = expm(a * (dx / car.speed_m_s))
     pr = np.linalg.solve(a, (st - np.eye(4)) @ b)
     return st, pr
+
+
+@numba.njit(cache=True)
+def _golden_car_loop(st: np.ndarray, pr: np.ndarray, z: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    # the 4-state recursion of Sayers' algorithm, term by term in the same order as his Fortran
+    z0, z1, z2, z3 = z[0], z[1], z[2], z[3]
+    out = np.empty(slope.size)
+    for k in range(slope.size):
+        s = slope[k]
+        n0 = st[0, 0] * z0 + st[0, 1] * z1 + st[0, 2] * z2 + st[0, 3] * z3 + pr[0] * s
+        n1 = st[1, 0] * z0 + st[1, 1] * z1 + st[1, 2] * z2 + st[1, 3] * z3 + pr[1] * s
+        n2 = st[2, 0] * z0 + st[2, 1] * z1 + st[2, 2] * z2 + st[2, 3] * z3 + pr[2] * s
+        n3 = st[3, 0] * z0 + st[3, 1] * z1 + st[3, 2] * z2 + st[3, 3] * z3 + pr[3] * s
+        z0, z1, z2, z3 = n0, n1, n2, n3
+        out[k] = abs(z0 - z2)
+    return out
 
 
 def _check_dx(dx: float) -> None:
@@ -145,22 +169,10 @@ def _rectified_slope(y: np.ndarray, dx: float, car: GoldenCar) -> np.ndarray:
     slope = (y[base:] - y[:-base]) / (base * dx)
     i11 = min(round(_INIT_LENGTH_M / dx), y.size - 1)
     s0 = (y[i11] - y[0]) / (i11 * dx)
-    st, pr = golden_car_matrices(dx, car)
+    st, pr = _matrices(float(dx), car)
     z = np.array([s0, 0.0, s0, 0.0])
-    out = np.empty(slope.size)
-    # A 4-state recursion; a Python loop over a few thousand samples is fast enough and
-    # keeps the algorithm identical to Sayers' Fortran.
-    st_l = st.tolist()
-    pr_l = pr.tolist()
-    z0, z1, z2, z3 = z.tolist()
-    for k, s in enumerate(slope.tolist()):
-        n0 = st_l[0][0] * z0 + st_l[0][1] * z1 + st_l[0][2] * z2 + st_l[0][3] * z3 + pr_l[0] * s
-        n1 = st_l[1][0] * z0 + st_l[1][1] * z1 + st_l[1][2] * z2 + st_l[1][3] * z3 + pr_l[1] * s
-        n2 = st_l[2][0] * z0 + st_l[2][1] * z1 + st_l[2][2] * z2 + st_l[2][3] * z3 + pr_l[2] * s
-        n3 = st_l[3][0] * z0 + st_l[3][1] * z1 + st_l[3][2] * z2 + st_l[3][3] * z3 + pr_l[3] * s
-        z0, z1, z2, z3 = n0, n1, n2, n3
-        out[k] = abs(z0 - z2)
-    return out
+    # compiled (the segment stage runs it ~10 times per 100 m segment, in the live loop)
+    return _golden_car_loop(st, pr, z, np.ascontiguousarray(slope, dtype=np.float64))
 
 
 def iri_cumulative(elevation: np.ndarray, dx: float, car: GoldenCar = GOLDEN_CAR) -> np.ndarray:
