@@ -119,10 +119,14 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) ->
 
 def topics_of(path: str | Path) -> dict[str, str]:
     """{topic: schema name} of an MCAP file, from its summary."""
+    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
+        try:
+            summary = make_reader(fh).get_summary()
+        except McapError as exc:
+            raise ValueError(f"{str(path)!r} is not a readable MCAP file: {exc}") from None
     if summary is None:
         return {}
     return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")

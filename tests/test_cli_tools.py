@@ -1,0 +1,87 @@
+"""The CLI tools of the foundation: iri, report; and the fast version of the paper reproduction."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "tests" / "data"
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "roadstream", *args], capture_output=True, text=True, timeout=300,
+                          cwd=REPO)
+
+
+def test_iri_command_matches_the_reference_segments() -> None:
+    r = _cli("iri", str(DATA / "real_profile_1.txt"), "--segment", "100")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.strip().splitlines()
+    assert lines[0] == "start_m,end_m,iri_m_per_km"
+    rows = [tuple(map(float, ln.split(","))) for ln in lines[1:]]
+    assert len(rows) >= 4 and all(b - a == pytest.approx(100.0) for a, b, _ in rows)
+    assert all(0.5 < iri < 20 for _, _, iri in rows)
+
+
+def test_iri_command_rejects_a_malformed_profile(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.0 0.001\n0.25 abc\n0.5 0.002\n")
+    r = _cli("iri", str(bad))
+    assert r.returncode == 2
+    assert "abc" in r.stderr and ":2" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_report_on_a_graph_output(tmp_path: Path) -> None:
+    import yaml
+
+    from roadstream.core.commands import cmd_run
+
+    g = yaml.safe_load((REPO / "config" / "live.yaml").read_text())
+    g["vehicle"]["params"] = str(REPO / "config" / "vehicle.yaml")
+    g["clock"] = "fast"
+    g.pop("zenoh")
+    g["stages"] = [s for s in g["stages"] if s["plugin"] != "zenoh_sink"]
+    for st in g["stages"]:
+        if st["id"] == "vehicle":
+            st["params"]["duration_s"] = 25.0
+        if st["id"] == "record":
+            st["params"]["path"] = str(tmp_path / "demo.mcap")
+    (tmp_path / "g.yaml").write_text(yaml.safe_dump(g, sort_keys=False))
+    assert cmd_run(tmp_path / "g.yaml", status=False) == 0
+    r = _cli("report", str(tmp_path / "demo.mcap"), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert {"/estimate/road", "/estimate/narx", "/estimate/pasckf"} <= set(m["estimates"])
+    assert m["estimates"]["/estimate/narx"]["M2"]["r2"] > 0.9
+    for f in ("elevation.png", "psd.png", "segments.png"):
+        assert (tmp_path / "rep" / f).stat().st_size > 10_000
+    assert "| /estimate/road |" in (tmp_path / "rep" / "metrics.md").read_text()
+    r = _cli("report", str(DATA / "real_profile_1.txt"), "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_reproduce_paper_quick(tmp_path: Path) -> None:
+    """The fast comparison of tools/reproduce_paper.py, with thresholds that can fail."""
+    out = tmp_path / "RESULTS.md"
+    js = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, str(REPO / "tools" / "reproduce_paper.py"), "--quick", "--out", str(out),
+                        "--json", str(js)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(js.read_text())
+    p1, p2 = res["P1"]["estimators"], res["P2"]["estimators"]
+    for est in (p1, p2):
+        assert est["smoother"]["M2"]["r2"] > 0.97  # offline smoother: near-perfect in band
+        assert est["narx"]["M2"]["r2"] > 0.9
+        assert est["fusion"]["M2"]["r2"] >= est["narx"]["M2"]["r2"] - 0.01
+        assert est["sckf"]["M2"]["r2"] > 0.6
+        assert est["bp"]["M2"]["r2"] < 0.3  # a static net cannot integrate: it must stay poor
+        for s in est.values():
+            assert s["M1"]["rmse"] >= s["M1"]["mae"]
+    assert "| 4 | P1 | NARX |" in out.read_text()
