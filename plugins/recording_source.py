@@ -52,8 +52,9 @@ class RecordingSource(Stage):
     def _open_reader(self) -> SensorReader:
         from roadstream.io.inputs import open_recording
 
-        return open_recording(self.params.path, dbc=self.params.dbc, mapping=self.params.mapping,
-                              chunk_size=self.params.chunk_size)
+        # paced (realtime clock): small chunks, so the clock releases ~10 ms of messages at a time
+        chunk = min(self.params.chunk_size, 4) if self.context.live else self.params.chunk_size
+        return open_recording(self.params.path, dbc=self.params.dbc, mapping=self.params.mapping, chunk_size=chunk)
 
     def _open(self) -> None:
         self.reader = self._open_reader()

@@ -137,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input", help="recording: .mcap, .asc, .blf, .log, .trc, .csv")
     s.add_argument("--out", help="output MCAP (default: <input>.estimates.mcap)")
     s.add_argument("--graph", help="graph file (default: config/replay.yaml)")
-    s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph))
+    s.add_argument("--rate", type=_positive(), help="paced replay at RATE x real time (default: as fast as possible)")
+    s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph, rate=a.rate))
     from .fleet import add_fleet_commands, add_replay_batch_args
 
     add_replay_batch_args(s)  # several recordings / --workers: batch reprocessing into one map

@@ -40,7 +40,7 @@ def _exit_code(exc: BaseException) -> int:
 
 
 def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = None, duration: float | None = None,
-             status: bool | None = None, out: IO[str] | None = None) -> int:
+             status: bool | None = None, out: IO[str] | None = None, rate: float | None = None) -> int:
     """Run a loaded spec with its Zenoh services, optional file watch, signals; print the summary."""
     from roadstream.io.zenoh_session import SharedSession, StatusPublisher
 
@@ -56,7 +56,13 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
     provider = SharedSession(spec.zenoh) if spec.zenoh is not None else None
     show = status if status is not None else bool(getattr(err, "isatty", lambda: False)())
     interval = spec.zenoh.status_period_s if spec.zenoh is not None and spec.zenoh.status_period_s > 0 else 1.0
-    rt = Runtime(plan, status_stream=err if show else None, status_interval_s=interval, zenoh_provider=provider)
+    clock = None
+    if rate:
+        from .clock import RealtimeClock
+
+        clock = RealtimeClock(speed=rate)  # paced replay: `rate` x real time
+    rt = Runtime(plan, clock=clock, status_stream=err if show else None, status_interval_s=interval,
+                 zenoh_provider=provider)
     publisher = control = watcher = None
     try:
         rt.open()
@@ -170,7 +176,7 @@ def cmd_plugins(out: IO[str] | None = None) -> int:
 
 
 def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: str | Path | None = None,
-               status: bool | None = None, out: IO[str] | None = None) -> int:
+               status: bool | None = None, out: IO[str] | None = None, rate: float | None = None) -> int:
     """``roadstream replay IN.mcap [--out OUT.mcap] [--graph G]`` (fast clock).
 
     Convention: the graph (default ``config/replay.yaml`` next to the package's config) has a
@@ -203,7 +209,7 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
     except ConfigError as exc:
         _err(str(exc), out)
         return EXIT_BAD_INPUT
-    code = run_spec(spec, status=status if status is not None else True, out=out)
+    code = run_spec(spec, status=status if status is not None else True, out=out, rate=rate)
     if code == EXIT_OK:
         print(f"roadstream: replay written to {out_file}", file=out or sys.stderr)
     return code

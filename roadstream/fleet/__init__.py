@@ -108,7 +108,7 @@ def cmd_replay_any(args: argparse.Namespace) -> int:
     if not batch:
         from roadstream.core.commands import cmd_replay
 
-        return int(cmd_replay(args.input[0], out_path=args.out, graph=args.graph))
+        return int(cmd_replay(args.input[0], out_path=args.out, graph=args.graph, rate=getattr(args, "rate", None)))
     return cmd_replay_batch(args)
 
 
