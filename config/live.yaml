@@ -20,6 +20,9 @@ stages:
     params: {scenario: P2, seed: 1}
   - id: align
     plugin: resampler
+    # live: never wait for the 10 Hz GPS (it would hold every estimate back ~100 ms); between fixes
+    # the last position is held (<= 1 m at 36 km/h). Replay waits and interpolates.
+    params: {gps_timeout_s: 0.0}
     inputs: {suspension: vehicle.suspension, speed: vehicle.speed, gps: vehicle.gps}
   - id: narx
     plugin: narx

@@ -46,7 +46,8 @@ class RecordingSource(Stage):
         self.emitted = 0
         self.reader: SensorReader | None = None
         self._it: Iterator[SensorStreams] | None = None
-        self._truth: dict[str, np.ndarray] | None = None
+        self._truth: dict | None = None
+        self._truth_fh: Any = None
         self.issue_counts: dict[str, int] = {}
 
     def _open_reader(self) -> SensorReader:
@@ -66,20 +67,48 @@ class RecordingSource(Stage):
             self._load_truth()
 
     def _load_truth(self) -> None:
-        from roadstream.io.mcap_io import read_columns, topics_of
+        """Open /truth/road for windowed reading (streamed alongside the chunks, never loaded whole)."""
+        from mcap.reader import make_reader
+
+        from roadstream.io.mcap_io import topics_of
 
         try:
             if "/truth/road" not in topics_of(self.params.path):
                 return
-            cols = read_columns(self.params.path, "/truth/road", ["elevation", "distance", "gq_n0", "road_class"])
+            self._truth_fh = open(self.params.path, "rb")
+            self._truth_reader = make_reader(self._truth_fh)
+            self._truth_reader.get_summary()
         except Exception as exc:  # noqa: BLE001 - a damaged file: the reader reports it; truth is optional
             self.log.warning("stage %r: no truth read from %s: %s", self.stage_id, self.params.path, exc)
             return
+        self._truth = {}
+        self._truth_next = 0  # next log_time to read
+
+    def _truth_until(self, horizon: int | None) -> Batch | None:
+        """Truth messages with log_time in [next, horizon] (to the end when horizon is None)."""
+        import json
+
+        if self._truth is None:
+            return None
         lut = {c: float(i) for i, c in enumerate(CLASS_LETTERS)}
-        self._truth = {"t_ns": cols["t_ns"], "elevation": cols["elevation"], "distance": cols["distance"],
-                       "gq_n0": cols["gq_n0"],
-                       "class_index": np.array([lut.get(str(c), np.nan) for c in cols["road_class"]])}
-        self._truth_pos = 0
+        t, el, di, gq, ci = [], [], [], [], []
+        try:
+            for _s, _c, m in self._truth_reader.iter_messages(topics=["/truth/road"], starting_at=self._truth_next,
+                                                              ending_at=horizon,
+                                                              log_time_order=True):
+                d = json.loads(m.data)
+                t.append(m.log_time)
+                el.append(d["elevation"])
+                di.append(d["distance"])
+                gq.append(np.nan if d.get("gq_n0") is None else d["gq_n0"])
+                ci.append(lut.get(str(d.get("road_class")), np.nan))
+        except Exception as exc:  # noqa: BLE001 - damage past this point: keep what was read
+            self.log.warning("stage %r: truth reading stopped: %s", self.stage_id, exc)
+            self._truth = None
+        if t:
+            self._truth_next = int(t[-1]) + 1
+        return Batch(np.asarray(t, np.int64), {"elevation": np.asarray(el, float), "distance": np.asarray(di, float),
+                                              "gq_n0": np.asarray(gq, float), "class_index": np.asarray(ci, float)})
 
     def _poll(self) -> dict[str, Batch] | None:
         assert self._it is not None
@@ -91,22 +120,15 @@ class RecordingSource(Stage):
             key = getattr(k, "value", str(k))
             self.issue_counts[key] = self.issue_counts.get(key, 0) + int(v)
         out = {"suspension": chunk.suspension, "speed": chunk.speed, "gps": chunk.gps}
-        if self._truth is not None:
-            t = self._truth["t_ns"]
-            horizon = int(chunk.suspension.t_ns[-1]) if len(chunk.suspension) else None
-            end = t.size if horizon is None else int(np.searchsorted(t, horizon, side="right"))
-            i0 = self._truth_pos
-            out["truth"] = Batch(t[i0:end], {k: v[i0:end] for k, v in self._truth.items() if k != "t_ns"})
-            self._truth_pos = end
+        if self._truth is not None and len(chunk.suspension):
+            truth = self._truth_until(int(chunk.suspension.t_ns[-1]))
+            if truth is not None:
+                out["truth"] = truth
         return out
 
     def _flush(self) -> dict[str, Batch]:
-        if self._truth is not None and self._truth_pos < self._truth["t_ns"].size:
-            i0 = self._truth_pos
-            self._truth_pos = self._truth["t_ns"].size
-            return {"truth": Batch(self._truth["t_ns"][i0:], {k: v[i0:] for k, v in self._truth.items()
-                                                              if k != "t_ns"})}
-        return {}
+        truth = self._truth_until(None)
+        return {} if truth is None or len(truth) == 0 else {"truth": truth}
 
     def _snapshot(self) -> int:
         return self.emitted
@@ -114,6 +136,8 @@ class RecordingSource(Stage):
     def _close(self) -> None:
         if self.reader is not None:
             self.reader.close()
+        if self._truth_fh is not None:
+            self._truth_fh.close()
 
 
 @dataclass(frozen=True)

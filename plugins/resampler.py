@@ -24,7 +24,8 @@ class ResamplerParams:
     antialias_hz: float = field(default=40.0, metadata={"unit": "Hz", "doc": "low-pass applied when the input is "
                                                         "faster than 1.5 x the grid rate", "min": 1.0})
     gps_timeout_s: float = field(default=2.0, metadata={"unit": "s", "doc": "stop waiting for GPS when it lags the "
-                                                        "suspension by more than this", "min": 0.0})
+                                                        "suspension by more than this (0 = never wait: the last "
+                                                        "fix is held; for low-latency live graphs)", "min": 0.0})
     speed_timeout_s: float = field(default=1.0, metadata={"unit": "s", "doc": "stop waiting for speed when it lags "
                                                           "by more than this (the last speed is held)", "min": 0.0})
 

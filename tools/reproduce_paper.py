@@ -189,24 +189,43 @@ def _targets(results: dict) -> list[str]:
 
 NOTES = """\
 - **MAE > RMSE in the paper.** Tables 5 and 6 print MAE above RMSE, which no data can produce
-  (RMSE >= MAE always). Those rows cannot be reproduced as printed; we report ours, where RMSE >= MAE holds.
-- **Raw-elevation R^2 (M1) is not a fair measure here.** Wavelengths above ~30-50 m are not in the
-  accelerations, and our roads carry them (the Ornstein-Uhlenbeck road with nc = 0.01 cycles/m has its
-  variance there). Every causal estimator's raw R^2 is therefore poor or negative on the realistic
-  protocol, whatever its in-band accuracy; the paper's raw R^2 of 0.91-0.97 implies roads without that
-  content (or a high-passed reference). M2 is what the accelerations can support.
-- **The paper's NARX figures assume it can see the current sample.** With delays 1:2 only it cannot; we
-  use 0:2 on the accelerations, and the net answers one sample late (the sensor's anti-alias delay). A net
-  trained open-loop on raw elevation scored R^2 -2.25 once the loop was closed (docs/narx.md); ours is
-  trained against the road high-passed at 0.05 Hz, closed-loop.
+  (RMSE >= MAE always). Those rows cannot be reproduced as printed; ours satisfy RMSE >= MAE.
+- **Raw-elevation metrics (M1) cannot be reached, by construction.** Wavelengths above ~30-50 m are
+  not in the accelerations, and the protocol's roads carry most of their variance there (the
+  Ornstein-Uhlenbeck road of Eq. 1 with nc = 0.01 cycles/m). Every causal estimator's raw RMSE is
+  therefore tens of millimetres and its raw R^2 poor or negative, whatever its in-band accuracy (the
+  offline smoother, in-band R^2 0.99, has a raw R^2 below 0 too). The paper's raw R^2 of 0.91-0.97
+  implies roads without that content, or a high-passed reference. M2 is what the accelerations can
+  support, and it is the figure we report first; we did not tune the protocol to approach the paper.
+- **NARX.** With delays 1:2 only the net cannot see the current sample; ours uses 0:2 on the
+  accelerations and answers one sample late, which also absorbs the ~10 ms group delay of the sensors'
+  40 Hz anti-alias filter. Trained open-loop on raw elevation it scored R^2 -2.25 once the loop was
+  closed (docs/narx.md); ours is trained closed-loop against the road high-passed at 0.05 Hz. It is
+  the best causal estimator here (in-band R^2 0.95-0.98 on classes A-D), but it was trained at 30 km/h
+  and on the nominal car: it loses accuracy at 20 km/h (P3-20), on the twin protocol (no anti-alias
+  delay to match), and on class E, where the wheel accelerations reach 120-135 m/s^2 and its logsig
+  units saturate (in-band R^2 on the E segment of P2 ranged 0.29-0.94 over five seeds).
 - **The BP baseline** (a static MLP without output feedback) cannot integrate accelerations into a
-  displacement; its in-band R^2 stays near 0, far below the paper's 0.76 (a different metric there).
-- **The causal filter's amplitude gain.** The SCKF tracks the in-band road with r ~ 0.99 but an amplitude
-  gain of about 0.7, in the twin protocol too; the RTS smoother, on the same forward pass, reaches
-  R^2 ~ 0.99. The current road sample is only partly identifiable from accelerations up to that sample.
-- **The paper's arbiter** uses the PASCKF when eta < 0.1 after 5 s; our PASCKF's start-up transient
-  (x = 0, independent priors) is not over by then, and the 10 s class window of the NARX lags the P2/P4
-  road's 10 s segments, so the class-adaptive Q is one class behind at every change.
+  displacement; its in-band R^2 stays near 0, far below the paper's 0.76.
+- **The causal filter's amplitude gain.** The SCKF tracks the in-band road with r ~ 0.98-0.99 but an
+  amplitude gain of ~0.7, for any Q scale or R and in the twin protocol too, while the RTS smoother on
+  the same forward pass reaches R^2 0.96-0.997. A fixed-lag smoother by state augmentation (the kernel's
+  `lag`, 1-10 samples) did not recover it (twin P6-P1: R^2 0.906 at lag 0, 0.908 at 2, 0.912 at 10):
+  the information the smoother uses lies seconds ahead. Pairing each state with the next measurement
+  (the anti-alias delay) is what helped (+0.02 to +0.07). The filter's NIS averages ~1.05 against the
+  2 expected, so it is conservative; we have not found the cause of the gain.
+- **The paper's arbiter hurts here.** It switches sample by sample between the NARX and the PASCKF
+  when eta < 0.1. Our PASCKF is the weaker estimator on every class, its estimate carries
+  low-frequency wander that the 0.05 Hz alignment high-pass only partly removes, and hard switching
+  between two estimates that differ turns that difference into broadband error; on the measured
+  profile P5 (a real road with grade) the switching error is many times the road itself. We report the
+  paper mode as published. Our fusion mode weights the two by their calibrated in-band errors per class
+  (tools/calibrate_fusion.py: weight ~0 on A-D, 0.47 on E), so it equals the NARX on A-D and blends on
+  E; it is never worse than the NARX by more than noise, and it is not the >= 0.97-everywhere the
+  estimator issue asks for.
+- **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
+  NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
+  equal (the NARX's class is right).
 """
 
 

@@ -86,14 +86,15 @@ def band_sos() -> np.ndarray:
     return signal.butter(4, BAND_HZ, "bandpass", fs=FS, output="sos")
 
 
-def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0: int) -> tuple[dict[str, list[Block]], str]:
+def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0: int,
+                 speeds: tuple[float, ...] = (30.0,)) -> tuple[dict[str, list[Block]], str]:
     sets: dict[str, list[Block]] = {"train": [], "val": [], "test": []}
     h = hashlib.sha256()
     sos = band_sos()
     i = 0
-    for cls in classes:
+    for cls, kmh in [(c, v) for c in classes for v in speeds]:
         for noise in noises:
-            sc = custom_scenario(f"{cls}:{n_samples / FS * 30 / 3.6 + 20:.0f}", speed_kmh=30.0, noise_sigma=noise)
+            sc = custom_scenario(f"{cls}:{n_samples / FS * kmh / 3.6 + 20:.0f}", speed_kmh=kmh, noise_sigma=noise)
             d = simulate(sc, seed=seed0 + i, duration_s=n_samples / FS)
             i += 1
             acc = np.column_stack([d.suspension["acc_sprung"], d.suspension["acc_unsprung"]])[:n_samples]
@@ -431,12 +432,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "roadstream" / "models")
     ap.add_argument("--quick", action="store_true", help="tiny run: 2 classes, 1500 samples, 5 epochs")
     ap.add_argument("--eval-seed", type=int, default=7)
+    ap.add_argument("--speeds", type=str, default="30",
+                    help="comma-separated km/h of the training drives (the paper: 30 only)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     classes, noises, n, epochs, ep_open = "ABCDE", (0.001, 0.03), args.samples, args.epochs, args.epochs_open
     if args.quick:
         classes, noises, n, epochs, ep_open = "BD", (0.001,), 1500, 5, 5
-    sets, data_hash = make_dataset(n, classes, noises, seed0=1000)
+    speeds = tuple(float(v) for v in args.speeds.split(","))
+    sets, data_hash = make_dataset(n, classes, noises, seed0=1000, speeds=speeds)
     norm = fit_norm(sets["train"])
     rng = np.random.default_rng(args.seed)
     print(f"dataset: {len(sets['train'])} drives x {n} samples, sha256 {data_hash[:16]}, "
@@ -463,8 +467,10 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter() - t0
 
     common = {"seed": args.seed, "data_sha256": data_hash, "data": {
-        "drives": f"classes {classes} x noise {list(noises)} m/s^2, 30 km/h, {n} samples each (100 Hz)",
-        "split": "time blocks 70/15/15 within each drive", "data_seeds": f"1000..{999 + len(classes) * len(noises)}",
+        "drives": f"classes {classes} x noise {list(noises)} m/s^2 x speeds {list(speeds)} km/h, {n} samples each "
+                  "(100 Hz)",
+        "split": "time blocks 70/15/15 within each drive",
+        "data_seeds": f"1000..{999 + len(classes) * len(noises) * len(speeds)}",
         "target": f"zr high-passed in time, 2nd-order Butterworth {HP_HZ} Hz, {DELAY} sample late",
         "loss_band_hz": list(BAND_HZ), "loss_full_band_weight": ANCHOR}, "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
         "n_hidden": N_HIDDEN}
