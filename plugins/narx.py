@@ -21,7 +21,8 @@ NEW = ("narx_elevation", "narx_sigma", "narx_class", "narx_gq")
 @dataclass(frozen=True)
 class NarxParams:
     model: Path | None = field(default=None, metadata={"doc": "NARX model file (JSON); default: the packaged "
-                                                       "roadstream/models/narx_v1.json"})
+                                                       "roadstream/models/narx_v2.json (trained at 20-70 km/h; "
+                                                       "narx_v1.json: at 30 km/h only, as the paper)"})
     class_window_s: float = field(default=10.0, metadata={"unit": "s", "doc": "sliding window of the road-class "
                                                           "estimate", "min": 1.0})
     class_update_s: float = field(default=1.0, metadata={"unit": "s", "doc": "how often the class is re-fitted",

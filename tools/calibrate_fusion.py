@@ -73,7 +73,7 @@ def main() -> int:
              "metadata": {"tool": "tools/calibrate_fusion.py", "seeds": list(SEEDS), "noise": list(NOISES),
                           "speed_kmh": 36.0, "route_m": 300.0,
                           "narx_model_sha256": hashlib.sha256(
-                              (REPO / "roadstream" / "models" / "narx_v1.json").read_bytes()).hexdigest(),
+                              (REPO / "roadstream" / "models" / "narx_v2.json").read_bytes()).hexdigest(),
                           "wall_s": round(time.perf_counter() - t0, 1)}}
     path = REPO / "roadstream" / "models" / "fusion_v1.json"
     path.write_text(json.dumps(model, indent=1) + "\n")

@@ -432,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "roadstream" / "models")
     ap.add_argument("--quick", action="store_true", help="tiny run: 2 classes, 1500 samples, 5 epochs")
     ap.add_argument("--eval-seed", type=int, default=7)
+    ap.add_argument("--name", default="narx_v1", help="file name of the NARX model (without .json)")
     ap.add_argument("--speeds", type=str, default="30",
                     help="comma-separated km/h of the training drives (the paper: 30 only)")
     args = ap.parse_args(argv)
@@ -476,9 +477,9 @@ def main(argv: list[str] | None = None) -> int:
         "n_hidden": N_HIDDEN}
     results = {}
     for name, theta, nfb, hist, extra in (
-        ("narx_v1", th_closed, 2, hist_closed, {"stage1_open_loop_epochs": len(hist_open) - 1, "stage2_start": start,
+        (args.name, th_closed, 2, hist_closed, {"stage1_open_loop_epochs": len(hist_open) - 1, "stage2_start": start,
                                                  "stage2_start_val_loss": start_loss}),
-        ("bp_v1", th_bp, 0, hist_bp, {}),
+        ("bp_v1" if args.name == "narx_v1" else args.name.replace("narx", "bp"), th_bp, 0, hist_bp, {}),
     ):
         meta = {**common, **extra, "model": name, "epochs": len(hist) - 1,
                 "final_train_loss": hist[-1]["train"], "best_val_loss": min(h["val"] for h in hist)}

@@ -61,7 +61,7 @@ __all__ = [
 
 INPUT_CLIP = 100.0  # m/s^2; beyond any suspension accelerometer's range
 N_ACC_DELAYS = 3  # delays 0:2 on each acceleration
-DEFAULT_MODEL = "narx_v1.json"
+DEFAULT_MODEL = "narx_v2.json"  # multi-speed training; narx_v1.json: the paper's 30 km/h only
 
 
 class NarxError(ValueError):
@@ -162,7 +162,7 @@ class NarxModel:
 
 
 def load_model(path: str | Path | None = None) -> NarxModel:
-    """Load a model file; default: the shipped ``roadstream/models/narx_v1.json``."""
+    """Load a model file; default: the shipped ``roadstream/models/narx_v2.json``."""
     if path is None:
         text = (resources.files("roadstream") / "models" / DEFAULT_MODEL).read_text()
     else:

@@ -85,7 +85,9 @@ def test_swap_pasckf_params_carries_the_filter_state(reference) -> None:
 
 def test_swap_narx_model_file_continues_bit_identically(reference, tmp_path) -> None:
     model = tmp_path / "narx_copy.json"
-    shutil.copy(REPO / "roadstream" / "models" / "narx_v1.json", model)
+    from roadstream.kernels.narx import DEFAULT_MODEL
+
+    shutil.copy(REPO / "roadstream" / "models" / DEFAULT_MODEL, model)
     out, swap = run_with_swap(graph(), graph(narx={"model": str(model)}))
     assert swap.ok and "narx" in swap.resumed, swap
     assert swap.pause_s <= 0.020, f"pause {swap.pause_s * 1e3:.2f} ms"
