@@ -86,7 +86,7 @@ class RecordingSource(Stage):
 
     def _truth_until(self, horizon: int | None) -> Batch | None:
         """Truth messages with log_time in [next, horizon] (to the end when horizon is None)."""
-        import json
+        from roadstream.io.jsoncodec import loads
 
         if self._truth is None:
             return None
@@ -96,7 +96,7 @@ class RecordingSource(Stage):
             for _s, _c, m in self._truth_reader.iter_messages(topics=["/truth/road"], starting_at=self._truth_next,
                                                               ending_at=horizon,
                                                               log_time_order=True):
-                d = json.loads(m.data)
+                d = loads(m.data)
                 t.append(m.log_time)
                 el.append(d["elevation"])
                 di.append(d["distance"])

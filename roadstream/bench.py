@@ -33,6 +33,10 @@ import bisect
 import contextlib
 import io
 import json
+
+from roadstream.io.jsoncodec import BACKEND as JSON_BACKEND
+from roadstream.io.jsoncodec import dumps as jdumps
+from roadstream.io.jsoncodec import loads as jloads
 import math
 import os
 import platform
@@ -451,8 +455,9 @@ def _output_profile(path: Path, keep: int = 500) -> dict[str, tuple[int, str, li
 
 
 def _bare_io(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]], tmp: Path) -> dict[str, float]:
-    """Read every input message (mcap reader, json.loads) and write as many output messages per topic
-    (mcap writer, zstd, 1 MiB chunks, json.dumps of payloads of the same shape); times each half."""
+    """Read every input message (mcap reader, JSON decode) and write as many output messages per topic
+    (mcap writer, zstd, 1 MiB chunks, JSON encode of payloads of the same shape); times each half.
+    The JSON library is the pipeline's own (roadstream.io.jsoncodec), so the comparison stays fair."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
@@ -462,7 +467,7 @@ def _bare_io(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]],
     n_in = 0
     with open(in_path, "rb") as fh:
         for _s, _c, msg in make_reader(fh).iter_messages(log_time_order=True):
-            json.loads(msg.data)
+            jloads(msg.data)
             n_in += 1
     t1 = time.perf_counter()
     n_out = 0
@@ -480,7 +485,7 @@ def _bare_io(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]],
             for i in range(count):
                 t = i * 10_000_000
                 w.add_message(channel_id=cid, log_time=t, publish_time=t,
-                              data=json.dumps(samples[i % ns], allow_nan=False).encode(), sequence=i)
+                              data=jdumps(samples[i % ns]), sequence=i)
                 n_out += 1
         w.finish()
     t2 = time.perf_counter()
@@ -525,8 +530,8 @@ def case_replay(quick: bool) -> CaseResult:
         r.add("replay real-time factor", rtf, "x real time", "bare I/O loop's real-time factor",
               (dur / bare_s) / rtf, "bare RTF / replay RTF")
         r.add("bare I/O loop real-time factor (the ceiling)", dur / bare_s, "x real time", "itself")
-        r.add("mcap reader + json.loads", bare["n_in"] / bare["read_s"], "messages/s", "input file")
-        r.add("mcap writer + json.dumps", bare["n_out"] / bare["write_s"], "messages/s", "as many as the replay wrote")
+        r.add(f"mcap reader + {JSON_BACKEND} loads", bare["n_in"] / bare["read_s"], "messages/s", "input file")
+        r.add(f"mcap writer + {JSON_BACKEND} dumps", bare["n_out"] / bare["write_s"], "messages/s", "as many as the replay wrote")
         r.notes.append(f"Replay wrote {n_out} messages on {len(prof)} topics "
                        f"({', '.join(f'{k} {c}' for k, (c, _s, _m) in sorted(prof.items()))}); the bare loop "
                        f"read {bare['n_in']} and wrote {bare['n_out']}. Replay wall {'excludes' if fallback else 'includes'} "

@@ -17,13 +17,13 @@ Zenoh key of a topic: ``roadstream/@v1/vehicle/<id>/<topic without the leading s
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any, Iterator
 
 import numpy as np
 
 from ..core.batch import Batch
+from .jsoncodec import dumps
 
 __all__ = ["CLASS_LETTERS", "SOURCE_NAMES", "encode", "zenoh_key", "TOPIC_SCHEMAS"]
 
@@ -60,8 +60,7 @@ def _col(b: Batch, name: str) -> list | None:
     return b.data[name].tolist() if name in b.data else None
 
 
-def _dumps(msg: dict) -> bytes:
-    return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
+_dumps = dumps  # roadstream.io.jsoncodec: orjson when installed
 
 
 def encode(kind: str, batch: Batch) -> Iterator[tuple[str, int, bytes]]:

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .jsoncodec import loads_lenient as fast_loads
 from .inputs import FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
 
 if TYPE_CHECKING:
@@ -318,7 +319,7 @@ class McapSource(SensorReader):
         schema = self._schemas.get(ch.schema_id)
         dec: Callable[[bytes], Any] | None = None
         if ch.message_encoding == "json":
-            dec = json.loads
+            dec = fast_loads
         else:
             for f in self._factories:
                 try:
