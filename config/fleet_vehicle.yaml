@@ -2,8 +2,8 @@
 # One fleet vehicle: synthetic car -> resampler -> estimate -> segments -> Zenoh (+ GeoJSON file).
 # Run an aggregator first:   roadstream fleet --db out/fleet/map.sqlite --listen tcp/127.0.0.1:7447
 # then:                      roadstream run config/fleet_vehicle.yaml --vehicle-id car1
-# STAND-IN: the `estimate` stage is `truth_standin` (the truth road plus an emulated error) until
-# the estimators land; replace it with the arbiter (same output columns: elevation, sigma).
+# The estimator chain is the real one (narx -> pasckf -> arbiter in fusion mode). To test the map's
+# fusion alone, replace those three stages by `truth_standin` (the truth road plus an emulated error).
 version: 1
 clock: fast
 batch: {replay_samples: 1000}
@@ -19,14 +19,21 @@ zenoh:
 stages:
   - id: car
     plugin: synthetic
-    params: {route: "A:300,B:400,C:500,D:400,C:200,B:200", speed_kmh: 45, seed: 7}
+    params: {route: "A:300,B:400,C:500,D:400,C:200,B:200", speed_kmh: 45, seed: 1, road_seed: 7}
   - id: grid
     plugin: resampler
     inputs: {suspension: car.suspension, speed: car.speed, gps: car.gps}
-  - id: estimate            # STAND-IN for narx -> pasckf -> arbiter
-    plugin: truth_standin
-    params: {noise_m: 0.0001, gain_sigma: 0.03, sigma_m: 0.0005, seed: 1}
-    inputs: {in: grid.out, truth: car.truth}
+  - id: narx
+    plugin: narx
+    inputs: {in: grid.out}
+  - id: pasckf
+    plugin: pasckf
+    params: {sigma_acc: 0.001}
+    inputs: {in: narx.out}
+  - id: estimate
+    plugin: arbiter
+    params: {mode: fusion}
+    inputs: {in: pasckf.out}
   - id: segments
     plugin: segments
     inputs: {in: estimate.out}
