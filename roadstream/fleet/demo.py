@@ -126,7 +126,7 @@ def _chain() -> list[dict[str, Any]]:
     return [
         {"id": "narx", "plugin": "narx", "inputs": {"in": "grid.out"}},
         {"id": "pasckf", "plugin": "pasckf", "params": {"sigma_acc": 0.001}, "inputs": {"in": "narx.out"}},
-        {"id": "estimate", "plugin": "arbiter", "params": {"mode": "paper"}, "inputs": {"in": "pasckf.out"}},
+        {"id": "estimate", "plugin": "arbiter", "params": {"mode": "fusion"}, "inputs": {"in": "pasckf.out"}},
     ]
 
 
@@ -196,7 +196,7 @@ def evaluate(store: Any, route: str, road_seed: int) -> dict[str, Any]:
     best_err = min(s["iri_median_abs_rel_error"] for s in full.values()) if full else math.nan
     return {"fused": _score(fused), "vehicles": per_vehicle, "best_single_class_accuracy": best_acc,
             "best_single_iri_error": best_err, "truth_segments": len(truth),
-            "note": "best single = over the vehicles that drove the whole route; estimates from the STAND-IN"}
+            "note": "best single = over the vehicles that drove the whole route"}
 
 
 def _free_port() -> int:
@@ -269,7 +269,9 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         from .mapplot import plot_map
 
         plot_map(fc["features"], out / "map.png", title=f"roadstream fleet-demo: {vehicles} vehicles")
-    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": evaluate(store, route, road_seed),
+    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": {**evaluate(store, route, road_seed),
+                                             "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
+                                             else "truth_standin (STAND-IN)"},
               "route": route, "road_seed": road_seed, "endpoint": endpoint,
               "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "narx -> pasckf -> arbiter" if estimator == "chain" else "truth_standin (STAND-IN)"}
     store.close()
