@@ -269,9 +269,9 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         from .mapplot import plot_map
 
         plot_map(fc["features"], out / "map.png", title=f"roadstream fleet-demo: {vehicles} vehicles")
-    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": {**evaluate(store, route, road_seed),
-                                             "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
-                                             else "truth_standin (STAND-IN)"},
+    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": evaluate(store, route, road_seed),
+                              "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
+                              else "truth_standin (STAND-IN)",
               "route": route, "road_seed": road_seed, "endpoint": endpoint,
               "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "narx -> pasckf -> arbiter" if estimator == "chain" else "truth_standin (STAND-IN)"}
     store.close()
