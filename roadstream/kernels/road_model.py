@@ -72,34 +72,10 @@ __all__ = [
 N0 = 0.1  # reference spatial frequency (cycles/m)
 NC = 0.01  # cut-off spatial frequency (cycles/m)
 
-# ISO 8608 / Table 1 geometric means of Gd(n0) (m^3).
-ROAD_CLASS_GQ: dict[str, float] = {
-    "A": 16e-6,
-    "B": 64e-6,
-    "C": 256e-6,
-    "D": 1024e-6,
-    "E": 4096e-6,
-    "F": 16384e-6,
-    "G": 65536e-6,
-    "H": 262144e-6,
-}
-
-
-def class_gq(road_class: str | float) -> float:
-    """Gd(n0) of a class letter, or a number passed through (m^3).
-
-    >>> class_gq("C"), class_gq(1e-4)
-    (0.000256, 0.0001)
-    """
-    if isinstance(road_class, str):
-        key = road_class.strip().upper()
-        if key not in ROAD_CLASS_GQ:
-            raise ValueError(f"road class {road_class!r}: unknown; known: {sorted(ROAD_CLASS_GQ)}")
-        return ROAD_CLASS_GQ[key]
-    value = float(road_class)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"road roughness Gd(n0) must be a positive finite number, got {road_class!r}")
-    return value
+# ISO 8608 / Table 1 geometric means of Gd(n0) (m^3), and the class -> Gd(n0) lookup: one
+# definition, shared with the truth simulation's road generator.
+from roadstream.physics.road import ISO_CLASSES as ROAD_CLASS_GQ  # noqa: E402
+from roadstream.physics.road import class_gd_n0 as class_gq  # noqa: E402
 
 
 def ou_coefficients(gq: float, n0: float = N0, nc: float = NC) -> tuple[float, float]:

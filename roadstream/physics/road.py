@@ -65,11 +65,10 @@ def class_gd_n0(road_class: str | float) -> float:
 
 
 def classify_gd_n0(gd_n0: float) -> str:
-    """ISO 8608 class letter of a Gd(n0): geometric bounds (A < 32e-6 m^3 <= B < 128e-6 ...)."""
-    if not gd_n0 > 0:
-        return "A"
-    i = int(np.floor(np.log(gd_n0 / 16e-6) / np.log(4.0) + 0.5))
-    return "ABCDEFGH"[min(max(i, 0), 7)]
+    """ISO 8608 class letter of a Gd(n0) (roadstream.analysis.iso8608.classify: geometric bounds)."""
+    from ..analysis.iso8608 import classify
+
+    return classify(gd_n0)
 
 
 @dataclass(frozen=True)
