@@ -229,6 +229,9 @@ def case_filter(quick: bool) -> CaseResult:
             ukf.x = np.array(s0.x, float)
             ukf.P = S0 @ S0.T
             ukf.R = p.R
+            # filterpy's update() reuses sigmas_f, zeros until the first predict(): draw them from the
+            # initial (x, P) as the SCKF does (tests/kernels/test_sckf.py does the same)
+            ukf.sigmas_f = pts.sigma_points(ukf.x, ukf.P)
             for k in range(n_ukf):
                 if k:
                     ukf.Q = Qs[k]
