@@ -38,23 +38,10 @@ def test_iri_command_rejects_a_malformed_profile(tmp_path: Path) -> None:
     assert "abc" in r.stderr and ":2" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_report_on_a_graph_output(tmp_path: Path) -> None:
-    import yaml
-
+def test_report_on_a_graph_output(tmp_path: Path, live_graph) -> None:
     from roadstream.core.commands import cmd_run
 
-    g = yaml.safe_load((REPO / "config" / "live.yaml").read_text())
-    g["vehicle"]["params"] = str(REPO / "config" / "vehicle.yaml")
-    g["clock"] = "fast"
-    g.pop("zenoh")
-    g["stages"] = [s for s in g["stages"] if s["plugin"] != "zenoh_sink"]
-    for st in g["stages"]:
-        if st["id"] == "vehicle":
-            st["params"]["duration_s"] = 25.0
-        if st["id"] == "record":
-            st["params"]["path"] = str(tmp_path / "demo.mcap")
-    (tmp_path / "g.yaml").write_text(yaml.safe_dump(g, sort_keys=False))
-    assert cmd_run(tmp_path / "g.yaml", status=False) == 0
+    assert cmd_run(live_graph(tmp_path, 25.0, tmp_path / "demo.mcap"), status=False) == 0
     r = _cli("report", str(tmp_path / "demo.mcap"), "--out", str(tmp_path / "rep"))
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "rep" / "metrics.json").read_text())

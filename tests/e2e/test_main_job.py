@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import numpy as np
-import yaml
-
 from roadstream.analysis.metrics import m2_inband
 from roadstream.core.commands import cmd_run
 from roadstream.io.mcap_io import read_columns, topics_of
@@ -15,27 +12,11 @@ from roadstream.io.mcap_io import read_columns, topics_of
 REPO = Path(__file__).resolve().parents[2]
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def demo_graph(tmp_path: Path, duration_s: float = 30.0) -> Path:
-    g = yaml.safe_load((REPO / "config" / "live.yaml").read_text())
-    g["vehicle"]["params"] = str(REPO / "config" / "vehicle.yaml")
-    g["clock"] = "fast"
-    g["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
-    for st in g["stages"]:
-        if st["id"] == "vehicle":
-            st["params"]["duration_s"] = duration_s
-        if st["id"] == "record":
-            st["params"]["path"] = str(tmp_path / "demo.mcap")
-    path = tmp_path / "live.yaml"
-    path.write_text(yaml.safe_dump(g, sort_keys=False))
-    return path
+    """The main job's graph with Zenoh on a free loopback port (tests/conftest.py)."""
+    from graph_helpers import write_live_graph
+
+    return write_live_graph(tmp_path, duration_s, tmp_path / "demo.mcap", zenoh=True)
 
 
 def test_demo_graph_30_s_estimates_the_road(tmp_path: Path) -> None:

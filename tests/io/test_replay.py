@@ -100,19 +100,8 @@ def test_virtual_can_bus_matches(drive, reference, tmp_path) -> None:
     _close_to_reference(_estimates(tmp_path / "est.mcap"), reference)
 
 
-def test_live_graph_and_replay_give_the_same_estimates(tmp_path) -> None:
-    g = yaml.safe_load((REPO / "config" / "live.yaml").read_text())
-    g["vehicle"]["params"] = str(REPO / "config" / "vehicle.yaml")
-    g["clock"] = "fast"
-    g.pop("zenoh")
-    g["stages"] = [s for s in g["stages"] if s["plugin"] != "zenoh_sink"]
-    for st in g["stages"]:
-        if st["id"] == "vehicle":
-            st["params"]["duration_s"] = 15.0
-        if st["id"] == "record":
-            st["params"]["path"] = str(tmp_path / "live.mcap")
-    (tmp_path / "live.yaml").write_text(yaml.safe_dump(g, sort_keys=False))
-    assert cmd_run(tmp_path / "live.yaml", status=False) == 0
+def test_live_graph_and_replay_give_the_same_estimates(tmp_path, live_graph) -> None:
+    assert cmd_run(live_graph(tmp_path, 15.0, tmp_path / "live.mcap"), status=False) == 0
     assert cmd_replay(tmp_path / "live.mcap", tmp_path / "replay.mcap", status=False) == 0
     a, b = _estimates(tmp_path / "live.mcap"), _estimates(tmp_path / "replay.mcap")
     assert np.array_equal(a["t_ns"], b["t_ns"])

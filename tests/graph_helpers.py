@@ -1,0 +1,39 @@
+"""Test helpers (imported as graph_helpers): the main job's graph (config/live.yaml) set up for a test run."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def write_live_graph(directory: Path, duration_s: float, mcap: Path, zenoh: bool = False) -> Path:
+    """config/live.yaml, fast clock, ``duration_s`` of drive, recorded to ``mcap``; Zenoh on a free
+    loopback port when ``zenoh``, else without the Zenoh sink and session."""
+    g = yaml.safe_load((REPO / "config" / "live.yaml").read_text())
+    g["vehicle"]["params"] = str(REPO / "config" / "vehicle.yaml")
+    g["clock"] = "fast"
+    if zenoh:
+        g["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+    else:
+        g.pop("zenoh")
+        g["stages"] = [s for s in g["stages"] if s["plugin"] != "zenoh_sink"]
+    for st in g["stages"]:
+        if st["id"] == "vehicle":
+            st["params"]["duration_s"] = duration_s
+        if st["id"] == "record":
+            st["params"]["path"] = str(mcap)
+    path = directory / "live.yaml"
+    path.write_text(yaml.safe_dump(g, sort_keys=False))
+    return path
