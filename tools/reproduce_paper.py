@@ -201,10 +201,12 @@ NOTES = """\
   accelerations and answers one sample late, which also absorbs the ~10 ms group delay of the sensors'
   40 Hz anti-alias filter. Trained open-loop on raw elevation it scored R^2 -2.25 once the loop was
   closed (docs/narx.md); ours is trained closed-loop against the road high-passed at 0.05 Hz. It is
-  the best causal estimator here (in-band R^2 0.95-0.98 on classes A-D), but it was trained at 30 km/h
-  and on the nominal car: it loses accuracy at 20 km/h (P3-20), on the twin protocol (no anti-alias
-  delay to match), and on class E, where the wheel accelerations reach 120-135 m/s^2 and its logsig
-  units saturate (in-band R^2 on the E segment of P2 ranged 0.29-0.94 over five seeds).
+  the best causal estimator here. The paper's protocol (all training drives at 30 km/h, our
+  `narx_v1.json`) generalised poorly to other speeds and to rough E roads; the shipped default
+  `narx_v2.json` is the same net and training with the drives repeated at 20, 36, 50 and 70 km/h, and is
+  better on every scenario (docs/narx.md: P3-20 0.889 -> 0.943, P5 0.846 -> 0.975). Class E stays its
+  weakest case: the wheel accelerations reach 120-135 m/s^2 and the logsig units saturate (on the E segment
+  of P2, other seeds give in-band R^2 0.6-0.8). It was trained on the nominal car only.
 - **The BP baseline** (a static MLP without output feedback) cannot integrate accelerations into a
   displacement; its in-band R^2 stays near 0, far below the paper's 0.76.
 - **The causal filter's amplitude gain.** The SCKF tracks the in-band road with r ~ 0.98-0.99 but an
@@ -220,9 +222,9 @@ NOTES = """\
   between two estimates that differ turns that difference into broadband error; on the measured
   profile P5 (a real road with grade) the switching error is many times the road itself. We report the
   paper mode as published. Our fusion mode weights the two by their calibrated in-band errors per class
-  (tools/calibrate_fusion.py: weight ~0 on A-D, 0.47 on E), so it equals the NARX on A-D and blends on
-  E; it is never worse than the NARX by more than noise, and it is not the >= 0.97-everywhere the
-  estimator issue asks for.
+  (tools/calibrate_fusion.py: weight 0 on A-D, 0.21 on E), so it equals the NARX on A-D and blends on
+  E; it is never worse than the NARX by more than noise, and it is not yet the >= 0.97-everywhere the
+  estimator issue asks for (section 4).
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
   equal (the NARX's class is right).
