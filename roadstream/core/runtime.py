@@ -34,6 +34,7 @@ closed.
 from __future__ import annotations
 
 import contextlib
+import os
 import logging
 import queue
 import signal
@@ -587,11 +588,16 @@ def install_signal_handlers(runtime: Runtime) -> Iterator[None]:
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def handler(signum: int, frame: Any) -> None:
-        print(f"\nroadstream: {signal.Signals(signum).name}: stopping (drain, flush, close); "
-              f"again to abort", file=sys.stderr)
+        # stop first; then say so with os.write, not print: the handler may interrupt the main
+        # thread inside a write to the same buffered stderr (a reentrant call there raises)
+        runtime.stop("signal")
         for sig, prev in previous.items():
             signal.signal(sig, prev)
-        runtime.stop("signal")
+        try:
+            os.write(2, f"\nroadstream: {signal.Signals(signum).name}: stopping (drain, flush, close); "
+                        f"again to abort\n".encode())
+        except OSError:
+            pass
 
     for sig in previous:
         signal.signal(sig, handler)
