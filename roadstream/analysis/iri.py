@@ -50,6 +50,8 @@ import numba
 import numpy as np
 from scipy.linalg import expm
 
+from .psd import check_profile
+
 __all__ = [
     "GOLDEN_CAR",
     "GoldenCar",
@@ -147,16 +149,7 @@ def _check_dx(dx: float) -> None:
 
 
 def _as_profile(elevation: np.ndarray, dx: float, name: str = "elevation") -> np.ndarray:
-    _check_dx(dx)
-    y = np.asarray(elevation, dtype=float)
-    if y.ndim != 1:
-        raise ValueError(f"{name} must be one-dimensional, got shape {y.shape}")
-    if y.size < 2:
-        raise ValueError(f"{name} needs at least 2 samples, got {y.size}")
-    bad = np.flatnonzero(~np.isfinite(y))
-    if bad.size:
-        raise ValueError(f"{name} has a non-finite value {y[bad[0]]!r} at index {bad[0]}")
-    return y
+    return check_profile(elevation, dx, 2, name)
 
 
 def _box_samples(dx: float) -> int:

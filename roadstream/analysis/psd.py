@@ -50,17 +50,19 @@ class Psd:
     window: str
 
 
-def _check_profile(elevation: np.ndarray, dx: float) -> np.ndarray:
+def check_profile(elevation: np.ndarray, dx: float, min_samples: int = 2, name: str = "elevation",
+                  purpose: str = "") -> np.ndarray:
+    """A uniformly sampled profile as float64, or a ValueError naming the field and the bad value."""
     if not (np.isfinite(dx) and dx > 0):
         raise ValueError(f"sample interval dx must be a positive finite number of metres, got {dx!r}")
     y = np.asarray(elevation, dtype=float)
     if y.ndim != 1:
-        raise ValueError(f"elevation must be one-dimensional, got shape {y.shape}")
-    if y.size < 8:
-        raise ValueError(f"elevation needs at least 8 samples for a PSD, got {y.size}")
+        raise ValueError(f"{name} must be one-dimensional, got shape {y.shape}")
+    if y.size < min_samples:
+        raise ValueError(f"{name} needs at least {min_samples} samples{purpose}, got {y.size}")
     bad = np.flatnonzero(~np.isfinite(y))
     if bad.size:
-        raise ValueError(f"elevation has a non-finite value {y[bad[0]]!r} at index {bad[0]}")
+        raise ValueError(f"{name} has a non-finite value {y[bad[0]]!r} at index {bad[0]}")
     return y
 
 
@@ -80,7 +82,7 @@ def displacement_psd(
     >>> round(float(np.trapezoid(p.g, p.n)), 6)  # variance of a 1 cm sine: 5e-5 m^2
     5e-05
     """
-    y = _check_profile(elevation, dx)
+    y = check_profile(elevation, dx, 8, purpose=" for a PSD")
     seg = DEFAULT_WELCH_SEGMENT_M if segment_m is None else float(segment_m)
     if not (np.isfinite(seg) and seg > 0):
         raise ValueError(f"segment_m must be a positive number of metres, got {segment_m!r}")
