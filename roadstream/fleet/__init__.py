@@ -4,12 +4,13 @@ Modules: :mod:`.aggregator` (spatial keys + fusion), :mod:`.store` (SQLite),
 :mod:`.service` (the ``roadstream fleet`` Zenoh service), :mod:`.geojson`,
 :mod:`.mapplot` (offline PNG), :mod:`.demo` (``roadstream fleet-demo``),
 :mod:`.batch_replay` (``roadstream replay A.mcap B.mcap --workers N``),
-:mod:`.standin` (STAND-IN estimator until the arbiter lands). docs/fleet.md has the details.
+:mod:`.calibration` (per-vehicle IRI factors, ``roadstream fleet-calibrate``),
+:mod:`.standin` (the truth plus an emulated error: tests the fusion alone). docs/fleet.md has the details.
 
 CLI wiring (roadstream/cli.py calls these; nothing here imports zenoh or numpy eagerly)::
 
     from .fleet import add_fleet_commands, add_replay_batch_args, cmd_replay_any
-    add_fleet_commands(sub)               # adds `fleet` and `fleet-demo`
+    add_fleet_commands(sub)               # adds `fleet`, `fleet-demo` and `fleet-calibrate`
     add_replay_batch_args(replay_parser)  # `replay` takes many inputs and --workers/--engine/...
 """
 
@@ -23,6 +24,7 @@ __all__ = [
     "add_fleet_commands",
     "add_replay_batch_args",
     "cmd_fleet",
+    "cmd_fleet_calibrate",
     "cmd_fleet_demo",
     "cmd_replay_any",
     "cmd_replay_batch",
@@ -70,13 +72,64 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
 
 @_config_errors
+def cmd_fleet_calibrate(args: argparse.Namespace) -> int:
+    """``roadstream fleet-calibrate --db map.sqlite [--reference survey.geojson] [--factors f.yaml] [--relative]``."""
+    import json
+    from pathlib import Path
+
+    from roadstream.core.errors import ConfigError
+
+    from .calibration import VehicleCalibration, snap_reference
+    from .store import MapStore
+
+    if not Path(args.db).exists():
+        raise ConfigError(f"fleet-calibrate: --db {args.db!r}: no such map store")
+    with MapStore(args.db) as store:
+        if args.reference:
+            try:
+                fc = json.loads(Path(args.reference).read_text())
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"fleet-calibrate: --reference {args.reference!r}: {exc}") from None
+            matched, problems = snap_reference(store.aggregator, fc.get("features") or [],
+                                               source=Path(args.reference).name)
+            for line in problems:
+                print(f"fleet-calibrate: {line}", file=sys.stderr)
+            store.set_reference(matched)
+            print(f"fleet-calibrate: {len(matched)} reference segments from {args.reference} "
+                  f"({len(problems)} not matched)", file=sys.stderr)
+        if args.factors:
+            import yaml  # type: ignore[import-untyped]
+
+            try:
+                doc = yaml.safe_load(Path(args.factors).read_text()) or {}
+                cals = [VehicleCalibration(str(v), float(f), method="manual") for v, f in dict(doc).items()]
+            except (OSError, ValueError, TypeError, yaml.YAMLError) as exc:
+                raise ConfigError(f"fleet-calibrate: --factors {args.factors!r}: {exc} "
+                                  "(expected a mapping vehicle id -> factor)") from None
+            store.set_calibration(cals)
+            cal = store.calibration()
+        elif args.show:
+            cal = store.calibration()
+        else:
+            if not store.reference() and not args.relative:
+                raise ConfigError("fleet-calibrate: no reference segments in the store: give --reference "
+                                  "survey.geojson, or --relative for a fleet-consensus scale")
+            cal = store.calibrate(min_passes=args.min_passes, relative=args.relative)
+        print(f"{'vehicle':<16} {'factor':>7} {'sigma':>7} {'passes':>6} {'spread':>7}  method")
+        for c in cal.values():
+            print(f"{c.vehicle:<16} {c.factor:7.4f} {c.sigma:7.4f} {c.passes:6d} {c.spread:7.4f}  {c.method}")
+    return 0
+
+
+@_config_errors
 def cmd_fleet_demo(args: argparse.Namespace) -> int:
     """``roadstream fleet-demo --vehicles K --out DIR``."""
-    from .demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, run_demo
+    from .demo import DEFAULT_REFERENCE_M, DEFAULT_ROAD_SEED, DEFAULT_ROUTE, run_demo
 
     run_demo(args.vehicles, args.out, route=args.route or DEFAULT_ROUTE,
              road_seed=DEFAULT_ROAD_SEED if args.road_seed is None else args.road_seed, seed=args.seed,
-             png=not args.no_png, estimator="standin" if args.standin else "chain")
+             png=not args.no_png, estimator="standin" if args.standin else "chain",
+             reference_m=None if args.no_calibration else DEFAULT_REFERENCE_M)
     return 0
 
 
@@ -128,7 +181,7 @@ def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
 
 
 def add_fleet_commands(sub: Any) -> None:
-    """Add ``fleet`` and ``fleet-demo`` to the ``roadstream`` subparsers."""
+    """Add ``fleet``, ``fleet-demo`` and ``fleet-calibrate`` to the ``roadstream`` subparsers."""
     s = sub.add_parser("fleet", help="the fleet aggregator: fuse vehicles' segments into one map, serve it on Zenoh")
     s.add_argument("--db", default="fleet/map.sqlite", help="map store (SQLite; created if missing)")
     s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -153,4 +206,19 @@ def add_fleet_commands(sub: Any) -> None:
     s.add_argument("--no-png", action="store_true", help="skip DIR/map.png")
     s.add_argument("--standin", action="store_true",
                    help="replace the estimators by the truth plus an emulated error (tests the fusion alone)")
+    s.add_argument("--no-calibration", action="store_true",
+                   help="do not calibrate the vehicles on the surveyed stretch (500-800 m)")
     s.set_defaults(func=cmd_fleet_demo)
+
+    s = sub.add_parser("fleet-calibrate", help="fit each vehicle's IRI factor (against surveyed reference segments) "
+                                               "and re-fuse the map; run it while the aggregator is stopped")
+    s.add_argument("--db", required=True, help="map store (SQLite)")
+    s.add_argument("--reference", metavar="GEOJSON",
+                   help="surveyed segments: LineString features with an 'iri' property (m/km); replaces the "
+                        "stored reference")
+    s.add_argument("--factors", metavar="YAML", help="set the factors by hand instead (vehicle id: factor)")
+    s.add_argument("--min-passes", type=int, default=3, help="passes a vehicle needs to get a factor (default 3)")
+    s.add_argument("--relative", action="store_true",
+                   help="put vehicles no reference reaches on one common scale (the fleet's consensus)")
+    s.add_argument("--show", action="store_true", help="only print the stored calibration")
+    s.set_defaults(func=cmd_fleet_calibrate)

@@ -24,7 +24,8 @@ map cell per road segment and per direction.
 Fusion per map segment (symbols)
 --------------------------------
 
-    x_i        IRI of pass i (m/km);  s_i its iri_sigma (m/km), null -> default_rel_sigma * x_i
+    f_v        the calibration factor of pass i's vehicle v (roadstream.fleet.calibration; 1 if none)
+    x_i        f_v * the IRI of pass i (m/km);  s_i = f_v * its iri_sigma, null -> default_rel_sigma * x_i
     s'_i       = max(s_i, sigma_floor, sigma_floor_rel * x_i)     (floor: unmodelled error)
     w_i        = 1 / s'_i^2                                       (inverse variance)
     iri        = sum w_i x_i / sum w_i                            (uncertainty-weighted mean)
@@ -34,6 +35,11 @@ Fusion per map segment (symbols)
     L_k        = sum_i [k_i = k] log(c_i (K-1) / (1 - c_i))      (confidence-weighted vote, K = 8)
     road_class = argmax_k L_k;  confidence = softmax(L)_class     (naive-Bayes combination)
     gq_n0      = exp(sum c_i log Gd_i / sum c_i)                 (confidence-weighted geometric mean)
+    Gd_i, k_i  = f_v^2 * the pass's Gd(n0), and when f_v != 1 its class re-read from it (IRI and the
+                 profile's amplitude scale together, so Gd(n0) scales with the square)
+
+The passes are kept raw (as the vehicle reported them, :class:`RawPass`): a new calibration
+re-fuses them all (:meth:`Aggregator.rebuild`), so calibrating never loses a pass.
 
 Passes flagged ``low_speed``, ``gap`` or ``short`` (``valid: false``) or without IRI or
 position are counted as rejected, never fused. A pass is identified by the vehicle and a
@@ -59,7 +65,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 __all__ = [
     "CLASS_LETTERS",
@@ -67,6 +73,7 @@ __all__ = [
     "FusionParams",
     "IngestResult",
     "MapCell",
+    "RawPass",
     "geohash",
     "haversine_m",
     "heading_deg",
@@ -258,11 +265,36 @@ class IngestResult:
     key: str | None = None
     created: bool = False
     reason: str = ""
-    pass_row: tuple[Any, ...] | None = None  # (vehicle, digest, t_ns, start_distance, key, iri, weight, class, conf)
+    pass_row: tuple[Any, ...] | None = None  # (*RawPass, weight, factor): a row of the store's passes table
+
+
+class RawPass(NamedTuple):
+    """One fused pass as the vehicle reported it (before calibration): what a rebuild starts from."""
+
+    vehicle: str
+    digest: str
+    t_ns: int
+    start_distance: float
+    key: str
+    iri: float
+    iri_sigma: float | None
+    road_class: str  # letter or "?"
+    confidence: float | None
+    gq_n0: float | None
 
 
 def _finite(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _num_or_none(v: Any) -> float | None:
+    return float(v) if _finite(v) else None
+
+
+def _classify(gd_n0: float) -> str:
+    from roadstream.analysis.iso8608 import classify
+
+    return classify(gd_n0)
 
 
 class Aggregator:
@@ -278,6 +310,7 @@ class Aggregator:
         self._grid: dict[tuple[int, int], list[str]] = {}
         self._seen: set[tuple[str, str]] = set()
         self.counts = {"fused": 0, "duplicate": 0, "rejected": 0, "created": 0}
+        self.calibration: dict[str, float] = {}  # vehicle -> IRI factor (roadstream.fleet.calibration)
         self._dlat = self.params.match_radius_m / (EARTH_RADIUS_M * math.pi / 180.0)
 
     # ---- spatial hash -------------------------------------------------------------------
@@ -363,30 +396,54 @@ class Aggregator:
             self.add_cell(cell)
             self.counts["created"] += 1
         self._seen.add(pid)
-        w = self.weight(float(iri), msg.get("iri_sigma"))
-        x = float(iri)
+        letter = msg.get("road_class")
+        letter = letter if isinstance(letter, str) and len(letter) == 1 and letter in CLASS_LETTERS else "?"
+        raw = RawPass(vehicle, pid[1], int(t_ns), round(sd, 3), cell.key, float(iri),
+                      _num_or_none(msg.get("iri_sigma")), letter, _num_or_none(msg.get("confidence")),
+                      _num_or_none(msg.get("gq_n0")))
+        w, factor = self._fuse(cell, raw)
+        self.counts["fused"] += 1
+        return IngestResult("fused", cell.key, created, pass_row=(*raw, w, factor))
+
+    def _fuse(self, cell: MapCell, raw: RawPass) -> tuple[float, float]:
+        """Add one pass to its map segment's sums, calibrated; returns (weight, factor applied)."""
+        p = self.params
+        s = self.calibration.get(raw.vehicle, 1.0)
+        x = s * raw.iri
+        sigma = s * raw.iri_sigma if raw.iri_sigma is not None else None
+        w = self.weight(x, sigma)
         cell.passes += 1
         cell.sw += w
         cell.swx += w * x
         cell.swxx += w * x * x
-        letter = msg.get("road_class")
-        k = CLASS_LETTERS.find(letter) if isinstance(letter, str) and len(letter) == 1 else -1
-        conf: Any = msg.get("confidence")
+        gq = raw.gq_n0 * s * s if raw.gq_n0 is not None and raw.gq_n0 > 0 else None
+        letter = raw.road_class
+        if s != 1.0 and gq is not None:  # the class follows the calibrated amplitude
+            letter = _classify(gq)
+        k = CLASS_LETTERS.find(letter) if letter != "?" else -1
         if k >= 0:
-            cell.votes[k] += self.vote(conf)
-        gq: Any = msg.get("gq_n0")
-        if _finite(gq) and gq > 0:
-            c = min(max(float(conf) if _finite(conf) else self.params.default_confidence,
-                        self.params.min_confidence), self.params.max_confidence)
+            cell.votes[k] += self.vote(raw.confidence)
+        if gq is not None:
+            c = min(max(raw.confidence if raw.confidence is not None else p.default_confidence,
+                        p.min_confidence), p.max_confidence)
             cell.sc += c
             cell.sclg += c * math.log(gq)
-        cell.first_ns = min(cell.first_ns, int(t_ns)) if cell.passes > 1 else int(t_ns)
-        cell.last_ns = max(cell.last_ns, int(t_ns))
-        cell.vehicles.add(vehicle)
-        self.counts["fused"] += 1
-        row = (vehicle, pid[1], int(t_ns), round(sd, 3), cell.key, x, w, letter if k >= 0 else "?",
-               float(conf) if _finite(conf) else None)
-        return IngestResult("fused", cell.key, created, pass_row=row)
+        cell.first_ns = min(cell.first_ns, raw.t_ns) if cell.passes > 1 else raw.t_ns
+        cell.last_ns = max(cell.last_ns, raw.t_ns)
+        cell.vehicles.add(raw.vehicle)
+        return w, s
+
+    def rebuild(self, passes: Iterable[RawPass]) -> list[tuple[float, float]]:
+        """Recompute every map segment's sums from its raw passes with the current calibration.
+
+        The segments (keys, geometry) stay; a segment without passes keeps zero sums. Returns
+        the (weight, factor) of each pass, in order.
+        """
+        for cell in self.cells.values():
+            cell.passes, cell.sw, cell.swx, cell.swxx, cell.sc, cell.sclg = 0, 0.0, 0.0, 0.0, 0.0, 0.0
+            cell.votes = [0.0] * len(CLASS_LETTERS)
+            cell.vehicles = set()
+        return [self._fuse(self.cells[raw.key], raw) for raw in passes]
 
     def ingest_many(self, items: Iterable[tuple[str, int, Mapping[str, Any]]]) -> list[IngestResult]:
         return [self.ingest(v, t, m) for v, t, m in items]

@@ -10,12 +10,16 @@ A *job* turns one recording into ``(vehicle, log_time_ns, segment message)`` ite
   output of the stage with plugin ``segments`` is collected.
 
 Jobs run in a local process pool (``engine="process"``, ``workers`` processes) or on a
-Dask cluster (``engine="dask"``; ``scheduler`` is the address of a running
-``dask.distributed`` scheduler, or empty for a local cluster of ``workers`` processes;
-``pip install roadstream[dask]``). A job that fails is reported and retried once; a
-second failure is reported and the batch goes on. The items are fused in the order of
-the input paths, whatever order the jobs finish in, so the map does not depend on the
-scheduling; passes already in the store (same vehicle and message) are not fused twice.
+Dask cluster (``engine="dask"``, the optional extra ``pip install 'roadstream[dask]'``):
+``scheduler`` is the address of a running ``dask.distributed`` scheduler (it is connected
+to, and left running), or empty for a local cluster of ``workers`` single-threaded
+processes that listens on 127.0.0.1 only (no dashboard) and is closed afterwards. Either
+way the job (:func:`run_job`, and a custom ``job``) must pickle: a module-level function,
+importable where the workers run. A job that fails (or, on Dask, a task lost with its
+worker) is reported with its error and retried once; a second failure is reported and the
+batch goes on. The items are fused in the order of the input paths, whatever order the
+jobs finish in, so the map does not depend on the scheduling; passes already in the store
+(same vehicle and message) are not fused twice.
 """
 
 from __future__ import annotations
@@ -64,8 +68,8 @@ class ReplayReport:
 
     def format(self) -> str:
         ok = len(self.files) - len(self.failed)
-        lines = [f"replay: {ok} of {len(self.files)} files ok ({len(self.retried)} retried); segments: "
-                 f"{self.fused} fused, {self.duplicate} duplicate, {self.rejected} rejected"]
+        lines = [(f"replay: {ok} of {len(self.files)} files ok ({len(self.retried)} retried); segments: "
+                  f"{self.fused} fused, {self.duplicate} duplicate, {self.rejected} rejected")]
         for f in self.failed:
             lines.append(f"  FAILED after {f.attempts} attempts: {f.path}: {f.error}")
         return "\n".join(lines)
@@ -132,58 +136,76 @@ def run_job(path: str, graph: str | None = None, job: Callable[[str], list[Item]
         return FileResult(path, False, error=f"{type(exc).__name__}: {exc}{where}")
 
 
-def _run_process(paths: Sequence[str], workers: int, graph: str | None,
-                 job: Callable[[str], list[Item]] | None) -> dict[str, FileResult]:
-    import multiprocessing as mp
-
+def _with_retry(first: dict[str, FileResult], second: dict[str, FileResult]) -> dict[str, FileResult]:
+    """Each path's outcome: its first attempt, or (when it failed) its retry, with ``attempts = 2``."""
     results: dict[str, FileResult] = {}
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as pool:
-        futs = {p: pool.submit(run_job, p, graph, job) for p in paths}
-        first = {p: f.result() for p, f in futs.items()}
-        again = {p: pool.submit(run_job, p, graph, job) for p, r in first.items() if not r.ok}
-        for p, r in first.items():
-            if p in again:
-                r2 = again[p].result()
-                r2.attempts = 2
-                if not r2.ok:
-                    r2.error = f"{r2.error} (first attempt: {r.error})" if r2.error != r.error else r2.error
-                results[p] = r2
-            else:
-                results[p] = r
-    return results
-
-
-def _run_dask(paths: Sequence[str], workers: int, graph: str | None, job: Callable[[str], list[Item]] | None,
-              scheduler: str | None) -> dict[str, FileResult]:
-    try:
-        from dask.distributed import Client, LocalCluster  # type: ignore[import-not-found]
-    except ImportError:
-        raise ImportError("--engine dask needs dask.distributed: pip install 'roadstream[dask]'") from None
-    cluster = None
-    if scheduler:
-        client = Client(scheduler)
-    else:
-        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    try:
-        futs = client.map(run_job, list(paths), graph=graph, job=job, pure=False)
-        first = dict(zip(paths, client.gather(futs)))
-        redo = [p for p, r in first.items() if not r.ok]
-        second = dict(zip(redo, client.gather(client.map(run_job, redo, graph=graph, job=job, pure=False))))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    results = {}
     for p, r in first.items():
         if p in second:
             r2 = second[p]
             r2.attempts = 2
+            if not r2.ok:
+                r2.error = f"{r2.error} (first attempt: {r.error})" if r2.error != r.error else r2.error
             results[p] = r2
         else:
             results[p] = r
     return results
+
+
+def _run_process(paths: Sequence[str], workers: int, graph: str | None,
+                 job: Callable[[str], list[Item]] | None) -> dict[str, FileResult]:
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as pool:
+        futs = {p: pool.submit(run_job, p, graph, job) for p in paths}
+        first = {p: f.result() for p, f in futs.items()}
+        again = {p: pool.submit(run_job, p, graph, job) for p, r in first.items() if not r.ok}
+        second = {p: f.result() for p, f in again.items()}
+    return _with_retry(first, second)
+
+
+def _dask_attempt(client: Any, paths: Sequence[str], graph: str | None,
+                  job: Callable[[str], list[Item]] | None) -> dict[str, FileResult]:
+    """One attempt at each of ``paths`` on the cluster; a task that dies (worker lost, unpicklable result)
+    is a failed attempt of its file, not the end of the batch."""
+    futs = client.map(run_job, list(paths), graph=graph, job=job, pure=False)
+    out: dict[str, FileResult] = {}
+    for p, fut in zip(paths, futs):
+        try:
+            out[p] = fut.result()
+        except Exception as exc:  # noqa: BLE001 - reported per file, the batch goes on
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            out[p] = FileResult(p, False, error=f"{type(exc).__name__}: {first_line} (dask task)")
+    return out
+
+
+def _run_dask(paths: Sequence[str], workers: int, graph: str | None, job: Callable[[str], list[Item]] | None,
+              scheduler: str | None) -> dict[str, FileResult]:
+    """The same jobs on Dask: on the scheduler at ``scheduler`` (left running), else on a local cluster of
+    ``workers`` processes that listens on loopback only and is closed afterwards."""
+    from contextlib import ExitStack
+
+    from roadstream.core.errors import ConfigError
+
+    try:
+        from dask.distributed import Client, LocalCluster  # type: ignore[import-not-found]
+    except ImportError:
+        raise ConfigError("--engine dask needs dask.distributed: pip install 'roadstream[dask]'") from None
+    with ExitStack() as stack:  # closes the client, then the cluster we started, on every path
+        if scheduler:
+            try:
+                client = Client(scheduler, set_as_default=False)
+            except (OSError, ValueError) as exc:  # unreachable, or not an address
+                raise ConfigError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+            stack.callback(client.close)  # only our connection: the scheduler is not ours to stop
+        else:
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+            stack.callback(cluster.close)
+            client = Client(cluster, set_as_default=False)
+            stack.callback(client.close)
+        first = _dask_attempt(client, paths, graph, job)
+        second = _dask_attempt(client, [p for p, r in first.items() if not r.ok], graph, job)
+    return _with_retry(first, second)
 
 
 def replay_files(paths: Iterable[str | Path], *, workers: int = 2, engine: str = "process",

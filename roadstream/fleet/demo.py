@@ -4,24 +4,29 @@ Each vehicle has its own suspension (VehicleParams scaled), speed, error level a
 seed, and drives the same road (same route, same road seed) from the same start, some of
 it only part of the way (overlapping routes). Each vehicle's graph
 
-    synthetic -> resampler -> estimate (STAND-IN, see below) -> segments -> zenoh_sink
+    synthetic -> resampler -> narx -> pasckf -> arbiter -> segments -> zenoh_sink
 
 publishes ``roadstream/@v1/vehicle/<id>/segments`` to the in-process aggregator
 (:class:`~roadstream.fleet.service.FleetService`, loopback TCP, multicast off), which
-fuses them into ``DIR/map.sqlite``. The demo writes ``DIR/map.geojson`` (``iri``,
+fuses them into ``DIR/map.sqlite`` (a fresh one: an earlier run's map in DIR is removed).
+Then it calibrates every vehicle (:mod:`roadstream.fleet.calibration`) on a *surveyed*
+stretch of the route (``reference_m``, default 500-800 m: three 100 m segments whose IRI
+is taken from the true road, as a profilometer survey of a calibration site would give it)
+and re-fuses the map. The demo writes ``DIR/map.geojson`` (``iri``,
 ``road_class``, ``confidence``, ``passes`` on every feature), ``DIR/map.png``,
 ``DIR/summary.json`` (fused and per-vehicle class accuracy and IRI error against the
-truth road) and, per vehicle, ``DIR/vehicles/<id>/{graph.yaml,vehicle.yaml}`` (the graph
+truth road, calibrated and not, on the segments outside the surveyed stretch, and the
+calibration) and, per vehicle, ``DIR/vehicles/<id>/{graph.yaml,vehicle.yaml}`` (the graph
 runs alone with ``roadstream run``, given an aggregator at its ``zenoh.connect`` endpoint).
 
-STAND-IN: until the estimators (narx, pasckf, arbiter) land, the ``estimate`` stage is
-``truth_standin`` (:mod:`roadstream.fleet.standin`): the truth road with an emulated
-error. So the accuracy numbers measure the fusion, not the estimators. Also pending in
-plugins/synthetic.py: a ``road_seed`` param (today ``seed`` seeds road *and* sensor
-noise, so all vehicles share the sensor-noise seed; the stand-in's own ``seed`` makes
-their errors independent) and a way to simulate the truth with each vehicle's
-parameters (today the truth car is always the default one; ``vehicle.yaml`` is what the
-estimator is told).
+Each simulated car is the nominal car scaled by its ``scale`` factors, and its
+``vehicle.yaml`` (what the PASCKF is told) is that car; the NARX was trained on the
+nominal car only, so each car's estimate carries an amplitude error of its own (measured:
+the ratio of a car's segment IRI to the truth is constant within ~2 % along the route and
+0.91-1.02 between cars), which the calibration takes out.
+``estimator="standin"`` replaces narx -> pasckf -> arbiter with ``truth_standin``
+(:mod:`roadstream.fleet.standin`: the truth road with an emulated error), to test the
+fusion alone.
 
 Truth (EVALUATION.md M3, M4): the road is regenerated from the route and road seed
 (:func:`roadstream.physics.road.generate_route`, what the synthetic source drives on);
@@ -42,9 +47,11 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "DEFAULT_REFERENCE_M",
     "DEFAULT_ROAD_SEED",
     "DEFAULT_ROUTE",
     "DemoVehicle",
+    "calibrate_on_survey",
     "evaluate",
     "make_fleet",
     "run_demo",
@@ -54,6 +61,7 @@ __all__ = [
 
 DEFAULT_ROUTE = "A:300,B:400,C:500,D:400,C:200,B:200"
 DEFAULT_ROAD_SEED = 7
+DEFAULT_REFERENCE_M = (500.0, 800.0)  # the surveyed calibration stretch: segments 5-7 (B, B, C)
 SPEEDS_KMH = (36.0, 45.0, 54.0, 40.0, 50.0, 60.0, 30.0)
 SCALES = ({"ms": 1.0}, {"ms": 1.2, "kt": 0.9}, {"ms": 0.85, "cs_l": 1.15}, {"ms": 1.1, "ks_l": 1.2},
           {"ms": 0.95, "kt": 1.1, "cs_l": 0.9})
@@ -170,6 +178,16 @@ def _along_m(lat: float, lon: float) -> float:
     return north * math.cos(h) + east * math.sin(h)
 
 
+def _calibrated(p: dict[str, Any]) -> tuple[float, str]:
+    """A stored pass's IRI and class once its factor is applied (as the aggregator fuses it)."""
+    from roadstream.analysis.iso8608 import classify
+
+    f = float(p.get("factor") or 1.0)
+    gq = p.get("gq_n0")
+    letter = classify(gq * f * f) if f != 1.0 and gq is not None and gq > 0 else p["road_class"]
+    return p["iri"] * f, letter
+
+
 def _score(pairs: list[tuple[float, str, TruthSegment]]) -> dict[str, float]:
     if not pairs:
         return {"segments": 0, "class_accuracy": math.nan, "iri_median_abs_rel_error": math.nan}
@@ -178,25 +196,53 @@ def _score(pairs: list[tuple[float, str, TruthSegment]]) -> dict[str, float]:
             "iri_median_abs_rel_error": float(np.median(err))}
 
 
-def evaluate(store: Any, route: str, road_seed: int) -> dict[str, Any]:
-    """M3/M4 of the fused map and of each vehicle's own passes against the truth road."""
+def evaluate(store: Any, route: str, road_seed: int, exclude: frozenset[int] = frozenset(),
+             calibrated: bool = True) -> dict[str, Any]:
+    """M3/M4 of the fused map and of each vehicle's own passes against the truth road.
+
+    ``exclude``: truth segment indices left out (the calibration's reference segments).
+    ``calibrated``: score the vehicles' passes with their calibration factors applied (the
+    fused map is scored as it stands).
+    """
     truth = truth_segments(route, road_seed)
     fused: list[tuple[float, str, TruthSegment]] = []
     single: dict[str, list[tuple[float, str, TruthSegment]]] = {}
     for cell in store.cells():
         k = int(_along_m(cell.mid_lat, cell.mid_lon) // 100.0)
-        if not 0 <= k < len(truth):
+        if not 0 <= k < len(truth) or k in exclude:
             continue
         fused.append((cell.iri, cell.road_class, truth[k]))
         for p in store.passes_of(cell.key):
-            single.setdefault(p["vehicle"], []).append((p["iri"], p["road_class"], truth[k]))
+            iri, letter = _calibrated(p) if calibrated else (p["iri"], p["road_class"])
+            single.setdefault(p["vehicle"], []).append((iri, letter, truth[k]))
     per_vehicle = {v: _score(pairs) for v, pairs in sorted(single.items())}
     full = {v: s for v, s in per_vehicle.items() if s["segments"] == len(fused)} or per_vehicle
     best_acc = max(s["class_accuracy"] for s in full.values()) if full else math.nan
     best_err = min(s["iri_median_abs_rel_error"] for s in full.values()) if full else math.nan
     return {"fused": _score(fused), "vehicles": per_vehicle, "best_single_class_accuracy": best_acc,
-            "best_single_iri_error": best_err, "truth_segments": len(truth),
+            "best_single_iri_error": best_err, "truth_segments": len(truth) - len(exclude),
+            "excluded_segments": sorted(exclude), "calibrated": calibrated,
             "note": "best single = over the vehicles that drove the whole route"}
+
+
+def calibrate_on_survey(store: Any, route: str, road_seed: int, reference_m: tuple[float, float],
+                        min_passes: int = 3) -> tuple[frozenset[int], dict[str, Any]]:
+    """Give the map segments inside ``reference_m`` their true IRI (the survey) and calibrate every vehicle.
+
+    Returns the truth segment indices used as reference and the fitted calibration.
+    """
+    truth = truth_segments(route, road_seed)
+    lo, hi = reference_m
+    used: set[int] = set()
+    refs = []
+    for cell in store.cells():
+        along = _along_m(cell.mid_lat, cell.mid_lon)
+        k = int(along // 100.0)
+        if 0 <= k < len(truth) and lo <= along < hi:
+            refs.append((cell.key, truth[k].iri, f"survey of the true road, {k * 100}-{k * 100 + 100} m"))
+            used.add(k)
+    store.set_reference(refs)
+    return frozenset(used), store.calibrate(min_passes=min_passes)
 
 
 def _free_port() -> int:
@@ -209,10 +255,13 @@ def _free_port() -> int:
 
 def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road_seed: int = DEFAULT_ROAD_SEED,
              seed: int = 0, port: int | None = None, png: bool = True, log: Any = print,
-             estimator: str = "chain") -> dict[str, Any]:
+             estimator: str = "chain", reference_m: tuple[float, float] | None = DEFAULT_REFERENCE_M
+             ) -> dict[str, Any]:
     """Run the demo; returns the summary (also written to ``DIR/summary.json``).
 
     ``estimator``: "chain" (the real narx -> pasckf -> arbiter) or "standin" (see vehicle_graph).
+    ``reference_m``: the surveyed stretch (start, end metres along the route) the vehicles are
+    calibrated on; None: no calibration.
     """
     import yaml  # type: ignore[import-untyped]
 
@@ -229,6 +278,11 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         raise ValueError(f"fleet-demo: --vehicles must be >= 1, got {vehicles}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for old in ("map.sqlite", "map.sqlite-wal", "map.sqlite-shm"):  # a demo builds a fresh map
+        if (out / old).exists():
+            (out / old).unlink()
+            if old == "map.sqlite":
+                log(f"fleet-demo: removed the previous run's {out / old}")
     endpoint = f"tcp/127.0.0.1:{port or _free_port()}"
     fleet = make_fleet(vehicles, seed)
     t0 = time.monotonic()
@@ -263,23 +317,40 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
     finally:
         svc.stop()
         agg_session.close()
+    exclude: frozenset[int] = frozenset()
+    calibration: dict[str, Any] = {}
+    uncalibrated = None
+    if reference_m is not None:
+        exclude = frozenset(int(lo // 100) for lo in range(int(reference_m[0]), int(reference_m[1]), 100))
+        uncalibrated = evaluate(store, route, road_seed, exclude, calibrated=False)
+        exclude, cal = calibrate_on_survey(store, route, road_seed, reference_m)
+        calibration = {v: c.to_dict() for v, c in cal.items()}
+        log("fleet-demo: calibrated on the survey of " + f"{reference_m[0]:g}-{reference_m[1]:g} m: " + ", ".join(
+            f"{v} x{c.factor:.3f} ({c.method})" for v, c in cal.items()))
     fc = map_geojson(store)
     write_geojson(out / "map.geojson", fc)
     if png:
         from .mapplot import plot_map
 
         plot_map(fc["features"], out / "map.png", title=f"roadstream fleet-demo: {vehicles} vehicles")
-    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": evaluate(store, route, road_seed),
+    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(),
+                              "evaluation": evaluate(store, route, road_seed, exclude),
+                              "evaluation_uncalibrated": uncalibrated, "calibration": calibration,
+                              "reference_m": list(reference_m) if reference_m else None,
                               "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
                               else "truth_standin (STAND-IN)",
               "route": route, "road_seed": road_seed, "endpoint": endpoint,
               "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "narx -> pasckf -> arbiter" if estimator == "chain" else "truth_standin (STAND-IN)"}
     store.close()
     (out / "summary.json").write_text(json.dumps(result, indent=2, default=str))
-    ev = result["evaluation"]
-    log(f"fleet-demo: map {out / 'map.geojson'}: {result['map']['cells']} segments; fused class accuracy "
-        f"{ev['fused']['class_accuracy']:.3f} (best single {ev['best_single_class_accuracy']:.3f}), fused IRI "
-        f"median error {ev['fused']['iri_median_abs_rel_error']:.4f} (best single {ev['best_single_iri_error']:.4f})")
+    for name, ev in (("uncalibrated", uncalibrated), ("calibrated" if reference_m else "", result["evaluation"])):
+        if ev is None:
+            continue
+        log(f"fleet-demo: {name + ': ' if name else ''}{ev['fused']['segments']} segments"
+            f"{' (outside the survey)' if exclude else ''}: fused class accuracy "
+            f"{ev['fused']['class_accuracy']:.3f} (best single {ev['best_single_class_accuracy']:.3f}), fused IRI "
+            f"median error {ev['fused']['iri_median_abs_rel_error']:.4f} (best single {ev['best_single_iri_error']:.4f})")
+    log(f"fleet-demo: map {out / 'map.geojson'}: {result['map']['cells']} segments")
     return result
 
 

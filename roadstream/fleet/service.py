@@ -12,6 +12,7 @@
   ``roadstream/@v1/map/cells[?bbox=W,S,E,N]``  ``{"cells": [MapCell, ...]}`` (all, or in the box)
   ``roadstream/@v1/map/geojson[?bbox=...]`` a GeoJSON FeatureCollection
   ``roadstream/@v1/map/stats``              counts: cells, fused, duplicate, rejected, ...
+  ``roadstream/@v1/map/calibration``        ``{"vehicles": [{vehicle, factor, sigma, passes, method, spread}]}``
   ``roadstream/@v1/map/**``                 the GeoJSON reply, on key ``.../map/geojson``
   ========================================  ================================================
 
@@ -232,10 +233,13 @@ class FleetService:
             return f"{MAP_PREFIX}/cells", {"cells": [c.to_message() for c in cells]}
         if rest == "stats":
             return f"{MAP_PREFIX}/stats", self.stats()
+        if rest == "calibration":
+            return f"{MAP_PREFIX}/calibration", {"vehicles": [c.to_dict() for c in self.store.calibration().values()]}
         if rest in ("geojson", "**", "*", ""):
             return f"{MAP_PREFIX}/geojson", map_geojson(self.store, bbox)
         raise KeyError(f"unknown map selector {key!r}; known: {MAP_PREFIX}/cell/<key>, {MAP_PREFIX}/cells, "
-                       f"{MAP_PREFIX}/geojson, {MAP_PREFIX}/stats (bbox=min_lon,min_lat,max_lon,max_lat)")
+                       f"{MAP_PREFIX}/geojson, {MAP_PREFIX}/stats, {MAP_PREFIX}/calibration "
+                       "(bbox=min_lon,min_lat,max_lon,max_lat)")
 
     def _on_query(self, query: Any) -> None:
         import zenoh
@@ -249,12 +253,17 @@ class FleetService:
                     params[name] = str(v)
             reply_key, body = self.answer(key, params)
             query.reply(reply_key, json.dumps(body, allow_nan=False),
-                        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(
-                            "roadstream.MapCell" if "/cell" in reply_key else "application/geo+json"
-                            if reply_key.endswith("geojson") else "roadstream.MapStats"))
+                        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(_reply_schema(reply_key)))
         except (KeyError, ValueError) as exc:
             msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
             query.reply_err(json.dumps({"error": str(msg)}))
+
+
+def _reply_schema(reply_key: str) -> str:
+    last = reply_key.rsplit("/", 1)[-1]
+    if "/cell" in reply_key:
+        return "roadstream.MapCell"
+    return {"geojson": "application/geo+json", "calibration": "roadstream.Calibration"}.get(last, "roadstream.MapStats")
 
 
 def query_map(session: Any, selector: str, timeout: float = 5.0) -> Any:

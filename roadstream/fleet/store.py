@@ -1,6 +1,6 @@
 """SQLite persistence of the fused map: a restart loses nothing and serves the same map.
 
-Tables (schema version 1):
+Tables (schema version 2; a version-1 file is migrated in place when opened):
 
 * ``meta(name, value)``: ``schema_version``, ``fusion`` (the FusionParams as JSON; a store
   opened with other fusion params refuses to load, since its sums were made with these);
@@ -9,7 +9,12 @@ Tables (schema version 1):
   from them exactly, so the reloaded map is bit-identical);
 * ``passes``: one row per fused pass, primary key ``(vehicle, digest)`` (the digest of
   its message, so a pass ingested twice is fused once, also across restarts), with its
-  time, start distance, key, IRI, weight, class and confidence: the audit trail.
+  time, start distance, key, and its IRI, iri_sigma, class, confidence and Gd(n0) as the
+  vehicle reported them (raw), then the weight and calibration factor it was fused with:
+  the audit trail, and what a recalibration re-fuses;
+* ``calibration``: one row per calibrated vehicle (:mod:`roadstream.fleet.calibration`):
+  factor, sigma, passes, method, spread, when;
+* ``reference``: segments of known IRI (a survey) that anchor the calibration.
 
 Every :meth:`MapStore.ingest` call is one transaction (WAL journal, ``synchronous=NORMAL``:
 a crashed process loses nothing committed; a power cut may lose the last transaction).
@@ -28,6 +33,7 @@ a crashed process loses nothing committed; a power cut may lose the last transac
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 import threading
 from collections.abc import Iterable, Mapping
@@ -36,14 +42,19 @@ from typing import Any
 
 from roadstream.core.errors import ConfigError
 
-from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell
+from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell, RawPass
+from .calibration import VehicleCalibration, fit_calibration
 
 __all__ = ["SCHEMA_VERSION", "MapStore"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _CELL_COLS = ("key", "start_lat", "start_lon", "end_lat", "end_lon", "heading", "length_m", "passes", "sw", "swx",
               "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles")
+
+# the order of RawPass's fields, then weight and factor (IngestResult.pass_row)
+_PASS_COLS = ("vehicle", "digest", "t_ns", "start_distance", "key", "iri", "iri_sigma", "road_class", "confidence",
+              "gq_n0", "weight", "factor")
 
 _DDL = """
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -54,8 +65,12 @@ CREATE TABLE IF NOT EXISTS cells (
 CREATE INDEX IF NOT EXISTS cells_mid ON cells (mid_lat, mid_lon);
 CREATE TABLE IF NOT EXISTS passes (
     vehicle TEXT, digest TEXT, t_ns INTEGER, start_distance REAL, key TEXT, iri REAL, weight REAL,
-    road_class TEXT, confidence REAL, PRIMARY KEY (vehicle, digest));
+    road_class TEXT, confidence REAL, iri_sigma REAL, gq_n0 REAL, factor REAL DEFAULT 1.0,
+    PRIMARY KEY (vehicle, digest));
 CREATE INDEX IF NOT EXISTS passes_key ON passes (key);
+CREATE TABLE IF NOT EXISTS calibration (
+    vehicle TEXT PRIMARY KEY, factor REAL, sigma REAL, passes INTEGER, method TEXT, spread REAL, updated_ns INTEGER);
+CREATE TABLE IF NOT EXISTS reference (key TEXT PRIMARY KEY, iri REAL, source TEXT);
 """
 
 
@@ -77,7 +92,9 @@ class MapStore:
         self._closed = False
         stored = dict(self._db.execute("SELECT name, value FROM meta").fetchall())
         if stored:
-            if int(stored.get("schema_version", 0)) != SCHEMA_VERSION:
+            if int(stored.get("schema_version", 0)) == 1:
+                self._migrate_from_1()
+            elif int(stored.get("schema_version", 0)) != SCHEMA_VERSION:
                 raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}, "
                                   f"this roadstream reads {SCHEMA_VERSION}")
             saved = FusionParams(**json.loads(stored["fusion"]))
@@ -108,6 +125,22 @@ class MapStore:
             n += 1
         agg.counts["fused"] = n
         agg.counts["created"] = len(agg.cells)
+        agg.calibration = {v: f for v, f in self._db.execute("SELECT vehicle, factor FROM calibration")}
+
+    def _migrate_from_1(self) -> None:
+        """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0, factor."""
+        self._db.execute("BEGIN")
+        try:
+            for col, typ in (("iri_sigma", "REAL"), ("gq_n0", "REAL"), ("factor", "REAL DEFAULT 1.0")):
+                self._db.execute(f"ALTER TABLE passes ADD COLUMN {col} {typ}")
+            rows = self._db.execute("SELECT vehicle, digest, weight FROM passes").fetchall()
+            self._db.executemany("UPDATE passes SET iri_sigma = ?, factor = 1.0 WHERE vehicle = ? AND digest = ?",
+                                 [(1.0 / w ** 0.5 if w and w > 0 else None, v, d) for v, d, w in rows])
+            self._db.execute("UPDATE meta SET value = ? WHERE name = 'schema_version'", (str(SCHEMA_VERSION),))
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
 
     @staticmethod
     def _cell_row(c: MapCell) -> tuple[Any, ...]:
@@ -128,7 +161,8 @@ class MapStore:
             try:
                 self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon) "
                                      f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 2))})", rows)
-                self._db.executemany("INSERT OR IGNORE INTO passes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", passes)
+                self._db.executemany(f"INSERT OR IGNORE INTO passes ({', '.join(_PASS_COLS)}) "
+                                     f"VALUES ({', '.join('?' * len(_PASS_COLS))})", passes)
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
@@ -148,12 +182,96 @@ class MapStore:
             return self.aggregator.in_bbox(min_lon, min_lat, max_lon, max_lat)
 
     def passes_of(self, key: str) -> list[dict[str, Any]]:
-        """The fused passes of one map segment (the audit trail), oldest first."""
+        """The fused passes of one map segment (the audit trail), oldest first.
+
+        ``iri``, ``road_class`` and ``gq_n0`` are as the vehicle reported them (raw); ``factor`` is
+        the calibration factor the pass was fused with (calibrated IRI = factor * iri).
+        """
+        names = ("vehicle", "t_ns", "start_distance", "iri", "weight", "road_class", "confidence", "iri_sigma",
+                 "gq_n0", "factor")
         with self._lock:
-            rows = self._db.execute("SELECT vehicle, t_ns, start_distance, iri, weight, road_class, confidence "
-                                    "FROM passes WHERE key = ? ORDER BY t_ns, vehicle", (key,)).fetchall()
-        names = ("vehicle", "t_ns", "start_distance", "iri", "weight", "road_class", "confidence")
+            rows = self._db.execute(f"SELECT {', '.join(names)} FROM passes WHERE key = ? ORDER BY t_ns, vehicle",
+                                    (key,)).fetchall()
         return [dict(zip(names, r)) for r in rows]
+
+    # ---- calibration ----------------------------------------------------------------------
+    def raw_passes(self) -> list[RawPass]:
+        """Every fused pass as reported, in a fixed order (time, vehicle, digest)."""
+        with self._lock:
+            rows = self._db.execute(f"SELECT {', '.join(RawPass._fields)} FROM passes "
+                                    "ORDER BY t_ns, vehicle, digest").fetchall()
+        return [RawPass(*r) for r in rows]
+
+    def reference(self) -> dict[str, float]:
+        """Segments of known IRI: key -> IRI (m/km)."""
+        with self._lock:
+            return {k: v for k, v in self._db.execute("SELECT key, iri FROM reference")}
+
+    def set_reference(self, items: Iterable[tuple[str, float, str]], replace: bool = True) -> int:
+        """Store ``(key, iri, source)`` reference segments (all replaced unless ``replace=False``)."""
+        rows = []
+        for key, iri, source in items:
+            if key not in self.aggregator.cells:
+                raise ConfigError(f"map store: reference segment {key!r} is not a segment of this map")
+            if not (isinstance(iri, (int, float)) and iri > 0 and iri < float("inf")):
+                raise ConfigError(f"map store: reference segment {key!r}: iri must be a positive number, got {iri!r}")
+            rows.append((key, float(iri), str(source)))
+        with self._lock:
+            self._db.execute("BEGIN")
+            if replace:
+                self._db.execute("DELETE FROM reference")
+            self._db.executemany("INSERT OR REPLACE INTO reference VALUES (?, ?, ?)", rows)
+            self._db.execute("COMMIT")
+        return len(rows)
+
+    def calibration(self) -> dict[str, VehicleCalibration]:
+        """The stored per-vehicle factors (vehicles without one are absent: factor 1)."""
+        with self._lock:
+            rows = self._db.execute("SELECT vehicle, factor, sigma, passes, method, spread FROM calibration "
+                                    "ORDER BY vehicle").fetchall()
+        return {r[0]: VehicleCalibration(r[0], r[1], _nan(r[2]), r[3], r[4], _nan(r[5])) for r in rows}
+
+    def calibrate(self, *, min_passes: int = 3, relative: bool = False) -> dict[str, VehicleCalibration]:
+        """Fit every vehicle's factor from the passes and the reference, store it and re-fuse the map."""
+        with self._lock:
+            raw = self.raw_passes()
+            cal = fit_calibration(((p.vehicle, p.key, p.iri) for p in raw), self.reference(),
+                                  min_passes=min_passes, relative=relative)
+            self.set_calibration(cal.values(), _raw=raw)
+            return cal
+
+    def set_calibration(self, cals: Iterable[VehicleCalibration], *, updated_ns: int = 0,
+                        _raw: list[RawPass] | None = None) -> None:
+        """Replace the per-vehicle factors and re-fuse every pass with them, in one transaction.
+
+        A vehicle absent from ``cals`` (or with method ``none``) gets factor 1.
+        """
+        cals = [c for c in cals if c.method != "none"]
+        with self._lock:
+            raw = _raw if _raw is not None else self.raw_passes()
+            agg = self.aggregator
+            old_factors, old_cells = dict(agg.calibration), {k: _copy_cell(c) for k, c in agg.cells.items()}
+            agg.calibration = {c.vehicle: float(c.factor) for c in cals}
+            try:
+                applied = agg.rebuild(raw)
+                self._db.execute("BEGIN")
+                try:
+                    self._db.execute("DELETE FROM calibration")
+                    self._db.executemany("INSERT INTO calibration VALUES (?, ?, ?, ?, ?, ?, ?)",
+                                         [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
+                                           int(updated_ns)) for c in cals])
+                    self._db.executemany("UPDATE passes SET weight = ?, factor = ? WHERE vehicle = ? AND digest = ?",
+                                         [(w, f, p.vehicle, p.digest) for p, (w, f) in zip(raw, applied)])
+                    self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon) "
+                                         f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 2))})",
+                                         [self._cell_row(c) for c in agg.sorted_cells()])
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+            except BaseException:
+                agg.calibration, agg.cells = old_factors, old_cells
+                raise
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
@@ -173,3 +291,17 @@ class MapStore:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _nan(v: Any) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _null(v: float) -> float | None:
+    return None if math.isnan(v) else v
+
+
+def _copy_cell(c: MapCell) -> MapCell:
+    import copy
+
+    return copy.deepcopy(c)

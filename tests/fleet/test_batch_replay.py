@@ -1,32 +1,22 @@
-"""Batch replay: a failing file is reported and retried once and does not abort the batch; Dask if installed."""
+"""Batch replay (process pool): a failing file is reported and retried once and does not abort the batch.
+
+The Dask engine: tests/fleet/test_dask_replay.py.
+"""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
-from fleet_helpers import flaky_job, segment
+from fleet_helpers import flaky_job, write_logs
 
 from roadstream.fleet.batch_replay import replay_files
 from roadstream.fleet.store import MapStore
-from roadstream.io.mcap_io import McapJsonWriter
-
-
-def _recording(path, vehicle: str, iri: float) -> None:
-    with McapJsonWriter(path, metadata={"roadstream.graph": {"vehicle_id": vehicle, "stage": "sink"}}) as w:
-        for k in range(4):
-            w.write("/segments", "roadstream.Segment", (k + 1) * 10**9,
-                    segment(48.0 + k * 0.0009, 11.0, iri=iri + k, start_distance=100.0 * k))
 
 
 @pytest.fixture()
 def logs(tmp_path):
-    _recording(tmp_path / "a.mcap", "car1", 2.0)
-    _recording(tmp_path / "b.mcap", "car2", 2.4)
-    _recording(tmp_path / "flaky_c.mcap", "car3", 2.2)
-    (tmp_path / "broken.mcap").write_bytes(b"this is not an mcap file")
-    return tmp_path
+    return write_logs(tmp_path)
 
 
 def test_failing_file_is_reported_retried_once_and_does_not_abort(logs):
@@ -45,11 +35,3 @@ def test_failing_file_is_reported_retried_once_and_does_not_abort(logs):
         assert again.fused == 0 and again.duplicate == 4
     finally:
         store.close()
-
-
-@pytest.mark.skipif(importlib.util.find_spec("distributed") is None,
-                    reason="dask.distributed is not installed (optional extra roadstream[dask])")
-def test_dask_local_cluster_runs_the_same_job(logs):
-    rep = replay_files([logs / "a.mcap", logs / "broken.mcap", logs / "b.mcap"], workers=2, engine="dask")
-    assert [f.ok for f in rep.files] == [True, False, True] and rep.files[1].attempts == 2
-    assert rep.fused == 8

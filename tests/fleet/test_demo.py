@@ -12,27 +12,27 @@ from __future__ import annotations
 import json
 
 import pytest
-from fleet_helpers import free_port
+from fleet_helpers import served_store
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.core.graph import ZenohSettings
 from roadstream.fleet.demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, evaluate, run_demo
-from roadstream.fleet.service import FleetService, query_map
-from roadstream.fleet.store import MapStore
-from roadstream.io.zenoh_session import open_session
+from roadstream.fleet.service import query_map
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("fleet_demo")
-    return out, run_demo(5, out, png=True, log=lambda *_: None, estimator="standin")
+    # the stand-in's errors have no per-car bias (a zero-mean wandering gain): nothing to calibrate, and a
+    # 300 m reference would only fit its noise (measured: fused error 0.76 % -> 1.55 %); the chain test calibrates
+    return out, run_demo(5, out, png=True, log=lambda *_: None, estimator="standin", reference_m=None)
 
 
 def test_every_vehicle_published_and_the_map_covers_the_route(demo):
     out, res = demo
     assert all(v["all_arrived"] and v["segments"] >= 12 for v in res["vehicles"])
     assert res["map"]["cells"] == res["evaluation"]["truth_segments"] == 20
+    assert res["calibration"] == {} and res["evaluation_uncalibrated"] is None
     fc = json.loads((out / "map.geojson").read_text())
     assert fc["type"] == "FeatureCollection" and len(fc["features"]) == 20
     for f in fc["features"]:
@@ -56,17 +56,8 @@ def test_fused_map_is_at_least_as_good_as_the_best_single_vehicle(demo):
 def test_restarted_aggregator_serves_the_same_map(demo):
     out, res = demo
     saved = json.loads((out / "map.geojson").read_text())
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    store = MapStore(out / "map.sqlite")
-    srv = open_session(ZenohSettings(mode="peer", listen=(ep,)))
-    svc = FleetService(store, srv).start()
-    cli = open_session(ZenohSettings(mode="peer", connect=(ep,)))
-    try:
+    with served_store(out / "map.sqlite") as (store, cli):
         served = query_map(cli, "roadstream/@v1/map/geojson")
         assert served == saved
         assert evaluate(store, DEFAULT_ROUTE, DEFAULT_ROAD_SEED) == res["evaluation"]
-    finally:
-        cli.close()
-        svc.stop()
-        srv.close()
-        store.close()
+        assert query_map(cli, "roadstream/@v1/map/calibration") == {"vehicles": []}

@@ -1,11 +1,11 @@
-"""fleet-demo with the real estimator chain (narx -> pasckf -> arbiter in fusion mode).
+"""fleet-demo with the real estimator chain (narx -> pasckf -> arbiter in fusion mode), calibrated.
 
-Measured (this test's seeds): fused class accuracy 100 %, fused IRI median error 5.6 % against
-3.7 % for the best vehicle that drove the whole route. The fused map does NOT beat the best single
-vehicle on IRI here: each car's estimate carries its own amplitude bias (the NARX was trained on
-the nominal car; car2 has ms +20 %, kt -10 % and errs by 8.7 %), and inverse-variance fusion of
-the segments' sigma, which does not see a bias, averages the biases in. The stand-in test
-(tests/fleet/test_demo.py) shows the fusion itself; per-vehicle calibration is the missing piece.
+Measured (this test's seeds, `roadstream fleet-demo --vehicles 5 --out DIR`), on the 17 segments
+outside the surveyed stretch (500-800 m) the vehicles are calibrated on: fused class accuracy
+100 %, fused IRI median error 0.34 % (best single vehicle, calibrated: 0.42 %); uncalibrated the
+fused error was 5.6 % against 3.7 % for the best vehicle: each car's estimate carries an amplitude
+bias of its own (the NARX was trained on the nominal car; car2 reads 0.91 of the truth on every
+segment), which fusing by uncertainty cannot remove and one factor per car does.
 """
 
 from __future__ import annotations
@@ -14,17 +14,44 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from roadstream.fleet.demo import run_demo  # noqa: E402
+import json
+
+from fleet_helpers import served_store
+
+from roadstream.fleet.demo import run_demo
+from roadstream.fleet.service import query_map
 
 
-def test_fleet_map_from_the_real_estimators(tmp_path):
-    res = run_demo(5, tmp_path, png=False, log=lambda *_: None)
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fleet_demo_chain")
+    return out, run_demo(5, out, png=False, log=lambda *_: None)
+
+
+def test_fleet_map_from_the_real_estimators(demo):
+    res = demo[1]
     assert res["estimator"].startswith("narx")
     ev = res["evaluation"]
     fused = ev["fused"]
-    assert fused["segments"] == ev["truth_segments"] == 20
+    assert fused["segments"] == ev["truth_segments"] == 17
     assert fused["class_accuracy"] >= 0.97  # the issue's class target for 5 vehicles
     assert fused["class_accuracy"] >= ev["best_single_class_accuracy"]
-    assert fused["iri_median_abs_rel_error"] <= 0.08  # the issue's 3 % is not reached (see the docstring)
-    worst = max(v["iri_median_abs_rel_error"] for v in ev["vehicles"].values())
-    assert fused["iri_median_abs_rel_error"] < worst
+    assert fused["iri_median_abs_rel_error"] <= 0.03  # the issue's target
+    assert fused["iri_median_abs_rel_error"] <= ev["best_single_iri_error"]
+    raw = res["evaluation_uncalibrated"]
+    assert raw["fused"]["segments"] == 17
+    assert fused["iri_median_abs_rel_error"] < 0.5 * raw["fused"]["iri_median_abs_rel_error"]
+    factors = {v: c["factor"] for v, c in res["calibration"].items()}
+    assert len(factors) == 5 and all(0.8 < f < 1.25 for f in factors.values())
+    assert len({round(f, 3) for f in factors.values()}) == 5  # one factor per car, not one for all
+
+
+def test_restarted_aggregator_serves_the_same_calibrated_map(demo):
+    out, res = demo
+    saved = json.loads((out / "map.geojson").read_text())
+    with served_store(out / "map.sqlite") as (store, cli):
+        assert query_map(cli, "roadstream/@v1/map/geojson") == saved
+        served = query_map(cli, "roadstream/@v1/map/calibration")
+        assert {c["vehicle"]: c for c in served["vehicles"]} == res["calibration"]
+        assert all(c["method"] == "reference" and c["passes"] == 3 for c in res["calibration"].values())
+        assert len(store.reference()) == 3
