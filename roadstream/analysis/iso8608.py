@@ -42,10 +42,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from scipy import signal, stats
+from scipy import signal, special
 
 from roadstream.analysis.psd import Psd, displacement_psd
 
@@ -142,11 +143,16 @@ class GdFit:
 
 def _relative_variance(psd: Psd, k_lo: int, k_hi: int) -> float:
     """var(Gd_hat / Gd) of the band mean over bins k_lo..k_hi of every Welch segment."""
-    n = psd.nperseg
-    w = signal.get_window(psd.window, n)
-    hop = n - psd.noverlap
+    return _relative_variance_of(psd.window, psd.nperseg, psd.noverlap, psd.n_segments, k_lo, k_hi)
+
+
+@lru_cache(maxsize=256)
+def _relative_variance_of(window: str, n: int, noverlap: int, s: int, k_lo: int, k_hi: int) -> float:
+    """_relative_variance for one Welch layout (a function of the layout only: cached, as the
+    sliding-window class fit asks for the same layout every second)."""
+    w = signal.get_window(window, n)
+    hop = n - noverlap
     m = k_hi - k_lo + 1
-    s = psd.n_segments
     norm = float(np.sum(w * w)) ** 2
     dk = np.arange(-(m - 1), m)
     total = 0.0
@@ -186,8 +192,8 @@ def fit_gd_n0_psd(psd: Psd, band: tuple[float, float] = DEFAULT_BAND, waviness: 
     dof = 2.0 / rel_var
     letter = classify(gd)
     lo, hi = class_bounds(letter)
-    upper = 1.0 if lo == 0 else float(stats.chi2.cdf(gd * dof / lo, dof))
-    lower = 0.0 if math.isinf(hi) else float(stats.chi2.cdf(gd * dof / hi, dof))
+    upper = 1.0 if lo == 0 else float(special.chdtr(dof, gd * dof / lo))  # = stats.chi2.cdf(x, dof), no overhead
+    lower = 0.0 if math.isinf(hi) else float(special.chdtr(dof, gd * dof / hi))
     return GdFit(
         gd_n0=gd,
         road_class=letter,

@@ -196,3 +196,20 @@ def test_fit_ignores_a_road_grade() -> None:
     flat, graded = fit_gd_n0(y, 0.02), fit_gd_n0(y + 0.04 * x, 0.02)
     assert graded.road_class == "B"
     assert graded.gd_n0 == pytest.approx(flat.gd_n0, rel=0.01)
+
+
+@pytest.mark.parametrize("detrend", ["linear", "constant"])
+def test_vectorised_welch_equals_scipy_welch(detrend: str) -> None:
+    from scipy import signal
+
+    from roadstream.analysis.psd import welch
+
+    rng = np.random.default_rng(3)
+    for n in (8, 9, 1001, 4003):
+        y = np.cumsum(rng.normal(size=n)) + 0.01 * np.arange(n)  # a wander and a grade
+        for nps in sorted({8, min(n, 9), min(n, 400), min(n, 401), n}):
+            f1, g1 = signal.welch(y, fs=20.0, window="hann", nperseg=nps, noverlap=nps // 2, detrend=detrend,
+                                  scaling="density")
+            f2, g2 = welch(y, 20.0, nps, nps // 2, detrend)  # type: ignore[arg-type]
+            assert np.array_equal(f1, f2)
+            assert np.max(np.abs(g2 - g1)) <= 1e-12 * np.max(g1), (n, nps)
