@@ -19,10 +19,10 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "resampler": "plugins.resampler:Resampler",
     "narx": "plugins.narx:Narx",
     "pasckf": "plugins.pasckf:Pasckf",
-    "sckf": "plugins.sckf:Sckf",
+    "sckf": "plugins.pasckf:Sckf",
     "arbiter": "plugins.arbiter:Arbiter",
     "segments": "plugins.segments:SegmentAnalysis",
-    "truth_standin": "roadstream.fleet.standin:TruthStandin",  # STAND-IN estimator until the arbiter lands
+    "truth_standin": "roadstream.fleet.standin:TruthStandin",  # the truth plus an emulated error (fleet tests)
     # sinks
     "mcap_sink": "plugins.mcap_sink:McapSink",
     "zenoh_sink": "plugins.zenoh_sink:ZenohSink",

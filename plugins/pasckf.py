@@ -11,9 +11,10 @@ from scipy.signal import butter, sosfilt
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
+from roadstream.kernels.elevation import ElevationState, elevation_init, integrated_elevation
 from roadstream.kernels.pasckf import PasckfParams, pasckf_init, pasckf_run
 from roadstream.kernels.road_model import class_gq
-from roadstream.kernels.sckf import SckfParams, SckfState
+from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, SckfState
 
 from ._delay import delay_merge, flush_held
 
@@ -42,6 +43,16 @@ class FilterParams:
                                           "max": 50})
     max_gap_s: float = field(default=1.0, metadata={"unit": "s", "doc": "longer gaps re-initialise the filter",
                                                     "min": 0.02})
+    elevation: str = field(default="integrated", metadata={"doc": "the elevation output: 'integrated' (the "
+                                                           "filter's zr plus the high-passed difference between "
+                                                           "the integral of its wheel velocity and its wheel "
+                                                           "position: in-band gain ~1) or 'posterior' (the "
+                                                           "posterior zr itself: in-band gain ~0.7, see "
+                                                           "Pasckf)", "choices": ["integrated", "posterior"]})
+    elevation_hp_hz: float = field(default=0.05, metadata={"unit": "Hz", "doc": "corner of the 2nd-order "
+                                                           "high-pass of the 'integrated' correction (below it "
+                                                           "the output is the posterior zr)", "min": 1e-4,
+                                                           "max": 5.0})
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,7 @@ class FilterStageState:
     sckf: SckfState
     hp_zi: np.ndarray | None
     held: Batch | None
+    el: ElevationState | None = None  # the 'integrated' elevation's state (roadstream.kernels.elevation)
 
 
 class Pasckf(Stage):
@@ -61,6 +73,20 @@ class Pasckf(Stage):
     ``gamma`` and ``stroke_rate`` (zs' - zu', m/s, for the Eq. 2 IRI). The vehicle parameters
     come from the graph's vehicle file. Rows are held back ``measurement_delay + lag``
     samples so that every emitted row carries the estimate of its own instant.
+
+    Elevation output (``elevation``). The posterior zr is the causal MMSE estimate of the
+    absolute elevation; the accelerations do not see a common ramp of the car and the road
+    (zs = zu = zr = c + u t), which only the road's Ornstein-Uhlenbeck prior holds, and the
+    filter re-hedges that level at every update: the in-band (0.5-30 m) posterior is the true
+    road times ~0.69, flat over the band, even on data drawn from the filter's own model (NIS 2).
+    Its wheel velocity zu' carries no such shrinkage (in-band gain 1.00), and its tyre
+    deflection zr - zu is exact. 'integrated' (default) outputs
+
+        zr_out = zr + HP(D),  D_k = int_0^t_k zu' dt - zu_k   (trapezoid, 2nd-order HP at elevation_hp_hz)
+
+    i.e. the integral of zu' plus the tyre deflection in band, the posterior zr below the
+    corner (:mod:`roadstream.kernels.elevation`). D restarts at 0 where the filter
+    re-initialises. With ``lag`` > 0 the output is the fixed-lag zr (the posterior mode).
     """
 
     Params = FilterParams
@@ -100,11 +126,13 @@ class Pasckf(Stage):
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
         if state is None:
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
+            self.el = elevation_init(p.elevation_hp_hz)
         else:
             self.sckf, self.hp_zi, self.held = state.sckf, state.hp_zi, state.held
+            self.el = getattr(state, "el", None) or elevation_init(p.elevation_hp_hz)
 
     def _snapshot(self) -> FilterStageState:
-        return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held)
+        return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el)
 
     def _inputs(self, batch: Batch) -> np.ndarray:
         z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
@@ -131,6 +159,9 @@ class Pasckf(Stage):
         s = out.sckf
         lagged = getattr(s, "zr_lag", None)
         est = s.x[:, 4] if lagged is None or self.params.lag == 0 else lagged
+        if self.params.elevation == "integrated" and self.params.lag == 0:
+            self.el, est = integrated_elevation(self.el, batch.t_ns, s.x, (s.flags & FLAG_REINIT) != 0,
+                                                self.params.elevation_hp_hz)
         sig = s.sigma_zr if lagged is None or self.params.lag == 0 else getattr(s, "sigma_zr_lag")
         new = {f"{self.prefix}_elevation": est, f"{self.prefix}_sigma": sig}
         if self.adaptive:

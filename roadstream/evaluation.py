@@ -70,14 +70,17 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
         return StageContext(stage_id="eval", vehicle_params_path=tmp)
 
     vctx = vehicle_ctx()
+    # the twin protocol has no anti-alias filter: no measurement delay to pair (EVALUATION.md section 2)
+    delay = 0 if drive.scenario.twin else 1
     need_narx = {"narx", "pasckf", "narx_pasckf", "fusion"} & set(which)
     nb = _run(Narx(context=ctx), b) if need_narx else None
     if "narx" in which and nb is not None:
         est["narx"] = nb["narx_elevation"]
     if "sckf" in which:
-        est["sckf"] = _run(Sckf({"sigma_acc": sigma, "class_source": "fixed"}, context=vctx), b)["sckf_elevation"]
+        est["sckf"] = _run(Sckf({"sigma_acc": sigma, "class_source": "fixed", "measurement_delay": delay},
+                                  context=vctx), b)["sckf_elevation"]
     if {"pasckf", "narx_pasckf", "fusion"} & set(which) and nb is not None:
-        pb = _run(Pasckf({"sigma_acc": sigma}, context=vctx), nb)
+        pb = _run(Pasckf({"sigma_acc": sigma, "measurement_delay": delay}, context=vctx), nb)
         est["pasckf"] = pb["pasckf_elevation"]
         for name, mode in (("narx_pasckf", "paper"), ("fusion", "fusion")):
             if name in which:
@@ -92,7 +95,7 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
         d = int(m.delay_samples)
         est["bp"] = np.concatenate([y[d:], np.full(d, np.nan)])
     if "smoother" in which:
-        est["smoother"] = smooth(drive)
+        est["smoother"] = smooth(drive, measurement_delay=delay)
     return EstimatorRun(est, share)
 
 

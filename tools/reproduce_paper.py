@@ -209,13 +209,18 @@ NOTES = """\
   of P2, other seeds give in-band R^2 0.6-0.8). It was trained on the nominal car only.
 - **The BP baseline** (a static MLP without output feedback) cannot integrate accelerations into a
   displacement; its in-band R^2 stays near 0, far below the paper's 0.76.
-- **The causal filter's amplitude gain.** The SCKF tracks the in-band road with r ~ 0.98-0.99 but an
-  amplitude gain of ~0.7, for any Q scale or R and in the twin protocol too, while the RTS smoother on
-  the same forward pass reaches R^2 0.96-0.997. A fixed-lag smoother by state augmentation (the kernel's
-  `lag`, 1-10 samples) did not recover it (twin P6-P1: R^2 0.906 at lag 0, 0.908 at 2, 0.912 at 10):
-  the information the smoother uses lies seconds ahead. Pairing each state with the next measurement
-  (the anti-alias delay) is what helped (+0.02 to +0.07). The filter's NIS averages ~1.05 against the
-  2 expected, so it is conservative; we have not found the cause of the gain.
+- **The causal filter's amplitude gain.** The posterior zr of the SCKF tracks the in-band road with
+  r ~ 0.98-0.99 but an amplitude gain of ~0.7, flat over the band. It is inherent to the causal MMSE
+  estimate of the absolute elevation, not a model error: on data drawn from the filter's own model (NIS
+  2.00) the gain is 0.65-0.70, and the steady-state Kalman filter predicts 0.69 (C road, 10 m/s, R =
+  0.001^2). A common ramp of car and road (zs = zu = zr = c + u t) is invisible to the accelerations and
+  held only by the road's Ornstein-Uhlenbeck prior, so every update re-hedges the absolute level; the
+  smoother's time constant is ~8 s, so a fixed lag of 1-10 samples cannot help (500 samples are needed
+  for R^2 0.99). The filter's wheel velocity has no such shrinkage (gain 1.00) and its tyre deflection
+  is exact, so the stages output zr + HP(int zu' dt - zu) (`elevation: integrated`, 0.05 Hz), which
+  gives gain ~1 causally. The NIS of ~1.05 (2 expected) is a separate, benign effect: the 40 Hz
+  anti-alias filter and the twin's linearly interpolated road lack the within-step road variance the
+  Brownian Van Loan Q assumes (a 1 kHz truth on a 5 mm road grid without anti-alias gives NIS 2.01).
 - **The paper's arbiter hurts here.** It switches sample by sample between the NARX and the PASCKF
   when eta < 0.1. Our PASCKF is the weaker estimator on every class, its estimate carries
   low-frequency wander that the 0.05 Hz alignment high-pass only partly removes, and hard switching

@@ -49,10 +49,11 @@ L previous road values r_j = zr_{k-j}, j = 1..L, after the car, road and bias st
 
 The cubature rule runs over the whole augmented state (2 n points, n = 5 (+2) + L); h does
 not involve r_j. The filtered r_L is then E[zr_{k-L} | z_1..z_k], the fixed-lag smoothed
-road L steps back (outputs zr_lag, sigma_zr_lag; zr_lag = x[:, 4] when L = 0). Why: the road
-increment of the last step (~4.5 mm per 10 ms at 36 km/h) has only begun to move the wheel
-when z_k is taken, so zr_k is only partly identifiable from z_1..z_k (causal in-band gain ~0.7
-at any Q, R); the next one or two samples show its effect. The shift counts predict steps
+road L steps back (outputs zr_lag, sigma_zr_lag; zr_lag = x[:, 4] when L = 0). Note: the
+causal in-band gain of ~0.7 of zr is not a lag effect and short lags barely change it: the
+accelerations do not see a common ramp of car and road, the filter re-hedges the absolute level
+at every update (gain 0.69 even on data from its own model), and the smoother's time constant
+is ~8 s (plugins/pasckf.py, "Elevation output", integrates zu' instead). The shift counts predict steps
 (dt), not samples: after a propagated gap of m steps r_j is still zr at t_k - j dt; a repeated
 time stamp shifts nothing. Initial and re-initialised prior: r_j ~ N(0, p0[4]^2), independent
 (P0 stays positive definite). The divergence guard bounds |r_j| by pos_bound too.
