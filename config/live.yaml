@@ -37,7 +37,9 @@ stages:
     inputs: {in: pasckf.out}
   - id: segments
     plugin: segments
-    params: {length_m: 100.0}
+    # IRI and class from the PASCKF's road (in-band gain ~1, and it knows the car: segment IRI error
+    # median 0.8 % vs 3.7 % for the fused estimate, docs/RESULTS.md; needs vehicle.yaml to be right)
+    params: {length_m: 100.0, elevation_column: pasckf_elevation}
     inputs: {in: arbiter.out}
   - id: record
     plugin: mcap_sink

@@ -12,7 +12,9 @@ from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.kernels.arbiter import FUSED, PASCKF, ArbiterParams, ArbiterState, arbiter_init_state, arbiter_run
+from roadstream.kernels.arbiter import (
+    FUSED, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run,
+)
 
 # contract source codes (roadstream.io.contract.SOURCE_NAMES): 0 narx, 1 pasckf, 2 fused, 3 none
 _CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)
@@ -29,17 +31,29 @@ class ArbiterStageParams:
                                                               "converged by then", "min": 0.0})
     fusion_model: Path | None = field(default=None, metadata={"doc": "fusion mode: per-class weights and in-band "
                                                               "error sigmas (default: the packaged "
-                                                              "roadstream/models/fusion_v1.json, made by "
+                                                              "roadstream/models/fusion_v2.json, made by "
                                                               "tools/calibrate_fusion.py)"})
     highpass_hz: float = field(default=0.05, metadata={"unit": "Hz", "doc": "the PASCKF estimate is high-passed "
                                                        "like the NARX target (2nd order, causal) so both estimate "
                                                        "the same quantity", "min": 1e-4, "max": 5.0})
+    settle_s: float = field(default=5.0, metadata={"unit": "s", "doc": "fusion mode: after the NARX class changes "
+                                                   "the PASCKF's share ramps from 0 back to its table value over "
+                                                   "this time (the filter's Q has just changed; it lags the road)",
+                                                   "min": 0.0})
+    blend_hz: float = field(default=0.1, metadata={"unit": "Hz", "doc": "fusion mode: the PASCKF's share w is "
+                                                   "applied to HP(pasckf - narx) at this corner (2nd order), so a "
+                                                   "change of w (warm-up end, class or speed) moves only the "
+                                                   "in-band difference of the two, not their tens of mm of "
+                                                   "out-of-band wander", "min": 1e-3, "max": 5.0})
 
 
 @dataclass(frozen=True)
 class ArbiterStageState:
     arbiter: ArbiterState
     zi: np.ndarray | None  # high-pass state; None until the first valid PASCKF sample
+    zi_blend: np.ndarray | None = None  # fusion: state of HP(pasckf - narx)
+    last_class: int = -1  # fusion: the NARX class of the last sample, and since when (ns)
+    class_since_ns: int = 0
 
 
 class Arbiter(Stage):
@@ -52,9 +66,10 @@ class Arbiter(Stage):
     ``road_class`` (the NARX class). Paper mode: NARX for the first 5 s, PASCKF when
     eta < 0.1, NARX otherwise and when the PASCKF has not converged within 10 s. Fusion mode
     (ours): after the same warm-up and validity rules, w p + (1 - w) n with w the variance-
-    minimising weight of the two in-band errors for the current NARX class (calibrated by
-    tools/calibrate_fusion.py; measured: w ~ 0 on classes A-D, where the NARX is far better,
-    ~0.5 on E, where both err by ~2 cm).
+    minimising weight of the two in-band errors for the current NARX class, the speed and the
+    PASCKF's sensor noise (:class:`FusionTable`, calibrated by tools/calibrate_fusion.py into
+    roadstream/models/fusion_v2.json; measured: w 0 at 20 km/h on every class, where the NARX
+    is far better, rising with speed to 0.4-0.6 at 70 km/h on B-D and 0.8 on E).
     """
 
     Params = ArbiterStageParams
@@ -77,29 +92,76 @@ class Arbiter(Stage):
         self.kp = ArbiterParams(mode=p.mode, warmup_s=p.warmup_s, eta_threshold=p.eta_threshold,
                                 converge_timeout_s=p.converge_timeout_s)
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
-        self.w_class = self.s_fused = None
+        self.sos_blend = butter(2, p.blend_hz, btype="highpass", fs=100.0, output="sos")
+        self.fusion: FusionTable | None = None
         if p.mode == "fusion":
             path = p.fusion_model
             if path is None:
                 from importlib import resources
 
-                text = (resources.files("roadstream") / "models" / "fusion_v1.json").read_text()
+                text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
             else:
                 text = Path(path).read_text()
-            classes = json.loads(text)["classes"]
-            self.w_class = np.array([classes.get(c, classes["E"])["w_pasckf"] for c in "ABCDEFGH"])
-            self.s_fused = np.array([classes.get(c, classes["E"])["sigma_fused_m"] for c in "ABCDEFGH"])
+            self.fusion = FusionTable.from_json(json.loads(text), path or "roadstream/models/fusion_v2.json")
         if state is None:
-            self.state, self.zi = arbiter_init_state(), None
+            self.state, self.zi, self.zi_blend = arbiter_init_state(), None, None
+            self.last_class, self.class_since_ns = -1, 0
         else:
             self.state, self.zi = state.arbiter, None if state.zi is None else state.zi.copy()
+            zb = getattr(state, "zi_blend", None)
+            self.zi_blend = None if zb is None else zb.copy()
+            self.last_class = getattr(state, "last_class", -1)
+            self.class_since_ns = getattr(state, "class_since_ns", 0)
 
     @classmethod
     def can_resume(cls, snapshot: Any, params: Any = None) -> bool:
         return super().can_resume(snapshot, params)  # the mode may change across a swap: same state layout
 
     def _snapshot(self) -> ArbiterStageState:
-        return ArbiterStageState(self.state, None if self.zi is None else self.zi.copy())
+        return ArbiterStageState(self.state, None if self.zi is None else self.zi.copy(),
+                                 None if self.zi_blend is None else self.zi_blend.copy(), self.last_class,
+                                 self.class_since_ns)
+
+    def _settled(self, t_ns: np.ndarray, ci: np.ndarray) -> np.ndarray:
+        """0 -> 1 over settle_s after each change of the NARX class and after the warm-up."""
+        n = ci.size
+        prev = np.concatenate([[self.last_class], ci[:-1]])
+        change = ci != prev
+        idx = np.where(change, np.arange(n), -1)
+        np.maximum.accumulate(idx, out=idx)
+        since = np.where(idx >= 0, t_ns[np.maximum(idx, 0)], self.class_since_ns)
+        if n:
+            self.last_class, self.class_since_ns = int(ci[-1]), int(since[-1])
+        # the first ramp starts at the end of the warm-up (the filter is younger than a class change)
+        t0 = self.state.t0_ns if self.state.started else (int(t_ns[0]) if n else 0)
+        since = np.maximum(since, t0 + int(round(self.params.warmup_s * 1e9)))
+        if self.params.settle_s <= 0:
+            return np.ones(n)
+        return np.clip((t_ns - since) * 1e-9 / self.params.settle_s, 0.0, 1.0)
+
+    def _aligned(self, t_ns: np.ndarray, zn: np.ndarray, zp: np.ndarray) -> np.ndarray:
+        """narx + HP(pasckf - narx): the PASCKF with the NARX's out-of-band content (fusion mode).
+
+        The high-pass starts, in the steady state of the difference, at the first valid sample
+        after the warm-up: the PASCKF's start-up wander (tens of cm in its first seconds) never
+        enters it.
+        """
+        ok = np.isfinite(zp) & np.isfinite(zn)
+        d = np.where(ok, zp - np.where(np.isfinite(zn), zn, 0.0), 0.0)
+        out = np.full(zp.shape, np.nan)
+        if self.zi_blend is None:
+            t0 = self.state.t0_ns if self.state.started else int(t_ns[0]) if t_ns.size else 0
+            after = ok & (t_ns - t0 >= int(round(self.params.warmup_s * 1e9)))
+            if not after.any():
+                return out
+            i0 = int(np.flatnonzero(after)[0])
+            self.zi_blend = sosfilt_zi(self.sos_blend)[:, :] * d[i0]
+            d, ok, zn_part, sl = d[i0:], ok[i0:], zn[i0:], slice(i0, None)
+        else:
+            zn_part, sl = zn, slice(None)
+        hp, self.zi_blend = sosfilt(self.sos_blend, d, zi=self.zi_blend)
+        out[sl] = np.where(ok, zn_part + hp, np.nan)
+        return out
 
     def _process_batch(self, batch: Batch) -> Batch | None:
         n = len(batch)
@@ -126,15 +188,21 @@ class Arbiter(Stage):
         sp = batch["pasckf_sigma"]
         cls = batch["narx_class"] if "narx_class" in batch else np.full(n, 2.0)
         ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
-        w = None if self.w_class is None else self.w_class[ci]
+        w = s_fused = None
+        if self.fusion is not None:
+            speed = batch["speed"] if "speed" in batch else np.full(n, np.nan)
+            noise = batch["pasckf_sigma_acc"] if "pasckf_sigma_acc" in batch else np.full(n, np.nan)
+            w, s_fused = self.fusion.lookup(ci, speed, noise)
+            w = w * self._settled(batch.t_ns, ci)
+            zp = self._aligned(batch.t_ns, zn, zp_raw)  # the blend's high-pass replaces the 0.05 Hz one
         self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, np.where(np.isfinite(zn), zn, 0.0), zp, sp,
                                       batch["eta"], batch["converged"] > 0.5, pasckf_weight=w)
         code = out.source.astype(int)
         source = _CONTRACT[code]
         sigma = np.where(code == PASCKF, sp, sn)
         fused = code == FUSED
-        if self.s_fused is not None:
-            sigma = np.where(fused, self.s_fused[ci], sigma)  # the calibrated in-band error of the blend
+        if s_fused is not None:
+            sigma = np.where(fused, s_fused, sigma)  # the calibrated in-band error of the blend
         est = out.estimate
         none = ~np.isfinite(zn) & (out.weight < 1.0)
         est = np.where(none, np.nan, est)

@@ -106,7 +106,7 @@ class Pasckf(Stage):
                                      "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
 
     def _new_names(self) -> tuple[str, ...]:
-        base = (f"{self.prefix}_elevation", f"{self.prefix}_sigma")
+        base = (f"{self.prefix}_elevation", f"{self.prefix}_sigma", f"{self.prefix}_sigma_acc")
         return base + (("eta", "converged", "gamma", "stroke_rate") if self.adaptive else ())
 
     def _init(self, state: FilterStageState | None) -> None:
@@ -123,6 +123,7 @@ class Pasckf(Stage):
                              "support")
         self.kp = PasckfParams(sckf=SckfParams(**kwargs))
         self.delay = p.measurement_delay + p.lag
+        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
         if state is None:
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
@@ -163,7 +164,9 @@ class Pasckf(Stage):
             self.el, est = integrated_elevation(self.el, batch.t_ns, s.x, (s.flags & FLAG_REINIT) != 0,
                                                 self.params.elevation_hp_hz)
         sig = s.sigma_zr if lagged is None or self.params.lag == 0 else getattr(s, "sigma_zr_lag")
-        new = {f"{self.prefix}_elevation": est, f"{self.prefix}_sigma": sig}
+        new = {f"{self.prefix}_elevation": est, f"{self.prefix}_sigma": sig,
+               # the sensor noise the filter assumes (rms of the two channels): the arbiter's fusion reads it
+               f"{self.prefix}_sigma_acc": np.full(len(batch), self.sigma_acc_rms)}
         if self.adaptive:
             new.update(eta=out.eta, converged=out.converged.astype(float), gamma=out.gamma,
                        stroke_rate=s.x[:, 1] - s.x[:, 3])

@@ -222,14 +222,19 @@ NOTES = """\
   anti-alias filter and the twin's linearly interpolated road lack the within-step road variance the
   Brownian Van Loan Q assumes (a 1 kHz truth on a 5 mm road grid without anti-alias gives NIS 2.01).
 - **The paper's arbiter hurts here.** It switches sample by sample between the NARX and the PASCKF
-  when eta < 0.1. Our PASCKF is the weaker estimator on every class, its estimate carries
-  low-frequency wander that the 0.05 Hz alignment high-pass only partly removes, and hard switching
-  between two estimates that differ turns that difference into broadband error; on the measured
-  profile P5 (a real road with grade) the switching error is many times the road itself. We report the
-  paper mode as published. Our fusion mode weights the two by their calibrated in-band errors per class
-  (tools/calibrate_fusion.py: weight 0 on A-D, 0.21 on E), so it equals the NARX on A-D and blends on
-  E; it is never worse than the NARX by more than noise, and it is not yet the >= 0.97-everywhere the
-  estimator issue asks for (section 4).
+  when eta < 0.1. The two estimates differ by tens of millimetres out of band (each has its own
+  low-frequency wander), and hard switching turns that difference into broadband error; on the
+  measured profile P5 (a real road with grade) the switching error is many times the road itself. We
+  report the paper mode as published.
+- **Our fusion mode** blends w HP(pasckf - narx) into the NARX (HP at 0.1 Hz, so a change of w moves
+  only the in-band difference), with w the variance-minimising share calibrated per class, speed and
+  sensor noise (tools/calibrate_fusion.py -> roadstream/models/fusion_v2.json: w 0 at 20 km/h, rising
+  with speed to 0.4-0.9 at 50-70 km/h; on C at 36 km/h 0.9 with paper sensors, 0.5 with realistic
+  ones), ramped in over 5 s after the warm-up and after every class change (the PASCKF's Q has just
+  changed). It is better than either estimator alone where both are good (P1, P3-50, P3-70, P6-P1) and
+  within 0.004 of the NARX elsewhere, except P5 (0.971 against 0.975): the PASCKF's road model (an
+  Ornstein-Uhlenbeck ISO road) does not fit the measured profile, and the calibration, on simulated
+  roads, cannot know it. Its segment IRI is the best causal figure (median 3.7 %, NARX 5.0 %).
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
   equal (the NARX's class is right).
@@ -242,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=101)
     ap.add_argument("--scenarios", nargs="*", help="default: all (P1 ... P6-P2)")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "RESULTS.md")
-    ap.add_argument("--json", type=Path, default=None, help="also write the raw results as JSON")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write the raw results as JSON (default with the default --out: docs/results.json)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     scenarios = args.scenarios or (["P1", "P2"] if args.quick else list(SCENARIOS))
@@ -258,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_markdown(results, args.out, args.seed, args.quick, wall)
     clean = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in results.items()}
+    if args.json is None and not args.quick and args.out == REPO / "docs" / "RESULTS.md":
+        args.json = REPO / "docs" / "results.json"  # the README's summary table is read from it
     if args.json:
         args.json.write_text(json.dumps(clean, indent=1, default=float))
     print(f"wrote {args.out} in {wall:.0f} s")

@@ -22,7 +22,7 @@ sigma_p is the PASCKF's own posterior sigma of zr; sigma_n the NARX error sigma 
 the model file's validation residual, ``NarxModel.residual_std_m``). A caller may instead pass
 ``pasckf_weight`` per sample: the variance-minimising weight of two correlated estimates,
 w = (s_n^2 - rho s_n s_p) / (s_n^2 + s_p^2 - 2 rho s_n s_p), calibrated per road class on the
-in-band errors (the arbiter stage does, from roadstream/models/fusion_v1.json). The filter's own
+in-band errors (the arbiter stage does, from roadstream/models/fusion_v2.json: :class:`FusionTable`). The filter's own
 posterior sigma is full-band (it holds the unobservable long wavelengths) and far larger than
 its in-band error, so inverse-variance weights from it leave the PASCKF out almost entirely. Both estimates must be of
 the same quantity (the NARX's high-passed, delay-aligned road); the caller aligns them.
@@ -42,11 +42,13 @@ sample's time, so chunked processing equals one pass.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
+__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
 
 NARX_WARMUP = 0
@@ -150,3 +152,63 @@ def arbiter_run(params: ArbiterParams, state: ArbiterState, t_ns: np.ndarray, na
     zp_safe = np.where(np.isfinite(zp), zp, 0.0)
     est = np.where(weight >= 1.0, zp_safe, np.where(weight <= 0.0, zn, weight * zp_safe + (1.0 - weight) * zn))
     return st, ArbiterOutput(est, source, weight)
+
+
+@dataclass(frozen=True)
+class FusionTable:
+    """The fusion mode's calibrated weights: per class (A-H), sensor noise and speed (tools/calibrate_fusion.py).
+
+    ``w[class, noise, speed]`` is the PASCKF's variance-minimising share, ``s[...]`` the blend's
+    in-band error sigma (m). :meth:`lookup` interpolates linearly in speed (clamped to the
+    calibrated range) and takes the noise row nearest in log to the PASCKF's sensor noise (the
+    largest, the conservative row, where it is not known). A ``roadstream.fusion/1`` file (one
+    weight per class) reads as a table with one noise and one speed.
+    """
+
+    noise: np.ndarray  # (K,) m/s^2
+    speeds: np.ndarray  # (S,) m/s
+    w: np.ndarray  # (8, K, S)
+    s: np.ndarray  # (8, K, S)
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any], where: Any) -> FusionTable:
+        fmt = doc.get("format")
+        classes = doc.get("classes") or {}
+        if "E" not in classes:
+            raise ValueError(f"arbiter: fusion model {where}: no class E entry (classes F-H use E's)")
+        def grid(c: str, key: str) -> np.ndarray:
+            v = np.asarray(classes.get(c, classes["E"])[key], float)
+            return v.reshape(1, 1) if fmt == "roadstream.fusion/1" else v
+        if fmt == "roadstream.fusion/1":
+            noise, speeds = np.array([np.nan]), np.array([10.0])
+        elif fmt == "roadstream.fusion/2":
+            noise = np.asarray(doc["noise_m_s2"], float)
+            speeds = np.asarray(doc["speeds_kmh"], float) / 3.6
+        else:
+            raise ValueError(f"arbiter: fusion model {where}: format {fmt!r}; known: roadstream.fusion/1, /2")
+        w = np.stack([grid(c, "w_pasckf") for c in "ABCDEFGH"])
+        s = np.stack([grid(c, "sigma_fused_m") for c in "ABCDEFGH"])
+        if w.shape != (8, noise.size, speeds.size) or s.shape != w.shape:
+            raise ValueError(f"arbiter: fusion model {where}: weights of shape {w.shape}, expected "
+                             f"(8, {noise.size}, {speeds.size})")
+        return cls(noise, speeds, w, s)
+
+    def lookup(self, ci: np.ndarray, speed: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(weight, sigma) per sample for class index ci, speed (m/s) and sensor noise (m/s^2)."""
+        n = ci.size
+        if self.noise.size > 1:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                d = np.abs(np.log(np.asarray(noise, float))[:, None] - np.log(self.noise)[None, :])
+            k = np.where(np.isfinite(noise) & (np.asarray(noise, float) > 0), np.argmin(np.nan_to_num(d, nan=np.inf),
+                                                                                       axis=1), self.noise.size - 1)
+        else:
+            k = np.zeros(n, int)
+        v = np.asarray(speed, float)
+        v = np.where(np.isfinite(v), v, self.speeds[len(self.speeds) // 2])
+        w, s = np.empty(n), np.empty(n)
+        for c in np.unique(ci):
+            for kk in np.unique(k[ci == c]):
+                m = (ci == c) & (k == kk)
+                w[m] = np.interp(v[m], self.speeds, self.w[c, kk])
+                s[m] = np.interp(v[m], self.speeds, self.s[c, kk])
+        return w, s

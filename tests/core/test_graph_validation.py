@@ -40,14 +40,20 @@ def test_unknown_plugin(tmp_path):
     check(tmp_path, g, "stage 'mid'", "field 'plugin'", "'no_such_plugin'", "unknown plugin")
 
 
-def test_listed_plugin_whose_module_fails_to_import(tmp_path):
-    g = chain(middle={"id": "mid", "plugin": "sckf"})
-    try:
-        import plugins.sckf  # noqa: F401
-        pytest.skip("plugins.sckf exists now")
-    except ImportError:
-        pass
-    check(tmp_path, g, "stage 'mid'", "'sckf'", "failed to import")
+def test_listed_plugin_whose_module_fails_to_import(tmp_path, monkeypatch):
+    import plugins
+
+    monkeypatch.setitem(plugins.BUILTIN_PLUGINS, "broken", "plugins.no_such_module:Broken")
+    g = chain(middle={"id": "mid", "plugin": "broken"})
+    check(tmp_path, g, "stage 'mid'", "'broken'", "failed to import")
+
+
+def test_every_builtin_plugin_imports():
+    """A listed plugin whose module does not import is a packaging bug (sckf once pointed at a missing module)."""
+    from roadstream.core.registry import list_plugins
+
+    broken = {p.name: p.error for p in list_plugins() if p.cls is None}
+    assert broken == {}
 
 
 @pytest.mark.parametrize("params, patterns", [
