@@ -5,6 +5,7 @@ Modules: :mod:`.aggregator` (spatial keys + fusion), :mod:`.store` (SQLite),
 :mod:`.mapplot` (offline PNG), :mod:`.demo` (``roadstream fleet-demo``),
 :mod:`.batch_replay` (``roadstream replay A.mcap B.mcap --workers N``),
 :mod:`.calibration` (per-vehicle IRI factors, ``roadstream fleet-calibrate``),
+:mod:`.ingest` (``roadstream fleet-ingest``: the estimators for many vehicles in one process, batched kernels),
 :mod:`.standin` (the truth plus an emulated error: tests the fusion alone). docs/fleet.md has the details.
 
 CLI wiring (roadstream/cli.py calls these; nothing here imports zenoh or numpy eagerly)::
@@ -181,7 +182,7 @@ def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
 
 
 def add_fleet_commands(sub: Any) -> None:
-    """Add ``fleet``, ``fleet-demo`` and ``fleet-calibrate`` to the ``roadstream`` subparsers."""
+    """Add ``fleet``, ``fleet-demo``, ``fleet-calibrate`` and ``fleet-ingest`` to the ``roadstream`` subparsers."""
     s = sub.add_parser("fleet", help="the fleet aggregator: fuse vehicles' segments into one map, serve it on Zenoh")
     s.add_argument("--db", default="fleet/map.sqlite", help="map store (SQLite; created if missing)")
     s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -222,3 +223,7 @@ def add_fleet_commands(sub: Any) -> None:
                    help="put vehicles no reference reaches on one common scale (the fleet's consensus)")
     s.add_argument("--show", action="store_true", help="only print the stored calibration")
     s.set_defaults(func=cmd_fleet_calibrate)
+
+    from .ingest import add_ingest_command  # imports numpy/scipy only when called
+
+    add_ingest_command(sub)

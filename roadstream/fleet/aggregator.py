@@ -24,8 +24,10 @@ map cell per road segment and per direction.
 Fusion per map segment (symbols)
 --------------------------------
 
-    f_v        the calibration factor of pass i's vehicle v (roadstream.fleet.calibration; 1 if none)
-    x_i        f_v * the IRI of pass i (m/km);  s_i = f_v * its iri_sigma, null -> default_rel_sigma * x_i
+    f_v, r_v   the calibration factor of pass i's vehicle v (roadstream.fleet.calibration; 1 if none)
+               and its spread, the relative error of v's passes over the reference segments
+    x_i        f_v * the IRI of pass i (m/km);  s_i = hypot(f_v * its iri_sigma, r_v x_i),
+               iri_sigma null -> default_rel_sigma * x_i
     s'_i       = max(s_i, sigma_floor, sigma_floor_rel * x_i)     (floor: unmodelled error)
     w_i        = 1 / s'_i^2                                       (inverse variance)
     iri        = sum w_i x_i / sum w_i                            (uncertainty-weighted mean)
@@ -311,6 +313,7 @@ class Aggregator:
         self._seen: set[tuple[str, str]] = set()
         self.counts = {"fused": 0, "duplicate": 0, "rejected": 0, "created": 0}
         self.calibration: dict[str, float] = {}  # vehicle -> IRI factor (roadstream.fleet.calibration)
+        self.calibration_spread: dict[str, float] = {}  # vehicle -> relative error measured on the reference
         self._dlat = self.params.match_radius_m / (EARTH_RADIUS_M * math.pi / 180.0)
 
     # ---- spatial hash -------------------------------------------------------------------
@@ -411,6 +414,9 @@ class Aggregator:
         s = self.calibration.get(raw.vehicle, 1.0)
         x = s * raw.iri
         sigma = s * raw.iri_sigma if raw.iri_sigma is not None else None
+        spread = self.calibration_spread.get(raw.vehicle)
+        if spread is not None and sigma is not None:  # the car's error measured against the survey
+            sigma = math.hypot(sigma, spread * x)
         w = self.weight(x, sigma)
         cell.passes += 1
         cell.sw += w

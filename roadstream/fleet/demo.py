@@ -97,11 +97,12 @@ def _route_length(route: str) -> float:
 
 
 def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, params_file: str,
-                  estimator: str = "chain") -> dict[str, Any]:
+                  estimator: str = "chain", segment_params: dict[str, Any] | None = None) -> dict[str, Any]:
     """The vehicle's graph as a mapping (what ``graph.yaml`` holds).
 
-    ``estimator="chain"`` (default) runs the real estimators (narx -> pasckf -> arbiter);
-    ``"standin"`` replaces them with the truth road plus an emulated error, to test the fusion alone.
+    ``estimator="chain"`` (default) runs the real estimators (narx -> pasckf -> arbiter; the segments'
+    IRI and class from the PASCKF's road, ``segment_params`` overrides); ``"standin"`` replaces them
+    with the truth road plus an emulated error, to test the fusion alone.
     """
     from plugins.synthetic import SyntheticParams
 
@@ -123,11 +124,19 @@ def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, par
                 # STAND-IN for the estimator chain: the truth road with an emulated error
                 {"id": "estimate", "plugin": "truth_standin", "params": v.standin_params(),
                  "inputs": {"in": "grid.out", "truth": "car.truth"}}]),
-            {"id": "segments", "plugin": "segments", "inputs": {"in": "estimate.out"}},
+            {"id": "segments", "plugin": "segments", "params": _segment_params(estimator, segment_params),
+             "inputs": {"in": "estimate.out"}},
             {"id": "publish", "plugin": "zenoh_sink", "params": {"topics": ["/segments"], "liveliness": False},
              "inputs": {"segments": "segments.out"}},
         ],
     }
+
+
+def _segment_params(estimator: str, given: dict[str, Any] | None) -> dict[str, Any]:
+    """IRI and class from the PASCKF's road with the real chain (it is told each car's suspension)."""
+    if given is not None:
+        return given
+    return {"elevation_column": "pasckf_elevation"} if estimator == "chain" else {}
 
 
 def _chain() -> list[dict[str, Any]]:

@@ -125,7 +125,9 @@ class MapStore:
             n += 1
         agg.counts["fused"] = n
         agg.counts["created"] = len(agg.cells)
-        agg.calibration = {v: f for v, f in self._db.execute("SELECT vehicle, factor FROM calibration")}
+        rows = self._db.execute("SELECT vehicle, factor, spread FROM calibration").fetchall()
+        agg.calibration = {v: f for v, f, _ in rows}
+        agg.calibration_spread = {v: sp for v, _, sp in rows if sp is not None and sp == sp}
 
     def _migrate_from_1(self) -> None:
         """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0, factor."""
@@ -251,7 +253,9 @@ class MapStore:
             raw = _raw if _raw is not None else self.raw_passes()
             agg = self.aggregator
             old_factors, old_cells = dict(agg.calibration), {k: _copy_cell(c) for k, c in agg.cells.items()}
+            old_spread = dict(agg.calibration_spread)
             agg.calibration = {c.vehicle: float(c.factor) for c in cals}
+            agg.calibration_spread = {c.vehicle: float(c.spread) for c in cals if math.isfinite(c.spread)}
             try:
                 applied = agg.rebuild(raw)
                 self._db.execute("BEGIN")
@@ -270,7 +274,7 @@ class MapStore:
                     self._db.execute("ROLLBACK")
                     raise
             except BaseException:
-                agg.calibration, agg.cells = old_factors, old_cells
+                agg.calibration, agg.cells, agg.calibration_spread = old_factors, old_cells, old_spread
                 raise
 
     def stats(self) -> dict[str, Any]:

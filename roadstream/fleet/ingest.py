@@ -1,0 +1,971 @@
+"""Fleet ingest: one process estimates the road under many vehicles, one batched kernel call per tick.
+
+The vehicle half of a split graph (config/split_vehicle.yaml) publishes its resampled 100 Hz
+grid as link frames on ``roadstream/@v1/vehicle/<id>/link/<name>`` (port ``estimate``:
+acc_sprung, acc_unsprung, speed, distance, latitude, longitude, gap). Instead of one cloud
+graph per vehicle (config/split_cloud.yaml: narx -> pasckf -> arbiter), the
+:class:`FleetIngestService` subscribes to ``roadstream/@v1/vehicle/*/link/<name>`` and runs
+the same chain for ALL vehicles at once in a :class:`FleetEstimator`:
+
+* **slots**: a vehicle gets a slot (lane) the first time it is seen; capacity grows by
+  doubling; every state array has the slot axis (NARX delay lines, road-class ring buffer,
+  input high-pass, SCKF, arbiter high-pass, the stages' held rows).
+* **ticks**: every ``tick_s`` (default 0.1 s) the frames that arrived are concatenated per
+  vehicle and the vehicles with pending samples are the *active lanes*. Each kernel is called
+  ONCE per tick over the active lanes, vehicles on the fast (last) axis: NARX
+  (:func:`~roadstream.kernels.narx_batched.narx_run_batched`), the input high-pass and the
+  arbiter's high-pass (:mod:`roadstream.kernels.sos_batched`), the PASCKF
+  (:func:`~roadstream.kernels.sckf_batched.sckf_run_batched`, gq per vehicle per sample from
+  the road class), the road-class bookkeeping and the fusion arbiter (numpy over (rows, lanes)).
+  Only the road-class *fit* (a Welch PSD, once per vehicle per ``class_update_s``) runs as
+  Python per vehicle: per fit, not per sample or frame.
+* **masking**: vehicles deliver different sample counts per tick. The tick's tables are
+  padded to the largest count, ``counts[v]`` says how many rows lane v has. NARX and the
+  high-passes skip padded rows (the lane's state does not move). The SCKF kernel has no
+  per-lane count, so padding rows get t = the lane's last time (0 predict steps) and z = NaN
+  (an invalid sample: the update is skipped and (x, S) kept); the only side effect, the
+  samples-since-init counter, is corrected after the call, so a padded lane equals an unpadded
+  run to the bit. Lanes with no rows for a kernel are left out of its call.
+* **row alignment** as the stages do it (plugins/_delay.py): the NARX answers one sample late,
+  the PASCKF pairs sample k + 1 with the state at k, so the estimate of row q leaves when row
+  q + 2 has arrived. At a vehicle's end frame the held rows are flushed with NaN estimates,
+  as the stages' flush does, so every input row comes out exactly once.
+
+The result equals the single-vehicle chain narx -> pasckf -> arbiter (mode fusion) per
+vehicle (tests/fleet/test_ingest.py: 1e-9 on the elevation), except that the arbiter
+high-pass holds the last valid PASCKF value across ticks (the stage holds it within a batch).
+
+**Estimate frames** (:func:`~roadstream.io.zenoh_codec.encode_frame`, one per vehicle per tick
+with rows, port ``estimate``, ``seq`` 0, 1, ... per vehicle, an end frame after the vehicle's
+end frame) on ``roadstream/@v1/vehicle/<id>/estimate/fleet``; columns (``ESTIMATE_COLUMNS``,
+float64, t_ns int64 = the input row's time):
+
+    elevation          the fused road elevation zr (m; NaN where there is none)
+    sigma              its sigma (m)
+    source             0 narx, 1 pasckf, 2 fused, 3 none (the /estimate/road contract)
+    source_reason      the arbiter's code (SOURCE_NAMES of roadstream.kernels.arbiter)
+    weight             the PASCKF's share of the blend
+    road_class         the NARX's class (0 = A ... 7 = H)
+    narx_elevation, narx_sigma, narx_gq      the NARX estimate, its sigma, the class Gd(n0) (m^3)
+    pasckf_elevation, pasckf_sigma           the PASCKF zr and its posterior sigma (m)
+    eta, converged, gamma, stroke_rate       Eq. 28, the NIS detector, the Q scale, zs' - zu' (m/s)
+    speed, distance, latitude, longitude     the input row's (NaN where the frame had none)
+
+Errors (a frame that does not decode, a missing port or column, a wrong shape or dtype,
+time going backwards) are logged and kept in ``FleetIngestService.errors`` naming the
+vehicle, the field and the value; that frame is dropped and the other vehicles go on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roadstream.core.batch import Batch
+
+__all__ = [
+    "ESTIMATE_COLUMNS",
+    "FleetEstimator",
+    "FleetIngestService",
+    "FleetOutput",
+    "FleetParams",
+    "IngestError",
+    "add_ingest_command",
+    "cmd_fleet_ingest",
+    "estimate_key",
+]
+
+log = logging.getLogger("roadstream.fleet.ingest")
+
+REQUIRED = ("acc_sprung", "acc_unsprung", "speed")
+OPTIONAL = ("gap", "distance", "latitude", "longitude")
+_IN_COLS = (*REQUIRED, *OPTIONAL)
+_NARX_NEW = ("narx_elevation", "narx_sigma", "narx_class", "narx_gq")
+_PASCKF_NEW = ("pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma", "stroke_rate")
+ESTIMATE_COLUMNS = ("elevation", "sigma", "source", "source_reason", "weight", "road_class", "narx_elevation",
+                    "narx_sigma", "narx_gq", "pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma",
+                    "stroke_rate", "speed", "distance", "latitude", "longitude")
+_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (plugins/arbiter.py)
+
+
+class IngestError(ValueError):
+    """A vehicle's frame cannot be used; the message names the vehicle, the field and the value."""
+
+
+def estimate_key(vehicle_id: str, name: str = "fleet") -> str:
+    """``roadstream/@v1/vehicle/<id>/estimate/<name>``.
+
+    >>> estimate_key("car7")
+    'roadstream/@v1/vehicle/car7/estimate/fleet'
+    """
+    from roadstream.io.contract import zenoh_key
+
+    return zenoh_key(vehicle_id, f"estimate/{name}")
+
+
+@dataclass(frozen=True)
+class FleetParams:
+    """The chain's params, as the stages of config/split_cloud.yaml take them (arbiter: fusion)."""
+
+    sigma_acc: float = 0.001  # pasckf sigma_acc (m/s^2); split_cloud.yaml: 0.001 (paper sensors)
+    road_class: str = "C"  # nominal class of Q (gamma = 1)
+    bias: str = "highpass"  # pasckf: "highpass" (inputs high-passed at highpass_hz), "states" or "none"
+    highpass_hz: float = 0.02
+    measurement_delay: int = 1
+    max_gap_s: float = 1.0
+    elevation: str = "integrated"  # pasckf: "integrated" (zr + HP(int zu' dt - zu)) or "posterior" (zr)
+    elevation_hp_hz: float = 0.05
+    narx_model: Path | None = None
+    class_window_s: float = 10.0
+    class_update_s: float = 1.0
+    initial_class: str = "C"
+    warmup_s: float = 5.0
+    eta_threshold: float = 0.1
+    converge_timeout_s: float = 10.0
+    fusion_model: Path | None = None
+    blend_hz: float = 0.1  # arbiter fusion: w applies to HP(pasckf - narx) at this corner (plugins/arbiter.py)
+    settle_s: float = 5.0  # arbiter fusion: the PASCKF's share ramps in over this after warm-up / class change
+    vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
+    block: int = 64  # SCKF lanes per block
+    max_rows: int = 128  # a longer step is split into sub-steps of this many rows (same result)
+
+    def __post_init__(self) -> None:
+        if self.bias not in ("highpass", "states", "none"):
+            raise ValueError(f"fleet params: bias {self.bias!r} unknown; known: highpass, states, none")
+        if self.elevation not in ("integrated", "posterior"):
+            raise ValueError(f"fleet params: elevation {self.elevation!r} unknown; known: integrated, posterior")
+        if self.max_rows < 1 or self.block < 1:
+            raise ValueError(f"fleet params: max_rows {self.max_rows} and block {self.block} must be >= 1")
+
+
+# ---- ragged tables: (rows, lanes) padded arrays plus a row count per lane --------------------
+def _gather(a: np.ndarray, start: np.ndarray, n_rows: int) -> np.ndarray:
+    """out[i, l] = a[start[l] + i, l] (indices clipped to a's rows)."""
+    if a.shape[0] == 0 or n_rows == 0:
+        return np.zeros((n_rows, a.shape[1]), a.dtype)
+    idx = np.minimum(start[None, :] + np.arange(n_rows)[:, None], a.shape[0] - 1)
+    return np.take_along_axis(a, idx, axis=0)
+
+
+class _Delay:
+    """The stages' delay_merge on ragged tables: hold the last D rows per slot (right-aligned)."""
+
+    def __init__(self, delay: int, cap: int) -> None:
+        self.D = int(delay)
+        self.h = np.zeros(cap, np.int64)
+        self.held: dict[str, np.ndarray] = {}
+
+    def grow(self, cap: int) -> None:
+        self.h = np.concatenate([self.h, np.zeros(cap - self.h.size, np.int64)])
+        for k, v in self.held.items():
+            self.held[k] = np.concatenate([v, np.zeros((self.D, cap - v.shape[1]), v.dtype)], axis=1)
+
+    def _store(self, name: str, dtype: np.dtype) -> np.ndarray:
+        if name not in self.held:
+            self.held[name] = np.zeros((self.D, self.h.size), dtype)
+        return self.held[name]
+
+    def merge(self, slots: np.ndarray, cols: Mapping[str, np.ndarray], cnt: np.ndarray,
+              est: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """(output table, counts): row k of est estimates row k - D of the stream."""
+        D = self.D
+        if D == 0:
+            return {**cols, **est}, cnt
+        h = self.h[slots]
+        n_out = np.maximum(h + cnt - D, 0)
+        rows = int(n_out.max()) if n_out.size else 0
+        start = D - h
+        k0 = np.maximum(0, D - h)
+        out: dict[str, np.ndarray] = {}
+        for name, a in cols.items():
+            store = self._store(name, a.dtype)
+            comb = np.concatenate([store[:, slots], a], axis=0)
+            out[name] = _gather(comb, start, rows)
+            store[:, slots] = _gather(comb, cnt, D)
+        for name, a in est.items():
+            out[name] = _gather(a, k0, rows)
+        self.h[slots] = np.minimum(D, h + cnt)
+        return out, n_out
+
+    def flush(self, slots: np.ndarray, nan_cols: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        h = self.h[slots].copy()
+        rows = int(h.max()) if h.size else 0
+        out = {name: _gather(store[:, slots], self.D - h, rows) for name, store in self.held.items()}
+        for name in nan_cols:
+            out[name] = np.full((rows, slots.size), np.nan)
+        self.h[slots] = 0
+        return out, h
+
+
+@dataclass
+class FleetOutput:
+    """One step's estimates: ``cols[name]`` (rows, lanes), lane i = ``vehicles[i]`` with ``counts[i]`` rows."""
+
+    vehicles: list[str]
+    counts: np.ndarray
+    cols: dict[str, np.ndarray]
+    t_ns: np.ndarray
+
+    def batch(self, i: int) -> Batch:
+        n = int(self.counts[i])
+        return Batch(self.t_ns[:n, i].copy(), {k: self.cols[k][:n, i].copy() for k in ESTIMATE_COLUMNS})
+
+    def batches(self) -> dict[str, Batch]:
+        return {v: self.batch(i) for i, v in enumerate(self.vehicles) if self.counts[i] > 0}
+
+    @staticmethod
+    def join(parts: Sequence[FleetOutput]) -> dict[str, Batch]:
+        acc: dict[str, list[Batch]] = {}
+        for p in parts:
+            for v, b in p.batches().items():
+                acc.setdefault(v, []).append(b)
+        return {v: Batch.concat(bs) for v, bs in acc.items()}
+
+
+class FleetEstimator:
+    """NARX -> PASCKF -> arbiter (fusion) for many vehicles, state in slots, one kernel call per step.
+
+    ``step({vehicle_id: Batch})`` takes each vehicle's new grid rows (columns REQUIRED, and
+    OPTIONAL where present) and returns a :class:`FleetOutput` with the rows whose estimate is
+    complete; ``end(vehicle_ids)`` flushes vehicles whose stream ended. Slots are assigned on
+    first sight; ``slot_of`` maps ids to slots. Timings of the step's parts are accumulated in
+    ``timers`` (seconds).
+    """
+
+    def __init__(self, params: FleetParams | None = None, capacity: int = 16) -> None:
+        from scipy.signal import butter, sosfilt_zi
+
+        from roadstream.kernels.narx import load_model
+        from roadstream.kernels.pasckf import PasckfParams
+        from roadstream.kernels.road_class import RoadClassParams
+        from roadstream.kernels.road_model import class_gq
+        from roadstream.kernels.sckf import SckfParams
+
+        p = params or FleetParams()
+        self.params = p
+        self.model = load_model(p.narx_model)
+        self.rcp = RoadClassParams(window_s=p.class_window_s,
+                                   update_every=max(1, int(round(p.class_update_s / 0.01))),
+                                   initial_class=p.initial_class)
+        by_class = self.model.metadata.get("val_residual_std_by_class_m", {}) if isinstance(
+            self.model.metadata, dict) else {}
+        self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in "ABCDEFGH"])
+        kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
+                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
+        if p.vehicle is not None:
+            kw["vehicle"] = p.vehicle
+        self.kp = PasckfParams(sckf=SckfParams(**kw))
+        self.sos_in = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" \
+            else None
+        self.sos_el = butter(2, p.elevation_hp_hz, btype="highpass", fs=100.0, output="sos")
+        self.sos_arb = butter(2, p.blend_hz, btype="highpass", fs=100.0, output="sos")
+        self.zi_arb_unit = np.ascontiguousarray(sosfilt_zi(self.sos_arb))
+        from roadstream.kernels.arbiter import FusionTable
+
+        if p.fusion_model is None:
+            from importlib import resources
+
+            text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
+        else:
+            text = Path(p.fusion_model).read_text()
+        self.fusion = FusionTable.from_json(json.loads(text), p.fusion_model or "roadstream/models/fusion_v2.json")
+        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
+        self.W = self.rcp.window_samples
+        self.R = self.W + p.max_rows  # ring length: a fit's window is never overwritten within a step
+        self.slot_of: dict[str, int] = {}
+        self.vehicles: list[str] = []
+        self.cap = 0
+        self.timers = {"narx": 0.0, "road_class": 0.0, "pasckf": 0.0, "arbiter": 0.0, "assemble": 0.0}
+        self.fits = 0
+        self._alloc(max(1, capacity))
+
+    # ---- state ---------------------------------------------------------------------------------
+    def _alloc(self, cap: int) -> None:
+        from roadstream.kernels.narx_batched import narx_batch_init
+        from roadstream.kernels.sckf_batched import SckfBatchState, batch_init
+
+        old = self.cap
+        n = cap - old
+
+        def ext(a: np.ndarray | None, fill: Any, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+            new = np.full((n, *shape), fill, dtype)
+            return new if a is None else np.concatenate([a, new], axis=0)
+
+        g = getattr
+        nb = narx_batch_init(self.model, n)
+        if old == 0:
+            self.narx = nb
+            self.sckf = batch_init(self.kp.sckf, n)
+            self.d_narx = _Delay(self.model.delay_samples, cap)
+            self.d_pasckf = _Delay(self.params.measurement_delay, cap)
+        else:
+            from roadstream.kernels.narx_batched import NarxBatchState
+
+            self.narx = NarxBatchState(*(np.concatenate([g(self.narx, f), g(nb, f)]) for f in ("acc", "y", "n")))
+            s0 = batch_init(self.kp.sckf, n)
+            self.sckf = SckfBatchState(**{f: np.concatenate([g(self.sckf, f), g(s0, f)]) for f in (
+                "x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")})
+            self.d_narx.grow(cap)
+            self.d_pasckf.grow(cap)
+        s = self.__dict__
+        s["rc_y"] = ext(s.get("rc_y"), 0.0, (self.R,), float)
+        s["rc_ds"] = ext(s.get("rc_ds"), 0.0, (self.R,), float)
+        s["rc_n"] = ext(s.get("rc_n"), 0, (), np.int64)
+        s["rc_cls"] = ext(s.get("rc_cls"), -1, (), np.int64)
+        s["rc_gd"] = ext(s.get("rc_gd"), math.nan, (), float)
+        nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
+        s["hp_zi"] = ext(s.get("hp_zi"), 0.0, (2, nsec, 2), float)  # (channel, section, 2)
+        s["el_t"] = ext(s.get("el_t"), 0, (), np.int64)
+        s["el_last"] = ext(s.get("el_last"), 0.0, (3,), float)
+        s["el_started"] = ext(s.get("el_started"), False, (), bool)
+        s["el_zi"] = ext(s.get("el_zi"), 0.0, (self.sos_el.shape[0], 2), float)
+        s["arb_zi"] = ext(s.get("arb_zi"), 0.0, (self.sos_arb.shape[0], 2), float)
+        s["arb_started"] = ext(s.get("arb_started"), False, (), bool)
+        s["arb_last"] = ext(s.get("arb_last"), 0.0, (), float)
+        s["arb_t0"] = ext(s.get("arb_t0"), -1, (), np.int64)
+        s["arb_cls"] = ext(s.get("arb_cls"), -1, (), np.int64)  # NARX class of the lane's last row
+        s["arb_since"] = ext(s.get("arb_since"), 0, (), np.int64)  # ... and since when (ns)
+        s["last_t"] = ext(s.get("last_t"), np.iinfo(np.int64).min, (), np.int64)
+        self.cap = cap
+
+    def slot(self, vehicle_id: str) -> int:
+        """The vehicle's slot; a new vehicle gets the next one (capacity doubles when full)."""
+        i = self.slot_of.get(vehicle_id)
+        if i is None:
+            i = len(self.vehicles)
+            if i >= self.cap:
+                self._alloc(2 * self.cap)
+            self.slot_of[vehicle_id] = i
+            self.vehicles.append(vehicle_id)
+        return i
+
+    # ---- the step ------------------------------------------------------------------------------
+    def check(self, vehicle_id: str, batch: Batch) -> None:
+        """Raise IngestError (naming vehicle, field, value) if the batch cannot be estimated."""
+        for c in REQUIRED:
+            if c not in batch:
+                raise IngestError(f"vehicle {vehicle_id!r}: column {c!r} is missing; columns: {list(batch.columns)}")
+        for c in _IN_COLS:
+            if c in batch:
+                a = batch[c]
+                if a.ndim != 1 or a.dtype.kind not in "fiub":
+                    raise IngestError(f"vehicle {vehicle_id!r}: column {c!r} has shape {a.shape} dtype {a.dtype}, "
+                                      f"expected ({len(batch)},) numbers")
+        t = batch.t_ns
+        if t.size:
+            d = np.diff(t)
+            if d.size and d.min() <= 0:
+                i = int(np.argmin(d))
+                raise IngestError(f"vehicle {vehicle_id!r}: field 't_ns' = {int(t[i + 1])} does not increase "
+                                  f"(after {int(t[i])})")
+            i = self.slot_of.get(vehicle_id)
+            if i is not None and t[0] <= self.last_t[i]:
+                raise IngestError(f"vehicle {vehicle_id!r}: field 't_ns' = {int(t[0])} is not after the last "
+                                  f"sample {int(self.last_t[i])}")
+
+    def step(self, inputs: Mapping[str, Batch], end: Sequence[str] = ()) -> FleetOutput:
+        """Estimate the new rows of every vehicle in ``inputs``; then flush the vehicles in ``end``."""
+        items = [(v, b) for v, b in inputs.items() if len(b)]
+        for v, b in items:
+            self.check(v, b)
+        parts: list[FleetOutput] = []
+        # a step longer than max_rows runs as sub-steps (every kernel is chunk-invariant)
+        M = self.params.max_rows
+        off = 0
+        while items:
+            chunk = [(v, b.slice(off, off + M)) for v, b in items]
+            parts.append(self._step(chunk))
+            off += M
+            items = [(v, b) for v, b in items if len(b) > off]
+        if end:
+            parts.append(self._flush([self.slot(v) for v in end if v in self.slot_of]))
+        return _concat_outputs(parts)
+
+    def end(self, vehicles: Sequence[str]) -> FleetOutput:
+        """Flush vehicles whose stream ended (their held rows come out with NaN estimates)."""
+        return self.step({}, end=vehicles)
+
+    def _step(self, items: list[tuple[str, Batch]]) -> FleetOutput:
+        t0 = time.thread_time()
+        slots = np.array([self.slot(v) for v, _ in items], np.int64)
+        cnt = np.array([len(b) for _, b in items], np.int64)
+        A, N = slots.size, int(cnt.max())
+        ii = np.concatenate([np.arange(c) for c in cnt])
+        ll = np.repeat(np.arange(A), cnt)
+        cols: dict[str, np.ndarray] = {}
+        t = np.zeros((N, A), np.int64)
+        t[ii, ll] = np.concatenate([b.t_ns for _, b in items])
+        cols["t_ns"] = t
+        for c in _IN_COLS:
+            a = np.full((N, A), 0.0 if c == "gap" else np.nan)
+            a[ii, ll] = np.concatenate([np.asarray(b[c], float) if c in b else
+                                        np.full(len(b), 0.0 if c == "gap" else np.nan) for _, b in items])
+            cols[c] = a
+        self.last_t[slots] = t[cnt - 1, np.arange(A)]
+        self.timers["assemble"] += time.thread_time() - t0
+        est = self._narx(slots, cols, cnt)
+        out1, c1 = self.d_narx.merge(slots, cols, cnt, est)
+        return self._after_narx(slots, out1, c1, flush=False)
+
+    def _flush(self, slots_l: list[int]) -> FleetOutput:
+        slots = np.array(slots_l, np.int64)
+        out1, c1 = self.d_narx.flush(slots, _NARX_NEW)
+        return self._after_narx(slots, out1, c1, flush=True)
+
+    def _after_narx(self, slots: np.ndarray, out1: dict[str, np.ndarray], c1: np.ndarray,
+                    flush: bool) -> FleetOutput:
+        est2 = self._pasckf(slots, out1, c1)
+        out2, c2 = self.d_pasckf.merge(slots, out1, c1, est2)
+        res = [self._arbiter(slots, out2, c2)]
+        if flush:
+            out3, c3 = self.d_pasckf.flush(slots, _PASCKF_NEW)
+            res.append(self._arbiter(slots, out3, c3))
+        return _concat_outputs(res)
+
+    # ---- NARX and the road class -----------------------------------------------------------------
+    def _narx(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
+        from roadstream.kernels.narx_batched import narx_run_batched
+
+        t0 = time.thread_time()
+        st, y = narx_run_batched(self.model, self.narx.take(slots), cols["acc_sprung"], cols["acc_unsprung"], cnt,
+                                 cols["gap"])
+        self.narx.acc[slots], self.narx.y[slots], self.narx.n[slots] = st.acc, st.y, st.n
+        t1 = time.thread_time()
+        self.timers["narx"] += t1 - t0
+        ci = self._road_class(slots, y, cols["speed"], cnt)
+        gq = 16e-6 * 4.0 ** ci.astype(float)
+        self.timers["road_class"] += time.thread_time() - t1
+        return {"narx_elevation": y, "narx_sigma": self.sigma_by_class[ci], "narx_class": ci.astype(float),
+                "narx_gq": gq}
+
+    def _road_class(self, slots: np.ndarray, y: np.ndarray, v: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+        """road_class_run for every lane: ring buffer writes vectorised, one Python fit per update instant."""
+        p, R, W, U = self.rcp, self.R, self.W, self.rcp.update_every
+        N, A = y.shape
+        ds = np.where(np.isfinite(v), np.abs(v), 0.0) * p.dt
+        n0 = self.rc_n[slots]
+        rows = np.arange(N)[:, None]
+        m = rows < cnt[None, :]
+        ri, li = np.nonzero(m)
+        pos = (n0[li] + ri) % R
+        self.rc_y[slots[li], pos] = y[ri, li]
+        self.rc_ds[slots[li], pos] = ds[ri, li]
+        cls = np.broadcast_to(self.rc_cls[slots], (N, A)).copy()
+        # update after sample g when (g + 1) % U == 0 (and g + 1 >= W): row i = g - n0
+        first = (-(n0 + 1)) % U
+        fit_rows, fit_lanes = [], []
+        for k in range(N // U + 2):
+            i = first + k * U
+            ok = (i < cnt) & (n0 + i + 1 >= W)
+            fit_rows.append(i[ok])
+            fit_lanes.append(np.flatnonzero(ok))
+        fr, fl = np.concatenate(fit_rows), np.concatenate(fit_lanes)
+        order = np.lexsort((fr, fl))
+        for i, lane in zip(fr[order].tolist(), fl[order].tolist()):
+            s = int(slots[lane])
+            g = int(n0[lane]) + i
+            idx = np.arange(g + 1 - W, g + 1) % R
+            f = _fit_gd(p, self.rc_y[s, idx], self.rc_ds[s, idx])
+            self.fits += 1
+            if math.isfinite(f) and f > 0:
+                self.rc_gd[s] = f
+                c = math.log(f / 16e-6, 4.0)
+                k_cls = int(self.rc_cls[s])
+                if k_cls < 0 or abs(c - k_cls) > 0.5 + p.hysteresis:
+                    self.rc_cls[s] = int(min(max(round(c), 0), 7))
+                    cls[i:, lane] = self.rc_cls[s]
+        self.rc_n[slots] = n0 + cnt
+        return np.where(cls >= 0, cls, "ABCDEFGH".index(p.initial_class))
+
+    # ---- PASCKF ------------------------------------------------------------------------------------
+    def _pasckf(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
+        from roadstream.kernels.elevation_batched import integrated_elevation_lanes
+        from roadstream.kernels.sckf import FLAG_CONVERGED, FLAG_REINIT, FLAG_UPDATED
+        from roadstream.kernels.sckf_batched import SckfBatchState, sckf_run_batched
+        from roadstream.kernels.sos_batched import sos_run_lanes
+
+        t0 = time.thread_time()
+        N, A = cols["acc_sprung"].shape
+        res = {k: np.full((N, A), np.nan) for k in _PASCKF_NEW}
+        sub = np.flatnonzero(cnt > 0)
+        if sub.size == 0 or N == 0:
+            self.timers["pasckf"] += time.thread_time() - t0
+            return res
+        ss, c = slots[sub], cnt[sub]
+        n = int(c.max())
+        z = np.stack([cols["acc_sprung"][:n, sub], cols["acc_unsprung"][:n, sub]], axis=2)  # (n, A', 2)
+        pad = np.arange(n)[:, None] >= c[None, :]
+        if self.sos_in is not None:
+            bad = ~np.isfinite(z)
+            zi = np.ascontiguousarray(self.hp_zi[ss].transpose(1, 0, 2, 3))  # (2, A', nsec, 2)
+            zf = np.empty_like(z)
+            for ch in range(2):
+                zf[:, :, ch] = sos_run_lanes(self.sos_in, zi[ch], np.where(bad[:, :, ch], 0.0, z[:, :, ch]), c)
+            self.hp_zi[ss] = zi.transpose(1, 0, 2, 3)
+            zf[bad] = np.nan  # the filter still skips what was not measured
+            z = zf
+        nom = self.kp.sckf.gq_nominal
+        gamma = cols["narx_gq"][:n, sub] / nom
+        gamma = np.where(np.isfinite(gamma) & (gamma > 0), gamma, 1.0)
+        gq = gamma * nom
+        last = cols["t_ns"][c - 1, np.arange(sub.size)]
+        t = np.where(pad, last[None, :], cols["t_ns"][:n, sub])
+        zk = np.where(pad[:, :, None], np.nan, z)
+        speed = np.where(pad, np.nan, cols["speed"][:n, sub])
+        st0 = SckfBatchState(*(getattr(self.sckf, f)[ss] for f in (
+            "x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")))
+        st, out = sckf_run_batched(st0, t, zk, speed, self.kp.sckf, gq, block=self.params.block)
+        n_pad = n - c
+        for f in ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_reinit"):
+            getattr(self.sckf, f)[ss] = getattr(st, f)
+        # padding rows counted as samples since (re)init: undo (they cannot re-initialise: no step, no update)
+        self.sckf.n_since_init[ss] = st.n_since_init - n_pad
+        used = (out.flags & FLAG_UPDATED) != 0
+        num = np.sqrt(np.sum((out.z_post - z) ** 2, axis=2))
+        den = np.maximum(np.sqrt(np.sum(z * z, axis=2)), self.kp.eta_floor)
+        with np.errstate(invalid="ignore", over="ignore"):
+            eta = num / den
+        eta = np.where(used & np.isfinite(eta), eta, np.inf)
+        if self.params.elevation == "integrated":
+            el_t, el_last, el_st, el_zi = (self.el_t[ss], self.el_last[ss], self.el_started[ss], self.el_zi[ss])
+            zr = integrated_elevation_lanes(self.sos_el, el_t, el_last, el_st, el_zi, t, out.x,
+                                            (out.flags & FLAG_REINIT) != 0, c)
+            self.el_t[ss], self.el_last[ss], self.el_started[ss], self.el_zi[ss] = el_t, el_last, el_st, el_zi
+        else:
+            zr = out.x[:, :, 4]
+        res["pasckf_elevation"][:n, sub] = zr
+        res["pasckf_sigma"][:n, sub] = out.sigma_zr
+        res["eta"][:n, sub] = eta
+        res["converged"][:n, sub] = ((out.flags & FLAG_CONVERGED) != 0).astype(float)
+        res["gamma"][:n, sub] = gamma
+        res["stroke_rate"][:n, sub] = out.x[:, :, 1] - out.x[:, :, 3]
+        self.timers["pasckf"] += time.thread_time() - t0
+        return res
+
+    # ---- arbiter (fusion) ----------------------------------------------------------------------------
+    def _settled(self, slots: np.ndarray, t: np.ndarray, ci: np.ndarray, cnt: np.ndarray,
+                 warm_end: np.ndarray) -> np.ndarray:
+        """Per (row, lane): 0 -> 1 over settle_s after the lane's last NARX class change and its warm-up end."""
+        N, A = ci.shape
+        prev = np.vstack([self.arb_cls[slots][None, :], ci[:-1]])
+        change = ci != prev
+        idx = np.where(change, np.arange(N)[:, None], -1)
+        np.maximum.accumulate(idx, axis=0, out=idx)
+        since = np.where(idx >= 0, np.take_along_axis(t, np.maximum(idx, 0), axis=0), self.arb_since[slots][None, :])
+        has = cnt > 0
+        last = np.maximum(cnt - 1, 0)
+        lanes = np.arange(A)
+        self.arb_cls[slots] = np.where(has, ci[last, lanes], self.arb_cls[slots])
+        self.arb_since[slots] = np.where(has, since[last, lanes], self.arb_since[slots])
+        if self.params.settle_s <= 0:
+            return np.ones((N, A))
+        since = np.maximum(since, warm_end[None, :])
+        return np.clip((t - since) * 1e-9 / self.params.settle_s, 0.0, 1.0)
+
+    def _arbiter(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> FleetOutput:
+        from roadstream.kernels.arbiter import FUSED, NARX_INVALID, NARX_UNCONVERGED, NARX_WARMUP, PASCKF
+        from roadstream.kernels.sos_batched import hold_highpass_lanes
+
+        t0 = time.thread_time()
+        N = int(cnt.max()) if cnt.size else 0
+        A = slots.size
+        names = [self.vehicles[s] for s in slots.tolist()]
+        if N == 0:
+            return FleetOutput(names, cnt, {k: np.zeros((0, A)) for k in ESTIMATE_COLUMNS}, np.zeros((0, A), np.int64))
+        c = {k: v[:N] for k, v in cols.items()}
+        m = np.arange(N)[:, None] < cnt[None, :]
+        t = c["t_ns"]
+        t0s = self.arb_t0[slots]
+        t0s = np.where((t0s < 0) & (cnt > 0), t[0], t0s)
+        self.arb_t0[slots] = t0s
+        el = t - t0s[None, :]
+        warm_ns = int(round(self.params.warmup_s * 1e9))
+        warm = el < warm_ns
+        late = el >= int(round(self.params.converge_timeout_s * 1e9))
+        zn_raw = c["narx_elevation"]
+        zn = np.where(np.isfinite(zn_raw), zn_raw, 0.0)
+        # narx + HP(pasckf - narx), the high-pass started in the steady state of the difference at the first
+        # valid row after the warm-up (plugins/arbiter.py, Arbiter._aligned)
+        zp_raw = c["pasckf_elevation"]
+        ok = np.isfinite(zp_raw) & np.isfinite(zn_raw)
+        d = np.ascontiguousarray(np.where(ok & ~warm, zp_raw - zn, np.nan))
+        zi = self.arb_zi[slots]
+        started = self.arb_started[slots]
+        lastv = self.arb_last[slots]
+        hp = hold_highpass_lanes(self.sos_arb, self.zi_arb_unit, zi, started, lastv, d, cnt)
+        self.arb_zi[slots], self.arb_started[slots], self.arb_last[slots] = zi, started, lastv
+        zp = np.where(ok & ~warm, zn + hp, np.nan)
+        sp, e = c["pasckf_sigma"], c["eta"]
+        conv = c["converged"] > 0.5
+        cls = c["narx_class"]
+        ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
+        valid = np.isfinite(zp) & np.isfinite(e) & np.isfinite(sp)
+        source = np.full((N, A), FUSED, np.int8)
+        w_tab, s_tab = self.fusion.lookup(ci.ravel(), c["speed"].ravel(),
+                                          np.full(ci.size, self.sigma_acc_rms))
+        w_tab, s_tab = w_tab.reshape(ci.shape), s_tab.reshape(ci.shape)
+        weight = np.clip(np.nan_to_num(w_tab * self._settled(slots, t, ci, cnt, t0s + warm_ns), nan=0.0), 0.0, 1.0)
+        for mask, code in ((late & ~conv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
+            source[mask] = code
+            weight[mask] = 0.0
+        zp_safe = np.where(np.isfinite(zp), zp, 0.0)
+        est = np.where(weight >= 1.0, zp_safe, np.where(weight <= 0.0, zn, weight * zp_safe + (1.0 - weight) * zn))
+        code = source.astype(int)
+        src = _CONTRACT[code]
+        sn = c["narx_sigma"]
+        sigma = np.where(code == PASCKF, sp, sn)
+        sigma = np.where(code == FUSED, s_tab, sigma)
+        none = ~np.isfinite(zn_raw) & (weight < 1.0)
+        out = {"elevation": np.where(none, np.nan, est), "sigma": sigma, "source": np.where(none, 3.0, src),
+               "source_reason": code.astype(float), "weight": weight, "road_class": cls,
+               "narx_elevation": zn_raw, "narx_sigma": sn, "narx_gq": c["narx_gq"],
+               "pasckf_elevation": c["pasckf_elevation"], "pasckf_sigma": sp, "eta": e,
+               "converged": c["converged"], "gamma": c["gamma"], "stroke_rate": c["stroke_rate"],
+               "speed": c["speed"], "distance": c["distance"], "latitude": c["latitude"],
+               "longitude": c["longitude"]}
+        del m
+        self.timers["arbiter"] += time.thread_time() - t0
+        return FleetOutput(names, cnt, out, t)
+
+
+def _concat_outputs(parts: Sequence[FleetOutput]) -> FleetOutput:
+    """Per vehicle, the rows of all parts in order, as one FleetOutput."""
+    parts = [p for p in parts if p.counts.size and p.counts.max() > 0]
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:
+        return FleetOutput([], np.zeros(0, np.int64), {k: np.zeros((0, 0)) for k in ESTIMATE_COLUMNS},
+                           np.zeros((0, 0), np.int64))
+    names: list[str] = []
+    pos: dict[str, int] = {}
+    for p in parts:
+        for v in p.vehicles:
+            if v not in pos:
+                pos[v] = len(names)
+                names.append(v)
+    tot = np.zeros(len(names), np.int64)
+    for p in parts:
+        for i, v in enumerate(p.vehicles):
+            tot[pos[v]] += p.counts[i]
+    N = int(tot.max())
+    cols = {k: np.full((N, len(names)), np.nan) for k in ESTIMATE_COLUMNS}
+    t = np.zeros((N, len(names)), np.int64)
+    fill = np.zeros(len(names), np.int64)
+    for p in parts:
+        for i, v in enumerate(p.vehicles):
+            j, n = pos[v], int(p.counts[i])
+            if n == 0:
+                continue
+            a = fill[j]
+            t[a:a + n, j] = p.t_ns[:n, i]
+            for k in ESTIMATE_COLUMNS:
+                cols[k][a:a + n, j] = p.cols[k][:n, i]
+            fill[j] += n
+    return FleetOutput(names, tot, cols, t)
+
+
+def _fit_gd(params: Any, y: np.ndarray, ds: np.ndarray) -> float:
+    """road_class._fit without the confidence statistics: the same Gd(n0), the same arithmetic."""
+    from roadstream.analysis.iso8608 import N0
+    from roadstream.analysis.psd import displacement_psd, resample_to_distance
+
+    dist = np.cumsum(ds)
+    if not np.all(np.isfinite(y)) or dist[-1] - dist[0] < params.min_distance_m:
+        return math.nan
+    try:
+        _, z = resample_to_distance(dist, y, params.dx)
+        psd = displacement_psd(z, params.dx, segment_m=params.segment_m)
+    except ValueError:
+        return math.nan
+    n_lo, n_hi = float(params.band[0]), float(params.band[1])
+    nyq = 0.5 / psd.dx
+    sel = np.flatnonzero((psd.n >= n_lo) & (psd.n <= n_hi) & (psd.n > 0) & (psd.n < nyq * (1 - 1e-9)))
+    if sel.size == 0:
+        return math.nan
+    return float(np.mean(psd.g[sel] * (psd.n[sel] / N0) ** 2.0))
+
+
+# ---- the Zenoh service ---------------------------------------------------------------------------
+@dataclass
+class _Pending:
+    batches: list[Batch] = field(default_factory=list)
+    eos: bool = False
+
+
+class FleetIngestService:
+    """Subscribes to every vehicle's link frames, estimates all vehicles per tick, publishes the estimates.
+
+    ``start()`` declares the subscriber and starts the tick thread; ``stop()`` ends both.
+    ``stats`` counts frames, samples, errors, lost frames and ticks; ``timers`` holds the
+    CPU seconds (per-thread CPU time, so waiting for the GIL is not counted) spent decoding (in Zenoh's callback), in each kernel (``estimator.timers``) and
+    encoding + publishing. ``errors`` keeps the last 100 error messages.
+    """
+
+    def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1, params: FleetParams | None = None,
+                 port: str = "estimate", out_name: str = "fleet") -> None:
+        self.session = session
+        self.link = link
+        self.tick_s = float(tick_s)
+        self.port = port
+        self.out_name = out_name
+        self.estimator = FleetEstimator(params)
+        self.key = f"roadstream/@v1/vehicle/*/link/{link}"
+        self.stats = {"frames": 0, "samples_in": 0, "samples_out": 0, "frames_out": 0, "errors": 0, "lost": 0,
+                      "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0}
+        self.timers = {"decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0, "collect": 0.0}
+        self.tick_durations: deque[float] = deque(maxlen=100_000)
+        self.errors: deque[str] = deque(maxlen=100)
+        self._lock = threading.Lock()
+        self._pending: dict[str, _Pending] = {}
+        self._next_seq: dict[str, int] = {}
+        self._out_seq: dict[str, int] = {}
+        self._pubs: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sub: Any = None
+
+    # ---- input -----------------------------------------------------------------------------------
+    def _error(self, msg: str) -> None:
+        with self._lock:
+            self.stats["errors"] += 1
+            self.errors.append(msg)
+        log.error("fleet-ingest: %s", msg)
+
+    def _on_sample(self, sample: Any) -> None:
+        t0 = time.thread_time()
+        try:
+            key = str(sample.key_expr)
+            parts = key.split("/")
+            vid = parts[3] if len(parts) > 3 else "?"
+            self.on_frame(vid, sample.payload.to_bytes())
+        except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
+            self._error(f"failed on a frame: {exc}")
+        self.timers["decode"] += time.thread_time() - t0
+
+    def on_frame(self, vid: str, payload: bytes) -> None:
+        """Decode and queue one link frame of vehicle ``vid`` (the Zenoh callback calls this)."""
+        from roadstream.io.zenoh_codec import FrameError, decode_frame
+
+        try:
+            frame = decode_frame(payload)
+        except FrameError as exc:
+            self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
+            return
+        b = frame.batches.get(self.port)
+        with self._lock:
+            nxt = self._next_seq.get(vid, 0)
+            if frame.seq < nxt:
+                self.stats["duplicates"] += 1
+                return
+            if frame.seq > nxt:
+                self.stats["lost"] += frame.seq - nxt
+                log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
+                            frame.seq - nxt, nxt, frame.seq)
+            self._next_seq[vid] = frame.seq + 1
+            self.stats["frames"] += 1
+            pend = self._pending.setdefault(vid, _Pending())
+            if frame.eos:
+                pend.eos = True
+            elif b is not None and len(b):
+                pend.batches.append(b)
+                self.stats["samples_in"] += len(b)
+
+    # ---- ticks -----------------------------------------------------------------------------------
+    def tick(self) -> FleetOutput:
+        """Run one tick now: estimate every vehicle with pending samples, publish the estimates."""
+        t0 = time.thread_time()
+        with self._lock:
+            pending, self._pending = self._pending, {}
+            self.stats["max_backlog"] = max(self.stats["max_backlog"], sum(len(p.batches) for p in pending.values()))
+        inputs: dict[str, Batch] = {}
+        est = self.estimator
+        for vid, p in pending.items():
+            if not p.batches:
+                continue
+            b = p.batches[0] if len(p.batches) == 1 else _concat_any(p.batches)
+            try:
+                est.check(vid, b)
+            except (IngestError, ValueError) as exc:
+                self._error(f"{exc}; the frame(s) of this tick are dropped")
+                continue
+            inputs[vid] = b
+        ended = [v for v, p in pending.items() if p.eos]
+        t1 = time.thread_time()
+        out = est.step(inputs, end=ended)
+        t2 = time.thread_time()
+        self._publish(out, ended)
+        t3 = time.thread_time()
+        self.timers["collect"] += t1 - t0
+        self.timers["kernels"] += t2 - t1
+        self.timers["encode_publish"] += t3 - t2
+        self.timers["tick"] += t3 - t0
+        self.tick_durations.append(t3 - t0)
+        self.stats["ticks"] += 1
+        self.stats["ended"] += len(ended)
+        return out
+
+    def _publisher(self, vid: str) -> Any:
+        pub = self._pubs.get(vid)
+        if pub is None:
+            import zenoh
+
+            from roadstream.io.zenoh_codec import FRAME_SCHEMA
+
+            pub = self.session.declare_publisher(
+                estimate_key(vid, self.out_name),
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_SCHEMA),
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            self._pubs[vid] = pub
+        return pub
+
+    def _publish(self, out: FleetOutput, ended: Sequence[str]) -> None:
+        from roadstream.io.zenoh_codec import encode_frame
+
+        n_out = 0
+        for i, vid in enumerate(out.vehicles):
+            n = int(out.counts[i])
+            if n == 0:
+                continue
+            seq = self._out_seq.get(vid, 0)
+            self._publisher(vid).put(encode_frame(seq, {"estimate": out.batch(i)}))
+            self._out_seq[vid] = seq + 1
+            n_out += n
+            self.stats["frames_out"] += 1
+        for vid in ended:
+            seq = self._out_seq.get(vid, 0)
+            self._publisher(vid).put(encode_frame(seq, {}, eos=True, reason="end_of_stream"))
+            self._out_seq[vid] = seq + 1
+        self.stats["samples_out"] += n_out
+
+    def _loop(self) -> None:
+        nxt = time.monotonic() + self.tick_s
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < nxt:
+                self._stop.wait(nxt - now)
+                if self._stop.is_set():
+                    break
+            elif now - nxt > self.tick_s:
+                self.stats["late_ticks"] += 1
+            try:
+                self.tick()
+            except Exception as exc:
+                self._error(f"tick failed: {type(exc).__name__}: {exc}")
+                log.exception("fleet-ingest: tick failed")
+            nxt = max(nxt + self.tick_s, time.monotonic() - self.tick_s)
+
+    def warmup(self) -> None:
+        """Load the compiled kernels (numba cache) before the first tick, on a throwaway estimator."""
+        t = np.arange(12, dtype=np.int64) * 10_000_000
+        b = Batch(t, {"acc_sprung": np.zeros(12), "acc_unsprung": np.zeros(12), "speed": np.full(12, 10.0)})
+        e = FleetEstimator(self.estimator.params, capacity=2)
+        e.step({"a": b, "b": b.slice(0, 5)})
+        e.end(["a", "b"])
+
+    def start(self) -> FleetIngestService:
+        self.warmup()
+        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+        self._thread = threading.Thread(target=self._loop, name="fleet-ingest-tick", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, final_tick: bool = True) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed
+                pass
+            self._sub = None
+        if final_tick:
+            try:
+                self.tick()
+            except Exception as exc:  # noqa: BLE001
+                self._error(f"final tick failed: {exc}")
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._pubs.clear()
+
+    def report(self) -> dict[str, Any]:
+        d = np.array(self.tick_durations) if self.tick_durations else np.zeros(1)
+        return {"stats": dict(self.stats), "timers": {**self.timers, **self.estimator.timers},
+                "vehicles": len(self.estimator.vehicles), "fits": self.estimator.fits,
+                "tick_p50_s": float(np.percentile(d, 50)), "tick_p99_s": float(np.percentile(d, 99)),
+                "tick_max_s": float(d.max())}
+
+
+def _concat_any(batches: list[Batch]) -> Batch:
+    """Concatenate a vehicle's batches of one tick (columns in the first batch's order; all must match)."""
+    names = batches[0].columns
+    for b in batches[1:]:
+        if set(b.columns) != set(names):
+            raise IngestError(f"frames of one tick carry different columns: {list(names)} vs {list(b.columns)}")
+    return Batch.concat([b.select(names) for b in batches])
+
+
+# ---- CLI -----------------------------------------------------------------------------------------
+def cmd_fleet_ingest(args: argparse.Namespace) -> int:
+    """``roadstream fleet-ingest --listen ENDPOINT [--connect ...] [--link main] [--tick-ms 100]``."""
+    from roadstream.core.graph import ZenohSettings
+    from roadstream.io.zenoh_session import open_session
+
+    vehicle = None
+    if getattr(args, "vehicle_params", None):
+        from roadstream.physics.vehicle import VehicleParams
+
+        vehicle = VehicleParams.from_yaml(args.vehicle_params)
+    params = FleetParams(sigma_acc=args.sigma_acc, vehicle=vehicle)
+    session = open_session(ZenohSettings(mode="peer", listen=tuple(args.listen or ()),
+                                         connect=tuple(args.connect or ())))
+    svc = FleetIngestService(session, link=args.link, tick_s=args.tick_ms / 1000.0, params=params).start()
+    print(f"fleet-ingest: listening on {svc.key} (tick {args.tick_ms:g} ms)", file=sys.stderr, flush=True)
+    t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
+    try:
+        while time.monotonic() < t_end:
+            time.sleep(min(0.2, max(0.0, t_end - time.monotonic())))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        svc.stop()
+        rep = svc.report()
+        if args.stats_json:
+            Path(args.stats_json).write_text(json.dumps(rep, indent=1))
+        print(json.dumps(rep["stats"]), file=sys.stderr)
+        session.close()
+    return 1 if svc.stats["errors"] and args.strict else 0
+
+
+def add_ingest_command(sub: Any) -> argparse.ArgumentParser:
+    """Add ``fleet-ingest`` to an argparse subparsers object (sets ``func=cmd_fleet_ingest``)."""
+    s = sub.add_parser("fleet-ingest", help="estimate the road under many vehicles at once from their link frames "
+                                            "(one batched kernel call per tick)")
+    s.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7461 (repeatable)")
+    s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to")
+    s.add_argument("--link", default="main", help="link name: subscribes to roadstream/@v1/vehicle/*/link/<name>")
+    s.add_argument("--tick-ms", type=float, default=100.0, help="how often the vehicles are estimated (ms)")
+    s.add_argument("--sigma-acc", type=float, default=0.001, help="accelerometer noise sigma (m/s^2)")
+    s.add_argument("--vehicle-params", default=None, help="vehicle parameter file (YAML); default: Table 2")
+    s.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
+    s.add_argument("--stats-json", default=None, help="write the counters and timers here at exit")
+    s.add_argument("--strict", action="store_true", help="exit 1 when any frame was rejected")
+    s.set_defaults(func=cmd_fleet_ingest)
+    return s
