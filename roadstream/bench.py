@@ -903,13 +903,23 @@ def _memory_child(graph: str) -> None:
     stop.set()
     th.join()
     rss_end = proc.memory_info().rss
+    rss_trim = math.nan
+    try:  # what of the growth is the C allocator holding freed memory (glibc), not live objects
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+        rss_trim = proc.memory_info().rss
+    except (OSError, AttributeError):
+        pass
     half = [s for s in samples if s[0] >= t0 + 0.5 * (t1 - t0)]
     slope = math.nan
     if len(half) > 5:
         x = np.array([s[0] for s in half])
         y = np.array([s[1] for s in half], float)
         slope = float(np.polyfit(x - x[0], y, 1)[0])  # bytes per wall second
-    print(json.dumps({"rss_import": rss0, "rss_start": rss_start, "rss_end": rss_end,
+    early = [s_[1] for s_ in samples if s_[0] >= t0 + 0.05 * (t1 - t0)]
+    print(json.dumps({"rss_import": rss0, "rss_start": rss_start, "rss_end": rss_end, "rss_trim": rss_trim,
+                      "rss_5pct": early[0] if early else rss_start,
                       "rss_peak": max([s[1] for s in samples] + [rss_end]), "wall_s": t1 - t0,
                       "stream_s": summary.stream_s, "slope_b_per_s": slope, "ok": summary.ok}))
 
@@ -943,6 +953,17 @@ def case_memory(quick: bool) -> CaseResult:
           "start / bare")
     r.add("RSS at end of run", m["rss_end"] * mb, "MB", "RSS at start", m["rss_end"] / m["rss_start"], "end / start")
     r.add("RSS peak", m["rss_peak"] * mb, "MB", "RSS at start", m["rss_peak"] / m["rss_start"], "peak / start")
+    if "rss_5pct" in m:
+        r.add("RSS growth from 5 % of the run to its end", (m["rss_end"] - m["rss_5pct"]) * mb, "MB",
+              "RSS growth over the run", (m["rss_end"] - m["rss_5pct"]) / max(m["rss_end"] - m["rss_start"], 1),
+              "after warm-up / all")
+        r.notes.append("Most of the growth is early: the numba kernels' compiled code is loaded from the cache at "
+                       "their first call, inside the run, and buffers fill once; 'from 5 % of the run' and the "
+                       "second-half slope separate that from growth over time; 'after malloc_trim' shows how much "
+                       "is freed memory the C allocator keeps. The target is judged on the whole run.")
+    if isinstance(m.get("rss_trim"), (int, float)) and math.isfinite(m["rss_trim"]):
+        r.add("RSS at end after malloc_trim(0)", m["rss_trim"] * mb, "MB", "RSS at end", m["rss_trim"] / m["rss_end"],
+              "trimmed / end")
     r.add("RSS growth over the run", growth, "MB", f"{m['stream_s'] / 60:.0f} min of stream")
     r.add("RSS growth per hour of stream", per_h, "MB/h", "extrapolated linearly" if dur < 3600 else "measured")
     if math.isfinite(m["slope_b_per_s"]):
