@@ -223,6 +223,8 @@ def case_filter(quick: bool) -> CaseResult:
 
         xs = np.zeros((n_ukf, p.nx))
 
+        usable = np.all(np.isfinite(z[:n_ukf]), axis=1) & np.all(np.abs(z[:n_ukf]) < p.sat_limit, axis=1)
+
         def ukf_run() -> None:
             pts = MerweScaledSigmaPoints(p.nx, alpha=1.0, beta=0.0, kappa=0.0)
             ukf = UnscentedKalmanFilter(dim_x=p.nx, dim_z=2, dt=p.dt, hx=hx, fx=fx, points=pts)
@@ -236,14 +238,25 @@ def case_filter(quick: bool) -> CaseResult:
                 if k:
                     ukf.Q = Qs[k]
                     ukf.predict(v=float(v[k]))
-                ukf.update(z[k])
+                if usable[k]:  # the SCKF's input check, applied to the UKF too: saturated samples skip the update
+                    ukf.update(z[k])
                 xs[k] = ukf.x
 
         t_u = _median_time(ukf_run) / n_ukf
         r.add("filterpy UKF, alpha 1 beta 0 kappa 0 (5 states)", t_u * 1e6, "us/step", "compiled SCKF",
               t_u / t_c, "UKF / compiled")
-        diff_u = float(np.max(np.abs(xs[:, 4] - out_c["o"].x[:n_ukf, 4])))
+        xc = out_c["o"].x[:n_ukf]
+        diff_u = float(np.max(np.abs(xs[:, 4] - xc[:, 4])))
         r.add("agreement |zr UKF - zr compiled| max", diff_u * 1e3, "mm", "same data")
+        # the absolute level (a common ramp of car and road) is unobservable: the two filters' rounding
+        # differences integrate along it unchecked; what the accelerations determine must agree
+        defl = float(np.max(np.abs((xs[:, 4] - xs[:, 2]) - (xc[:, 4] - xc[:, 2]))))
+        vel = float(np.max(np.abs(xs[:, [1, 3]] - xc[:, [1, 3]])))
+        r.add("agreement |tyre deflection zr - zu| max, UKF vs compiled", defl * 1e3, "mm", "same data")
+        r.add("agreement |zs', zu'| max, UKF vs compiled", vel * 1e3, "mm/s", "same data")
+        r.notes.append(f"filterpy's UKF skips the update on the {int((~usable).sum())} samples the SCKF's input "
+                       "check rejects (|a| >= sat_limit, saturated on the rough road; before this the full-run "
+                       "comparison differed by ~1 m from the first such sample on, and was reported as such)")
     except Exception as exc:  # noqa: BLE001
         r.notes.append(f"filterpy UKF not measured: {type(exc).__name__}: {exc}")
     diff_n = float(np.max(np.abs(out_n["o"].x[:, 4] - out_c["o"].x[:n_py, 4])))
