@@ -51,6 +51,15 @@ float64, t_ns int64 = the input row's time):
     eta, converged, gamma, stroke_rate       Eq. 28, the NIS detector, the Q scale, zs' - zu' (m/s)
     speed, distance, latitude, longitude     the input row's (NaN where the frame had none)
 
+**The per-frame path** is kept small, so that 1000 vehicles at 100 Hz fit one core with Zenoh
+(docs/FLEET_INGEST.md, tools/fleet_ingest_bench.py): Zenoh queues the samples in a FIFO
+channel the tick thread drains; a frame's header is decoded with the layout cached per header
+(:mod:`roadstream.io.frame_fast`, exactly decode_frame's result); the frames of vehicles that
+share a layout are copied into the tick's (rows, lanes) input tables in one numpy operation per
+column (:meth:`FleetEstimator.step_tables`); the estimate frames are written from the output
+tables with a cached header (byte for byte encode_frame's) and sent with ``session.put``
+(one declared publisher per vehicle makes Zenoh match every *incoming* sample against them).
+
 Errors (a frame that does not decode, a missing port or column, a wrong shape or dtype,
 time going backwards) are logged and kept in ``FleetIngestService.errors`` naming the
 vehicle, the field and the value; that frame is dropped and the other vehicles go on.
@@ -67,7 +76,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -380,15 +389,81 @@ class FleetEstimator:
         items = [(v, b) for v, b in inputs.items() if len(b)]
         for v, b in items:
             self.check(v, b)
+        t0 = time.thread_time()
+        vids = [v for v, _ in items]
+        cnt = np.array([len(b) for _, b in items], np.int64)
+        A, N = len(items), int(cnt.max()) if items else 0
+        tab: dict[str, np.ndarray] = {}
+        if items:
+            ii = np.concatenate([np.arange(c) for c in cnt])
+            ll = np.repeat(np.arange(A), cnt)
+            t = np.zeros((N, A), np.int64)
+            t[ii, ll] = np.concatenate([b.t_ns for _, b in items])
+            tab["t_ns"] = t
+            for c in _IN_COLS:
+                a = np.full((N, A), 0.0 if c == "gap" else np.nan)
+                a[ii, ll] = np.concatenate([np.asarray(b[c], float) if c in b else
+                                            np.full(len(b), 0.0 if c == "gap" else np.nan) for _, b in items])
+                tab[c] = a
+        self.timers["assemble"] += time.thread_time() - t0
+        return self.step_tables(vids, cnt, tab, end=end)
+
+    @staticmethod
+    def empty_tables(rows: int, lanes: int) -> dict[str, np.ndarray]:
+        """Input tables for :meth:`step_tables`: t_ns (rows, lanes) int64 0, the columns float64 NaN (gap 0)."""
+        tab = {"t_ns": np.zeros((rows, lanes), np.int64)}
+        for c in _IN_COLS:
+            tab[c] = np.full((rows, lanes), 0.0 if c == "gap" else np.nan)
+        return tab
+
+    def check_tables(self, vehicles: Sequence[str], cnt: np.ndarray, tab: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Lanes whose times do not increase (within the lane or after the vehicle's last sample): a bool mask."""
+        t = tab["t_ns"]
+        N, A = t.shape
+        bad = np.zeros(A, bool)
+        if N == 0 or A == 0:
+            return bad
+        if N > 1:
+            inside = np.arange(N - 1)[:, None] < (cnt - 1)[None, :]
+            bad |= ((np.diff(t, axis=0) <= 0) & inside).any(axis=0)
+        so = self.slot_of
+        known = np.array([so.get(v, -1) for v in vehicles], np.int64)
+        has = (known >= 0) & (cnt > 0)
+        if has.any():
+            bad[has] |= t[0, has] <= self.last_t[known[has]]
+        return bad
+
+    def step_tables(self, vehicles: Sequence[str], counts: np.ndarray, tables: Mapping[str, np.ndarray],
+                    end: Sequence[str] = ()) -> FleetOutput:
+        """:meth:`step` on ready tables: lane i = ``vehicles[i]`` (distinct) with ``counts[i]`` rows of
+        ``tables`` (``t_ns`` and every input column as :meth:`empty_tables` makes them). Same result."""
+        cnt = np.asarray(counts, np.int64)
         parts: list[FleetOutput] = []
-        # a step longer than max_rows runs as sub-steps (every kernel is chunk-invariant)
-        M = self.params.max_rows
-        off = 0
-        while items:
-            chunk = [(v, b.slice(off, off + M)) for v, b in items]
-            parts.append(self._step(chunk))
-            off += M
-            items = [(v, b) for v, b in items if len(b) > off]
+        if len(vehicles):
+            bad = self.check_tables(vehicles, cnt, tables)
+            if bad.any():  # the message check() gives
+                i = int(np.flatnonzero(bad)[0])
+                n = int(cnt[i])
+                self.check(vehicles[i], Batch(tables["t_ns"][:n, i], {c: tables[c][:n, i] for c in _IN_COLS}))
+                raise IngestError(f"vehicle {vehicles[i]!r}: field 't_ns' does not increase")
+            slots = np.array([self.slot(v) for v in vehicles], np.int64)
+            # a step longer than max_rows runs as sub-steps (every kernel is chunk-invariant)
+            M = self.params.max_rows
+            off = 0
+            while True:
+                c = np.clip(cnt - off, 0, M)
+                sel = np.flatnonzero(c > 0)
+                if sel.size == 0:
+                    break
+                t0 = time.thread_time()
+                n = int(c[sel].max())
+                if off == 0 and n == tables["t_ns"].shape[0] and sel.size == cnt.size:
+                    sub = dict(tables)
+                else:
+                    sub = {k: v[off:off + n][:, sel] for k, v in tables.items()}
+                self.timers["assemble"] += time.thread_time() - t0
+                parts.append(self._step(slots[sel], c[sel], sub))
+                off += M
         if end:
             parts.append(self._flush([self.slot(v) for v in end if v in self.slot_of]))
         return _concat_outputs(parts)
@@ -397,24 +472,9 @@ class FleetEstimator:
         """Flush vehicles whose stream ended (their held rows come out with NaN estimates)."""
         return self.step({}, end=vehicles)
 
-    def _step(self, items: list[tuple[str, Batch]]) -> FleetOutput:
-        t0 = time.thread_time()
-        slots = np.array([self.slot(v) for v, _ in items], np.int64)
-        cnt = np.array([len(b) for _, b in items], np.int64)
-        A, N = slots.size, int(cnt.max())
-        ii = np.concatenate([np.arange(c) for c in cnt])
-        ll = np.repeat(np.arange(A), cnt)
-        cols: dict[str, np.ndarray] = {}
-        t = np.zeros((N, A), np.int64)
-        t[ii, ll] = np.concatenate([b.t_ns for _, b in items])
-        cols["t_ns"] = t
-        for c in _IN_COLS:
-            a = np.full((N, A), 0.0 if c == "gap" else np.nan)
-            a[ii, ll] = np.concatenate([np.asarray(b[c], float) if c in b else
-                                        np.full(len(b), 0.0 if c == "gap" else np.nan) for _, b in items])
-            cols[c] = a
-        self.last_t[slots] = t[cnt - 1, np.arange(A)]
-        self.timers["assemble"] += time.thread_time() - t0
+    def _step(self, slots: np.ndarray, cnt: np.ndarray, cols: dict[str, np.ndarray]) -> FleetOutput:
+        t = cols["t_ns"]
+        self.last_t[slots] = t[cnt - 1, np.arange(slots.size)]
         est = self._narx(slots, cols, cnt)
         out1, c1 = self.d_narx.merge(slots, cols, cnt, est)
         return self._after_narx(slots, out1, c1, flush=False)
@@ -698,10 +758,33 @@ def _fit_gd(params: Any, y: np.ndarray, ds: np.ndarray) -> float:
 
 
 # ---- the Zenoh service ---------------------------------------------------------------------------
-@dataclass
-class _Pending:
-    batches: list[Batch] = field(default_factory=list)
-    eos: bool = False
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """How a frame layout's port feeds the input tables (cached per layout)."""
+
+    port: Any  # frame_fast.PortLayout
+    size: int  # frame bytes
+    ok: bool  # every REQUIRED column present, every input column (rows,) numbers: the bulk path applies
+    t_off: int
+    cols: tuple[tuple[str, int, np.dtype], ...]  # (input column, byte offset, dtype)
+
+
+def _column(buf: np.ndarray, off: int, dt: np.dtype, r: int, k: int, m: int) -> np.ndarray:
+    """(k, m * r): the column at byte ``off`` of k vehicles' m frames each (rows ``buf``, one frame per row)."""
+    return buf[:, off:off + r * dt.itemsize].view(dt).reshape(k, m * r)
+
+
+def _plan(lay: Any, port: str) -> _Plan | None:
+    pl = lay.port(port)
+    if pl is None:
+        return None
+    by = {}
+    for name, dt, shape, off in pl.columns:
+        by[name] = (dt, shape, off)  # a repeated name: the last wins, as in the batch's dict
+    ok = all(c in by for c in REQUIRED) and all(
+        by[c][1] == (pl.rows,) and by[c][0].kind in "fiub" and by[c][0].itemsize > 0 for c in _IN_COLS if c in by)
+    cols = tuple((c, by[c][2], by[c][0]) for c in _IN_COLS if c in by)
+    return _Plan(pl, lay.size, ok, pl.t_off, cols)
 
 
 class FleetIngestService:
@@ -709,26 +792,53 @@ class FleetIngestService:
 
     ``start()`` declares the subscriber and starts the tick thread; ``stop()`` ends both.
     ``stats`` counts frames, samples, errors, lost frames and ticks; ``timers`` holds the
-    CPU seconds (per-thread CPU time, so waiting for the GIL is not counted) spent decoding (in Zenoh's callback), in each kernel (``estimator.timers``) and
-    encoding + publishing. ``errors`` keeps the last 100 error messages.
+    CPU seconds (per-thread CPU time, so waiting for the GIL is not counted) spent receiving
+    (``receive``: taking the samples off Zenoh), decoding (``decode``: header layouts, sequence
+    numbers), building the tick's input tables (``collect``), in each kernel
+    (``estimator.timers``) and encoding + publishing. ``errors`` keeps the last 100 error messages.
+
+    The per-frame path is kept small: ``handler="fifo"`` (default) lets Zenoh queue the samples
+    in a FIFO channel that the tick thread drains (no Python runs in Zenoh's threads);
+    ``handler="callback"`` appends (vehicle, payload) in a Zenoh callback. Either way a frame is
+    decoded in the tick with its cached layout (:class:`roadstream.io.frame_fast.FrameDecoder`),
+    and the frames of one layout go into the input tables in one numpy copy per column; the
+    estimate frames are written from the output tables with a cached header
+    (:class:`roadstream.io.frame_fast.EstimateEncoder`), byte for byte what encode_frame gives.
     """
 
     def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1, params: FleetParams | None = None,
-                 port: str = "estimate", out_name: str = "fleet") -> None:
+                 port: str = "estimate", out_name: str = "fleet", handler: str = "fifo",
+                 fifo_capacity: int = 1 << 17, publish: str = "session") -> None:
+        from roadstream.io.frame_fast import EstimateEncoder, FrameDecoder
+
+        if handler not in ("fifo", "callback"):
+            raise ValueError(f"fleet-ingest: handler {handler!r} unknown; known: fifo, callback")
+        if publish not in ("session", "publisher"):
+            raise ValueError(f"fleet-ingest: publish {publish!r} unknown; known: session, publisher")
+        self.publish = publish
+        self._declared: list[Any] = []
         self.session = session
         self.link = link
         self.tick_s = float(tick_s)
         self.port = port
         self.out_name = out_name
+        self.handler = handler
+        self.fifo_capacity = int(fifo_capacity)
         self.estimator = FleetEstimator(params)
         self.key = f"roadstream/@v1/vehicle/*/link/{link}"
         self.stats = {"frames": 0, "samples_in": 0, "samples_out": 0, "frames_out": 0, "errors": 0, "lost": 0,
                       "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0}
-        self.timers = {"decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0, "collect": 0.0}
+        self.timers = {"receive": 0.0, "decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0,
+                       "collect": 0.0}
         self.tick_durations: deque[float] = deque(maxlen=100_000)
         self.errors: deque[str] = deque(maxlen=100)
         self._lock = threading.Lock()
-        self._pending: dict[str, _Pending] = {}
+        self._tick_lock = threading.Lock()
+        self._queue: deque[tuple[str, bytes]] = deque()  # (vehicle, payload) in arrival order
+        self._vid_of: dict[str, str] = {}
+        self._decoder = FrameDecoder()
+        self._plans: dict[int, tuple[Any, _Plan | None]] = {}
+        self._encoder = EstimateEncoder(ESTIMATE_COLUMNS, "estimate")
         self._next_seq: dict[str, int] = {}
         self._out_seq: dict[str, int] = {}
         self._pubs: dict[str, Any] = {}
@@ -743,111 +853,241 @@ class FleetIngestService:
             self.errors.append(msg)
         log.error("fleet-ingest: %s", msg)
 
+    def _vid(self, key: str) -> str:
+        vid = self._vid_of.get(key)
+        if vid is None:
+            parts = key.split("/")
+            vid = parts[3] if len(parts) > 3 else "?"
+            if len(self._vid_of) < 1_000_000:
+                self._vid_of[key] = vid
+        return vid
+
     def _on_sample(self, sample: Any) -> None:
         t0 = time.thread_time()
         try:
-            key = str(sample.key_expr)
-            parts = key.split("/")
-            vid = parts[3] if len(parts) > 3 else "?"
-            self.on_frame(vid, sample.payload.to_bytes())
+            self._queue.append((self._vid(str(sample.key_expr)), sample.payload.to_bytes()))
         except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
             self._error(f"failed on a frame: {exc}")
-        self.timers["decode"] += time.thread_time() - t0
+        self.timers["receive"] += time.thread_time() - t0
 
     def on_frame(self, vid: str, payload: bytes) -> None:
-        """Decode and queue one link frame of vehicle ``vid`` (the Zenoh callback calls this)."""
-        from roadstream.io.zenoh_codec import FrameError, decode_frame
+        """Queue one link frame of vehicle ``vid``; the next tick decodes it (the Zenoh callback calls this)."""
+        self._queue.append((vid, payload))
 
-        try:
-            frame = decode_frame(payload)
-        except FrameError as exc:
-            self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
-            return
-        b = frame.batches.get(self.port)
-        with self._lock:
-            nxt = self._next_seq.get(vid, 0)
-            if frame.seq < nxt:
-                self.stats["duplicates"] += 1
-                return
-            if frame.seq > nxt:
-                self.stats["lost"] += frame.seq - nxt
+    def _drain(self) -> list[tuple[str, bytes]]:
+        """Everything received so far, in arrival order (the FIFO channel first, then the queue)."""
+        out: list[tuple[str, bytes]] = []
+        sub = self._sub
+        if self.handler == "fifo" and sub is not None:
+            recv, vid = sub.try_recv, self._vid
+            try:
+                while (s := recv()) is not None:
+                    out.append((vid(str(s.key_expr)), s.payload.to_bytes()))
+            except Exception as exc:  # noqa: BLE001 - e.g. the subscriber was undeclared meanwhile
+                if not self._stop.is_set():
+                    self._error(f"failed to receive: {exc}")
+        q = self._queue
+        pop = q.popleft
+        for _ in range(len(q)):
+            out.append(pop())
+        return out
+
+    def _sort(self, raw: list[tuple[str, bytes]]) -> tuple[dict[str, list], list[str]]:
+        """Decode the frames' headers, check sequence numbers: {vehicle: [(plan, payload), ...]}, ended."""
+        from roadstream.io.zenoh_codec import FrameError
+
+        layout, plans, port = self._decoder.layout, self._plans, self.port
+        nxt_seq, st = self._next_seq, self.stats
+        per: dict[str, list] = {}
+        ended: dict[str, None] = {}
+        frames = samples = 0
+        for vid, payload in raw:
+            try:
+                seq, lay, data = layout(payload)
+            except FrameError as exc:
+                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
+                continue
+            nxt = nxt_seq.get(vid, 0)
+            if seq != nxt:
+                if seq < nxt:
+                    st["duplicates"] += 1
+                    continue
+                st["lost"] += seq - nxt
                 log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
-                            frame.seq - nxt, nxt, frame.seq)
-            self._next_seq[vid] = frame.seq + 1
-            self.stats["frames"] += 1
-            pend = self._pending.setdefault(vid, _Pending())
-            if frame.eos:
-                pend.eos = True
-            elif b is not None and len(b):
-                pend.batches.append(b)
-                self.stats["samples_in"] += len(b)
+                            seq - nxt, nxt, seq)
+            nxt_seq[vid] = seq + 1
+            frames += 1
+            fr = per.get(vid)
+            if fr is None:
+                fr = per[vid] = []
+            if lay.eos:
+                ended[vid] = None
+                continue
+            hit = plans.get(id(lay))
+            if hit is None or hit[0] is not lay:
+                if len(plans) > 8192:
+                    plans.clear()
+                hit = plans[id(lay)] = (lay, _plan(lay, port))
+            pl = hit[1]
+            if pl is not None and pl.port.rows:
+                fr.append((pl, data))
+                samples += pl.port.rows
+        st["frames"] += frames
+        st["samples_in"] += samples
+        # the old order of the ended list: first arrival in the tick
+        return per, [v for v in per if v in ended]
+
+    def _collect(self, per: dict[str, list]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+        """The tick's input tables: lanes of vehicles whose frames share a layout are filled in bulk."""
+        est = self.estimator
+        groups: dict[tuple[int, int], tuple[_Plan, list[str], list[bytes]]] = {}
+        blocks: list[tuple[list[str], int, dict[str, np.ndarray]]] = []  # (vehicles, rows, {col: (k, rows)})
+        for vid, fr in per.items():
+            if not fr:
+                continue
+            p0 = fr[0][0]
+            if p0.ok and all(p is p0 for p, _ in fr):
+                g = groups.get((id(p0), len(fr)))
+                if g is None:
+                    g = groups[(id(p0), len(fr))] = (p0, [], [])
+                g[1].append(vid)
+                g[2].extend(d for _, d in fr)
+            else:
+                b = self._slow_batch(vid, fr)
+                if b is not None:
+                    cols = {"t_ns": b.t_ns[None, :]}
+                    for c in _IN_COLS:
+                        if c in b:
+                            cols[c] = np.asarray(b[c], float)[None, :]
+                    blocks.append(([vid], len(b), cols))
+        for (_, m), (pl, vids, datas) in groups.items():
+            k, r = len(vids), pl.port.rows
+            buf = np.frombuffer(b"".join(datas), np.uint8).reshape(k * m, pl.size)
+            t = _column(buf, pl.t_off, np.dtype("<i8"), r, k, m).astype(np.int64)
+            cols = {"t_ns": t}
+            for c, off, dt in pl.cols:
+                cols[c] = _column(buf, off, dt, r, k, m)
+            bad = est.check_tables(vids, np.full(k, m * r, np.int64), {"t_ns": t.T})
+            if bad.any():
+                for i in np.flatnonzero(bad).tolist():
+                    self._slow_batch(vids[i], [(pl, d) for d in datas[i * m:(i + 1) * m]])  # reports it
+                keep = np.flatnonzero(~bad)
+                vids = [vids[i] for i in keep.tolist()]
+                cols = {c: a[keep] for c, a in cols.items()}
+            if vids:
+                blocks.append((vids, m * r, cols))
+        A = sum(len(v) for v, _, _ in blocks)
+        N = max((r for _, r, _ in blocks), default=0)
+        tab = est.empty_tables(N, A)
+        vehicles: list[str] = []
+        cnt = np.zeros(A, np.int64)
+        a0 = 0
+        for vids, r, cols in blocks:
+            k = len(vids)
+            for c, a in cols.items():
+                tab[c][:r, a0:a0 + k] = a.T
+            cnt[a0:a0 + k] = r
+            vehicles.extend(vids)
+            a0 += k
+        return vehicles, cnt, tab
+
+    def _slow_batch(self, vid: str, fr: list) -> Batch | None:
+        """A vehicle's batch of this tick the general way (frames of differing layouts, odd columns); None
+        (reported) when it cannot be estimated."""
+        try:
+            batches = [pl.port.batch(d) for pl, d in fr]
+            b = batches[0] if len(batches) == 1 else _concat_any(batches)
+            self.estimator.check(vid, b)
+        except (IngestError, ValueError) as exc:
+            self._error(f"{exc}; the frame(s) of this tick are dropped")
+            return None
+        return b
 
     # ---- ticks -----------------------------------------------------------------------------------
     def tick(self) -> FleetOutput:
         """Run one tick now: estimate every vehicle with pending samples, publish the estimates."""
+        with self._tick_lock:
+            return self._tick()
+
+    def _tick(self) -> FleetOutput:
         t0 = time.thread_time()
-        with self._lock:
-            pending, self._pending = self._pending, {}
-            self.stats["max_backlog"] = max(self.stats["max_backlog"], sum(len(p.batches) for p in pending.values()))
-        inputs: dict[str, Batch] = {}
-        est = self.estimator
-        for vid, p in pending.items():
-            if not p.batches:
-                continue
-            b = p.batches[0] if len(p.batches) == 1 else _concat_any(p.batches)
-            try:
-                est.check(vid, b)
-            except (IngestError, ValueError) as exc:
-                self._error(f"{exc}; the frame(s) of this tick are dropped")
-                continue
-            inputs[vid] = b
-        ended = [v for v, p in pending.items() if p.eos]
+        raw = self._drain()
         t1 = time.thread_time()
-        out = est.step(inputs, end=ended)
+        per, ended = self._sort(raw)
+        self.stats["max_backlog"] = max(self.stats["max_backlog"], sum(len(f) for f in per.values()))
         t2 = time.thread_time()
-        self._publish(out, ended)
+        vehicles, cnt, tab = self._collect(per)
         t3 = time.thread_time()
-        self.timers["collect"] += t1 - t0
-        self.timers["kernels"] += t2 - t1
-        self.timers["encode_publish"] += t3 - t2
-        self.timers["tick"] += t3 - t0
-        self.tick_durations.append(t3 - t0)
+        out = self.estimator.step_tables(vehicles, cnt, tab, end=ended)
+        t4 = time.thread_time()
+        self._publish(out, ended)
+        t5 = time.thread_time()
+        tm = self.timers
+        tm["receive"] += t1 - t0
+        tm["decode"] += t2 - t1
+        tm["collect"] += t3 - t2
+        tm["kernels"] += t4 - t3
+        tm["encode_publish"] += t5 - t4
+        tm["tick"] += t5 - t0
+        self.tick_durations.append(t5 - t0)
         self.stats["ticks"] += 1
         self.stats["ended"] += len(ended)
         return out
 
     def _publisher(self, vid: str) -> Any:
+        """The callable that publishes one estimate frame of ``vid``.
+
+        ``publish="session"`` (default): ``session.put`` on the vehicle's key (a cached KeyExpr).
+        Declaring one Zenoh publisher per vehicle (``publish="publisher"``) costs the session's
+        receive thread ~100 us per *incoming* frame at 1000 vehicles (Zenoh matches every
+        incoming sample against the declared publishers), so the session put is the default.
+        """
         pub = self._pubs.get(vid)
         if pub is None:
             import zenoh
 
             from roadstream.io.zenoh_codec import FRAME_SCHEMA
 
-            pub = self.session.declare_publisher(
-                estimate_key(vid, self.out_name),
-                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_SCHEMA),
-                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            enc = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_SCHEMA)
+            if self.publish == "publisher":
+                p = self.session.declare_publisher(
+                    estimate_key(vid, self.out_name), encoding=enc,
+                    congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                self._declared.append(p)
+                pub = p.put
+            else:
+                put, ke, cc = self.session.put, zenoh.KeyExpr(estimate_key(vid, self.out_name)), \
+                    zenoh.CongestionControl.BLOCK
+
+                def pub(payload: bytes, put: Any = put, ke: Any = ke, enc: Any = enc, cc: Any = cc) -> None:
+                    put(ke, payload, encoding=enc, congestion_control=cc)
             self._pubs[vid] = pub
         return pub
 
     def _publish(self, out: FleetOutput, ended: Sequence[str]) -> None:
         from roadstream.io.zenoh_codec import encode_frame
 
-        n_out = 0
-        for i, vid in enumerate(out.vehicles):
-            n = int(out.counts[i])
-            if n == 0:
-                continue
-            seq = self._out_seq.get(vid, 0)
-            self._publisher(vid).put(encode_frame(seq, {"estimate": out.batch(i)}))
-            self._out_seq[vid] = seq + 1
-            n_out += n
-            self.stats["frames_out"] += 1
+        cnt = out.counts
+        lanes = np.flatnonzero(cnt > 0)
+        fast = out.t_ns.dtype == np.int64 and all(out.cols[k].dtype == np.float64 for k in ESTIMATE_COLUMNS)
+        osq = self._out_seq
+        for n in np.unique(cnt[lanes]).tolist():
+            sel = lanes[cnt[lanes] == n]
+            vids = [out.vehicles[i] for i in sel.tolist()]
+            seqs = [osq.get(v, 0) for v in vids]
+            if fast:
+                frames = self._encoder.frames(seqs, sel, n, out.t_ns, out.cols)
+            else:
+                frames = [encode_frame(s, {"estimate": out.batch(i)}) for s, i in zip(seqs, sel.tolist())]
+            for vid, seq, f in zip(vids, seqs, frames):
+                self._publisher(vid)(f)
+                osq[vid] = seq + 1
+            self.stats["frames_out"] += len(vids)
+            self.stats["samples_out"] += n * len(vids)
         for vid in ended:
-            seq = self._out_seq.get(vid, 0)
-            self._publisher(vid).put(encode_frame(seq, {}, eos=True, reason="end_of_stream"))
-            self._out_seq[vid] = seq + 1
-        self.stats["samples_out"] += n_out
+            seq = osq.get(vid, 0)
+            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason="end_of_stream"))
+            osq[vid] = seq + 1
 
     def _loop(self) -> None:
         nxt = time.monotonic() + self.tick_s
@@ -876,7 +1116,12 @@ class FleetIngestService:
 
     def start(self) -> FleetIngestService:
         self.warmup()
-        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+        if self.handler == "fifo":
+            import zenoh
+
+            self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(self.fifo_capacity))
+        else:
+            self._sub = self.session.declare_subscriber(self.key, self._on_sample)
         self._thread = threading.Thread(target=self._loop, name="fleet-ingest-tick", daemon=True)
         self._thread.start()
         return self
@@ -888,6 +1133,9 @@ class FleetIngestService:
             self._thread = None
         if self._sub is not None:
             try:
+                if self.handler == "fifo":  # keep what the channel holds for the final tick
+                    with self._tick_lock:
+                        self._queue.extend(self._drain())
                 self._sub.undeclare()
             except Exception:  # noqa: BLE001 - the session may be closed
                 pass
@@ -897,12 +1145,13 @@ class FleetIngestService:
                 self.tick()
             except Exception as exc:  # noqa: BLE001
                 self._error(f"final tick failed: {exc}")
-        for pub in self._pubs.values():
+        self._pubs.clear()
+        for pub in self._declared:
             try:
                 pub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        self._pubs.clear()
+        self._declared.clear()
 
     def report(self) -> dict[str, Any]:
         d = np.array(self.tick_durations) if self.tick_durations else np.zeros(1)

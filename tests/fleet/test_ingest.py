@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import threading
 import time
 
@@ -289,3 +290,193 @@ def test_bad_input_is_reported_and_others_go_on(zenoh_pair, caplog) -> None:
     est.step({"car9": good.slice(0, 20)})
     with pytest.raises(ValueError, match=r"vehicle 'car9': field 't_ns' = \d+ is not after"):
         est.step({"car9": good.slice(5, 30)})
+
+
+# ---- the fast per-frame path ---------------------------------------------------------------------
+def _frames_for_codec() -> list[bytes]:
+    from roadstream.io.zenoh_codec import encode_frame
+
+    b = drive(1).slice(0, 10)
+    two = Batch(b.t_ns, {**b.data, "m": np.arange(20.0).reshape(10, 2), "i": np.arange(10, dtype=np.int32)},
+                {"k": [1, 2]})
+    out = []
+    for seq in (0, 1, 9, 10, 99, 100, 12345, -3):
+        out.append(encode_frame(seq, {"estimate": b}))
+        out.append(encode_frame(seq, {"estimate": b.slice(0, 3), "other": two}))
+    out += [encode_frame(7, {}, eos=True, reason="end_of_stream"), encode_frame(8, {"estimate": b.slice(0, 0)}),
+            encode_frame(3, {"estimate": b.select(["speed"])}), encode_frame(11, {"estimate": b}, eos=True)]
+    return out
+
+
+def _same_frame(f, g) -> None:
+    assert (f.seq, f.eos, f.reason, list(f.batches)) == (g.seq, g.eos, g.reason, list(g.batches))
+    for k in f.batches:
+        a, c = f.batches[k], g.batches[k]
+        assert a.columns == c.columns and dict(a.meta) == dict(c.meta)
+        np.testing.assert_array_equal(a.t_ns, c.t_ns)
+        assert a.t_ns.dtype == c.t_ns.dtype
+        for col in a.columns:
+            assert a[col].dtype == c[col].dtype and a[col].shape == c[col].shape
+            np.testing.assert_array_equal(a[col], c[col])
+
+
+def test_fast_decoder_equals_decode_frame() -> None:
+    """FrameDecoder (cached layouts) gives exactly decode_frame's frames, on the first sight and cached."""
+    from roadstream.io.frame_fast import FrameDecoder
+    from roadstream.io.zenoh_codec import decode_frame
+
+    dec = FrameDecoder()
+    frames = _frames_for_codec()
+    for _ in range(2):
+        for data in frames:
+            _same_frame(dec.decode(data), decode_frame(data))
+            _same_frame(dec.decode(bytearray(data)), decode_frame(data))
+    assert dec.hits > dec.misses > 0
+
+
+def test_fast_decoder_same_errors_for_bad_frames() -> None:
+    """Bad frames raise decode_frame's FrameError with decode_frame's message, even when the layout is cached."""
+    import struct
+
+    from roadstream.io.frame_fast import FrameDecoder
+    from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame
+
+    good = encode_frame(5, {"estimate": drive(1).slice(0, 10)})
+    hl = struct.unpack_from("<I", good, 4)[0]
+    bad = [b"not a frame at all", b"", good[:7], good[:-8], good + b"\0" * 8, good[:-1],
+           good[:4] + struct.pack("<I", len(good)) + good[8:],  # header overruns
+           good.replace(b'{"seq":5', b'{"seq":x'), good.replace(b'{"seq":5', b'{"seq":05'),
+           good.replace(b'{"seq":5', b'{"seq":5.'), good[:8] + b"{" + good[9:],
+           good.replace(b'"rows":10', b'"rows":11'), good.replace(b'"<f8"', b'"<q8"', 1),
+           good[:4] + struct.pack("<I", hl - 1) + good[8:]]
+    dec = FrameDecoder()
+    dec.decode(good)  # the layout is cached now
+    for data in bad:
+        try:
+            want = decode_frame(data)
+        except FrameError as exc:
+            with pytest.raises(FrameError) as got:
+                dec.decode(data)
+            assert str(got.value) == str(exc), data[:40]
+        else:  # some edits still decode: then equally
+            _same_frame(dec.decode(data), want)
+
+
+def test_estimate_encoder_equals_encode_frame() -> None:
+    """EstimateEncoder writes encode_frame's bytes for one-port float64 estimate frames."""
+    from roadstream.io.frame_fast import EstimateEncoder
+    from roadstream.io.zenoh_codec import encode_frame
+
+    rng = np.random.default_rng(1)
+    N, A = 7, 5
+    cols = {c: rng.normal(size=(N, A)) for c in ESTIMATE_COLUMNS}
+    cols["elevation"][2, 1] = np.nan
+    t = rng.integers(0, 1 << 62, size=(N, A))
+    out = FleetOutput([f"v{i}" for i in range(A)], np.full(A, N, np.int64), cols, t)
+    enc = EstimateEncoder(ESTIMATE_COLUMNS)
+    for n in (1, 4, 7):
+        seqs = [0, 9, 10, 123456, 7]
+        got = enc.frames(seqs, np.arange(A), n, t, cols)
+        for i in range(A):
+            b = out.batch(i).slice(0, n)
+            assert got[i] == encode_frame(seqs[i], {"estimate": b})
+
+
+class _FakeSession:
+    """Records session.put calls (key, payload) as the service makes them."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key, payload, **kw) -> None:
+        self.puts.append((str(key), bytes(payload)))
+
+
+def test_service_bulk_ticks_equal_the_estimator() -> None:
+    """Ragged ticks through the service's bulk path (several frames a tick, layouts that differ, a frame
+    with extra columns, one lacking the optional ones) give what FleetEstimator.step gives the same rows."""
+    from roadstream.io.zenoh_codec import decode_frame, encode_frame
+
+    sess = _FakeSession()
+    svc = FleetIngestService(sess, link="main", tick_s=0.05)
+    rng = np.random.default_rng(3)
+    pos = {s: 0 for s in SEEDS}
+    seq = {s: 0 for s in SEEDS}
+    est = FleetEstimator(FleetParams())
+    ref_parts: list[FleetOutput] = []
+    for k in range(60):
+        inputs = {}
+        for s in SEEDS:
+            chunks = []
+            for _ in range(int(rng.integers(0, 4))):  # 0..3 frames this tick
+                n = 10 if s == 1 else int(rng.integers(1, 15))
+                b = drive(s).slice(pos[s], pos[s] + n)
+                pos[s] += n
+                if s == 3 and k % 7 == 0:
+                    b = b.with_columns(extra=np.ones(len(b)))  # a different layout, same input columns
+                if s == 2:
+                    b = b.select(["acc_sprung", "acc_unsprung", "speed", "gap"])  # no optional columns
+                svc.on_frame(f"car{s}", encode_frame(seq[s], {"estimate": b}))
+                seq[s] += 1
+                chunks.append(b.select([c for c in b.columns if c != "extra"]))
+            if chunks:
+                inputs[f"car{s}"] = Batch.concat(chunks)
+        svc.tick()
+        ref_parts.append(est.step(inputs))
+    for s in SEEDS:
+        svc.on_frame(f"car{s}", encode_frame(seq[s], {}, eos=True))
+    svc.tick()
+    ref_parts.append(est.end([f"car{s}" for s in SEEDS]))
+    assert svc.stats["errors"] == 0, list(svc.errors)
+    ref = FleetOutput.join(ref_parts)
+    got: dict[str, list] = {}
+    for key, payload in sess.puts:
+        got.setdefault(key.split("/")[3], []).append(decode_frame(payload))
+    for s in SEEDS:
+        fs = got[f"car{s}"]
+        assert [f.seq for f in fs] == list(range(len(fs))) and fs[-1].eos
+        b = Batch.concat([f.batches["estimate"] for f in fs if not f.eos])
+        np.testing.assert_array_equal(b.t_ns, ref[f"car{s}"].t_ns)
+        for c in ESTIMATE_COLUMNS:
+            np.testing.assert_array_equal(b[c], ref[f"car{s}"][c], err_msg=c)
+
+
+def test_service_bulk_path_reports_bad_lanes() -> None:
+    """In the bulk path a vehicle whose times go back is reported (vehicle, field, value) and dropped alone."""
+    from roadstream.io.zenoh_codec import encode_frame
+
+    svc = FleetIngestService(_FakeSession(), link="main", tick_s=0.05)
+    d1, d2 = drive(1), drive(2)
+    svc.on_frame("a", encode_frame(0, {"estimate": d1.slice(0, 10)}))
+    svc.on_frame("b", encode_frame(0, {"estimate": d2.slice(0, 10)}))
+    svc.tick()
+    svc.on_frame("a", encode_frame(1, {"estimate": d1.slice(5, 15)}))  # t goes back
+    svc.on_frame("b", encode_frame(1, {"estimate": d2.slice(10, 20)}))
+    svc.on_frame("c", encode_frame(0, {"estimate": Batch(d1.t_ns[:10][::-1].copy(), {
+        k: v[:10] for k, v in d1.data.items()})}))  # not increasing within the frame
+    out = svc.tick()
+    msgs = "\n".join(svc.errors)
+    assert svc.stats["errors"] == 2
+    assert re.search(r"vehicle 'a': field 't_ns' = \d+ is not after the last sample \d+", msgs)
+    assert re.search(r"vehicle 'c': field 't_ns' = \d+ does not increase", msgs)
+    assert out.vehicles == ["b"]
+
+
+@pytest.mark.parametrize("handler,out_mode", [("callback", "publisher"), ("fifo", "session")])
+def test_handlers_over_zenoh(zenoh_pair, handler, out_mode) -> None:
+    """Both subscriber modes and both output modes deliver every row, bit-identical to the estimator."""
+    srv, client = zenoh_pair
+    svc = FleetIngestService(srv, link="main", tick_s=0.05, handler=handler, publish=out_mode).start()
+    col = Collector(client())
+    c = client()
+    time.sleep(0.5)
+    publish(c, "car2", drive(2).slice(0, 400), 10, 0.001)
+    try:
+        wait(lambda: col.ended("car2"))
+    finally:
+        svc.stop()
+    assert svc.stats["errors"] == 0, list(svc.errors)
+    got = col.rows("car2")
+    ref = run_fleet(FleetEstimator(FleetParams()), [2], lambda s, k: 400 if k == 0 else -1)["car2"]
+    for col_name in ESTIMATE_COLUMNS:
+        np.testing.assert_array_equal(got[col_name], ref[col_name], err_msg=col_name)
