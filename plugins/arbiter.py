@@ -36,9 +36,9 @@ class ArbiterStageParams:
     highpass_hz: float = field(default=0.05, metadata={"unit": "Hz", "doc": "the PASCKF estimate is high-passed "
                                                        "like the NARX target (2nd order, causal) so both estimate "
                                                        "the same quantity", "min": 1e-4, "max": 5.0})
-    settle_s: float = field(default=5.0, metadata={"unit": "s", "doc": "fusion mode: after the NARX class changes "
+    settle_s: float = field(default=10.0, metadata={"unit": "s", "doc": "fusion mode: after the NARX class changes "
                                                    "the PASCKF's share ramps from 0 back to its table value over "
-                                                   "this time (the filter's Q has just changed; it lags the road)",
+                                                   "this time (one class window: the class and then the filter's Q lag the road)",
                                                    "min": 0.0})
     blend_hz: float = field(default=0.1, metadata={"unit": "Hz", "doc": "fusion mode: the PASCKF's share w is "
                                                    "applied to HP(pasckf - narx) at this corner (2nd order), so a "

@@ -230,11 +230,13 @@ NOTES = """\
   only the in-band difference), with w the variance-minimising share calibrated per class, speed and
   sensor noise (tools/calibrate_fusion.py -> roadstream/models/fusion_v2.json: w 0 at 20 km/h, rising
   with speed to 0.4-0.9 at 50-70 km/h; on C at 36 km/h 0.9 with paper sensors, 0.5 with realistic
-  ones), ramped in over 5 s after the warm-up and after every class change (the PASCKF's Q has just
-  changed). It is better than either estimator alone where both are good (P1, P3-50, P3-70, P6-P1) and
-  within 0.004 of the NARX elsewhere, except P5 (0.971 against 0.975): the PASCKF's road model (an
-  Ornstein-Uhlenbeck ISO road) does not fit the measured profile, and the calibration, on simulated
-  roads, cannot know it. Its segment IRI is the best causal figure (median 3.7 %, NARX 5.0 %).
+  ones), ramped in over 10 s (one class window) after the warm-up and after every class change (the
+  class, then the PASCKF's Q, lag the road; with 5 s the P2/P4 classes right after a change lost up to
+  0.04). It is better than either estimator alone where both are good (P1, P3-50, P3-70, P6-P1) and
+  within 0.002 of the NARX elsewhere (P5: 0.973 against 0.975; the PASCKF's Ornstein-Uhlenbeck road
+  model does not fit the measured profile, and the calibration, on simulated roads, cannot know it).
+  Its segment IRI beats the NARX's (median 3.8 % against 5.1 %); the PASCKF's own road gives 0.8 %
+  where the vehicle file is right (18 % on P4, where it is not), so the graphs read IRI from it.
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
   equal (the NARX's class is right).

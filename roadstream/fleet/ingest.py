@@ -145,7 +145,7 @@ class FleetParams:
     converge_timeout_s: float = 10.0
     fusion_model: Path | None = None
     blend_hz: float = 0.1  # arbiter fusion: w applies to HP(pasckf - narx) at this corner (plugins/arbiter.py)
-    settle_s: float = 5.0  # arbiter fusion: the PASCKF's share ramps in over this after warm-up / class change
+    settle_s: float = 10.0  # arbiter fusion: the PASCKF share ramps in over this after warm-up / class change
     vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
     block: int = 64  # SCKF lanes per block
     max_rows: int = 128  # a longer step is split into sub-steps of this many rows (same result)
