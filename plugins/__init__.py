@@ -20,6 +20,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "narx": "plugins.narx:Narx",
     "pasckf": "plugins.pasckf:Pasckf",
     "sckf": "plugins.pasckf:Sckf",
+    "smoother": "plugins.smoother:Smoother",
     "arbiter": "plugins.arbiter:Arbiter",
     "segments": "plugins.segments:SegmentAnalysis",
     "truth_standin": "roadstream.fleet.standin:TruthStandin",  # the truth plus an emulated error (fleet tests)

@@ -19,8 +19,28 @@ from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, SckfState
 from ._delay import delay_merge, flush_held
 
 
+def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch) -> tuple[np.ndarray, np.ndarray | None]:
+    """The two accelerations (N, 2), high-passed by ``sos`` (None: as they are), and the filter state.
+
+    The filter starts from rest: the first sample is signal, not offset (starting in its steady
+    state would subtract it for seconds and integrate into metres). NaN stays NaN (the filter
+    skips what was not measured) and enters the high-pass as 0.
+    """
+    z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
+    if sos is None:
+        return z, zi
+    if zi is None:
+        zi = np.zeros((sos.shape[0], 2, 2))
+    bad = ~np.isfinite(z)
+    zf, zi = sosfilt(sos, np.where(bad, 0.0, z), axis=0, zi=zi)
+    zf[bad] = np.nan
+    return zf, zi
+
+
 @dataclass(frozen=True)
-class FilterParams:
+class SensorFilterParams:
+    """The fields the SCKF-based stages share (pasckf, sckf, smoother)."""
+
     sigma_acc: float = field(default=0.03, metadata={"unit": "m/s^2", "doc": "accelerometer noise sigma: "
                                                      "R = sigma^2 I (paper sensors 0.001, realistic 0.03)",
                                                      "min": 1e-6})
@@ -29,20 +49,24 @@ class FilterParams:
                                                         "choices": ["narx", "fixed"]})
     road_class: str = field(default="C", metadata={"doc": "the class of Q when class_source is 'fixed' (and the "
                                                    "nominal class gamma = 1)", "choices": list("ABCDEFGH")})
-    bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
-                                                    "of the inputs at highpass_hz), 'states' (two random-walk bias "
-                                                    "states in the filter) or 'none'",
-                                                    "choices": ["highpass", "states", "none"]})
     highpass_hz: float = field(default=0.02, metadata={"unit": "Hz", "doc": "input high-pass corner", "min": 1e-4,
                                                        "max": 5.0})
     measurement_delay: int = field(default=1, metadata={"unit": "samples", "doc": "the sensors' anti-alias delay: "
                                                         "sample k+1 is paired with the state at k", "min": 0,
                                                         "max": 10})
+    max_gap_s: float = field(default=1.0, metadata={"unit": "s", "doc": "longer gaps re-initialise the filter",
+                                                    "min": 0.02})
+
+
+@dataclass(frozen=True)
+class FilterParams(SensorFilterParams):
+    bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
+                                                    "of the inputs at highpass_hz), 'states' (two random-walk bias "
+                                                    "states in the filter) or 'none'",
+                                                    "choices": ["highpass", "states", "none"]})
     lag: int = field(default=0, metadata={"unit": "samples", "doc": "fixed-lag smoothing: the estimate of each "
                                           "sample uses this many later samples (0 = causal filter)", "min": 0,
                                           "max": 50})
-    max_gap_s: float = field(default=1.0, metadata={"unit": "s", "doc": "longer gaps re-initialise the filter",
-                                                    "min": 0.02})
     elevation: str = field(default="integrated", metadata={"doc": "the elevation output: 'integrated' (the "
                                                            "filter's zr plus the high-passed difference between "
                                                            "the integral of its wheel velocity and its wheel "
@@ -136,17 +160,8 @@ class Pasckf(Stage):
         return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el)
 
     def _inputs(self, batch: Batch) -> np.ndarray:
-        z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
-        if self.sos is None:
-            return z
-        if self.hp_zi is None:
-            # from rest: the first sample is signal, not offset (starting in its steady state would
-            # subtract it for seconds and integrate into metres)
-            self.hp_zi = np.zeros((self.sos.shape[0], 2, 2))
-        bad = ~np.isfinite(z)
-        zf, self.hp_zi = sosfilt(self.sos, np.where(bad, 0.0, z), axis=0, zi=self.hp_zi)
-        zf[bad] = np.nan  # the filter still skips what was not measured
-        return zf
+        z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
+        return z
 
     def _process_batch(self, batch: Batch) -> Batch | None:
         if len(batch) == 0:

@@ -1,0 +1,160 @@
+"""Smoother stage: the square-root cubature RTS smoother over a sliding window, for reprocessing recordings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.signal import butter
+
+from roadstream.core.batch import Batch
+from roadstream.core.stage import Stage
+from roadstream.kernels.road_model import class_gq
+from roadstream.kernels.sckf import SckfParams, SckfState, sckf_init
+from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
+from roadstream.kernels.smoother import srcks_smooth
+
+from .pasckf import SensorFilterParams, highpass_inputs
+
+NEW = ("smoother_elevation", "smoother_sigma")
+_Z = ("_smoother_zs", "_smoother_zu")  # the high-passed accelerations of rows waiting for their pairing
+
+
+@dataclass(frozen=True)
+class SmootherParams(SensorFilterParams):
+    lag_s: float = field(default=20.0, metadata={"unit": "s", "doc": "every estimate uses at least this much "
+                                                 "later data (the smoother's time constant is ~8 s); the output "
+                                                 "is this much behind the input", "min": 0.1, "max": 600.0})
+    block_s: float = field(default=20.0, metadata={"unit": "s", "doc": "rows emitted per backward pass (each "
+                                                   "sample is smoothed (lag + block) / block times)",
+                                                   "min": 0.1, "max": 600.0})
+    bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
+                                                    "of the inputs at highpass_hz) or 'none'",
+                                                    "choices": ["highpass", "none"]})
+
+
+def _without(b: Batch, names: tuple[str, ...]) -> Batch:
+    return b.select([c for c in b.columns if c not in names])
+
+
+@dataclass(frozen=True)
+class SmootherStageState:
+    sckf: SckfState
+    hp_zi: np.ndarray | None
+    tail: Batch | None  # the last measurement_delay input rows (not yet paired with their measurement)
+    pending: Batch | None  # filtered rows not yet emitted
+    trace: SckfTrace | None  # their forward-pass posteriors
+
+
+class Smoother(Stage):
+    """Square-root cubature RTS smoother (offline quality) over a sliding window: output lags the input by lag_s.
+
+    Input ``in`` (``road_estimate``) with ``acc_sprung``, ``acc_unsprung``, ``speed`` (and
+    ``narx_gq`` when ``class_source`` is 'narx'). Output: the same rows, ``lag_s`` later,
+    with ``smoother_elevation`` (m) and ``smoother_sigma`` (m) (topic ``/estimate/smoother``).
+
+    The forward pass is the compiled SCKF with its traced posteriors
+    (:func:`roadstream.kernels.sckf_numba.sckf_run_traced`); every ``block_s`` of rows, the
+    backward pass (:func:`roadstream.kernels.smoother.srcks_smooth`) runs over the oldest
+    ``lag_s + block_s`` rows, from the filtered posterior at the newest of them, and the oldest
+    ``block_s`` rows leave. The windows are counted in samples, so the output does not depend
+    on how the input was batched (chunked == one pass, bit for bit); at end of stream the
+    rest is smoothed over what there is. With lag_s = 20 s the in-band R^2 is within ~0.001 of
+    the whole-record smoother (tests/stages/test_smoother_stage.py), since the smoother's time
+    constant is ~8 s (docs/RESULTS.md). Memory: (lag + block) of traced posteriors.
+    """
+
+    Params = SmootherParams
+    inputs = {"in": "road_estimate"}
+    outputs = {"out": "road_estimate"}
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.scenarios import get_scenario, simulate
+
+        d = simulate(get_scenario("P2"), seed=5, duration_s=4.0)
+        n = d.t_ns.size
+        return {"in": Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
+                                     "acc_unsprung": d.suspension["acc_unsprung"], "speed": d.truth["speed"],
+                                     "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"lag_s": 0.5, "block_s": 0.3}  # the 4 s example then exercises several backward passes
+
+    def _init(self, state: SmootherStageState | None) -> None:
+        p = self.params
+        vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
+        kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
+                                  estimate_bias=False, max_gap_s=p.max_gap_s)
+        if vehicle is not None:
+            kw["vehicle"] = vehicle
+        self.kp = SckfParams(**kw)
+        self.L = max(1, int(round(p.lag_s * 100)))
+        self.B = max(1, int(round(p.block_s * 100)))
+        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+        if state is None:
+            self.sckf, self.hp_zi, self.tail, self.pending, self.trace = sckf_init(self.kp), None, None, None, None
+        else:
+            self.sckf, self.hp_zi = state.sckf, None if state.hp_zi is None else state.hp_zi.copy()
+            self.tail, self.pending, self.trace = state.tail, state.pending, state.trace
+
+    def _snapshot(self) -> SmootherStageState:
+        return SmootherStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.tail,
+                                  self.pending, self.trace)
+
+    def _z(self, batch: Batch) -> np.ndarray:
+        z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
+        return z
+
+    def _gq(self, rows: Batch) -> np.ndarray:
+        if self.params.class_source == "narx" and "narx_gq" in rows:
+            g = np.asarray(rows["narx_gq"], float)
+            return np.where(np.isfinite(g) & (g > 0), g, self.kp.gq_nominal)
+        return np.full(len(rows), self.kp.gq_nominal)
+
+    def _forward(self, rows: Batch, z: np.ndarray) -> None:
+        """Filter ``rows`` (state times) with their paired measurements ``z``; append to pending."""
+        if len(rows) == 0:
+            return
+        v = np.asarray(rows["speed"], float)
+        self.sckf, _, tr = sckf_run_traced(self.sckf, rows.t_ns, z, v, self.kp, self._gq(rows))
+        self.pending = rows if self.pending is None else Batch.concat([self.pending, rows])
+        self.trace = tr if self.trace is None else SckfTrace.concat([self.trace, tr])
+
+    def _emit(self, final: bool) -> Batch | None:
+        out = []
+        while self.pending is not None and len(self.pending) and (final or len(self.pending) >= self.L + self.B):
+            n = len(self.pending) if final else self.L + self.B
+            k = n if final else self.B
+            part = SckfTrace(**{f: getattr(self.trace, f)[:n] for f in SckfTrace.__dataclass_fields__})
+            sm = srcks_smooth(part, self.kp)
+            out.append(self.pending.slice(0, k).with_columns(smoother_elevation=sm.x[:k, 4],
+                                                             smoother_sigma=sm.sigma_zr[:k]))
+            rest = len(self.pending) - k
+            self.pending = self.pending.slice(k, k + rest) if rest else None
+            self.trace = SckfTrace(**{f: getattr(self.trace, f)[k:] for f in SckfTrace.__dataclass_fields__}) \
+                if rest else None
+        return Batch.concat(out) if out else None
+
+    def _process_batch(self, batch: Batch) -> Batch | None:
+        if len(batch) == 0:
+            return None
+        z = self._z(batch)
+        rows = batch.with_columns(**{_Z[0]: z[:, 0], _Z[1]: z[:, 1]})
+        if self.tail is not None and len(self.tail):
+            rows = Batch.concat([self.tail, rows.select(self.tail.columns)])
+        d = self.params.measurement_delay
+        n = max(0, len(rows) - d)
+        zz = np.stack([rows[_Z[0]], rows[_Z[1]]], axis=1)
+        self.tail = rows.slice(n, len(rows))
+        self._forward(_without(rows.slice(0, n), _Z), zz[d:d + n])
+        return self._emit(final=False)
+
+    def _flush(self) -> dict[str, Batch]:
+        if self.tail is not None and len(self.tail):  # no measurement will come for them: predict only
+            self._forward(_without(self.tail, _Z), np.full((len(self.tail), 2), np.nan))
+        self.tail = None
+        out = self._emit(final=True)
+        return {} if out is None else {"out": out}
