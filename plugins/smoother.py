@@ -29,9 +29,12 @@ class SmootherParams(SensorFilterParams):
     block_s: float = field(default=20.0, metadata={"unit": "s", "doc": "rows emitted per backward pass (each "
                                                    "sample is smoothed (lag + block) / block times)",
                                                    "min": 0.1, "max": 600.0})
-    bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
-                                                    "of the inputs at highpass_hz) or 'none'",
-                                                    "choices": ["highpass", "none"]})
+    bias: str = field(default="states", metadata={"doc": "sensor-bias handling: 'states' (two random-walk bias "
+                                                  "states, smoothed with the rest: the best in-band R^2 with and "
+                                                  "without a 0.02 m/s^2 bias, e.g. P2 0.9915 against 0.9874 for "
+                                                  "'highpass'), 'highpass' (2nd-order high-pass of the inputs at "
+                                                  "highpass_hz) or 'none'",
+                                                    "choices": ["highpass", "states", "none"]})
 
 
 def _without(b: Batch, names: tuple[str, ...]) -> Batch:
@@ -87,7 +90,7 @@ class Smoother(Stage):
         p = self.params
         vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
         kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
-                                  estimate_bias=False, max_gap_s=p.max_gap_s)
+                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
         if vehicle is not None:
             kw["vehicle"] = vehicle
         self.kp = SckfParams(**kw)

@@ -95,7 +95,13 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
         d = int(m.delay_samples)
         est["bp"] = np.concatenate([y[d:], np.full(d, np.nan)])
     if "smoother" in which:
-        est["smoother"] = smooth(drive, measurement_delay=delay)
+        # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, input high-pass)
+        from plugins.smoother import Smoother
+
+        if nb is None:
+            nb = _run(Narx(context=ctx), b)
+        sm = Smoother({"sigma_acc": sigma, "measurement_delay": delay}, context=vctx)
+        est["smoother"] = _run(sm, nb)["smoother_elevation"]
     return EstimatorRun(est, share)
 
 

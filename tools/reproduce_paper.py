@@ -237,6 +237,12 @@ NOTES = """\
   model does not fit the measured profile, and the calibration, on simulated roads, cannot know it).
   Its segment IRI beats the NARX's (median 3.8 % against 5.1 %); the PASCKF's own road gives 0.8 %
   where the vehicle file is right (18 % on P4, where it is not), so the graphs read IRI from it.
+- **The offline smoother** is the shipped `smoother` stage with its defaults (a 20 s sliding window of
+  the square-root cubature RTS smoother, Q per sample from the NARX class, two bias states): >= 0.99
+  on every case but P4, whose car is not the one in the vehicle file (+20 % sprung mass, -10 % tyre
+  stiffness: a model error no smoothing removes), and P5's per-class figure (the measured profile).
+  Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2 0.9915
+  against 0.9874).
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
   equal (the NARX's class is right).
