@@ -8,10 +8,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter, sosfilt, sosfilt_zi
+from scipy.signal import butter, sosfilt_zi
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
+from roadstream.kernels.sos import sosfilt_fast
 from roadstream.kernels.arbiter import (
     FUSED, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run,
 )
@@ -159,7 +160,7 @@ class Arbiter(Stage):
             d, ok, zn_part, sl = d[i0:], ok[i0:], zn[i0:], slice(i0, None)
         else:
             zn_part, sl = zn, slice(None)
-        hp, self.zi_blend = sosfilt(self.sos_blend, d, zi=self.zi_blend)
+        hp, self.zi_blend = sosfilt_fast(self.sos_blend, d, self.zi_blend)
         out[sl] = np.where(ok, zn_part + hp, np.nan)
         return out
 
@@ -169,11 +170,15 @@ class Arbiter(Stage):
             return None
         zp_raw = batch["pasckf_elevation"]
         okp = np.isfinite(zp_raw)
-        if self.zi is None and okp.any():
+        if self.fusion is not None:  # fusion blends HP(pasckf - narx) instead (_aligned): no 0.05 Hz pass
+            zp = zp_raw
+        elif self.zi is None and okp.any():
             # start in the steady state of the first value: the filter's absolute level (unobservable,
             # metres off) must not ring through the high-pass
             self.zi = sosfilt_zi(self.sos) * zp_raw[np.flatnonzero(okp)[0]]
-        if self.zi is None:
+        if self.fusion is not None:
+            pass
+        elif self.zi is None:
             zp = np.full(n, np.nan)
         else:
             held = np.where(okp, zp_raw, np.nan)
@@ -181,7 +186,7 @@ class Arbiter(Stage):
             np.maximum.accumulate(idx, out=idx)
             held = np.where(okp, zp_raw, held[idx])  # hold the last valid value through NaNs
             held = np.where(np.isfinite(held), held, zp_raw[np.flatnonzero(okp)[0]] if okp.any() else 0.0)
-            zp, self.zi = sosfilt(self.sos, held, zi=self.zi)
+            zp, self.zi = sosfilt_fast(self.sos, held, self.zi)
             zp = np.where(okp, zp, np.nan)
         zn = batch["narx_elevation"]
         sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)

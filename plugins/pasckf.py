@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter, sosfilt
+from scipy.signal import butter
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
@@ -15,6 +15,7 @@ from roadstream.kernels.elevation import ElevationState, elevation_init, integra
 from roadstream.kernels.pasckf import PasckfParams, pasckf_init, pasckf_run
 from roadstream.kernels.road_model import class_gq
 from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, SckfState
+from roadstream.kernels.sos import sosfilt_fast
 
 from ._delay import delay_merge, flush_held
 
@@ -32,7 +33,7 @@ def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch)
     if zi is None:
         zi = np.zeros((sos.shape[0], 2, 2))
     bad = ~np.isfinite(z)
-    zf, zi = sosfilt(sos, np.where(bad, 0.0, z), axis=0, zi=zi)
+    zf, zi = sosfilt_fast(sos, np.where(bad, 0.0, z), zi)
     zf[bad] = np.nan
     return zf, zi
 

@@ -26,7 +26,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.signal import butter, sosfilt
+from scipy.signal import butter
+
+from roadstream.kernels.sos import sosfilt_fast
 
 __all__ = ["ElevationState", "elevation_init", "integrated_elevation"]
 
@@ -85,5 +87,5 @@ def integrated_elevation(state: ElevationState, t_ns: np.ndarray, x: np.ndarray,
             zi = np.zeros_like(zi)
         cs[a:b] = np.cumsum(np.concatenate([[d0], step[a:b]]))[1:]
         d0 = float(cs[b - 1])
-        hp[a:b], zi = sosfilt(sos, cs[a:b], zi=zi)
+        hp[a:b], zi = sosfilt_fast(sos, cs[a:b], zi)
     return ElevationState((int(t[-1]), float(vu[-1]), float(zu[-1]), float(cs[-1])), zi), x[:, 4] + hp
