@@ -41,7 +41,6 @@ import math
 import os
 import platform
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -53,6 +52,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from roadstream.io.zenoh_session import free_loopback_port as _free_port
 
 __all__ = ["main", "CASES", "run_cases", "CaseResult"]
 
@@ -130,10 +130,6 @@ def _pct(x: Sequence[float] | np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else math.nan
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _drive(duration_s: float, seed: int = 1) -> Any:

@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import yaml
+from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def write_live_graph(directory: Path, duration_s: float, mcap: Path, zenoh: bool = False) -> Path:

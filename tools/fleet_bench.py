@@ -19,12 +19,13 @@ import argparse
 import json
 import math
 import os
-import socket
 import sys
 import tempfile
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 NEEDED = 100.0  # segments/s: 1000 vehicles x 1 segment / 10 s
 
@@ -53,10 +54,6 @@ def messages(n: int, vehicles: int = 1000, roads: int = 100, seed: int = 0) -> l
     return out
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def main() -> int:

@@ -28,20 +28,17 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import socket
 import sys
 import threading
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from roadstream.io.zenoh_session import free_loopback_port as free_port
+
 ROWS = 10  # rows per frame: 100 ms of 100 Hz
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _pin(cpu: int) -> None:

@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from roadstream.io.zenoh_session import free_loopback_port as _free_port
 
 __all__ = [
     "DEFAULT_REFERENCE_M",
@@ -254,12 +255,6 @@ def calibrate_on_survey(store: Any, route: str, road_seed: int, reference_m: tup
     return frozenset(used), store.calibrate(min_passes=min_passes)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road_seed: int = DEFAULT_ROAD_SEED,

@@ -21,7 +21,8 @@ from typing import Any
 from roadstream.core.errors import ConfigError, RoadstreamError
 from roadstream.core.graph import ZenohSettings
 
-__all__ = ["make_config", "open_session", "SharedSession", "StatusPublisher", "vehicle_key", "KEY_PREFIX"]
+__all__ = ["make_config", "open_session", "SharedSession", "StatusPublisher", "vehicle_key", "KEY_PREFIX",
+           "free_loopback_port"]
 
 log = logging.getLogger("roadstream.zenoh")
 
@@ -35,6 +36,15 @@ _TLS_KEYS = {
     "connect_private_key": "transport/link/tls/connect_private_key",
     "enable_mtls": "transport/link/tls/enable_mtls",
 }
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (for a loopback endpoint in a test, a demo or a benchmark)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def vehicle_key(vehicle_id: str, topic: str) -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import textwrap
 from pathlib import Path
 from typing import Any
@@ -11,6 +10,7 @@ import pytest
 import yaml
 
 from roadstream.core.graph import GraphPlan, compile_graph, parse_graph
+from roadstream.io.zenoh_session import free_loopback_port as free_port  # noqa: F401 - re-exported
 
 REPO = Path(__file__).resolve().parents[2]
 VEHICLE_YAML = REPO / "config" / "vehicle.yaml"
@@ -40,12 +40,6 @@ def write_graph(path: Path, data: dict[str, Any] | str) -> Path:
     return path
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @pytest.fixture

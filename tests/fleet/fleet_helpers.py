@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import contextlib
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from roadstream.fleet.batch_replay import segments_from_mcap
+from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def segment(lat: float, lon: float, iri: float = 3.0, sigma: float | None = 0.1, cls: str = "B",

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -37,16 +36,11 @@ from roadstream.io.zenoh_codec import (
 zenoh = pytest.importorskip("zenoh")
 
 from roadstream.io.zenoh_session import SharedSession, open_session
+from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def wait_for(cond, timeout: float = 10.0, what: str = "condition") -> None:

@@ -31,18 +31,13 @@ zenoh = pytest.importorskip("zenoh")
 from plugins.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
 from roadstream.io.zenoh_codec import encode_frame
 from roadstream.io.zenoh_session import SharedSession, open_session
+from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "config"
 DURATION_S = 12.0  # one full 100 m segment and a short one at 10 m/s
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def load(name: str) -> dict[str, Any]:
