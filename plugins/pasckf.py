@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -36,6 +35,32 @@ def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch)
     zf, zi = sosfilt_fast(sos, np.where(bad, 0.0, z), zi)
     zf[bad] = np.nan
     return zf, zi
+
+
+def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
+    """The SckfParams of an SCKF-based stage: its SensorFilterParams, ``bias``, and the graph's vehicle."""
+    p = stage.params
+    kwargs: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
+                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s, **extra)
+    if stage.context.vehicle_params_path is not None:
+        kwargs["vehicle"] = stage.context.vehicle_params()
+    return SckfParams(**kwargs)
+
+
+def input_highpass(p: Any) -> np.ndarray | None:
+    """The input high-pass of ``bias: highpass`` (2nd order at highpass_hz, 100 Hz), else None."""
+    return butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+
+
+def filter_example_input() -> Mapping[str, Batch]:
+    """4 s of the P2 drive with a NARX class column: the example input of the SCKF-based stages."""
+    from roadstream.scenarios import get_scenario, simulate
+
+    d = simulate(get_scenario("P2"), seed=5, duration_s=4.0)
+    n = d.t_ns.size
+    return {"in": Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
+                                 "acc_unsprung": d.suspension["acc_unsprung"], "speed": d.truth["speed"],
+                                 "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
 
 
 @dataclass(frozen=True)
@@ -122,13 +147,7 @@ class Pasckf(Stage):
 
     @classmethod
     def example_input(cls) -> Mapping[str, Batch]:
-        from roadstream.scenarios import get_scenario, simulate
-
-        d = simulate(get_scenario("P2"), seed=5, duration_s=4.0)
-        n = d.t_ns.size
-        return {"in": Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
-                                     "acc_unsprung": d.suspension["acc_unsprung"], "speed": d.truth["speed"],
-                                     "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
+        return filter_example_input()
 
     def _new_names(self) -> tuple[str, ...]:
         base = (f"{self.prefix}_elevation", f"{self.prefix}_sigma", f"{self.prefix}_sigma_acc")
@@ -136,20 +155,10 @@ class Pasckf(Stage):
 
     def _init(self, state: FilterStageState | None) -> None:
         p = self.params
-        vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
-        kwargs: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
-                                      estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
-        if vehicle is not None:
-            kwargs["vehicle"] = vehicle
-        if "lag" in {f.name for f in dataclasses.fields(SckfParams)}:
-            kwargs["lag"] = p.lag
-        elif p.lag:
-            raise ValueError(f"stage {self.stage_id!r}: param 'lag' = {p.lag}: this kernel build has no fixed-lag "
-                             "support")
-        self.kp = PasckfParams(sckf=SckfParams(**kwargs))
+        self.kp = PasckfParams(sckf=sckf_params(self, lag=p.lag))
         self.delay = p.measurement_delay + p.lag
         self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
-        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+        self.sos = input_highpass(p)
         if state is None:
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
             self.el = elevation_init(p.elevation_hp_hz)

@@ -6,16 +6,14 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.kernels.road_model import class_gq
-from roadstream.kernels.sckf import SckfParams, SckfState, sckf_init
+from roadstream.kernels.sckf import SckfState, sckf_init
 from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth
 
-from .pasckf import SensorFilterParams, highpass_inputs
+from .pasckf import SensorFilterParams, filter_example_input, highpass_inputs, input_highpass, sckf_params
 
 NEW = ("smoother_elevation", "smoother_sigma")
 _Z = ("_smoother_zs", "_smoother_zu")  # the high-passed accelerations of rows waiting for their pairing
@@ -74,13 +72,7 @@ class Smoother(Stage):
 
     @classmethod
     def example_input(cls) -> Mapping[str, Batch]:
-        from roadstream.scenarios import get_scenario, simulate
-
-        d = simulate(get_scenario("P2"), seed=5, duration_s=4.0)
-        n = d.t_ns.size
-        return {"in": Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
-                                     "acc_unsprung": d.suspension["acc_unsprung"], "speed": d.truth["speed"],
-                                     "gap": np.zeros(n), "narx_gq": np.full(n, 64e-6)})}
+        return filter_example_input()
 
     @classmethod
     def example_params(cls) -> Mapping[str, Any]:
@@ -88,15 +80,10 @@ class Smoother(Stage):
 
     def _init(self, state: SmootherStageState | None) -> None:
         p = self.params
-        vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
-        kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
-                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
-        if vehicle is not None:
-            kw["vehicle"] = vehicle
-        self.kp = SckfParams(**kw)
+        self.kp = sckf_params(self)
         self.L = max(1, int(round(p.lag_s * 100)))
         self.B = max(1, int(round(p.block_s * 100)))
-        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+        self.sos = input_highpass(p)
         if state is None:
             self.sckf, self.hp_zi, self.tail, self.pending, self.trace = sckf_init(self.kp), None, None, None, None
         else:

@@ -72,7 +72,7 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
     vctx = vehicle_ctx()
     # the twin protocol has no anti-alias filter: no measurement delay to pair (EVALUATION.md section 2)
     delay = 0 if drive.scenario.twin else 1
-    need_narx = {"narx", "pasckf", "narx_pasckf", "fusion"} & set(which)
+    need_narx = {"narx", "pasckf", "narx_pasckf", "fusion", "smoother"} & set(which)
     nb = _run(Narx(context=ctx), b) if need_narx else None
     if "narx" in which and nb is not None:
         est["narx"] = nb["narx_elevation"]
@@ -95,11 +95,9 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
         d = int(m.delay_samples)
         est["bp"] = np.concatenate([y[d:], np.full(d, np.nan)])
     if "smoother" in which:
-        # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, input high-pass)
+        # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, two bias states)
         from plugins.smoother import Smoother
 
-        if nb is None:
-            nb = _run(Narx(context=ctx), b)
         sm = Smoother({"sigma_acc": sigma, "measurement_delay": delay}, context=vctx)
         est["smoother"] = _run(sm, nb)["smoother_elevation"]
     return EstimatorRun(est, share)
