@@ -69,6 +69,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+from .calibration import VehicleCalibration
+
 __all__ = [
     "CLASS_LETTERS",
     "Aggregator",
@@ -312,8 +314,7 @@ class Aggregator:
         self._grid: dict[tuple[int, int], list[str]] = {}
         self._seen: set[tuple[str, str]] = set()
         self.counts = {"fused": 0, "duplicate": 0, "rejected": 0, "created": 0}
-        self.calibration: dict[str, float] = {}  # vehicle -> IRI factor (roadstream.fleet.calibration)
-        self.calibration_spread: dict[str, float] = {}  # vehicle -> relative error measured on the reference
+        self.calibration: dict[str, VehicleCalibration] = {}  # vehicle -> its IRI factor and spread
         self._dlat = self.params.match_radius_m / (EARTH_RADIUS_M * math.pi / 180.0)
 
     # ---- spatial hash -------------------------------------------------------------------
@@ -411,12 +412,12 @@ class Aggregator:
     def _fuse(self, cell: MapCell, raw: RawPass) -> tuple[float, float]:
         """Add one pass to its map segment's sums, calibrated; returns (weight, factor applied)."""
         p = self.params
-        s = self.calibration.get(raw.vehicle, 1.0)
+        cal = self.calibration.get(raw.vehicle)
+        s = cal.factor if cal is not None else 1.0
         x = s * raw.iri
         sigma = s * raw.iri_sigma if raw.iri_sigma is not None else None
-        spread = self.calibration_spread.get(raw.vehicle)
-        if spread is not None and sigma is not None:  # the car's error measured against the survey
-            sigma = math.hypot(sigma, spread * x)
+        if cal is not None and math.isfinite(cal.spread) and sigma is not None:  # its error against the survey
+            sigma = math.hypot(sigma, cal.spread * x)
         w = self.weight(x, sigma)
         cell.passes += 1
         cell.sw += w

@@ -344,7 +344,7 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
                               "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
                               else "truth_standin (STAND-IN)",
               "route": route, "road_seed": road_seed, "endpoint": endpoint,
-              "wall_s": round(time.monotonic() - t0, 2), "estimate_stage": "narx -> pasckf -> arbiter" if estimator == "chain" else "truth_standin (STAND-IN)"}
+              "wall_s": round(time.monotonic() - t0, 2)}
     store.close()
     (out / "summary.json").write_text(json.dumps(result, indent=2, default=str))
     for name, ev in (("uncalibrated", uncalibrated), ("calibrated" if reference_m else "", result["evaluation"])):

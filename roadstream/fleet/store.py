@@ -125,9 +125,7 @@ class MapStore:
             n += 1
         agg.counts["fused"] = n
         agg.counts["created"] = len(agg.cells)
-        rows = self._db.execute("SELECT vehicle, factor, spread FROM calibration").fetchall()
-        agg.calibration = {v: f for v, f, _ in rows}
-        agg.calibration_spread = {v: sp for v, _, sp in rows if sp is not None and sp == sp}
+        agg.calibration = self.calibration()
 
     def _migrate_from_1(self) -> None:
         """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0, factor."""
@@ -252,10 +250,8 @@ class MapStore:
         with self._lock:
             raw = _raw if _raw is not None else self.raw_passes()
             agg = self.aggregator
-            old_factors, old_cells = dict(agg.calibration), {k: _copy_cell(c) for k, c in agg.cells.items()}
-            old_spread = dict(agg.calibration_spread)
-            agg.calibration = {c.vehicle: float(c.factor) for c in cals}
-            agg.calibration_spread = {c.vehicle: float(c.spread) for c in cals if math.isfinite(c.spread)}
+            old_cal, old_cells = dict(agg.calibration), {k: _copy_cell(c) for k, c in agg.cells.items()}
+            agg.calibration = {c.vehicle: c for c in cals}
             try:
                 applied = agg.rebuild(raw)
                 self._db.execute("BEGIN")
@@ -274,7 +270,7 @@ class MapStore:
                     self._db.execute("ROLLBACK")
                     raise
             except BaseException:
-                agg.calibration, agg.cells, agg.calibration_spread = old_factors, old_cells, old_spread
+                agg.calibration, agg.cells = old_cal, old_cells
                 raise
 
     def stats(self) -> dict[str, Any]:

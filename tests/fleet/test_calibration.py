@@ -79,7 +79,7 @@ def test_a_bad_pass_does_not_move_the_factor_and_too_few_passes_give_none():
 
 def test_the_fusion_applies_the_factor_to_iri_sigma_and_class():
     agg = Aggregator()
-    agg.calibration = {"car2": 1.25}
+    agg.calibration = {"car2": VehicleCalibration("car2", 1.25, method="manual")}
     seg = segment(48.0, 11.0, iri=2.0, sigma=0.1, cls="B", gq_n0=1.0e-4)
     agg.ingest("car2", 1, seg)
     cell = next(iter(agg.cells.values()))
