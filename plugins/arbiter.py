@@ -14,7 +14,7 @@ from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.kernels.sos import sosfilt_fast
 from roadstream.kernels.arbiter import (
-    FUSED, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run,
+    FUSED, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run, settle_ramp,
 )
 
 # contract source codes (roadstream.io.contract.SOURCE_NAMES): 0 narx, 1 pasckf, 2 fused, 3 none
@@ -124,21 +124,13 @@ class Arbiter(Stage):
                                  self.class_since_ns)
 
     def _settled(self, t_ns: np.ndarray, ci: np.ndarray) -> np.ndarray:
-        """0 -> 1 over settle_s after each change of the NARX class and after the warm-up."""
-        n = ci.size
-        prev = np.concatenate([[self.last_class], ci[:-1]])
-        change = ci != prev
-        idx = np.where(change, np.arange(n), -1)
-        np.maximum.accumulate(idx, out=idx)
-        since = np.where(idx >= 0, t_ns[np.maximum(idx, 0)], self.class_since_ns)
-        if n:
-            self.last_class, self.class_since_ns = int(ci[-1]), int(since[-1])
-        # the first ramp starts at the end of the warm-up (the filter is younger than a class change)
-        t0 = self.state.t0_ns if self.state.started else (int(t_ns[0]) if n else 0)
-        since = np.maximum(since, t0 + int(round(self.params.warmup_s * 1e9)))
-        if self.params.settle_s <= 0:
-            return np.ones(n)
-        return np.clip((t_ns - since) * 1e-9 / self.params.settle_s, 0.0, 1.0)
+        """0 -> 1 over settle_s after each change of the NARX class and after the warm-up (settle_ramp)."""
+        t0 = self.state.t0_ns if self.state.started else int(t_ns[0])
+        ramp, cls, since = settle_ramp(t_ns[:, None], ci[:, None], np.array([ci.size]), np.array([self.last_class]),
+                                       np.array([self.class_since_ns]),
+                                       np.array([t0 + int(round(self.params.warmup_s * 1e9))]), self.params.settle_s)
+        self.last_class, self.class_since_ns = int(cls[0]), int(since[0])
+        return ramp[:, 0]
 
     def _aligned(self, t_ns: np.ndarray, zn: np.ndarray, zp: np.ndarray) -> np.ndarray:
         """narx + HP(pasckf - narx): the PASCKF with the NARX's out-of-band content (fusion mode).

@@ -617,22 +617,12 @@ class FleetEstimator:
     # ---- arbiter (fusion) ----------------------------------------------------------------------------
     def _settled(self, slots: np.ndarray, t: np.ndarray, ci: np.ndarray, cnt: np.ndarray,
                  warm_end: np.ndarray) -> np.ndarray:
-        """Per (row, lane): 0 -> 1 over settle_s after the lane's last NARX class change and its warm-up end."""
-        N, A = ci.shape
-        prev = np.vstack([self.arb_cls[slots][None, :], ci[:-1]])
-        change = ci != prev
-        idx = np.where(change, np.arange(N)[:, None], -1)
-        np.maximum.accumulate(idx, axis=0, out=idx)
-        since = np.where(idx >= 0, np.take_along_axis(t, np.maximum(idx, 0), axis=0), self.arb_since[slots][None, :])
-        has = cnt > 0
-        last = np.maximum(cnt - 1, 0)
-        lanes = np.arange(A)
-        self.arb_cls[slots] = np.where(has, ci[last, lanes], self.arb_cls[slots])
-        self.arb_since[slots] = np.where(has, since[last, lanes], self.arb_since[slots])
-        if self.params.settle_s <= 0:
-            return np.ones((N, A))
-        since = np.maximum(since, warm_end[None, :])
-        return np.clip((t - since) * 1e-9 / self.params.settle_s, 0.0, 1.0)
+        """Per (row, lane): the fusion's PASCKF-share ramp (roadstream.kernels.arbiter.settle_ramp)."""
+        from roadstream.kernels.arbiter import settle_ramp
+
+        ramp, self.arb_cls[slots], self.arb_since[slots] = settle_ramp(
+            t, ci, cnt, self.arb_cls[slots], self.arb_since[slots], warm_end, self.params.settle_s)
+        return ramp
 
     def _arbiter(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> FleetOutput:
         from roadstream.kernels.arbiter import FUSED, NARX_INVALID, NARX_UNCONVERGED, NARX_WARMUP, PASCKF

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
+__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
 
 NARX_WARMUP = 0
@@ -212,3 +212,34 @@ class FusionTable:
                 w[m] = np.interp(v[m], self.speeds, self.w[c, kk])
                 s[m] = np.interp(v[m], self.speeds, self.s[c, kk])
         return w, s
+
+
+def settle_ramp(t_ns: np.ndarray, ci: np.ndarray, counts: np.ndarray, last_class: np.ndarray, since_ns: np.ndarray,
+                warm_end_ns: np.ndarray, settle_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fusion's PASCKF-share ramp: 0 -> 1 over ``settle_s`` after each NARX class change and after the warm-up.
+
+    Rows (N) by lanes (A, vehicles): ``t_ns``, ``ci`` (class index) are (N, A), lane a using its first
+    ``counts[a]`` rows; ``last_class``, ``since_ns`` (A,) are the class of each lane's previous row and
+    since when it holds; ``warm_end_ns`` (A,) when each lane's warm-up ends. Returns (ramp (N, A), the new
+    last_class, the new since_ns); a lane without rows keeps its state. Chunked calls equal one pass.
+
+    >>> t = np.arange(4, dtype=np.int64)[:, None] * 1_000_000_000
+    >>> r, c, s = settle_ramp(t, np.array([[2], [2], [3], [3]]), np.array([4]), np.array([2]), np.array([0]),
+    ...                       np.array([0]), 2.0)
+    >>> r[:, 0].tolist(), c.tolist(), s.tolist()
+    ([0.0, 0.5, 0.0, 0.5], [3], [2000000000])
+    """
+    n, a = ci.shape
+    prev = np.vstack([last_class[None, :], ci[:-1]])
+    idx = np.where(ci != prev, np.arange(n)[:, None], -1)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    since = np.where(idx >= 0, np.take_along_axis(t_ns, np.maximum(idx, 0), axis=0), since_ns[None, :])
+    has = counts > 0
+    last = np.maximum(counts - 1, 0)
+    lanes = np.arange(a)
+    new_class = np.where(has, ci[last, lanes], last_class)
+    new_since = np.where(has, since[last, lanes], since_ns)
+    if settle_s <= 0:
+        return np.ones((n, a)), new_class, new_since
+    since = np.maximum(since, warm_end_ns[None, :])
+    return np.clip((t_ns - since) * 1e-9 / settle_s, 0.0, 1.0), new_class, new_since
