@@ -8,7 +8,7 @@ from typing import Any, Mapping
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.io.contract import TOPIC_SCHEMAS, encode
+from roadstream.io.contract import TOPIC_SCHEMAS, encode, encode_packed
 
 
 @dataclass(frozen=True)
@@ -48,9 +48,11 @@ class McapSink(Stage):
     def _process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         assert self.writer is not None
         for port, batch in inputs.items():
-            for topic, t, data in encode(port, batch):
-                self.writer.write_encoded(topic, TOPIC_SCHEMAS[topic], t, data)
-                self.messages += 1
+            packed = encode_packed(port, batch)  # column by column; None: the kinds encoded row by row
+            if packed is not None:
+                self.messages += self.writer.write_packed(packed, TOPIC_SCHEMAS)
+            else:
+                self.messages += self.writer.write_many(encode(port, batch), TOPIC_SCHEMAS)
         return {}
 
     def _snapshot(self) -> int:

@@ -11,8 +11,10 @@ import numpy as np
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.io.inputs import SensorReader, SensorStreams
+from roadstream.io.mcap_fast import nullable_float_column
 
 CLASS_LETTERS = "ABCDEFGH"
+TRUTH_TOPIC = "/truth/road"
 
 
 @dataclass(frozen=True)
@@ -46,8 +48,7 @@ class RecordingSource(Stage):
         self.emitted = 0
         self.reader: SensorReader | None = None
         self._it: Iterator[SensorStreams] | None = None
-        self._truth: dict | None = None
-        self._truth_fh: Any = None
+        self._truth_on = False
         self.issue_counts: dict[str, int] = {}
 
     def _open_reader(self) -> SensorReader:
@@ -55,60 +56,36 @@ class RecordingSource(Stage):
 
         # paced (realtime clock): small chunks, so the clock releases ~10 ms of messages at a time
         chunk = min(self.params.chunk_size, 4) if self.context.live else self.params.chunk_size
-        return open_recording(self.params.path, dbc=self.params.dbc, mapping=self.params.mapping, chunk_size=chunk)
+        side = (TRUTH_TOPIC,) if self.params.truth else ()
+        return open_recording(self.params.path, dbc=self.params.dbc, mapping=self.params.mapping, chunk_size=chunk,
+                              side_topics=side)
 
     def _open(self) -> None:
         self.reader = self._open_reader()
+        from roadstream.io.mcap_source import McapSource
+
+        self._truth_on = isinstance(self.reader, McapSource) and TRUTH_TOPIC in self.reader.side_topics
         self._it = iter(self.reader.chunks())
-        for _ in range(self.skip):  # resume: skip what was already emitted
+        for _ in range(self.skip):  # resume: skip what was already emitted (and its truth)
             next(self._it, None)
+            self._truth_batch()
         self.emitted = self.skip
-        if self.params.truth and str(self.params.path).lower().endswith(".mcap"):
-            self._load_truth()
 
-    def _load_truth(self) -> None:
-        """Open /truth/road for windowed reading (streamed alongside the chunks, never loaded whole)."""
-        from mcap.reader import make_reader
-
-        from roadstream.io.mcap_io import topics_of
-
-        try:
-            if "/truth/road" not in topics_of(self.params.path):
-                return
-            self._truth_fh = open(self.params.path, "rb")
-            self._truth_reader = make_reader(self._truth_fh)
-            self._truth_reader.get_summary()
-        except Exception as exc:  # noqa: BLE001 - a damaged file: the reader reports it; truth is optional
-            self.log.warning("stage %r: no truth read from %s: %s", self.stage_id, self.params.path, exc)
-            return
-        self._truth = {}
-        self._truth_next = 0  # next log_time to read
-
-    def _truth_until(self, horizon: int | None) -> Batch | None:
-        """Truth messages with log_time in [next, horizon] (to the end when horizon is None)."""
-        from roadstream.io.jsoncodec import loads
-
-        if self._truth is None:
+    def _truth_batch(self) -> Batch | None:
+        """/truth/road read alongside the last chunk (the reader decodes it in the same pass)."""
+        if not self._truth_on:
             return None
+        t, rows = self.reader.take_side(TRUTH_TOPIC)
+        if not rows:
+            return None
+        ok = [i for i, r in enumerate(rows) if isinstance(r, dict)]
+        if len(ok) < len(rows):
+            t, rows = t[ok], [rows[i] for i in ok]
         lut = {c: float(i) for i, c in enumerate(CLASS_LETTERS)}
-        t, el, di, gq, ci = [], [], [], [], []
-        try:
-            for _s, _c, m in self._truth_reader.iter_messages(topics=["/truth/road"], starting_at=self._truth_next,
-                                                              ending_at=horizon,
-                                                              log_time_order=True):
-                d = loads(m.data)
-                t.append(m.log_time)
-                el.append(d["elevation"])
-                di.append(d["distance"])
-                gq.append(np.nan if d.get("gq_n0") is None else d["gq_n0"])
-                ci.append(lut.get(str(d.get("road_class")), np.nan))
-        except Exception as exc:  # noqa: BLE001 - damage past this point: keep what was read
-            self.log.warning("stage %r: truth reading stopped: %s", self.stage_id, exc)
-            self._truth = None
-        if t:
-            self._truth_next = int(t[-1]) + 1
-        return Batch(np.asarray(t, np.int64), {"elevation": np.asarray(el, float), "distance": np.asarray(di, float),
-                                              "gq_n0": np.asarray(gq, float), "class_index": np.asarray(ci, float)})
+        return Batch(np.asarray(t, np.int64), {
+            "elevation": nullable_float_column(rows, "elevation"), "distance": nullable_float_column(rows, "distance"),
+            "gq_n0": nullable_float_column(rows, "gq_n0"),
+            "class_index": np.array([lut.get(str(r.get("road_class")), np.nan) for r in rows], float)})
 
     def _poll(self) -> dict[str, Batch] | None:
         assert self._it is not None
@@ -120,15 +97,10 @@ class RecordingSource(Stage):
             key = getattr(k, "value", str(k))
             self.issue_counts[key] = self.issue_counts.get(key, 0) + int(v)
         out = {"suspension": chunk.suspension, "speed": chunk.speed, "gps": chunk.gps}
-        if self._truth is not None and len(chunk.suspension):
-            truth = self._truth_until(int(chunk.suspension.t_ns[-1]))
-            if truth is not None:
-                out["truth"] = truth
+        truth = self._truth_batch()
+        if truth is not None:
+            out["truth"] = truth
         return out
-
-    def _flush(self) -> dict[str, Batch]:
-        truth = self._truth_until(None)
-        return {} if truth is None or len(truth) == 0 else {"truth": truth}
 
     def _snapshot(self) -> int:
         return self.emitted
@@ -136,8 +108,6 @@ class RecordingSource(Stage):
     def _close(self) -> None:
         if self.reader is not None:
             self.reader.close()
-        if self._truth_fh is not None:
-            self._truth_fh.close()
 
 
 @dataclass(frozen=True)

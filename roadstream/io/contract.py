@@ -24,8 +24,9 @@ import numpy as np
 
 from ..core.batch import Batch
 from .jsoncodec import dumps
+from .mcap_fast import Field, Packed, float_field, interleave, json_objects, token_field
 
-__all__ = ["CLASS_LETTERS", "SOURCE_NAMES", "encode", "zenoh_key", "TOPIC_SCHEMAS"]
+__all__ = ["CLASS_LETTERS", "SOURCE_NAMES", "encode", "encode_packed", "zenoh_key", "TOPIC_SCHEMAS"]
 
 CLASS_LETTERS = "ABCDEFGH"
 SOURCE_NAMES = ("narx", "pasckf", "fused", "none")
@@ -158,6 +159,89 @@ def _encode_segments(b: Batch, t: list[int]) -> Iterator[tuple[str, int, bytes]]
         if c.get("event_distance") is not None and math.isfinite(c["event_distance"][i]):
             msg["events"] = [{"distance": c["event_distance"][i], "iri": c["event_iri"][i]}]
         yield "/segments", t[i], _dumps(msg)
+
+
+# -- the same messages, encoded column by column (the MCAP sink's bulk path) -------------------------
+_LETTER_TOKENS = [f'"{c}"'.encode() for c in CLASS_LETTERS] + [b'"?"']
+_SOURCE_TOKENS = [f'"{c}"'.encode() for c in SOURCE_NAMES]
+_BOOL_TOKENS = [b"false", b"true"]
+
+
+def _letters(v: np.ndarray) -> "Field":
+    ok = np.isfinite(v) & (v >= 0) & (v < len(CLASS_LETTERS))
+    return token_field(_LETTER_TOKENS, np.where(ok, np.where(ok, v, 0).astype(np.int64), len(CLASS_LETTERS)))
+
+
+def _nulls(n: int) -> "Field":
+    return token_field([b"null"], np.zeros(n, np.int64))
+
+
+def encode_packed(kind: str, batch: Batch) -> "Packed | None":
+    """What :func:`encode` yields for ``batch``, encoded column by column in one pass (bytes equal,
+    order equal: tests/io/test_contract_packed.py); None for the kinds it does not cover (segments,
+    gps, suspension rows with missing values), which :func:`encode` writes row by row."""
+    n = len(batch)
+    d = batch.data
+    if kind == "estimate":
+        return _packed_estimate(batch)
+    if kind == "truth":
+        fields = [float_field(d["elevation"]), float_field(d["distance"]), _letters(d["class_index"]),
+                  float_field(d["gq_n0"])]
+        return interleave(["/truth/road"], batch.t_ns, [json_objects(["elevation", "distance", "road_class",
+                                                                        "gq_n0"], fields)])
+    if kind == "speed":
+        return interleave(["/vehicle/speed"], batch.t_ns, [json_objects(["speed"], [float_field(d["speed"])])])
+    if kind == "suspension":
+        cols = [c for c in ("acc_sprung", "acc_unsprung", "deflection") if c in d]
+        if not all(np.isfinite(d[c]).all() for c in cols) or not cols or n == 0:
+            return None
+        return interleave(["/vehicle/suspension"], batch.t_ns, [json_objects(cols, [float_field(d[c]) for c in cols])])
+    return None
+
+
+def _packed_estimate(b: Batch) -> "Packed":
+    n = len(b)
+    d = b.data
+    dist = float_field(d["distance"]) if "distance" in d else float_field(np.zeros(n))
+    topics: list[str] = []
+    parts: list[Field] = []
+
+    def add(topic: str, keys: list[str], fields: list[Field]) -> None:
+        topics.append(topic)
+        parts.append(json_objects(keys, fields))
+
+    if "elevation" in d:
+        s = d["source"] if "source" in d else np.full(n, 3.0)
+        ok = np.isfinite(s) & (s >= 0) & (s < 4)
+        src = token_field(_SOURCE_TOKENS, np.where(ok, np.where(ok, s, 0).astype(np.int64), 3))
+        add("/estimate/road", ["elevation", "sigma", "source", "road_class", "distance"],
+            [float_field(d["elevation"]), float_field(d["sigma"]) if "sigma" in d else _nulls(n), src,
+             _letters(d["road_class"]) if "road_class" in d else token_field([b'"?"'], np.zeros(n, np.int64)), dist])
+    if "narx_elevation" in d:
+        keys, fields = ["elevation", "distance"], [float_field(d["narx_elevation"]), dist]
+        if "narx_class" in d:
+            keys.append("road_class")
+            fields.append(_letters(d["narx_class"]))
+        add("/estimate/narx", keys, fields)
+    if "pasckf_elevation" in d:
+        keys, fields = ["elevation", "distance"], [float_field(d["pasckf_elevation"]), dist]
+        for key, col in (("sigma", "pasckf_sigma"), ("eta", "eta")):
+            if col in d:
+                keys.append(key)
+                fields.append(float_field(d[col]))
+        if "converged" in d:
+            keys.append("converged")
+            fields.append(token_field(_BOOL_TOKENS, (d["converged"] > 0.5).astype(np.int64)))
+        if "gamma" in d:
+            keys.append("gamma")
+            fields.append(float_field(d["gamma"]))
+        add("/estimate/pasckf", keys, fields)
+    for name in ("sckf", "smoother"):
+        if f"{name}_elevation" in d:
+            add(f"/estimate/{name}", ["elevation", "sigma", "distance"],
+                [float_field(d[f"{name}_elevation"]),
+                 float_field(d[f"{name}_sigma"]) if f"{name}_sigma" in d else _nulls(n), dist])
+    return interleave(topics, b.t_ns, parts)
 
 
 def decode_class(letters: list[str]) -> np.ndarray:

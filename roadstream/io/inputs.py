@@ -622,14 +622,16 @@ def _is_can_csv(path: Path) -> bool:
 
 def open_recording(path: str | Path, *, dbc: str | Path | None = None,
                    mapping: McapMapping | CsvMapping | Mapping[str, Any] | None = None,
-                   checks: CheckConfig | None = None, chunk_size: int = 10_000) -> SensorReader:
+                   checks: CheckConfig | None = None, chunk_size: int = 10_000,
+                   side_topics: tuple[str, ...] = ()) -> SensorReader:
     """A reader for ``path``, chosen by its extension.
 
     ``.mcap`` -> :class:`~roadstream.io.mcap_source.McapSource` (``mapping``: topics/fields);
     ``.asc .blf .log .trc`` and python-can ``.csv`` logs -> :class:`~roadstream.io.can_io.CanLogReader`
     (``dbc`` defaults to the packaged vehicle.dbc; ``mapping``: DBC signals); other ``.csv`` ->
     :class:`~roadstream.io.csv_io.CsvSource` (``mapping``: columns/units).
-    ``chunk_size`` is in records (frames, messages, rows) per chunk.
+    ``chunk_size`` is in records (frames, messages, rows) per chunk. ``side_topics`` (MCAP only):
+    JSON topics decoded in the same pass and kept for ``take_side`` (the replay's /truth/road).
     """
     p = Path(path)
     if not p.is_file():
@@ -641,7 +643,7 @@ def open_recording(path: str | Path, *, dbc: str | Path | None = None,
         if mapping is not None and not isinstance(mapping, (McapMapping, Mapping)):
             raise InputError(f"{p}: an MCAP file takes a McapMapping or a dict, got {type(mapping).__name__}")
         mm = McapMapping.from_dict(mapping) if isinstance(mapping, Mapping) else mapping
-        return McapSource(p, mm, checks=checks, chunk_size=chunk_size)
+        return McapSource(p, mm, checks=checks, chunk_size=chunk_size, side_topics=side_topics)
     if ext in (".asc", ".blf", ".log", ".trc") or (ext == ".csv" and _is_can_csv(p)):
         from .can_io import CanLogReader, CanMapping
 

@@ -18,48 +18,112 @@ from __future__ import annotations
 
 import json
 import math
+import struct
+import zlib
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from .mcap_fast import Packed, pack_records
 from .schemas import schema_bytes
+
+MAGIC = b"\x89MCAP0\r\n"
 
 __all__ = ["McapJsonWriter", "read_columns", "iter_json_messages", "topics_of"]
 
 
 class McapJsonWriter:
-    """Write JSON messages with JSON Schemas to an MCAP file. Safe to ``close()`` twice."""
+    """Write JSON messages with JSON Schemas to an MCAP file. Safe to ``close()`` twice.
+
+    Messages are buffered per chunk and framed by one compiled call (:func:`~roadstream.io.mcap_fast.pack_messages`);
+    the chunk, its message indexes and the summary use the ``mcap`` library's record classes. The
+    file holds the records the library's own ``Writer`` writes (schemas and channels in the chunk of
+    their first message, leading it, and repeated in the summary; statistics, chunk and metadata
+    indexes, summary offsets, chunk, data and summary CRCs); tests/io/test_mcap_writer.py reads it
+    back with the library.
+    """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, library: str = "roadstream",
                  metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
-        from mcap.writer import CompressionType, Writer
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.chunk_size = int(chunk_size)
         self._fh = open(self.path, "wb")
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=library)
+        self._pos = 0
+        self._crc = 0
         self._schemas: dict[str, int] = {}
+        self._schema_recs: list[Any] = []
         self._channels: dict[str, int] = {}
+        self._channel_recs: list[Any] = []
         self._seq: dict[int, int] = {}
+        self._pending_defs = RecordBuilder()  # schema/channel records for the next chunk
+        self._cids: list[int] = []
+        self._times: list[int] = []
+        self._seqs: list[int] = []
+        self._data: list[bytes] = []
+        self._segments: list[tuple[np.ndarray, ...]] = []  # packed messages: (cid, seq, t, buf, off, length)
+        self._bytes = 0
+        self._chunk_indexes: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}
+        self._t_min: int | None = None
+        self._t_max = 0
+        self._n_chunks = 0
         self.messages_written = 0
         self._closed = False
+        self._emit(MAGIC)
+        self._emit_record(Header(profile="", library=library))
         for name, data in (metadata or {}).items():
-            self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+            self.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    # -- low level ------------------------------------------------------------------------
+    def _emit(self, data: bytes) -> None:
+        self._fh.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    def _emit_record(self, rec: Any) -> int:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        rec.write(b)
+        data = b.end()
+        self._emit(data)
+        return len(data)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+
+        offset = self._pos
+        length = self._emit_record(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
     def channel(self, topic: str, schema_name: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
+            from mcap.records import Channel, Schema
+
             sid = self._schemas.get(schema_name)
             if sid is None:
-                sid = self._writer.register_schema(name=schema_name, encoding="jsonschema", data=schema_bytes(schema_name))
+                sid = len(self._schemas) + 1
+                rec = Schema(id=sid, name=schema_name, encoding="jsonschema", data=schema_bytes(schema_name))
+                rec.write(self._pending_defs)
                 self._schemas[schema_name] = sid
-            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+                self._schema_recs.append(rec)
+            cid = len(self._channels) + 1
+            ch = Channel(id=cid, topic=topic, message_encoding="json", schema_id=sid, metadata={})
+            ch.write(self._pending_defs)
             self._channels[topic] = cid
+            self._channel_recs.append(ch)
             self._seq[cid] = 0
+            self._counts[cid] = 0
         return cid
 
+    # -- messages -------------------------------------------------------------------------
     def write(self, topic: str, schema_name: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
         self.write_encoded(topic, schema_name, log_time_ns, json.dumps(message, allow_nan=False).encode())
 
@@ -67,9 +131,84 @@ class McapJsonWriter:
         cid = self.channel(topic, schema_name)
         seq = self._seq[cid]
         self._seq[cid] = seq + 1
-        t = int(log_time_ns)
-        self._writer.add_message(channel_id=cid, log_time=t, publish_time=t, data=data, sequence=seq)
+        self._cids.append(cid)
+        self._times.append(int(log_time_ns))
+        self._seqs.append(seq)
+        self._data.append(data)
+        self._bytes += len(data) + 31
         self.messages_written += 1
+        if self._bytes + self._pending_defs.count > self.chunk_size:
+            self._finish_chunk()
+
+    def write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
+        """(topic, log_time_ns, JSON bytes) in order, each topic's schema name from ``schemas``; returns the count."""
+        total = 0
+        ids: dict[str, int] = {}
+        seq = self._seq
+        cids, times, seqs, data = self._cids, self._times, self._seqs, self._data
+        size = self._bytes
+        limit = self.chunk_size - self._pending_defs.count
+        for topic, t, payload in messages:
+            cid = ids.get(topic)
+            if cid is None:
+                cid = ids[topic] = self.channel(topic, schemas[topic])
+                limit = self.chunk_size - self._pending_defs.count
+            s = seq[cid]
+            seq[cid] = s + 1
+            cids.append(cid)
+            times.append(t)
+            seqs.append(s)
+            data.append(payload)
+            size += len(payload) + 31
+            total += 1
+            if size > limit:
+                self._bytes = size
+                self._finish_chunk()
+                cids, times, seqs, data = self._cids, self._times, self._seqs, self._data
+                size, limit = 0, self.chunk_size
+        self._bytes = size
+        self.messages_written += total
+        return total
+
+    def write_packed(self, packed: Packed, schemas: Mapping[str, str]) -> int:
+        """Messages encoded column by column (:func:`roadstream.io.contract.encode_packed`), in their order."""
+        n = len(packed)
+        if n == 0:
+            return 0
+        ids = np.array([self.channel(t, schemas[t]) for t in packed.topics], np.int64)
+        cid = ids[packed.topic]
+        seq = np.empty(n, np.int64)
+        for k, c in enumerate(ids.tolist()):
+            sel = packed.topic == k
+            m = int(sel.sum())
+            seq[sel] = self._seq[c] + np.arange(m)
+            self._seq[c] += m
+        self._loose_to_segment()
+        sizes = packed.length + 31
+        a = 0
+        while a < n:
+            cum = np.cumsum(sizes[a:])
+            k = int(np.searchsorted(cum, self.chunk_size - self._pending_defs.count - self._bytes, side="right"))
+            b = min(n, a + k + 1)
+            self._segments.append((cid[a:b], seq[a:b], packed.t_ns[a:b], packed.buf, packed.off[a:b],
+                                   packed.length[a:b]))
+            self._bytes += int(cum[b - a - 1])
+            self.messages_written += b - a
+            if k < n - a:
+                self._finish_chunk()
+            a = b
+        return n
+
+    def _loose_to_segment(self) -> None:
+        if not self._cids:
+            return
+        lens = np.fromiter(map(len, self._data), np.int64, count=len(self._data))
+        off = np.zeros(lens.size, np.int64)
+        np.cumsum(lens[:-1], out=off[1:])
+        self._segments.append((np.asarray(self._cids, np.int64), np.asarray(self._seqs, np.int64),
+                               np.asarray(self._times, np.int64), np.frombuffer(b"".join(self._data), np.uint8),
+                               off, lens))
+        self._cids, self._times, self._seqs, self._data = [], [], [], []
 
     def write_columns(self, topic: str, schema_name: str, t_ns: np.ndarray,
                       columns: Mapping[str, np.ndarray | list], constants: Mapping[str, Any] | None = None) -> None:
@@ -82,14 +221,106 @@ class McapJsonWriter:
             msg.update(extra)
             self.write_encoded(topic, schema_name, t, json.dumps(msg, allow_nan=False).encode())
 
+    def _finish_chunk(self) -> None:
+        from mcap.records import Chunk, ChunkIndex
+
+        self._loose_to_segment()
+        if not self._segments:
+            return
+        import zstandard
+
+        defs = self._pending_defs.end()
+        records: list[bytes] = []
+        record_offsets: list[np.ndarray] = []
+        pos = len(defs)
+        for sc, sq, st, buf, off, length in self._segments:
+            rec, rec_off = pack_records(sc, sq, st, buf, off, length)
+            records.append(rec.tobytes())
+            record_offsets.append(rec_off + pos)
+            pos += rec.size
+        cid = np.concatenate([sg[0] for sg in self._segments])
+        t = np.concatenate([sg[2] for sg in self._segments])
+        rec_off = np.concatenate(record_offsets)
+        body = defs + b"".join(records)
+        self._segments, self._bytes = [], 0
+        compressed = zstandard.compress(body)
+        t0, t1 = int(t.min()), int(t.max())
+        chunk_start = self._pos
+        chunk_len = self._emit_record(Chunk(compression="zstd", data=compressed, message_start_time=t0,
+                                            message_end_time=t1, uncompressed_crc=zlib.crc32(body),
+                                            uncompressed_size=len(body)))
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        parts = []
+        pos = 0
+        for c in dict.fromkeys(cid.tolist()):  # channels in order of first message
+            sel = cid == c
+            entries = np.empty((int(sel.sum()), 2), "<u8")
+            entries[:, 0] = t[sel]
+            entries[:, 1] = rec_off[sel]
+            raw = entries.tobytes()
+            offsets[c] = index_start + pos
+            rec = struct.pack("<BQHI", 0x07, 2 + 4 + len(raw), c, len(raw)) + raw
+            parts.append(rec)
+            pos += len(rec)
+            self._counts[c] += int(entries.shape[0])
+        self._emit(b"".join(parts))
+        self._chunk_indexes.append(ChunkIndex(message_start_time=t0, message_end_time=t1,
+                                              chunk_start_offset=chunk_start, chunk_length=chunk_len,
+                                              message_index_offsets=offsets, message_index_length=pos,
+                                              compression="zstd", compressed_size=len(compressed),
+                                              uncompressed_size=len(body)))
+        self._t_min = t0 if self._t_min is None else min(self._t_min, t0)
+        self._t_max = max(self._t_max, t1)
+        self._n_chunks += 1
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and flush the file (readers of a finished file see it on close)."""
+        self._finish_chunk()
+        self._fh.flush()
+
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         try:
-            self._writer.finish()
+            self._finish()
         finally:
             self._fh.close()
+
+    def _finish(self) -> None:
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self._finish_chunk()
+        self._emit_record(DataEnd(data_section_crc=self._crc))
+        summary_start = self._pos
+        b = RecordBuilder()
+        groups: list[Any] = []
+        stats = Statistics(message_count=self.messages_written, schema_count=len(self._schema_recs),
+                           channel_count=len(self._channel_recs), attachment_count=0,
+                           metadata_count=len(self._metadata_indexes), chunk_count=self._n_chunks,
+                           message_start_time=self._t_min or 0, message_end_time=self._t_max,
+                           channel_message_counts={c: n for c, n in self._counts.items()})
+        for opcode, recs in ((0x03, self._schema_recs), (0x04, self._channel_recs), (0x0B, [stats]),
+                             (0x08, self._chunk_indexes), (0x0D, self._metadata_indexes)):
+            if not recs:
+                continue
+            g0 = b.count
+            for r in recs:
+                r.write(b)
+            groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + g0,
+                                        group_length=b.count - g0))
+        offset_start = summary_start + b.count
+        for g in groups:
+            g.write(b)
+        summary = b.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", 0x02, 20, summary_start, offset_start), crc)
+        self._fh.write(summary)
+        fb = RecordBuilder()
+        Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc).write(fb)
+        self._fh.write(fb.end() + MAGIC)
 
     def __enter__(self) -> "McapJsonWriter":
         return self

@@ -41,10 +41,13 @@ import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
 
 from .jsoncodec import loads_lenient as fast_loads
-from .inputs import FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
+from .inputs import CHANNELS, FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
+from .mcap_fast import RecordScan, float_column, json_rows, scan_records
 
 if TYPE_CHECKING:
     from ..core.batch import Batch
@@ -170,6 +173,24 @@ def _get_path(msg: Any, path: tuple[str, ...]) -> Any:
     return cur
 
 
+class _Msg(NamedTuple):
+    channel_id: int
+    log_time: int
+    data: bytes
+
+
+def _disjoint(blocks: list[_Block]) -> bool:
+    """Chunks (sorted by start) whose log_time spans do not overlap: file order is log_time order."""
+    if not all(b.is_chunk for b in blocks):
+        return False
+    end = None
+    for b in blocks:
+        if end is not None and b.start < end:
+            return False
+        end = b.end if end is None else max(end, b.end)
+    return True
+
+
 @dataclass
 class _Block:
     """A chunk (or a loose message) found by the scan: where it is and the log_time span it covers."""
@@ -185,7 +206,7 @@ class McapSource(SensorReader):
     """MCAP file -> :class:`~roadstream.io.inputs.SensorStreams` chunks (``chunk_size`` mapped messages each)."""
 
     def __init__(self, path: str | Path, mapping: McapMapping | None = None, *, checks: CheckConfig | None = None,
-                 chunk_size: int = 10_000) -> None:
+                 chunk_size: int = 10_000, side_topics: tuple[str, ...] = ()) -> None:
         self.path = Path(path)
         super().__init__(str(self.path), checks=checks)
         self.mapping = mapping or McapMapping()
@@ -204,6 +225,18 @@ class McapSource(SensorReader):
         self._decoders: dict[int, Callable[[bytes], Any] | None] = {}
         self._factories = _factories()
         self.messages = 0
+        #: JSON topics read alongside the mapped ones (e.g. /truth/road): decoded rows wait in
+        #: ``side`` until :meth:`take_side`; undecodable ones are counted in ``side_skipped``
+        self.side_topics = tuple(side_topics)
+        self._side: dict[str, tuple[list[np.ndarray], list[Any]]] = {t: ([], []) for t in self.side_topics}
+        self.side_skipped = 0
+        self.fast_chunks = 0  # chunks decoded by the bulk path (the rest message by message)
+
+    def take_side(self, topic: str) -> tuple[np.ndarray, list[Any]]:
+        """(log_time_ns, decoded rows) of ``topic`` read since the last call (file order = log_time order)."""
+        ts, rows = self._side[topic]
+        self._side[topic] = ([], [])
+        return (np.concatenate(ts) if ts else np.empty(0, np.int64)), rows
 
     # -- scan -------------------------------------------------------------------------------
     def _scan(self, fh: Any, size: int) -> list[_Block]:
@@ -296,20 +329,169 @@ class McapSource(SensorReader):
                 self._register(rec)
         return out
 
-    def _iter_messages(self) -> Iterator[Any]:
-        """Message records in log_time order (ties: file order)."""
-        with open(self.path, "rb") as fh:
-            size = fh.seek(0, io.SEEK_END)
-            blocks = sorted(self._scan(fh, size), key=lambda b: (b.start, b.offset))
-            heap: list[tuple[int, int, int, Any]] = []
-            nxt = 0
-            while heap or nxt < len(blocks):
-                while nxt < len(blocks) and (not heap or blocks[nxt].start <= heap[0][0]):
-                    for i, m in enumerate(self._load(fh, blocks[nxt])):
-                        heapq.heappush(heap, (m.log_time, nxt, i, m))
-                    nxt += 1
-                if heap:
-                    yield heapq.heappop(heap)[3]
+    def _merge(self, fh: Any, blocks: list[_Block]) -> Iterator[Any]:
+        """Message records of ``blocks`` (sorted by start) in log_time order (ties: file order)."""
+        heap: list[tuple[int, int, int, Any]] = []
+        nxt = 0
+        while heap or nxt < len(blocks):
+            while nxt < len(blocks) and (not heap or blocks[nxt].start <= heap[0][0]):
+                for i, m in enumerate(self._load(fh, blocks[nxt])):
+                    heapq.heappush(heap, (m.log_time, nxt, i, m))
+                nxt += 1
+            if heap:
+                yield heapq.heappop(heap)[3]
+
+    def _chunk_data(self, fh: Any, block: _Block) -> bytes | None:
+        """A chunk's records, decompressed and CRC-checked; None (and an issue) when damaged."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk
+        from mcap.stream_reader import get_chunk_data_stream
+
+        fh.seek(block.offset + 9)
+        try:
+            stream, length = get_chunk_data_stream(Chunk.read(ReadDataStream(io.BytesIO(fh.read(block.length)))),
+                                                   validate_crc=True)
+            return stream.read(length)
+        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
+            self._damaged_chunk(block, exc)
+            return None
+
+    def _damaged_chunk(self, block: _Block, exc: Exception) -> None:
+        self.issues.add(IssueKind.CORRUPT, f"{self.path}: chunk at byte {block.offset} (log_time {block.start}.."
+                        f"{block.end} ns) is damaged ({type(exc).__name__}: {exc}): its messages are skipped, "
+                        "reading goes on after it", where=f"byte {block.offset}", t_ns=block.start)
+
+    # -- bulk path ----------------------------------------------------------------------------
+    def _bulk_plan(self) -> dict[str, list[tuple[str, str, FieldSource]]] | None:
+        """{topic: [(channel, field, source)]} when every channel's fields come from its row topic by
+        plain keys (so no join is needed and a chunk's payloads decode as columns); else None."""
+        plan: dict[str, list[tuple[str, str, FieldSource]]] = {}
+        for ch, cols in CHANNELS.items():
+            first = self.mapping.fields.get(cols[0])
+            for name in cols:
+                src = self.mapping.fields.get(name)
+                if src is None:
+                    continue
+                if first is None or src.topic != first.topic or "." in src.field:
+                    return None
+                plan.setdefault(src.topic, []).append((ch, name, src))
+        return plan
+
+    def _bulk_chunks(self, fh: Any, blocks: list[_Block], plan: dict[str, list[tuple[str, str, FieldSource]]],
+                     seen: set[str]) -> Iterator[dict[str, Batch]]:
+        for block in blocks:
+            data = self._chunk_data(fh, block)
+            if data is None:
+                continue
+            scan = scan_records(data)
+            if not scan.complete:
+                self._damaged_chunk(block, ValueError(f"records end inside a record ({len(data)} bytes)"))
+                continue
+            for op, start, length in scan.other:
+                if op in (_OP_SCHEMA, _OP_CHANNEL):
+                    self._register_bytes(op, data[start + 9:start + 9 + length], block.offset)
+            order = np.argsort(scan.log_time, kind="stable") if np.any(np.diff(scan.log_time) < 0) else None
+            cols = self._bulk_decode(scan, order, plan, seen)
+            if cols is None:  # something a check must name: this chunk message by message
+                yield from self._per_message(self._records_of(scan, order), seen, final=True)
+                continue
+            self.fast_chunks += 1
+            yield from cols
+
+    def _bulk_decode(self, scan: RecordScan, order: np.ndarray | None, plan: dict[str, list[tuple[str, str, FieldSource]]],
+                     seen: set[str]) -> list[dict[str, Batch]] | None:
+        from ..core.batch import Batch
+
+        cid = scan.channel_id if order is None else scan.channel_id[order]
+        t = scan.log_time if order is None else scan.log_time[order]
+        start = scan.data_start if order is None else scan.data_start[order]
+        length = scan.data_len if order is None else scan.data_len[order]
+        topic_of = {}
+        for c in np.unique(cid).tolist():
+            ch = self._channels.get(c)
+            if ch is None or (ch.topic in plan and ch.message_encoding != "json"):
+                return None  # unknown channel / other decoders: the per-message path names it
+            topic_of[c] = ch.topic
+        mapped = np.zeros(cid.size, bool)
+        per_topic: dict[str, np.ndarray] = {}
+        for c, topic in topic_of.items():
+            if topic in plan or topic in self._side:
+                sel = cid == c
+                per_topic[topic] = sel if topic not in per_topic else (per_topic[topic] | sel)
+        rows_of: dict[str, tuple[np.ndarray, list[Any]]] = {}
+        for topic, sel in per_topic.items():
+            idx = np.flatnonzero(sel)
+            rows = json_rows(scan.raw, start[idx], length[idx])
+            if rows is None:
+                if topic in plan:
+                    return None
+                rows = self._side_rows(scan.raw, start[idx], length[idx])
+            rows_of[topic] = (idx, rows)
+        out_cols: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        for topic, fields in plan.items():
+            if topic not in rows_of:
+                continue
+            idx, rows = rows_of[topic]
+            for ch, name, src in fields:
+                col = float_column(rows, src.field)
+                if col is None:
+                    if FIELDS[name][2] or any(isinstance(r, dict) and src.field in r for r in rows):
+                        return None  # a null, a string, a missing required field: checked path
+                    col = np.full(len(rows), np.nan)
+                elif src.scale != 1.0 or src.offset != 0.0:
+                    col = col * src.scale + src.offset
+                out_cols.setdefault(ch, (idx, {}))[1][name] = col
+            mapped[idx] = True
+            seen.add(topic)
+            self.messages += len(rows)
+        for topic in self._side:
+            if topic in rows_of:
+                idx, rows = rows_of[topic]
+                self._side[topic][0].append(t[idx])
+                self._side[topic][1].extend(rows)
+        # batches of chunk_size mapped messages, in log_time order
+        pos = np.cumsum(mapped) - 1  # rank of each mapped message
+        n_mapped = int(mapped.sum())
+        pieces = []
+        for a in range(0, max(n_mapped, 1), self.chunk_size):
+            b = a + self.chunk_size
+            raw: dict[str, Batch] = {}
+            for ch, (idx, named) in out_cols.items():
+                lo, hi = np.searchsorted(pos[idx], [a, b])
+                names = CHANNELS[ch]
+                raw[ch] = Batch(t[idx[lo:hi]], {c: (named[c][lo:hi] if c in named else np.full(hi - lo, np.nan))
+                                                 for c in names})
+            pieces.append(raw)
+        return pieces
+
+    def _side_rows(self, raw: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[Any]:
+        rows = []
+        mv = memoryview(raw)
+        for s0, n0 in zip(start.tolist(), length.tolist()):
+            try:
+                rows.append(fast_loads(mv[s0:s0 + n0].tobytes()))
+            except Exception:  # noqa: BLE001 - side data is optional: counted, never stops the stream
+                self.side_skipped += 1
+                rows.append(None)
+        return rows
+
+    def _records_of(self, scan: RecordScan, order: np.ndarray | None) -> Iterator[Any]:
+        idx = range(len(scan)) if order is None else order.tolist()
+        mv = memoryview(scan.raw)
+        for i in idx:
+            s0, n0 = int(scan.data_start[i]), int(scan.data_len[i])
+            yield _Msg(int(scan.channel_id[i]), int(scan.log_time[i]), mv[s0:s0 + n0].tobytes())
+
+    def _register_bytes(self, op: int, body: bytes, offset: int) -> None:
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Schema
+
+        try:
+            stream = ReadDataStream(io.BytesIO(body))
+            self._register(Schema.read(stream) if op == _OP_SCHEMA else Channel.read(stream))
+        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
+            self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable schema/channel record in the chunk at byte "
+                            f"{offset}: {exc}", where=f"byte {offset}")
 
     # -- decode -----------------------------------------------------------------------------
     def _decoder(self, channel_id: int) -> Callable[[bytes], Any] | None:
@@ -339,12 +521,13 @@ class McapSource(SensorReader):
         self._decoders[channel_id] = dec
         return dec
 
-    def _chunks(self) -> Iterator[Mapping[str, Batch]]:
+    def _per_message(self, messages: Iterator[Any], seen_topics: set[str], *, final: bool
+                     ) -> Iterator[dict[str, Batch]]:
+        """The checked path: message by message through the row joiner (names every bad value)."""
         joiner = RowJoiner({n: s.topic for n, s in self.mapping.fields.items()}, self.issues,
                            max_age_ns=self.mapping.max_age_ns)
-        seen_topics: set[str] = set()
         n = 0
-        for m in self._iter_messages():
+        for m in messages:
             ch = self._channels.get(m.channel_id)
             if ch is None:
                 self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: message at log_time {m.log_time} on "
@@ -353,6 +536,10 @@ class McapSource(SensorReader):
                 continue
             targets = self._by_topic.get(ch.topic)
             if not targets:
+                if ch.topic in self._side:
+                    self._side[ch.topic][0].append(np.array([m.log_time], np.int64))
+                    self._side[ch.topic][1].extend(self._side_rows(np.frombuffer(m.data, np.uint8),
+                                                                   np.array([0]), np.array([len(m.data)])))
                 continue
             seen_topics.add(ch.topic)
             dec = self._decoder(m.channel_id)
@@ -386,7 +573,18 @@ class McapSource(SensorReader):
             n += 1
             if n % self.chunk_size == 0:
                 yield joiner.take()
-        yield joiner.take(final=True)
+        yield joiner.take(final=final)
+
+    def _chunks(self) -> Iterator[Mapping[str, Batch]]:
+        seen_topics: set[str] = set()
+        with open(self.path, "rb") as fh:
+            size = fh.seek(0, io.SEEK_END)
+            blocks = sorted(self._scan(fh, size), key=lambda b: (b.start, b.offset))
+            plan = self._bulk_plan()
+            if plan is not None and _disjoint(blocks):
+                yield from self._bulk_chunks(fh, blocks, plan, seen_topics)
+            else:
+                yield from self._per_message(self._merge(fh, blocks), seen_topics, final=True)
         known = sorted({c.topic for c in self._channels.values()})
         for topic in sorted(self.mapping.topics - seen_topics):
             if topic not in known:
