@@ -14,7 +14,8 @@ from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.kernels.sos import sosfilt_fast
 from roadstream.kernels.arbiter import (
-    FUSED, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run, settle_ramp,
+    FUSED, NARX_WARMUP, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run,
+    increment_blend, increment_blend_sos, settle_ramp,
 )
 
 # contract source codes (roadstream.io.contract.SOURCE_NAMES): 0 narx, 1 pasckf, 2 fused, 3 none
@@ -41,20 +42,23 @@ class ArbiterStageParams:
                                                    "the PASCKF's share ramps from 0 back to its table value over "
                                                    "this time (one class window: the class and then the filter's Q lag the road)",
                                                    "min": 0.0})
-    blend_hz: float = field(default=0.1, metadata={"unit": "Hz", "doc": "fusion mode: the PASCKF's share w is "
-                                                   "applied to HP(pasckf - narx) at this corner (2nd order), so a "
-                                                   "change of w (warm-up end, class or speed) moves only the "
-                                                   "in-band difference of the two, not their tens of mm of "
-                                                   "out-of-band wander", "min": 1e-3, "max": 5.0})
+    blend_hz: float = field(default=0.1, metadata={"unit": "Hz", "doc": "fusion mode: the estimate is narx + "
+                                                   "F(w diff(pasckf - narx)), F = HP/(1 - z^-1) with HP the 2nd-order "
+                                                   "high-pass at this corner: while w holds, narx + w HP(pasckf - "
+                                                   "narx), the PASCKF's in-band content on the NARX's level; a change "
+                                                   "of w (warm-up end, class or speed) weights only the increments "
+                                                   "that follow, so it moves nothing at once (kernels/arbiter.py)",
+                                                   "min": 1e-3, "max": 5.0})
 
 
 @dataclass(frozen=True)
 class ArbiterStageState:
     arbiter: ArbiterState
     zi: np.ndarray | None  # high-pass state; None until the first valid PASCKF sample
-    zi_blend: np.ndarray | None = None  # fusion: state of HP(pasckf - narx)
+    zi_blend: np.ndarray | None = None  # fusion: state of the blend filter F
     last_class: int = -1  # fusion: the NARX class of the last sample, and since when (ns)
     class_since_ns: int = 0
+    d_prev: float = float("nan")  # fusion: the last sample's pasckf - narx (NaN: not valid)
 
 
 class Arbiter(Stage):
@@ -66,9 +70,10 @@ class Arbiter(Stage):
     narx_eta, narx_unconverged, narx_invalid, fused), ``weight`` (the PASCKF's share) and
     ``road_class`` (the NARX class). Paper mode: NARX for the first 5 s, PASCKF when
     eta < 0.1, NARX otherwise and when the PASCKF has not converged within 10 s. Fusion mode
-    (ours): after the same warm-up and validity rules, w p + (1 - w) n with w the variance-
-    minimising weight of the two in-band errors for the current NARX class, the speed and the
-    PASCKF's sensor noise (:class:`FusionTable`, calibrated by tools/calibrate_fusion.py into
+    (ours): after the same warm-up and validity rules, n + F(w diff(p - n)) (in band w p + (1 - w) n,
+    out of band the NARX; see ``blend_hz``) with w the variance-minimising weight of the two in-band
+    errors for the current NARX class, the speed and the PASCKF's sensor noise, ramped in over
+    ``settle_s`` after the warm-up and each class change (:class:`FusionTable`, calibrated by tools/calibrate_fusion.py into
     roadstream/models/fusion_v2.json; measured: w 0 at 20 km/h on every class, where the NARX
     is far better, rising with speed to 0.4-0.6 at 70 km/h on B-D and 0.8 on E).
     """
@@ -93,7 +98,7 @@ class Arbiter(Stage):
         self.kp = ArbiterParams(mode=p.mode, warmup_s=p.warmup_s, eta_threshold=p.eta_threshold,
                                 converge_timeout_s=p.converge_timeout_s)
         self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
-        self.sos_blend = butter(2, p.blend_hz, btype="highpass", fs=100.0, output="sos")
+        self.sos_blend = increment_blend_sos(p.blend_hz)
         self.fusion: FusionTable | None = None
         if p.mode == "fusion":
             path = p.fusion_model
@@ -106,13 +111,14 @@ class Arbiter(Stage):
             self.fusion = FusionTable.from_json(json.loads(text), path or "roadstream/models/fusion_v2.json")
         if state is None:
             self.state, self.zi, self.zi_blend = arbiter_init_state(), None, None
-            self.last_class, self.class_since_ns = -1, 0
+            self.last_class, self.class_since_ns, self.d_prev = -1, 0, float("nan")
         else:
             self.state, self.zi = state.arbiter, None if state.zi is None else state.zi.copy()
             zb = getattr(state, "zi_blend", None)
-            self.zi_blend = None if zb is None else zb.copy()
+            self.zi_blend = None if zb is None or np.shape(zb) != (1, 2) else np.array(zb, float)
             self.last_class = getattr(state, "last_class", -1)
             self.class_since_ns = getattr(state, "class_since_ns", 0)
+            self.d_prev = float(getattr(state, "d_prev", float("nan")))
 
     @classmethod
     def can_resume(cls, snapshot: Any, params: Any = None) -> bool:
@@ -121,7 +127,7 @@ class Arbiter(Stage):
     def _snapshot(self) -> ArbiterStageState:
         return ArbiterStageState(self.state, None if self.zi is None else self.zi.copy(),
                                  None if self.zi_blend is None else self.zi_blend.copy(), self.last_class,
-                                 self.class_since_ns)
+                                 self.class_since_ns, self.d_prev)
 
     def _settled(self, t_ns: np.ndarray, ci: np.ndarray) -> np.ndarray:
         """0 -> 1 over settle_s after each change of the NARX class and after the warm-up (settle_ramp)."""
@@ -132,37 +138,13 @@ class Arbiter(Stage):
         self.last_class, self.class_since_ns = int(cls[0]), int(since[0])
         return ramp[:, 0]
 
-    def _aligned(self, t_ns: np.ndarray, zn: np.ndarray, zp: np.ndarray) -> np.ndarray:
-        """narx + HP(pasckf - narx): the PASCKF with the NARX's out-of-band content (fusion mode).
-
-        The high-pass starts, in the steady state of the difference, at the first valid sample
-        after the warm-up: the PASCKF's start-up wander (tens of cm in its first seconds) never
-        enters it.
-        """
-        ok = np.isfinite(zp) & np.isfinite(zn)
-        d = np.where(ok, zp - np.where(np.isfinite(zn), zn, 0.0), 0.0)
-        out = np.full(zp.shape, np.nan)
-        if self.zi_blend is None:
-            t0 = self.state.t0_ns if self.state.started else int(t_ns[0]) if t_ns.size else 0
-            after = ok & (t_ns - t0 >= int(round(self.params.warmup_s * 1e9)))
-            if not after.any():
-                return out
-            i0 = int(np.flatnonzero(after)[0])
-            self.zi_blend = sosfilt_zi(self.sos_blend)[:, :] * d[i0]
-            d, ok, zn_part, sl = d[i0:], ok[i0:], zn[i0:], slice(i0, None)
-        else:
-            zn_part, sl = zn, slice(None)
-        hp, self.zi_blend = sosfilt_fast(self.sos_blend, d, self.zi_blend)
-        out[sl] = np.where(ok, zn_part + hp, np.nan)
-        return out
-
     def _process_batch(self, batch: Batch) -> Batch | None:
         n = len(batch)
         if n == 0:
             return None
         zp_raw = batch["pasckf_elevation"]
         okp = np.isfinite(zp_raw)
-        if self.fusion is not None:  # fusion blends HP(pasckf - narx) instead (_aligned): no 0.05 Hz pass
+        if self.fusion is not None:  # fusion blends the increments of pasckf - narx instead: no 0.05 Hz pass
             zp = zp_raw
         elif self.zi is None and okp.any():
             # start in the steady state of the first value: the filter's absolute level (unobservable,
@@ -191,16 +173,24 @@ class Arbiter(Stage):
             noise = batch["pasckf_sigma_acc"] if "pasckf_sigma_acc" in batch else np.full(n, np.nan)
             w, s_fused = self.fusion.lookup(ci, speed, noise)
             w = w * self._settled(batch.t_ns, ci)
-            zp = self._aligned(batch.t_ns, zn, zp_raw)  # the blend's high-pass replaces the 0.05 Hz one
-        self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, np.where(np.isfinite(zn), zn, 0.0), zp, sp,
+            zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)  # the kernel decides validity; the blend is below
+        zn0 = np.where(np.isfinite(zn), zn, 0.0)
+        self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, zn0, zp, sp,
                                       batch["eta"], batch["converged"] > 0.5, pasckf_weight=w)
+        est = out.estimate
+        if self.fusion is not None:
+            # the share (0 where the kernel chose the NARX: warm-up, invalid, unconverged) weights the
+            # increments of d = pasckf - narx, so a change of share moves nothing at once
+            share = np.where(out.source == FUSED, out.weight, 0.0)
+            d = np.where(np.isfinite(zp) & (out.source != NARX_WARMUP), zp - zn0, np.nan)
+            y, self.d_prev, self.zi_blend = increment_blend(self.sos_blend, share, d, self.d_prev, self.zi_blend)
+            est = zn0 + y
         code = out.source.astype(int)
         source = _CONTRACT[code]
         sigma = np.where(code == PASCKF, sp, sn)
         fused = code == FUSED
         if s_fused is not None:
             sigma = np.where(fused, s_fused, sigma)  # the calibrated in-band error of the blend
-        est = out.estimate
         none = ~np.isfinite(zn) & (out.weight < 1.0)
         est = np.where(none, np.nan, est)
         source = np.where(none, 3.0, source)

@@ -144,7 +144,7 @@ class FleetParams:
     eta_threshold: float = 0.1
     converge_timeout_s: float = 10.0
     fusion_model: Path | None = None
-    blend_hz: float = 0.1  # arbiter fusion: w applies to HP(pasckf - narx) at this corner (plugins/arbiter.py)
+    blend_hz: float = 0.1  # arbiter fusion: narx + F(w diff(pasckf - narx)), F = HP/(1 - z^-1) (plugins/arbiter.py)
     settle_s: float = 10.0  # arbiter fusion: the PASCKF share ramps in over this after warm-up / class change
     vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
     block: int = 64  # SCKF lanes per block
@@ -254,7 +254,7 @@ class FleetEstimator:
     """
 
     def __init__(self, params: FleetParams | None = None, capacity: int = 16) -> None:
-        from scipy.signal import butter, sosfilt_zi
+        from scipy.signal import butter
 
         from roadstream.kernels.narx import load_model
         from roadstream.kernels.pasckf import PasckfParams
@@ -279,9 +279,9 @@ class FleetEstimator:
         self.sos_in = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" \
             else None
         self.sos_el = butter(2, p.elevation_hp_hz, btype="highpass", fs=100.0, output="sos")
-        self.sos_arb = butter(2, p.blend_hz, btype="highpass", fs=100.0, output="sos")
-        self.zi_arb_unit = np.ascontiguousarray(sosfilt_zi(self.sos_arb))
-        from roadstream.kernels.arbiter import FusionTable
+        from roadstream.kernels.arbiter import FusionTable, increment_blend_sos
+
+        self.sos_arb = increment_blend_sos(p.blend_hz)
 
         if p.fusion_model is None:
             from importlib import resources
@@ -341,8 +341,7 @@ class FleetEstimator:
         s["el_started"] = ext(s.get("el_started"), False, (), bool)
         s["el_zi"] = ext(s.get("el_zi"), 0.0, (self.sos_el.shape[0], 2), float)
         s["arb_zi"] = ext(s.get("arb_zi"), 0.0, (self.sos_arb.shape[0], 2), float)
-        s["arb_started"] = ext(s.get("arb_started"), False, (), bool)
-        s["arb_last"] = ext(s.get("arb_last"), 0.0, (), float)
+        s["arb_dprev"] = ext(s.get("arb_dprev"), math.nan, (), float)  # the lane's last pasckf - narx
         s["arb_t0"] = ext(s.get("arb_t0"), -1, (), np.int64)
         s["arb_cls"] = ext(s.get("arb_cls"), -1, (), np.int64)  # NARX class of the lane's last row
         s["arb_since"] = ext(s.get("arb_since"), 0, (), np.int64)  # ... and since when (ns)
@@ -625,8 +624,8 @@ class FleetEstimator:
         return ramp
 
     def _arbiter(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> FleetOutput:
-        from roadstream.kernels.arbiter import FUSED, NARX_INVALID, NARX_UNCONVERGED, NARX_WARMUP, PASCKF
-        from roadstream.kernels.sos_batched import hold_highpass_lanes
+        from roadstream.kernels.arbiter import FUSED, NARX_INVALID, NARX_UNCONVERGED, NARX_WARMUP, PASCKF, blend_increments
+        from roadstream.kernels.sos_batched import sos_run_lanes
 
         t0 = time.thread_time()
         N = int(cnt.max()) if cnt.size else 0
@@ -646,17 +645,10 @@ class FleetEstimator:
         late = el >= int(round(self.params.converge_timeout_s * 1e9))
         zn_raw = c["narx_elevation"]
         zn = np.where(np.isfinite(zn_raw), zn_raw, 0.0)
-        # narx + HP(pasckf - narx), the high-pass started in the steady state of the difference at the first
-        # valid row after the warm-up (plugins/arbiter.py, Arbiter._aligned)
+        # validity as the stage's: both estimates finite (the blend itself is below, once the shares are known)
         zp_raw = c["pasckf_elevation"]
         ok = np.isfinite(zp_raw) & np.isfinite(zn_raw)
-        d = np.ascontiguousarray(np.where(ok & ~warm, zp_raw - zn, np.nan))
-        zi = self.arb_zi[slots]
-        started = self.arb_started[slots]
-        lastv = self.arb_last[slots]
-        hp = hold_highpass_lanes(self.sos_arb, self.zi_arb_unit, zi, started, lastv, d, cnt)
-        self.arb_zi[slots], self.arb_started[slots], self.arb_last[slots] = zi, started, lastv
-        zp = np.where(ok & ~warm, zn + hp, np.nan)
+        zp = np.where(ok, zp_raw, np.nan)
         sp, e = c["pasckf_sigma"], c["eta"]
         conv = c["converged"] > 0.5
         cls = c["narx_class"]
@@ -670,8 +662,13 @@ class FleetEstimator:
         for mask, code in ((late & ~conv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
             source[mask] = code
             weight[mask] = 0.0
-        zp_safe = np.where(np.isfinite(zp), zp, 0.0)
-        est = np.where(weight >= 1.0, zp_safe, np.where(weight <= 0.0, zn, weight * zp_safe + (1.0 - weight) * zn))
+        # narx + F(w diff(pasckf - narx)), as plugins/arbiter.py: the share weights the increments
+        d = np.where(ok & ~warm & m, zp_raw - zn, np.nan)
+        inc, self.arb_dprev[slots] = blend_increments(d, self.arb_dprev[slots], cnt)
+        share = np.where(source == FUSED, weight, 0.0)
+        zi = self.arb_zi[slots]
+        est = zn + sos_run_lanes(self.sos_arb, zi, np.ascontiguousarray(share * inc), cnt)
+        self.arb_zi[slots] = zi
         code = source.astype(int)
         src = _CONTRACT[code]
         sn = c["narx_sigma"]

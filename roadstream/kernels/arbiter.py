@@ -27,6 +27,13 @@ posterior sigma is full-band (it holds the unobservable long wavelengths) and fa
 its in-band error, so inverse-variance weights from it leave the PASCKF out almost entirely. Both estimates must be of
 the same quantity (the NARX's high-passed, delay-aligned road); the caller aligns them.
 
+The fusion blend (the arbiter stage and fleet-ingest) weights the increments of d = pasckf - narx:
+narx + F(w diff(d)) with F = HP / (1 - z^-1) (:func:`increment_blend`). While w holds this is
+narx + w HP(d), the PASCKF's in-band content with the NARX's out-of-band level; a step of w (a class
+change, the settle ramp's restart) weights only the increments that follow, so it adds no step
+w HP(d) (mm of out-of-band difference) to the estimate. Blending the level w HP(d) did, and that
+transient put the fused estimate below both of its inputs on P2's class C.
+
 Every output sample carries ``source`` (an int code, names in SOURCE_NAMES) and ``weight``
 (the share of the PASCKF in the output: 0 or 1 in paper mode). The only state is the first
 sample's time, so chunked processing equals one pass.
@@ -47,8 +54,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.signal import butter
 
-__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run", "SOURCE_NAMES",
+__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run",
+           "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
 
 NARX_WARMUP = 0
@@ -212,6 +221,48 @@ class FusionTable:
                 w[m] = np.interp(v[m], self.speeds, self.w[c, kk])
                 s[m] = np.interp(v[m], self.speeds, self.s[c, kk])
         return w, s
+
+
+def increment_blend_sos(blend_hz: float, fs: float = 100.0) -> np.ndarray:
+    """The fusion's blend filter F = HP(z) / (1 - z^-1), one stable 2nd-order section.
+
+    HP is the 2nd-order Butterworth high-pass at blend_hz; its double zero at z = 1 cancels the
+    integrator's pole. The blend is narx + F(w diff(d)), d = pasckf - narx: with w held it equals
+    narx + w HP(d); when w changes, only the increments of d that follow are weighted differently.
+    """
+    hp = butter(2, blend_hz, btype="highpass", fs=fs, output="sos")[0]
+    return np.array([[hp[0], -hp[0], 0.0, 1.0, hp[4], hp[5]]])
+
+
+def blend_increments(d: np.ndarray, d_prev: np.ndarray | float, counts: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray | float]:
+    """(the increments of d, the new d_prev): d (N,) or (N, lanes) NaN where the difference is not valid.
+
+    An increment counts only where d and the sample before it (d_prev for the first row) are
+    finite, so a gap restarts the blend at the new level instead of adding the jump. With lanes,
+    lane l has ``counts[l]`` rows and its d_prev is the last of them. Chunked calls equal one pass.
+    """
+    d = np.asarray(d, float)
+    if d.ndim == 1:
+        prev = np.concatenate([[d_prev], d[:-1]]) if d.size else d
+        new_prev: np.ndarray | float = float(d[-1]) if d.size else float(d_prev)
+    else:
+        dp = np.asarray(d_prev, float)
+        prev = np.vstack([dp[None, :], d[:-1]]) if d.shape[0] else d
+        c = np.asarray(counts, np.int64)
+        last = d[np.maximum(c - 1, 0), np.arange(d.shape[1])] if d.shape[0] else dp
+        new_prev = np.where(c > 0, last, dp)
+    return np.where(np.isfinite(d) & np.isfinite(prev), d - prev, 0.0), new_prev
+
+
+def increment_blend(sos: np.ndarray, w: np.ndarray, d: np.ndarray, d_prev: float,
+                    zi: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray]:
+    """y = F(w diff(d)) for one vehicle (F: increment_blend_sos); returns (y, the new d_prev, the new zi)."""
+    from .sos import sosfilt_fast
+
+    dd, new_prev = blend_increments(d, d_prev)
+    y, zf = sosfilt_fast(sos, np.asarray(w, float) * dd, np.zeros((sos.shape[0], 2)) if zi is None else zi)
+    return y, float(new_prev), zf
 
 
 def settle_ramp(t_ns: np.ndarray, ci: np.ndarray, counts: np.ndarray, last_class: np.ndarray, since_ns: np.ndarray,

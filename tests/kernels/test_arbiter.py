@@ -119,3 +119,45 @@ def test_rejects_bad_inputs() -> None:
         run(ArbiterParams(), t, narx[:-1], pasckf, sigma, eta, conv)
     with pytest.raises(ValueError, match="mode"):
         ArbiterParams(mode="vote")
+
+
+def test_increment_blend_equals_level_blend_while_w_holds_and_has_no_step() -> None:
+    from scipy.signal import butter, sosfilt, sosfilt_zi
+
+    from roadstream.kernels.arbiter import increment_blend, increment_blend_sos
+
+    rng = np.random.default_rng(3)
+    n = 6000
+    d = np.cumsum(rng.normal(0, 1e-3, n)) + 0.02 * np.sin(np.arange(n) / 300.0)
+    sos = increment_blend_sos(0.1)
+    assert sos.shape == (1, 6)
+    hp = butter(2, 0.1, btype="highpass", fs=100.0, output="sos")
+    ref, _ = sosfilt(hp, d, zi=sosfilt_zi(hp) * d[0])  # level blend, started in the steady state of d
+    y, _, _ = increment_blend(sos, np.full(n, 0.6), d, float("nan"), None)
+    np.testing.assert_allclose(y, 0.6 * ref, atol=1e-12)
+    # a step of w moves nothing at once (the level blend jumps by dw HP(d))
+    w = np.where(np.arange(n) < 3000, 0.6, 0.0)
+    y, _, _ = increment_blend(sos, w, d, float("nan"), None)
+    assert abs(y[3000] - y[2999]) < 0.01 * abs(0.6 * ref[2999])
+    # chunked == one pass, gaps (NaN) restart at the new level
+    d[1000:1010] = np.nan
+    d[1010:] += 0.05
+    one, dp1, z1 = increment_blend(sos, w, d, float("nan"), None)
+    assert np.all(np.isfinite(one)) and abs(one[1010] - one[1009]) < 1e-3  # not the 0.6 x 0.05 m jump
+    parts, dp, z = [], float("nan"), None
+    for a, b in ((0, 7), (7, 1005), (1005, 4321), (4321, n)):
+        yy, dp, z = increment_blend(sos, w[a:b], d[a:b], dp, z)
+        parts.append(yy)
+    np.testing.assert_array_equal(np.concatenate(parts), one)
+    assert (dp == dp1 or (np.isnan(dp) and np.isnan(dp1))) and np.array_equal(z, z1)
+    # lanes: blend_increments over (N, lanes) with counts equals each lane alone
+    from roadstream.kernels.arbiter import blend_increments
+
+    dl = np.stack([d[:500], d[500:1000], d[1000:1500]], axis=1)
+    counts = np.array([500, 320, 0])
+    dl[320:, 1] = np.nan
+    inc, prev = blend_increments(dl, np.array([0.0, np.nan, 7.0]), counts)
+    for lane, p0 in enumerate((0.0, np.nan, 7.0)):
+        ref_inc, ref_prev = blend_increments(dl[:counts[lane], lane], p0)
+        np.testing.assert_array_equal(inc[:counts[lane], lane], ref_inc)
+        assert prev[lane] == ref_prev or (np.isnan(prev[lane]) and np.isnan(ref_prev))
