@@ -38,11 +38,12 @@ def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch)
 
 
 def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
-    """The SckfParams of an SCKF-based stage: its SensorFilterParams, ``bias``, and the graph's vehicle."""
+    """The SckfParams of an SCKF-based stage: its SensorFilterParams, ``bias``, and the graph's vehicle
+    (unless ``extra`` names one)."""
     p = stage.params
     kwargs: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
                                   estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s, **extra)
-    if stage.context.vehicle_params_path is not None:
+    if "vehicle" not in extra and stage.context.vehicle_params_path is not None:
         kwargs["vehicle"] = stage.context.vehicle_params()
     return SckfParams(**kwargs)
 

@@ -33,6 +33,16 @@ class SmootherParams(SensorFilterParams):
                                                   "'highpass'), 'highpass' (2nd-order high-pass of the inputs at "
                                                   "highpass_hz) or 'none'",
                                                     "choices": ["highpass", "states", "none"]})
+    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "identify the car's suspension and tyre "
+                                                      "ratios (ks/ms, cs/ms, kt/mu: roadstream/kernels/vehicle_id.py) "
+                                                      "from the first identify_s of accelerations and smooth with the "
+                                                      "identified car where the fit is good (else the vehicle file); "
+                                                      "the output starts this much later. 0: the vehicle file as is "
+                                                      "(P4, a car 20 % heavier than its file: in-band R^2 0.957 -> "
+                                                      "0.996)", "min": 0.0, "max": 600.0})
+    identify_antialias_hz: float | None = field(default=40.0, metadata={
+        "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
+                             "fit (the emulator's 40 Hz); null: not corrected"})
 
 
 def _without(b: Batch, names: tuple[str, ...]) -> Batch:
@@ -46,6 +56,9 @@ class SmootherStageState:
     tail: Batch | None  # the last measurement_delay input rows (not yet paired with their measurement)
     pending: Batch | None  # filtered rows not yet emitted
     trace: SckfTrace | None  # their forward-pass posteriors
+    held: Batch | None = None  # input rows waiting for the vehicle identification (identify_s)
+    identified: Any = None  # the VehicleIdResult, once identification ran (None before; also when off)
+    identify_done: bool = False
 
 
 class Smoother(Stage):
@@ -64,6 +77,12 @@ class Smoother(Stage):
     rest is smoothed over what there is. With lag_s = 20 s the in-band R^2 is within ~0.001 of
     the whole-record smoother (tests/stages/test_smoother_stage.py), since the smoother's time
     constant is ~8 s (docs/RESULTS.md). Memory: (lag + block) of traced posteriors.
+
+    Before any of it, the first ``identify_s`` of input are held and the car's parameter ratios
+    identified from them (:func:`roadstream.kernels.vehicle_id.identify`: the suspension's
+    ks/ms and cs/ms from the sprung mass's equation, kt/mu from the road's spectral shape); the
+    whole record is then smoothed with the identified car when the fit is good, with the vehicle
+    file's values for the ratios not significantly different from them.
     """
 
     Params = SmootherParams
@@ -83,16 +102,46 @@ class Smoother(Stage):
         self.kp = sckf_params(self)
         self.L = max(1, int(round(p.lag_s * 100)))
         self.B = max(1, int(round(p.block_s * 100)))
+        self.N_id = int(round(p.identify_s * 100))
         self.sos = input_highpass(p)
         if state is None:
             self.sckf, self.hp_zi, self.tail, self.pending, self.trace = sckf_init(self.kp), None, None, None, None
+            self.held, self.identified, self.identify_done = None, None, self.N_id == 0
         else:
             self.sckf, self.hp_zi = state.sckf, None if state.hp_zi is None else state.hp_zi.copy()
             self.tail, self.pending, self.trace = state.tail, state.pending, state.trace
+            self.held, self.identified = getattr(state, "held", None), getattr(state, "identified", None)
+            self.identify_done = bool(getattr(state, "identify_done", True))
+            if self.identified is not None and self.identified.ok:
+                self.kp = sckf_params(self, vehicle=self.identified.vehicle)
 
     def _snapshot(self) -> SmootherStageState:
         return SmootherStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.tail,
-                                  self.pending, self.trace)
+                                  self.pending, self.trace, self.held, self.identified, self.identify_done)
+
+    def _identify(self, rows: Batch) -> None:
+        """Vehicle identification on ``rows`` (the first identify_s of input); the filter restarts with its car."""
+        from roadstream.kernels.vehicle_id import VehicleIdError, identify
+
+        self.identify_done = True
+        try:
+            res = identify(np.asarray(rows["acc_sprung"], float), np.asarray(rows["acc_unsprung"], float), 100.0,
+                           self.kp.vehicle, noise_sigma=self.params.sigma_acc,
+                           antialias_hz=self.params.identify_antialias_hz)
+        except VehicleIdError as exc:
+            self.log.warning("stage %r: vehicle identification not possible on the first %.1f s (%s): smoothing "
+                             "with the vehicle file", self.stage_id, len(rows) / 100.0, exc)
+            return
+        self.identified = res
+        scales = ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu")
+        if res.ok:
+            self.kp = sckf_params(self, vehicle=res.vehicle)
+            self.sckf = sckf_init(self.kp)
+            self.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", self.stage_id,
+                          res.duration_s, scales, ", ".join(res.gated) or "nothing")
+        else:
+            self.log.warning("stage %r: vehicle identification unreliable (%s): smoothing with the vehicle file",
+                             self.stage_id, "; ".join(res.notes))
 
     def _z(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
@@ -131,6 +180,15 @@ class Smoother(Stage):
     def _process_batch(self, batch: Batch) -> Batch | None:
         if len(batch) == 0:
             return None
+        if not self.identify_done:  # hold the input until identify_s of it is there (counted in samples)
+            self.held = batch if self.held is None else Batch.concat([self.held, batch])
+            if len(self.held) < self.N_id:
+                return None
+            self._identify(self.held.slice(0, self.N_id))
+            batch, self.held = self.held, None
+        return self._filter(batch)
+
+    def _filter(self, batch: Batch) -> Batch | None:
         z = self._z(batch)
         rows = batch.with_columns(**{_Z[0]: z[:, 0], _Z[1]: z[:, 1]})
         if self.tail is not None and len(self.tail):
@@ -143,8 +201,15 @@ class Smoother(Stage):
         return self._emit(final=False)
 
     def _flush(self) -> dict[str, Batch]:
+        first = None
+        if self.held is not None and len(self.held):  # a recording shorter than identify_s: what there is
+            if len(self.held) >= 1000:
+                self._identify(self.held)
+            self.identify_done = True
+            first, self.held = self._filter(self.held), None
         if self.tail is not None and len(self.tail):  # no measurement will come for them: predict only
             self._forward(_without(self.tail, _Z), np.full((len(self.tail), 2), np.nan))
         self.tail = None
         out = self._emit(final=True)
-        return {} if out is None else {"out": out}
+        parts = [b for b in (first, out) if b is not None]
+        return {"out": Batch.concat(parts)} if parts else {}

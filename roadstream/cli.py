@@ -85,6 +85,39 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    """Identify a car's parameter ratios from a recording's accelerations; print them, write a vehicle file."""
+    import numpy as np
+    import yaml
+
+    from .io.inputs import read_recording
+    from .kernels.vehicle_id import VehicleIdError, identify
+    from .physics.vehicle import VehicleParams
+
+    nominal = VehicleParams.from_yaml(args.vehicle) if args.vehicle else VehicleParams()
+    s = read_recording(args.recording).suspension
+    a, u = s["acc_sprung"], s["acc_unsprung"]
+    dt = np.diff(s.t_ns) / 1e9
+    fs = 1.0 / float(np.median(dt)) if dt.size else 100.0
+    start = int(round(args.skip * fs))
+    n = len(a) - start if args.seconds is None else int(round(args.seconds * fs))
+    a, u = a[start:start + n], u[start:start + n]
+    try:
+        res = identify(a, u, fs, nominal, noise_sigma=args.noise_sigma, antialias_hz=args.antialias_hz or None)
+    except VehicleIdError as exc:
+        print(f"identify: {args.recording}: {exc}")
+        return EXIT_BAD_INPUT
+    print(f"{args.recording}: {res.duration_s:.0f} s at {fs:.0f} Hz, fit {'ok' if res.ok else 'NOT reliable'}")
+    for k, v in res.ratios.items():
+        print(f"  {k:6s} x {v:.4f} (+- {res.stderr[k]:.4f}){'  kept from the file' if k in res.gated else ''}")
+    for note in res.notes:
+        print(f"  note: {note}")
+    if args.out and res.ok:
+        Path(args.out).write_text(yaml.safe_dump(res.vehicle.to_dict(), sort_keys=False))
+        print(f"wrote {args.out}: " + ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items()))
+    return EXIT_OK if res.ok else EXIT_BAD_INPUT
+
+
 def _core(name: str) -> Callable[..., int]:
     from .core import commands
 
@@ -120,6 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("mcap")
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("identify", help="identify the car's suspension and tyre ratios from a recording's "
+                       "accelerations (kernels/vehicle_id.py) and write the vehicle file it implies")
+    s.add_argument("recording", help="a recording with /vehicle/suspension (MCAP, CAN log, CSV)")
+    s.add_argument("--vehicle", help="the nominal vehicle YAML (default: the built-in car, config/vehicle.yaml)")
+    s.add_argument("--seconds", type=float, default=None, help="use this much of the recording (default: all)")
+    s.add_argument("--skip", type=float, default=0.0, help="seconds to skip at the start")
+    s.add_argument("--noise-sigma", type=float, default=0.001, help="accelerometer noise sigma, m/s^2")
+    s.add_argument("--antialias-hz", type=float, default=40.0, help="the sensors' anti-alias corner (0: none)")
+    s.add_argument("--out", help="write the identified vehicle YAML here")
+    s.set_defaults(func=cmd_identify)
 
     s = sub.add_parser("run", help="run a graph file")
     s.add_argument("graph")

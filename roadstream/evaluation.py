@@ -18,7 +18,7 @@ side implementation's. Metrics M1-M4 of EVALUATION.md (roadstream.analysis.metri
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -42,7 +42,8 @@ def _run(stage: Any, b: Batch) -> Batch:
     return Batch.concat([p for p in parts if p is not None])
 
 
-def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> EstimatorRun:
+def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
+                   smoother_params: Mapping[str, Any] | None = None) -> EstimatorRun:
     from plugins.arbiter import Arbiter
     from plugins.narx import Narx
     from plugins.pasckf import Pasckf, Sckf
@@ -95,10 +96,11 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS) -> Estimat
         d = int(m.delay_samples)
         est["bp"] = np.concatenate([y[d:], np.full(d, np.nan)])
     if "smoother" in which:
-        # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, two bias states)
+        # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, two bias states,
+        # the car identified from the first 30 s); smoother_params overrides them
         from plugins.smoother import Smoother
 
-        sm = Smoother({"sigma_acc": sigma, "measurement_delay": delay}, context=vctx)
+        sm = Smoother({"sigma_acc": sigma, "measurement_delay": delay, **(smoother_params or {})}, context=vctx)
         est["smoother"] = _run(sm, nb)["smoother_elevation"]
     return EstimatorRun(est, share)
 

@@ -72,3 +72,22 @@ def test_reproduce_paper_quick(tmp_path: Path) -> None:
         for s in est.values():
             assert s["M1"]["rmse"] >= s["M1"]["mae"]
     assert "| 4 | P1 | NARX |" in out.read_text()
+
+
+def test_identify_writes_the_vehicle_a_recording_implies(tmp_path: Path) -> None:
+    import yaml
+
+    rec = tmp_path / "p4.mcap"
+    r = _cli("simulate", "--scenario", "P4", "--seed", "3", "--duration", "40", "--out", str(rec))
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "vehicle.yaml"
+    r = _cli("identify", str(rec), "--noise-sigma", "0.03", "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "fit ok" in r.stdout and "ks/ms" in r.stdout
+    v = yaml.safe_load(out.read_text())
+    assert v["ms"] == pytest.approx(400.0 * 1.2, rel=0.02)  # P4's car is 20 % heavier than its file
+    assert v["mu"] == 70.0 and v["ks_l"] == 15680.0
+    short = tmp_path / "short.mcap"
+    assert _cli("simulate", "--scenario", "P1", "--duration", "3", "--out", str(short)).returncode == 0
+    r = _cli("identify", str(short))
+    assert r.returncode == 2 and "identify:" in r.stdout and "Traceback" not in r.stderr

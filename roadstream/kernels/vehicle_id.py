@@ -1,0 +1,422 @@
+"""Quarter-car parameter identification from the two suspension accelerations alone (no road truth).
+
+Symbols (the quarter car of roadstream.physics.vehicle, Eq. 3-5 of Qian et al. 2024):
+
+    a_s = zs'', a_u = zu''      sprung / unsprung accelerations, measured (m/s^2)
+    d = zs - zu, v = d'          suspension stroke and stroke rate (never measured here)
+    Fs(d) = ks_l d + ks_n d^3    spring;  Fd(v) = cs_l v + cs_n sqrt|v| sgn v - cs_a |v|   damper
+    kt, mu, ms                   tyre stiffness, unsprung and sprung mass
+    subscript 0                  the nominal car (the vehicle file)
+
+What the accelerations can tell, and why:
+
+1. Scale invariance. Multiplying ms, mu, ks_*, cs_* and kt by one common factor leaves every
+   acceleration unchanged (all forces scale with the masses). At most the ratios are identifiable;
+   the estimators (SCKF, PASCKF, smoother) depend on the ratios only, so nothing is lost.
+
+2. Suspension ratios ks/ms and cs/ms: deterministic, independent of the road. Eq. 3,
+   ms a_s = -Fs(d) - Fd(v), involves the suspension only, and d'' = a_s - a_u is measured, so d and v
+   follow by integration inside a band [f_lo, f_hi] (the stroke has little content below the body
+   mode, ~1 Hz). A least-squares fit of the band-passed a_s on the band-passed nominal forces,
+
+       BP(a_s) = -alpha BP(Fs0(d)) / ms0 - beta BP(Fd0(v)) / ms0,
+
+   gives alpha = (ks/ms)/(ks0/ms0) and beta = (cs/ms)/(cs0/ms0) (the spring's and the damper's
+   nonlinear shapes are taken from the vehicle file and scaled as a whole). Measured on P4 (5 seeds,
+   tools/identify_vehicle.py): sd 0.3-0.4 % from 30-50 s, 1-2 % from 10 s, the same with paper and
+   realistic noise. This is the part the road estimate is sensitive to (P4: cs/ms off by 3 % costs
+   ~3 % of segment IRI). The deflection channel is not used: it is sampled without the
+   accelerometers' anti-alias filter, and the ~10 ms phase mismatch biases cs/ms by -8 %.
+
+3. Tyre ratios kt/mu and ms/mu: only through a prior on the road. Eq. 5 with Eq. 3 gives, exactly
+   (whatever Fs and Fd are), the road acceleration
+
+       zr'' = a_u (1 - w^2/W^2) - r (w^2/W^2) a_s,     W^2 = kt/mu, r = ms/mu, w = 2 pi f
+
+   which is unknown, so W^2 and r are found as the values that make zr'' look like a road: an ISO
+   8608 road of waviness 2 has a road-acceleration PSD in time proportional to f^(4 - waviness) at any
+   constant speed (speed and class change only its level). The fit minimises the spread of
+   log S_zr''(f) f^-(4 - waviness) over [tyre_lo, tyre_hi] Hz, with a free level in every block of
+   ``block_s`` seconds (so class and speed changes do not weight the fit). S_zr'' is a quadratic form
+   in the measured auto- and cross-spectra, so no road is ever reconstructed. The precision is set by
+   the road's own randomness (a random road has a random spectrum): kt/mu with r held, -2 % +- 3 %
+   from 30 s, -2 % +- 2 % from 50 s, unusable from 10 s; r itself (free fit) only +- 8 %. A road whose
+   waviness is not ``waviness`` biases both. The estimators hardly depend on these two (P4: kt off by
+   10 % costs 0.003 of in-band R^2; ms/mu off by 10 % with ks/ms and cs/ms right costs < 0.001).
+
+Normalisation (one parameter must be held, see 1):
+
+* ``hold="mu_ks"`` (default, the "load" model): the unsprung mass and the spring are those of the
+  vehicle file (they do not change with load or tyre pressure). Then ms = ms0 / alpha, the damper
+  scale is beta / alpha, r = ms / mu0 is known, and only W^2 is fitted (1-D, better conditioned).
+  The free 2-D tyre fit is still run, and its r is reported as a consistency check.
+* ``hold="mu"``: only mu is held; ms from the free tyre fit's r, ks = alpha ks0 ms/ms0,
+  cs = beta cs0 ms/ms0, kt = W^2 mu0. Honest about the spring, but ms is only as good as r.
+
+Assumptions: one uniformly sampled, gap-free record; the tyre stays in contact (linear tyre); the
+two accelerometers share one anti-alias filter (it cancels in the suspension fit; its gain is divided
+out of the tyre fit when ``antialias_hz`` is given); sensor noise white with a known sigma (it is
+subtracted from the spectra); no accelerometer scale error between the channels (a relative scale
+error of the two channels biases alpha and beta by about the same amount).
+
+Quality: ``suspension_r2`` (share of the band-passed a_s explained, ~0.998 on simulated drives; a
+low value means the suspension model's shape is wrong or a channel is bad), ``tyre_misfit`` (rms of
+the log-spectrum residual), jackknife standard errors over time blocks, and ``ok``.
+
+>>> import numpy as np
+>>> from roadstream.scenarios import get_scenario, simulate
+>>> d = simulate(get_scenario("P4"), seed=3, duration_s=30.0)
+>>> res = identify(d.suspension["acc_sprung"], d.suspension["acc_unsprung"], 100.0, d.vehicle, noise_sigma=0.03)
+>>> round(res.scales["ms"], 1), res.ok   # truth: ms x 1.2
+(1.2, True)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from roadstream.physics.vehicle import VehicleParams
+
+if TYPE_CHECKING:
+    from roadstream.scenarios import Drive
+
+__all__ = ["VehicleIdError", "VehicleIdResult", "identify", "identify_drive", "suspension_fit", "tyre_fit"]
+
+Hold = Literal["mu_ks", "mu"]
+MIN_DURATION_S = 8.0
+
+
+class VehicleIdError(ValueError):
+    """The inputs cannot be used for identification (too short, not finite, mismatched lengths...)."""
+
+
+@dataclass(frozen=True)
+class VehicleIdResult:
+    """The identified car and how far to trust it.
+
+    ``ratios``: the identifiable set, each relative to the nominal car: ``ks/ms``, ``cs/ms``,
+    ``kt/mu``, ``ms/mu`` (1.0 = the vehicle file is right). ``scales``: identified / nominal per
+    parameter (``ms``, ``mu``, ``ks``, ``cs``, ``kt``) under ``hold``; ``vehicle`` is the nominal car
+    with them applied (ks scales ks_l and ks_n, cs scales cs_l, cs_n and cs_a). ``stderr``: jackknife
+    standard errors of the ratios (NaN when there are too few blocks). ``ms_mu_free``: the ms/mu
+    ratio of the free 2-D tyre fit (relative to nominal): in ``hold="mu_ks"`` mode a check (it should
+    agree with ``ratios["ms/mu"]`` within a few ``stderr["ms/mu_free"]``). ``gated``: the ratios
+    not significantly different from 1, kept at the vehicle file's value in ``scales`` and ``vehicle``.
+    """
+
+    vehicle: VehicleParams
+    scales: dict[str, float]
+    ratios: dict[str, float]
+    stderr: dict[str, float]
+    suspension_r2: float
+    tyre_misfit: float
+    ms_mu_free: float
+    duration_s: float
+    hold: str
+    ok: bool
+    gated: tuple[str, ...] = field(default=())
+    notes: tuple[str, ...] = field(default=())
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+def _band_weight(f: np.ndarray, lo: float, hi: float, taper: float = 0.5) -> np.ndarray:
+    """1 inside [lo, hi], raised-cosine edges of ``taper`` (natural-log units of f) outside, else 0."""
+    lf = np.log(np.maximum(f, 1e-12))
+    a, b = math.log(lo), math.log(hi)
+    w = ((lf >= a) & (lf <= b)).astype(float)
+    m = (lf > a - taper) & (lf < a)
+    w[m] = 0.5 - 0.5 * np.cos(np.pi * (lf[m] - (a - taper)) / taper)
+    m = (lf > b) & (lf < b + taper)
+    w[m] = 0.5 + 0.5 * np.cos(np.pi * (lf[m] - b) / taper)
+    w[f <= 0] = 0.0
+    return w
+
+
+def _fft_filter(x: np.ndarray, weight: np.ndarray, integrate: int = 0, fs: float = 100.0) -> np.ndarray:
+    """Zero-phase band-pass by FFT, optionally integrated once or twice (1/(i w)^k)."""
+    X = np.fft.rfft(x)
+    om = 2 * np.pi * np.fft.rfftfreq(x.size, 1.0 / fs)
+    om[0] = 1.0  # weight is 0 there
+    X = X * weight / (1j * om) ** integrate
+    return np.fft.irfft(X, x.size)
+
+
+def _spring(p: VehicleParams, d: np.ndarray) -> np.ndarray:
+    return p.ks_l * d + p.ks_n * d**3
+
+
+def _damper(p: VehicleParams, v: np.ndarray) -> np.ndarray:
+    return p.cs_l * v + p.cs_n * np.sqrt(np.abs(v)) * np.sign(v) - p.cs_a * np.abs(v)
+
+
+def _jackknife(values: Sequence[Any]) -> np.ndarray:
+    """Jackknife standard error from leave-one-out estimates (rows)."""
+    v = np.asarray(values, float)
+    k = v.shape[0]
+    if k < 3:
+        return np.full(v.shape[1:], np.nan)
+    return np.sqrt((k - 1) / k * np.sum((v - v.mean(axis=0)) ** 2, axis=0))
+
+
+def _check(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    a_s = np.asarray(acc_sprung, float).ravel()
+    a_u = np.asarray(acc_unsprung, float).ravel()
+    if a_s.shape != a_u.shape:
+        raise VehicleIdError(f"vehicle id: acc_sprung has {a_s.size} samples, acc_unsprung {a_u.size}; they must match")
+    if not (np.isfinite(fs) and fs > 0):
+        raise VehicleIdError(f"vehicle id: sample rate {fs!r} Hz must be > 0")
+    if not (np.all(np.isfinite(a_s)) and np.all(np.isfinite(a_u))):
+        raise VehicleIdError("vehicle id: the accelerations contain NaN or inf; pass one gap-free record")
+    if a_s.size / fs < MIN_DURATION_S:
+        raise VehicleIdError(f"vehicle id: {a_s.size / fs:.1f} s of data; at least {MIN_DURATION_S:.0f} s are needed")
+    return a_s, a_u
+
+
+# ------------------------------------------------------------------------------------ 2. suspension fit
+
+def suspension_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
+                   band: tuple[float, float] = (0.8, 20.0), reconstruction_band: tuple[float, float] = (0.25, 40.0),
+                   edge_s: float = 2.0, n_blocks: int = 6) -> tuple[np.ndarray, float, np.ndarray]:
+    """(alpha, beta), R^2 and their jackknife standard errors; see the module docstring, point 2.
+
+    alpha = (ks/ms)/(ks0/ms0), beta = (cs/ms)/(cs0/ms0). The stroke and its rate are rebuilt over
+    the wide ``reconstruction_band`` (the nonlinear forces need all of their content); the fit
+    itself uses ``band``, whose lower edge stays above the low frequencies where the doubly
+    integrated sensor noise and the truncated stroke bias the spring term (0.5 Hz: -1 %, 0.8 Hz: 0.1 %).
+    """
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    n = a_s.size
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
+    w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
+    dd = a_s - a_u
+    dd = dd - dd.mean()
+    d = _fft_filter(dd, w_rec, 2, fs)  # stroke (band-limited)
+    v = _fft_filter(dd, w_rec, 1, fs)  # stroke rate
+    # the target gets both filters, the nonlinear forces the fit filter: exact for the linear terms
+    x = np.stack([-_fft_filter(_spring(nominal, d), w_fit, 0, fs), -_fft_filter(_damper(nominal, v), w_fit, 0, fs)], 1)
+    x /= nominal.ms
+    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)
+    e = min(round(edge_s * fs), n // 4)  # the FFT's circular wrap spoils the ends
+    x, y = x[e:n - e], y[e:n - e]
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    resid = y - x @ coef
+    r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
+    blocks = np.array_split(np.arange(y.size), max(1, n_blocks))
+    loo = []
+    if len(blocks) >= 3:
+        for b in blocks:
+            keep = np.ones(y.size, bool)
+            keep[b] = False
+            loo.append(np.linalg.lstsq(x[keep], y[keep], rcond=None)[0])
+    se = _jackknife(loo) if loo else np.full(2, np.nan)
+    return coef, r2, se
+
+
+# ------------------------------------------------------------------------------------------ 3. tyre fit
+
+def _block_spectra(a_s: np.ndarray, a_u: np.ndarray, fs: float, nperseg: int,
+                   block_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per block: Welch S_ss, S_uu and Re S_us (one-sided), shape (blocks, 3, freqs)."""
+    from scipy.signal import csd, welch
+
+    n_blocks = max(1, int(a_s.size // (block_s * fs)))
+    length = a_s.size // n_blocks
+    out = []
+    for b in range(n_blocks):
+        sl = slice(b * length, (b + 1) * length)
+        f, sss = welch(a_s[sl], fs, nperseg=min(nperseg, length))
+        _, suu = welch(a_u[sl], fs, nperseg=min(nperseg, length))
+        _, sus = csd(a_u[sl], a_s[sl], fs, nperseg=min(nperseg, length))
+        out.append((sss, suu, sus.real))
+    return f, np.asarray(out)
+
+
+@dataclass(frozen=True)
+class _TyreSpectra:
+    f: np.ndarray
+    sss: np.ndarray  # (blocks, freqs), noise removed
+    suu: np.ndarray
+    sus: np.ndarray
+    slope: float
+
+    def cost(self, r: float, w2: float, rows: np.ndarray | None = None) -> float:
+        """Mean squared log-spectrum residual of zr'' around level_b * f^slope."""
+        g = (2 * np.pi * self.f) ** 2 / w2
+        sss, suu, sus = (self.sss, self.suu, self.sus) if rows is None else \
+            (self.sss[rows], self.suu[rows], self.sus[rows])
+        s = (1 - g) ** 2 * suu + (r * g) ** 2 * sss - 2 * r * g * (1 - g) * sus
+        if np.any(~(s > 0)):
+            return 1e3
+        ls = np.log(s) - self.slope * np.log(self.f)
+        ls = ls - ls.mean(axis=1, keepdims=True)
+        return float(np.mean(ls**2))
+
+
+def _tyre_spectra(a_s: np.ndarray, a_u: np.ndarray, fs: float, *, band: tuple[float, float], noise_sigma: float,
+                  waviness: float, block_s: float, nperseg: int, antialias_hz: float | None,
+                  antialias_order: int) -> _TyreSpectra:
+    f, spec = _block_spectra(a_s, a_u, fs, nperseg, block_s)
+    noise = 2.0 * noise_sigma**2 / fs  # one-sided PSD of white noise
+    m = (f >= band[0]) & (f <= min(band[1], 0.45 * fs))
+    if m.sum() < 5:
+        raise VehicleIdError(f"vehicle id: tyre band {band} Hz holds {m.sum()} spectral lines at nperseg {nperseg}")
+    gain: float | np.ndarray = 1.0
+    if antialias_hz is not None:  # the common anti-alias filter multiplies the road's spectrum by |H|^2
+        gain = 1.0 / (1.0 + (f[m] / antialias_hz) ** (2 * antialias_order))
+    # noise removed, but never below a tenth of the raw spectrum (a quiet sprung channel at high f
+    # would otherwise turn negative and make the cost landscape discontinuous)
+    sss = np.maximum(spec[:, 0, m] - noise, 0.1 * spec[:, 0, m])
+    suu = np.maximum(spec[:, 1, m] - noise, 0.1 * spec[:, 1, m])
+    return _TyreSpectra(f[m], sss / gain, suu / gain, spec[:, 2, m] / gain, 4.0 - waviness)
+
+
+def _fit_w2(ts: _TyreSpectra, r: float, w2_0: float, rows: np.ndarray | None = None) -> tuple[float, float]:
+    """1-D fit of W^2 = kt/mu with r = ms/mu fixed: (W^2, cost). Coarse grid, then bounded refine."""
+    grid = np.log(w2_0) + np.linspace(np.log(0.3), np.log(3.0), 41)
+    costs = [ts.cost(r, math.exp(g), rows) for g in grid]
+    i = int(np.argmin(costs))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    o = minimize_scalar(lambda lg: ts.cost(r, math.exp(lg), rows), bounds=(lo, hi), method="bounded",
+                        options={"xatol": 1e-6})
+    return math.exp(o.x), float(o.fun)
+
+
+def _fit_r_w2(ts: _TyreSpectra, r0: float, w2_0: float, rows: np.ndarray | None = None,
+              start: tuple[float, float] | None = None) -> tuple[float, float, float]:
+    """Free 2-D fit of (r, W^2): coarse log grid, then Nelder-Mead. Returns (r, W^2, cost)."""
+    if start is None:
+        gr = np.log(r0) + np.linspace(np.log(0.4), np.log(2.5), 15)
+        gw = np.log(w2_0) + np.linspace(np.log(0.4), np.log(2.5), 15)
+        c = np.array([[ts.cost(math.exp(a), math.exp(b), rows) for b in gw] for a in gr])
+        i, j = np.unravel_index(int(np.argmin(c)), c.shape)
+        x0 = np.array([gr[i], gw[j]])
+    else:
+        x0 = np.log(np.asarray(start, float))
+    o = minimize(lambda lx: ts.cost(math.exp(lx[0]), math.exp(lx[1]), rows), x0, method="Nelder-Mead",
+                 options={"xatol": 1e-6, "fatol": 1e-12, "maxiter": 2000})
+    return math.exp(o.x[0]), math.exp(o.x[1]), float(o.fun)
+
+
+def tyre_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
+             ms_mu: float | None = None, band: tuple[float, float] = (3.0, 25.0), noise_sigma: float = 0.0,
+             waviness: float = 2.0, block_s: float = 5.0, nperseg: int = 128, antialias_hz: float | None = None,
+             antialias_order: int = 4) -> tuple[float, float, float]:
+    """(ms/mu, kt/mu, misfit), each ratio relative to nominal; see the module docstring, point 3.
+
+    ``ms_mu`` (relative to nominal) fixes r and fits kt/mu alone; None fits both.
+    """
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    ts = _tyre_spectra(a_s, a_u, fs, band=band, noise_sigma=noise_sigma, waviness=waviness, block_s=block_s,
+                       nperseg=nperseg, antialias_hz=antialias_hz, antialias_order=antialias_order)
+    r0, w2_0 = nominal.ms / nominal.mu, nominal.kt / nominal.mu
+    if ms_mu is None:
+        r, w2, c = _fit_r_w2(ts, r0, w2_0)
+        return r / r0, w2 / w2_0, math.sqrt(c)
+    w2, c = _fit_w2(ts, ms_mu * r0, w2_0)
+    return float(ms_mu), w2 / w2_0, math.sqrt(c)
+
+
+# -------------------------------------------------------------------------------------------- identify
+
+def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
+             hold: Hold = "mu_ks", noise_sigma: float = 0.0, suspension_band: tuple[float, float] = (0.8, 20.0),
+             tyre_band: tuple[float, float] = (3.0, 25.0), waviness: float = 2.0, block_s: float = 5.0,
+             antialias_hz: float | None = None, gate_sigma: float = 2.0,
+             max_stderr: float = 0.03) -> VehicleIdResult:
+    """Identify the car's parameter ratios from ``acc_sprung`` and ``acc_unsprung`` sampled at ``fs`` Hz.
+
+    ``nominal``: the vehicle file (the nonlinear shapes of spring and damper, and the held
+    parameters). ``noise_sigma``: the accelerometers' white-noise sigma (m/s^2). ``antialias_hz``:
+    the sensors' common 4th-order Butterworth anti-alias corner, divided out of the tyre fit (None:
+    not corrected). ``gate_sigma``: a ratio within ``gate_sigma`` jackknife standard errors of 1
+    (or without a standard error) keeps the vehicle file's value in ``scales``/``vehicle`` (listed
+    in ``gated``; ``ratios`` always holds the raw estimate): a random kt/mu error of 3-4 % on a car
+    that matches its file is worse than none. ``ok`` is True when the suspension fit explains
+    >= 95 % of the band-passed a_s and the standard errors of ks/ms and cs/ms are below ``max_stderr``.
+    """
+    if hold not in ("mu_ks", "mu"):
+        raise VehicleIdError(f"vehicle id: hold {hold!r} unknown; known: 'mu_ks', 'mu'")
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    duration = a_s.size / fs
+    n_blocks = int(min(10, max(3, duration // block_s)))
+    (alpha, beta), r2, se_ab = suspension_fit(a_s, a_u, fs, nominal, band=suspension_band, n_blocks=n_blocks)
+    if not (alpha > 0 and beta > 0):
+        raise VehicleIdError(f"vehicle id: suspension fit gave ks/ms x {alpha:.3g}, cs/ms x {beta:.3g}: not physical")
+    gated: list[str] = []
+
+    def gate(name: str, value: float, se: float) -> float:
+        if np.isfinite(se) and abs(value - 1.0) > gate_sigma * se:
+            return value
+        gated.append(name)
+        return 1.0
+
+    # at least 4 spectral blocks, for the per-block levels and the jackknife
+    ts = _tyre_spectra(a_s, a_u, fs, band=tyre_band, noise_sigma=noise_sigma, waviness=waviness,
+                       block_s=min(block_s, duration / 4), nperseg=128, antialias_hz=antialias_hz, antialias_order=4)
+    r0, w2_0 = nominal.ms / nominal.mu, nominal.kt / nominal.mu
+    r_free, w2_free, c_free = _fit_r_w2(ts, r0, w2_0)
+    rows_all = np.arange(ts.sss.shape[0])
+    groups = np.array_split(rows_all, min(10, rows_all.size)) if rows_all.size >= 3 else []
+    loo_free = [_fit_r_w2(ts, r0, w2_0, np.setdiff1d(rows_all, g), start=(r_free, w2_free))[:2] for g in groups]
+    se_free = _jackknife(loo_free) / np.array([r_free, w2_free]) if loo_free else np.full(2, np.nan)
+    alpha_u = gate("ks/ms", float(alpha), float(se_ab[0]))
+    beta_u = gate("cs/ms", float(beta), float(se_ab[1]))
+
+    if hold == "mu_ks":
+        r = r0 / alpha_u  # ms = ms0 / alpha with ks = ks0, mu = mu0
+        w2, c = _fit_w2(ts, r, w2_0)
+        loo_w2 = [_fit_w2(ts, r, w2_0, np.setdiff1d(rows_all, g))[0] for g in groups]
+        se_w2 = float(_jackknife([[x] for x in loo_w2])[0] / w2) if loo_w2 else float("nan")
+        se_r = float(se_ab[0] / alpha)
+        ms_s = 1.0 / alpha_u
+        scales = {"ms": ms_s, "mu": 1.0, "ks": 1.0, "cs": beta_u * ms_s,
+                  "kt": gate("kt/mu", w2 / w2_0, se_w2)}
+        r_raw = r0 / alpha
+    else:
+        r, w2, c = r_free, w2_free, c_free
+        se_w2, se_r = float(se_free[1]), float(se_free[0])
+        ms_s = gate("ms/mu", r / r0, se_r)
+        scales = {"ms": ms_s, "mu": 1.0, "ks": alpha_u * ms_s, "cs": beta_u * ms_s,
+                  "kt": gate("kt/mu", w2 / w2_0, se_w2)}
+        r_raw = r
+    ratios = {"ks/ms": float(alpha), "cs/ms": float(beta), "kt/mu": w2 / w2_0, "ms/mu": r_raw / r0}
+    stderr = {"ks/ms": float(se_ab[0]), "cs/ms": float(se_ab[1]), "kt/mu": se_w2, "ms/mu": se_r,
+              "ms/mu_free": float(se_free[0])}
+    notes: list[str] = []
+    if not r2 >= 0.95:
+        notes.append(f"suspension fit explains only {100 * r2:.1f} % of the sprung acceleration")
+    for k in ("ks/ms", "cs/ms"):
+        if not stderr[k] <= max_stderr:
+            notes.append(f"{k} standard error {stderr[k]:.3f} above {max_stderr}")
+    if hold == "mu_ks" and np.isfinite(se_free[0]) and abs(r_free / r_raw - 1) > 3 * max(se_free[0], 0.02):
+        notes.append(f"free tyre fit's ms/mu x {r_free / r0:.3f} disagrees with ms0/alpha x {r_raw / r0:.3f}: "
+                     "the spring or the unsprung mass may differ from the vehicle file, or the road is not of "
+                     f"waviness {waviness:g}; kt is kept from the vehicle file")
+        if "kt/mu" not in gated:  # the road prior the tyre fit rests on is contradicted: do not use it
+            gated.append("kt/mu")
+            scales["kt"] = 1.0
+    ok = r2 >= 0.95 and all(stderr[k] <= max_stderr for k in ("ks/ms", "cs/ms"))
+    vehicle = nominal.scaled(ms=scales["ms"], mu=scales["mu"], ks_l=scales["ks"], ks_n=scales["ks"],
+                             cs_l=scales["cs"], cs_n=scales["cs"], cs_a=scales["cs"], kt=scales["kt"])
+    return VehicleIdResult(vehicle, {k: float(v) for k, v in scales.items()}, ratios, stderr, float(r2),
+                           math.sqrt(c), r_free / r0, duration, hold, bool(ok), tuple(gated), tuple(notes))
+
+
+def identify_drive(drive: Drive, *, hold: Hold = "mu_ks", seconds: float | None = None) -> VehicleIdResult:
+    """:func:`identify` on a simulated :class:`roadstream.scenarios.Drive` (its told vehicle as nominal).
+
+    Uses only the drive's accelerations, its sensor rate and its scenario's noise sigma (the road
+    truth and the truth vehicle are never read). ``seconds`` uses only the first seconds.
+    """
+    sus, sc = drive.suspension, drive.scenario
+    n = sus["acc_sprung"].size if seconds is None else round(seconds * sc.fs_sensor)
+    return identify(sus["acc_sprung"][:n], sus["acc_unsprung"][:n], sc.fs_sensor, drive.vehicle,
+                    hold=hold, noise_sigma=sc.noise_sigma, antialias_hz=None if sc.twin else 40.0)
