@@ -104,6 +104,15 @@ class FilterParams(SensorFilterParams):
                                                            "high-pass of the 'integrated' correction (below it "
                                                            "the output is the posterior zr)", "min": 1e-4,
                                                            "max": 5.0})
+    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "pasckf only: after this much input, "
+                                                      "identify the car's suspension and tyre ratios from it "
+                                                      "(roadstream/kernels/vehicle_id.py) and filter on with the "
+                                                      "identified car where the fit is good (P4, a car 20 % "
+                                                      "heavier than its file: segment IRI error 18 % -> ~1 %); "
+                                                      "0: the vehicle file throughout", "min": 0.0, "max": 3600.0})
+    identify_antialias_hz: float | None = field(default=40.0, metadata={
+        "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
+                             "fit (the emulator's 40 Hz); null: not corrected"})
 
 
 @dataclass(frozen=True)
@@ -112,6 +121,9 @@ class FilterStageState:
     hp_zi: np.ndarray | None
     held: Batch | None
     el: ElevationState | None = None  # the 'integrated' elevation's state (roadstream.kernels.elevation)
+    id_acc: np.ndarray | None = None  # pasckf: the accelerations kept for the identification (n, 2)
+    identified: Any = None  # pasckf: the VehicleIdResult once identification ran
+    identify_done: bool = True
 
 
 class Pasckf(Stage):
@@ -160,21 +172,70 @@ class Pasckf(Stage):
         self.delay = p.measurement_delay + p.lag
         self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
         self.sos = input_highpass(p)
+        self.N_id = int(round(p.identify_s * 100)) if self.adaptive else 0
         if state is None:
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
             self.el = elevation_init(p.elevation_hp_hz)
+            self.id_acc, self.identified, self.identify_done = None, None, self.N_id == 0
         else:
             self.sckf, self.hp_zi, self.held = state.sckf, state.hp_zi, state.held
             self.el = getattr(state, "el", None) or elevation_init(p.elevation_hp_hz)
+            self.id_acc, self.identified = getattr(state, "id_acc", None), getattr(state, "identified", None)
+            self.identify_done = bool(getattr(state, "identify_done", True)) or self.N_id == 0
+            if self.identified is not None and self.identified.ok:
+                self.kp = PasckfParams(sckf=sckf_params(self, lag=p.lag, vehicle=self.identified.vehicle))
 
     def _snapshot(self) -> FilterStageState:
-        return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el)
+        return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el,
+                                None if self.id_acc is None else self.id_acc.copy(), self.identified,
+                                self.identify_done)
+
+    def _identify(self) -> None:
+        """The car from the first identify_s of accelerations; the filter goes on, from its state, with it."""
+        from roadstream.kernels.vehicle_id import VehicleIdError, identify
+
+        acc, self.id_acc, self.identify_done = self.id_acc, None, True
+        assert acc is not None
+        try:
+            res = identify(acc[:, 0], acc[:, 1], 100.0, self.kp.sckf.vehicle, noise_sigma=self.params.sigma_acc,
+                           antialias_hz=self.params.identify_antialias_hz)
+        except VehicleIdError as exc:
+            self.log.warning("stage %r: vehicle identification not possible (%s): the vehicle file stays",
+                             self.stage_id, exc)
+            return
+        self.identified = res
+        if res.ok:
+            self.kp = PasckfParams(sckf=sckf_params(self, lag=self.params.lag, vehicle=res.vehicle))
+            self.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", self.stage_id,
+                          res.duration_s, ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu"),
+                          ", ".join(res.gated) or "nothing")
+        else:
+            self.log.warning("stage %r: vehicle identification unreliable (%s): the vehicle file stays",
+                             self.stage_id, "; ".join(res.notes))
 
     def _inputs(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
         return z
 
     def _process_batch(self, batch: Batch) -> Batch | None:
+        if len(batch) == 0:
+            return None
+        if self.identify_done:
+            return self._filter(batch)
+        # collect the accelerations; the car changes at exactly sample N_id (counted, so chunking does not matter)
+        have = 0 if self.id_acc is None else len(self.id_acc)
+        k = min(len(batch), self.N_id - have)
+        acc = np.stack([batch["acc_sprung"][:k], batch["acc_unsprung"][:k]], axis=1)
+        self.id_acc = acc if self.id_acc is None else np.concatenate([self.id_acc, acc])
+        if len(self.id_acc) < self.N_id:
+            return self._filter(batch)
+        first = self._filter(batch.slice(0, k))
+        self._identify()
+        rest = self._filter(batch.slice(k, len(batch))) if k < len(batch) else None
+        parts = [b for b in (first, rest) if b is not None]
+        return Batch.concat(parts) if parts else None
+
+    def _filter(self, batch: Batch) -> Batch | None:
         if len(batch) == 0:
             return None
         z = self._inputs(batch)

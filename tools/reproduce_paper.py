@@ -226,23 +226,35 @@ NOTES = """\
   low-frequency wander), and hard switching turns that difference into broadband error; on the
   measured profile P5 (a real road with grade) the switching error is many times the road itself. We
   report the paper mode as published.
-- **Our fusion mode** blends w HP(pasckf - narx) into the NARX (HP at 0.1 Hz, so a change of w moves
-  only the in-band difference), with w the variance-minimising share calibrated per class, speed and
-  sensor noise (tools/calibrate_fusion.py -> roadstream/models/fusion_v2.json: w 0 at 20 km/h, rising
-  with speed to 0.4-0.9 at 50-70 km/h; on C at 36 km/h 0.9 with paper sensors, 0.5 with realistic
-  ones), ramped in over 10 s (one class window) after the warm-up and after every class change (the
-  class, then the PASCKF's Q, lag the road; with 5 s the P2/P4 classes right after a change lost up to
-  0.04). It is better than either estimator alone where both are good (P1, P3-50, P3-70, P6-P1) and
-  within 0.002 of the NARX elsewhere (P5: 0.973 against 0.975; the PASCKF's Ornstein-Uhlenbeck road
-  model does not fit the measured profile, and the calibration, on simulated roads, cannot know it).
-  Its segment IRI beats the NARX's (median 3.8 % against 5.1 %); the PASCKF's own road gives 0.8 %
-  where the vehicle file is right (18 % on P4, where it is not), so the graphs read IRI from it.
+- **Our fusion mode** blends the PASCKF into the NARX as narx + F(w diff(pasckf - narx)), F = HP/(1 -
+  z^-1) with HP the 0.1 Hz high-pass: while w holds this is narx + w HP(pasckf - narx), the PASCKF's
+  in-band content on the NARX's level, and a change of w weights only the increments that follow (a
+  blend of the level, w HP(pasckf - narx), stepped by the mm of out-of-band difference at every class
+  change: P2's class C came out at 0.967, below both inputs; now 0.979). w is the variance-minimising
+  share calibrated per class, speed and sensor noise (tools/calibrate_fusion.py ->
+  roadstream/models/fusion_v2.json: w 0 at 20 km/h, rising with speed to 0.4-0.9 at 50-70 km/h; on C
+  at 36 km/h 0.9 with paper sensors, 0.5 with realistic ones), ramped in over 10 s (one class window)
+  after the warm-up and after every class change (the class, then the PASCKF's Q, lag the road). It is
+  better than either estimator alone where both are good (P1, P3-50, P6-P1) and within 0.002 of the
+  better one elsewhere. The PASCKF's own road gives the best causal segment IRI, so the graphs read IRI
+  from it.
+- **Misses of the causal target.** P3-20: at 5.6 m/s the band's 30 m end is 0.19 Hz, where the
+  wheel acceleration of a C road is a few mm/s^2 against 0.03 m/s^2 of sensor noise; the NARX (0.943)
+  and the PASCKF (0.909) both lose the long wavelengths, and the smoother, with all the later data,
+  stays just under 0.99 there. P4's B and D classes: the NARX was trained on the nominal car, and P4's car is 20 % heavier;
+  the PASCKF identifies the car only after its first 30 s (below). P2's class E: the NARX's logsig units
+  saturate on the rough road and the PASCKF's Q is still one class behind.
+- **Vehicle identification** (roadstream/kernels/vehicle_id.py). The accelerations identify the car's
+  ks/ms and cs/ms (from the sprung mass's equation, to ~0.3 % from 30 s, `tools/identify_vehicle.py`)
+  and, through the road's spectral shape, kt/mu (to a few %); ratios not significantly different from the file's are kept, and
+  kt is kept when the free tyre fit contradicts the road prior (the measured profile P5). The smoother
+  stage identifies on its first 30 s and smooths the whole record with the result; the PASCKF stage
+  identifies after its first 30 s and filters on with it. On P4 the smoother goes from 0.957 to 0.995
+  (every class >= 0.991); with the nominal car the identified ratios are the file's.
 - **The offline smoother** is the shipped `smoother` stage with its defaults (a 20 s sliding window of
-  the square-root cubature RTS smoother, Q per sample from the NARX class, two bias states): >= 0.99
-  on every case but P4, whose car is not the one in the vehicle file (+20 % sprung mass, -10 % tyre
-  stiffness: a model error no smoothing removes), and P5's per-class figure (the measured profile).
-  Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2 0.9915
-  against 0.9874).
+  the square-root cubature RTS smoother, Q per sample from the NARX class, two bias states, the car
+  identified on the first 30 s): >= 0.99 on every case but P3-20 (just under; see above). Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2
+  0.9915 against 0.9874).
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are
   equal (the NARX's class is right).
@@ -253,11 +265,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="P1 and P2 only, 20 s of drive")
     ap.add_argument("--seed", type=int, default=101)
+    ap.add_argument("--readme", action="store_true", help="also rewrite README.md's summary table from this run")
+    ap.add_argument("--readme-only", action="store_true", help="only rewrite README.md's summary table from "
+                    "docs/results.json (no run)")
     ap.add_argument("--scenarios", nargs="*", help="default: all (P1 ... P6-P2)")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "RESULTS.md")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write the raw results as JSON (default with the default --out: docs/results.json)")
     args = ap.parse_args(argv)
+    if args.readme_only:
+        write_readme_table(json.loads((REPO / "docs" / "results.json").read_text()), REPO / "README.md")
+        print("wrote the summary table in README.md from docs/results.json")
+        return 0
     t0 = time.perf_counter()
     scenarios = args.scenarios or (["P1", "P2"] if args.quick else list(SCENARIOS))
     results = run(scenarios, args.seed, 20.0 if args.quick else None)
@@ -276,8 +295,47 @@ def main(argv: list[str] | None = None) -> int:
         args.json = REPO / "docs" / "results.json"  # the README's summary table is read from it
     if args.json:
         args.json.write_text(json.dumps(clean, indent=1, default=float))
+    if args.readme:
+        write_readme_table(clean, REPO / "README.md")
+        print("wrote the summary table in README.md")
     print(f"wrote {args.out} in {wall:.0f} s")
     return 0
+
+
+README_ROWS = (("P1", "P1 C road, paper noise"), ("P2", "P2 A-B-D-C-E"), ("P3-20", "P3-20 (realistic noise)"),
+               ("P3-30", "P3-30"), ("P3-50", "P3-50"), ("P3-70", "P3-70"), ("P4", "P4 joint road, model mismatch"),
+               ("P5", "P5 measured profile"), ("P6-P1", "P6-P1 twin"), ("P6-P2", "P6-P2 twin"))
+README_COLS = ("sckf", "pasckf", "narx", "narx_pasckf", "fusion", "smoother")
+README_START, README_END = "<!-- results-table: tools/reproduce_paper.py --readme -->", "<!-- /results-table -->"
+
+
+def readme_table(results: dict) -> str:
+    """The README's summary table, from results (docs/results.json): in-band R^2 per estimator, and
+    the fused estimate's worst class, M3 and M4."""
+    lines = ["| scenario | SCKF | PASCKF | NARX | NARX-PASCKF, paper arbiter | NARX-PASCKF, fusion (default) | "
+             "smoother (offline) | fusion, worst class | class (M3) | IRI error (M4) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, label in README_ROWS:
+        if key not in results:
+            continue
+        e = results[key]["estimators"]
+        r2 = [f"{e[c]['M2']['r2']:.3f}" if c in e else "" for c in README_COLS]
+        pc = e["fusion"].get("per_class_M2_r2", {})
+        worst = min(pc.items(), key=lambda kv: kv[1]) if len(pc) > 1 else None
+        m3, m4 = e["fusion"].get("M3", {}), e["fusion"].get("M4", {})
+        lines.append(f"| {label} | " + " | ".join(r2) + f" | {f'{worst[0]} {worst[1]:.3f}' if worst else ''} | "
+                     f"{100 * m3.get('accuracy', float('nan')):.0f} % | "
+                     f"{100 * m4.get('median_abs_rel_error', float('nan')):.1f} % |")
+    return "\n".join(lines)
+
+
+def write_readme_table(results: dict, readme: Path) -> None:
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        raise SystemExit(f"{readme}: no {README_START} ... {README_END} markers")
+    head, rest = text.split(README_START, 1)
+    _old, tail = rest.split(README_END, 1)
+    readme.write_text(head + README_START + "\n" + readme_table(results) + "\n" + README_END + tail)
 
 
 if __name__ == "__main__":
