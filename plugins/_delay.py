@@ -27,6 +27,8 @@ def delay_merge(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndar
     n = len(batch)
     if delay == 0:
         return None, batch.with_columns(**{k: np.asarray(v, float) for k, v in new_cols.items()})
+    if held is not None and len(held) == delay == n:  # the live steady state: emit the held rows, hold the new
+        return batch, held.select(batch.columns).with_columns(**{k: np.asarray(v, float) for k, v in new_cols.items()})
     combined = batch if held is None or len(held) == 0 else Batch.concat([held.select(batch.columns), batch])
     h = len(combined) - n  # held rows in front
     # estimate k refers to combined row h + k - delay; keep those with a row index >= 0

@@ -39,8 +39,10 @@ class McapSink(Stage):
 
     def _open(self) -> None:
         if self.writer is None:
+            from roadstream.io.mcap_fast import warm_up
             from roadstream.io.mcap_io import McapJsonWriter
 
+            warm_up()
             self.writer = McapJsonWriter(self.params.path, chunk_size=self.params.chunk_kib * 1024,
                                          metadata={"roadstream.graph": {"vehicle_id": self.context.vehicle_id,
                                                                         "stage": self.stage_id}})
@@ -48,7 +50,9 @@ class McapSink(Stage):
     def _process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         assert self.writer is not None
         for port, batch in inputs.items():
-            packed = encode_packed(port, batch)  # column by column; None: the kinds encoded row by row
+            # column by column (a replay's big batches); row by row for a live tick's few rows, where the
+            # columnar path's fixed cost (~30 array calls) is more than the rows' own
+            packed = encode_packed(port, batch) if len(batch) >= 64 else None
             if packed is not None:
                 self.messages += self.writer.write_packed(packed, TOPIC_SCHEMAS)
             else:

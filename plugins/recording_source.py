@@ -62,8 +62,10 @@ class RecordingSource(Stage):
 
     def _open(self) -> None:
         self.reader = self._open_reader()
+        from roadstream.io.mcap_fast import warm_up
         from roadstream.io.mcap_source import McapSource
 
+        warm_up()
         self._truth_on = isinstance(self.reader, McapSource) and TRUTH_TOPIC in self.reader.side_topics
         self._it = iter(self.reader.chunks())
         for _ in range(self.skip):  # resume: skip what was already emitted (and its truth)

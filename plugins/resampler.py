@@ -107,6 +107,21 @@ class Resampler(Stage):
             return
         t = batch.t_ns
         cols = {c: np.asarray(batch[c], float) for c in batch.columns}
+        old = self.pending.get(port)
+        if (self.cut_ns is None or t[0] > self.cut_ns) and (old is None or not old[0].size or t[0] > old[0][-1]) \
+                and (t.size == 1 or bool(np.all(t[1:] > t[:-1]))) and (old is None or set(old[1]) == set(cols)):
+            # the live case: new samples after everything held, in order, no duplicates: append (what the
+            # general path below does for such input, without its sorts and searches)
+            if port == "suspension":
+                cols = self._antialias(t, cols)
+            if port == "gps":
+                self.seen_gps = True
+            if old is not None and old[0].size:
+                self.pending[port] = (np.concatenate([old[0], t]),
+                                      {c: np.concatenate([old[1][c], cols[c]]) for c in old[1]})
+            else:
+                self.pending[port] = (t, cols)
+            return
         self.issues["out_of_order"] += int(np.sum(np.diff(t) < 0))
         order = np.argsort(t, kind="stable")
         t, cols = t[order], {c: a[order] for c, a in cols.items()}
@@ -117,7 +132,6 @@ class Resampler(Stage):
             late = t <= self.cut_ns
             self.issues["late"] += int(np.sum(late & keep))
             keep &= ~late
-        old = self.pending.get(port)
         if old is not None and old[0].size:
             dup = np.isin(t, old[0]) & keep
             keep &= ~dup

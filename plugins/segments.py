@@ -62,6 +62,13 @@ class SegmentAnalysis(Stage):
                                      "distance": d.truth["distance"], "speed": d.truth["speed"],
                                      "stroke_rate": d.truth["vs"] - d.truth["vu"]})}
 
+    def warm_up_input(self) -> Mapping[str, Batch] | None:
+        ex = super().warm_up_input()
+        col = self.params.elevation_column
+        if not ex or col in ex["in"]:
+            return ex
+        return {"in": ex["in"].with_columns(**{col: ex["in"]["elevation"]})}
+
     def _init(self, state: Any) -> None:
         p = self.params
         self.spec = SegmentSpec(length=p.length_m, min_speed=p.min_speed_kmh / 3.6, event_window=p.event_window_m,

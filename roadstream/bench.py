@@ -504,6 +504,48 @@ def _bare_io(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]],
     return {"read_s": t1 - t0, "write_s": t2 - t1, "n_in": n_in, "n_out": n_out}
 
 
+def _bare_io_fast(in_path: Path, out_profile: dict[str, tuple[int, str, list[dict]]], tmp: Path) -> dict[str, float]:
+    """The same bare loop on roadstream's own MCAP codec (roadstream/io/mcap_fast.py): every chunk
+    decompressed, its records walked, every message's JSON decoded (per topic, in one call); as many
+    output messages per topic written through McapJsonWriter.write_packed (zstd, 1 MiB chunks)."""
+    from roadstream.io.mcap_fast import Packed, json_rows, scan_records, warm_up
+    from roadstream.io.mcap_io import McapJsonWriter
+    from roadstream.io.mcap_source import McapSource
+
+    warm_up()
+    t0 = time.perf_counter()
+    n_in = 0
+    src = McapSource(in_path)
+    with open(in_path, "rb") as fh:
+        size = fh.seek(0, 2)
+        for block in src._scan(fh, size):
+            data = src._chunk_data(fh, block) if block.is_chunk else None
+            if data is None:
+                continue
+            scan = scan_records(data)
+            for c in np.unique(scan.channel_id).tolist():
+                idx = np.flatnonzero(scan.channel_id == c)
+                rows = json_rows(scan.raw, scan.data_start[idx], scan.data_len[idx])
+                n_in += len(rows or [])
+    t1 = time.perf_counter()
+    n_out = 0
+    schemas = {topic: schema for topic, (_c, schema, _m) in out_profile.items()}
+    with McapJsonWriter(tmp / "bare_fast_out.mcap") as w:
+        for k, (topic, (count, _schema, samples)) in enumerate(out_profile.items()):
+            pay = [jdumps(m) for m in samples]
+            lens = np.array([len(x) for x in pay], np.int64)
+            offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+            buf = np.frombuffer(b"".join(pay), np.uint8)
+            for a in range(0, count, 2000):
+                m = min(2000, count - a)
+                i = np.arange(a, a + m) % len(pay)
+                w.write_packed(Packed((topic,), np.zeros(m, np.int64), np.arange(a, a + m, dtype=np.int64) * 10_000_000,
+                                      buf, offs[i], lens[i]), schemas)
+                n_out += m
+    t2 = time.perf_counter()
+    return {"read_s": t1 - t0, "write_s": t2 - t1, "n_in": n_in, "n_out": n_out}
+
+
 def _stage_table(summary: Any, n_samples: int, wall_s: float) -> list[str]:
     lines = ["| stage | samples in | us/sample (stage's own counter) | share of wall |", "|---|---:|---:|---:|"]
     for sid, c in summary.stages.items():
@@ -544,6 +586,12 @@ def case_replay(quick: bool) -> CaseResult:
         r.add("bare I/O loop real-time factor (the ceiling)", dur / bare_s, "x real time", "itself")
         r.add(f"mcap reader + {JSON_BACKEND} loads", bare["n_in"] / bare["read_s"], "messages/s", "input file")
         r.add(f"mcap writer + {JSON_BACKEND} dumps", bare["n_out"] / bare["write_s"], "messages/s", "as many as the replay wrote")
+        fast = _bare_io_fast(in_path, prof, tmp)
+        fast_s = fast["read_s"] + fast["write_s"]
+        r.add("replay vs the same bare loop on roadstream's codec", wall / fast_s, "x its wall time",
+              "bare loop, roadstream codec (mcap_fast)", wall / fast_s, "replay wall / bare wall")
+        r.add("bare loop on roadstream's codec, real-time factor", dur / fast_s, "x real time",
+              "bare loop, mcap library", bare_s / fast_s, "mcap-library loop / roadstream-codec loop")
         r.notes.append(f"Replay wrote {n_out} messages on {len(prof)} topics "
                        f"({', '.join(f'{k} {c}' for k, (c, _s, _m) in sorted(prof.items()))}); the bare loop "
                        f"read {bare['n_in']} and wrote {bare['n_out']}. Replay wall {'excludes' if fallback else 'includes'} "
@@ -873,10 +921,40 @@ def case_fleet(quick: bool) -> CaseResult:
                   rate / rate_l, "batched / loop")
     r.notes.append(f"Reference: the compiled single-vehicle kernel in bulk (20 000 samples per call) does "
                    f"{1 / bulk:,.0f} steps/s.")
+    e2e = None if _MODE["tiny"] else _fleet_ingest_e2e(quick)
+    if e2e is None:
+        r.targets.append(Target("fleet throughput", ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
+                                f"{rate_best:,.0f} vehicle-steps/s (filter kernel only, 1 sample/vehicle/tick; "
+                                "end to end not run)", rate_best >= 100_000))
+        return r
+    cpu = e2e["cpu_us_per_step"]
+    r.add("N=1000 end to end (roadstream fleet-ingest, Zenoh in and out)", e2e["achieved"], "vehicle-steps/s",
+          "offered (1000 vehicles x 100 Hz)", e2e["achieved"] / e2e["offered"], "achieved / offered")
+    r.add("N=1000 end to end, ingest CPU per vehicle-step", cpu, "us", "one core's budget at 100 000 steps/s (10 us)",
+          cpu / 10.0, "CPU / budget")
+    r.add("N=1000 end to end, latency p99 (frame published -> its estimate received)", e2e["lat_p99_ms"], "ms",
+          "latency p50", e2e["lat_p99_ms"] / max(e2e["lat_p50_ms"], 1e-9), "p99 / p50")
+    r.notes.append(f"End to end: tools/fleet_ingest_bench.py's run_one(1000, {e2e['duration_s']:.0f} s) in this run "
+                   "(publisher process emulating 1000 vehicles, frames of 100 ms; the ingest service pinned to one "
+                   f"CPU; keeps up: {e2e['keeps_up']}; max backlog {e2e['max_backlog_frames']} frames). The full "
+                   "N sweep is docs/FLEET_INGEST.md.")
+    met = bool(e2e["keeps_up"]) and e2e["achieved"] >= 0.99 * e2e["offered"]
     r.targets.append(Target("fleet throughput", ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
-                            f"{rate_best:,.0f} vehicle-steps/s (filter kernel only, 1 sample/vehicle/tick)",
-                            rate_best >= 100_000))
+                            f"{e2e['achieved']:,.0f} of {e2e['offered']:,.0f} offered, end to end, keeps up: "
+                            f"{e2e['keeps_up']} ({cpu:.1f} us CPU per step)", met))
     return r
+
+
+def _fleet_ingest_e2e(quick: bool) -> dict | None:
+    """tools/fleet_ingest_bench.py's end-to-end run at N = 1000 (None when the tool is not there)."""
+    tools = REPO / "tools"
+    if not (tools / "fleet_ingest_bench.py").is_file():
+        return None
+    if str(tools) not in sys.path:
+        sys.path.insert(0, str(tools))
+    import fleet_ingest_bench
+
+    return fleet_ingest_bench.run_one(1000, 4.0 if quick else 10.0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -927,10 +1005,23 @@ def _memory_child(graph: str) -> None:
         y = np.array([s[1] for s in half], float)
         slope = float(np.polyfit(x - x[0], y, 1)[0])  # bytes per wall second
     early = [s_[1] for s_ in samples if s_[0] >= t0 + 0.05 * (t1 - t0)]
+    # the same replay again in the same process (the first runtime released): what a long-running
+    # process adds per hour once warm
+    stream_s, ok = summary.stream_s, summary.ok
+    del rt, summary
+    import gc
+
+    gc.collect()
+    rt2 = Runtime(compile_graph(load_graph(graph)))
+    rt2.open()
+    rss2_start = proc.memory_info().rss
+    rt2.run()
+    rss2_end = proc.memory_info().rss
     print(json.dumps({"rss_import": rss0, "rss_start": rss_start, "rss_end": rss_end, "rss_trim": rss_trim,
+                      "rss2_start": rss2_start, "rss2_end": rss2_end,
                       "rss_5pct": early[0] if early else rss_start,
                       "rss_peak": max([s[1] for s in samples] + [rss_end]), "wall_s": t1 - t0,
-                      "stream_s": summary.stream_s, "slope_b_per_s": slope, "ok": summary.ok}))
+                      "stream_s": stream_s, "slope_b_per_s": slope, "ok": ok}))
 
 
 def case_memory(quick: bool) -> CaseResult:
@@ -966,14 +1057,20 @@ def case_memory(quick: bool) -> CaseResult:
         r.add("RSS growth from 5 % of the run to its end", (m["rss_end"] - m["rss_5pct"]) * mb, "MB",
               "RSS growth over the run", (m["rss_end"] - m["rss_5pct"]) / max(m["rss_end"] - m["rss_start"], 1),
               "after warm-up / all")
-        r.notes.append("Most of the growth is early: the numba kernels' compiled code is loaded from the cache at "
-                       "their first call, inside the run, and buffers fill once; 'from 5 % of the run' and the "
-                       "second-half slope separate that from growth over time; 'after malloc_trim' shows how much "
-                       "is freed memory the C allocator keeps. The target is judged on the whole run.")
+        r.notes.append("The runtime warms every operator at open (Runtime(warmup=True): its example input through "
+                       "a throwaway copy), so numba's machinery and the kernels' cached code (~55 MB, which used to "
+                       "load inside the first seconds of the run) are in 'RSS at start'. What the run still adds is "
+                       "the allocator reaching its high-water mark with the replay's real batch and chunk sizes: "
+                       "'second replay' runs the same replay again in the same process. 'After malloc_trim' shows how "
+                       "much is freed memory the C allocator keeps. The target is judged on the first run.")
     if isinstance(m.get("rss_trim"), (int, float)) and math.isfinite(m["rss_trim"]):
         r.add("RSS at end after malloc_trim(0)", m["rss_trim"] * mb, "MB", "RSS at end", m["rss_trim"] / m["rss_end"],
               "trimmed / end")
     r.add("RSS growth over the run", growth, "MB", f"{m['stream_s'] / 60:.0f} min of stream")
+    if "rss2_end" in m:
+        r.add("RSS growth over a second replay, same process", (m["rss2_end"] - m["rss2_start"]) * mb, "MB",
+              "RSS growth over the first run", (m["rss2_end"] - m["rss2_start"]) / max(m["rss_end"] - m["rss_start"], 1),
+              "second / first")
     r.add("RSS growth per hour of stream", per_h, "MB/h", "extrapolated linearly" if dur < 3600 else "measured")
     if math.isfinite(m["slope_b_per_s"]):
         r.add("RSS slope, second half of run", m["slope_b_per_s"] * mb * m["wall_s"] / max(m["stream_s"], 1) * 3600,

@@ -34,20 +34,21 @@ class Batch:
     meta: Mapping[str, object] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        t = np.asarray(self.t_ns)
+        t = self.t_ns if type(self.t_ns) is np.ndarray else np.asarray(self.t_ns)
         if t.ndim != 1:
             raise BatchError(f"batch: t_ns must be 1-D, got shape {t.shape}")
         if t.dtype != np.int64:
             if t.size and not np.issubdtype(t.dtype, np.integer):
                 raise BatchError(f"batch: t_ns must be integer nanoseconds, got dtype {t.dtype}")
             t = t.astype(np.int64)
+        n = t.shape[0]
         cols: dict[str, np.ndarray] = {}
         for name, col in self.data.items():
-            a = np.asarray(col)
+            a = col if type(col) is np.ndarray else np.asarray(col)  # (the per-batch cost of a live tick)
             if a.dtype.kind not in "fiub":
                 raise BatchError(f"batch: column {name!r} must be numeric, got dtype {a.dtype}")
-            if a.shape[:1] != t.shape:
-                raise BatchError(f"batch: column {name!r} has {a.shape[:1]} rows, t_ns has {t.shape[0]}")
+            if a.ndim == 0 or a.shape[0] != n:
+                raise BatchError(f"batch: column {name!r} has {a.shape[:1]} rows, t_ns has {n}")
             cols[name] = a
         object.__setattr__(self, "t_ns", t)
         object.__setattr__(self, "data", cols)

@@ -150,11 +150,16 @@ class Runtime:
     ``status_stream``: a text stream for a one-line status (``\\r``-refreshed) every
     ``status_interval_s``; ``status_listeners``: callables given :meth:`status` as often
     (the Zenoh status publisher is one). ``zenoh_provider`` opens the shared session lazily.
+    ``warmup``: at open, run every operator's warm-up input through a throwaway copy of it
+    (:meth:`Stage.warm_up`), so numba's machinery and the kernels' cached code load before the
+    first sample, not in the first ticks (tens of MB and ms that would otherwise land inside the run).
     """
 
     def __init__(self, plan: GraphPlan, *, clock: Clock | None = None, status_stream: IO[str] | None = None,
-                 status_interval_s: float = 1.0, zenoh_provider: Callable[[], Any] | None = None) -> None:
+                 status_interval_s: float = 1.0, zenoh_provider: Callable[[], Any] | None = None,
+                 warmup: bool = True) -> None:
         self.plan = plan
+        self.warmup = warmup
         self.clock = clock if clock is not None else make_clock(plan.spec)
         self.status_stream = status_stream
         self.status_interval_s = status_interval_s
@@ -250,6 +255,11 @@ class Runtime:
         except BaseException:
             self._close_all()
             raise
+        if self.warmup:
+            t0 = time.perf_counter()
+            for sid in self.plan.order:
+                self.stages[sid].warm_up()
+            log.debug("warm-up of %d stages: %.2f s", len(self.stages), time.perf_counter() - t0)
         self.wire(self.plan)
         self._opened = True
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping
 
@@ -120,6 +120,16 @@ class StageContext:
         if self.vehicle_params_path is None:
             raise StageError(f"stage {self.stage_id!r}: the graph has no vehicle.params file", self.stage_id)
         return VehicleParams.from_yaml(self.vehicle_params_path)
+
+
+_EXAMPLES: dict[type, Any] = {}
+
+
+def _cached_example(cls: type) -> Any:
+    """``cls.example_input()``, computed once per class and process (some simulate a drive)."""
+    if cls not in _EXAMPLES:
+        _EXAMPLES[cls] = cls.example_input()
+    return _EXAMPLES[cls]
 
 
 def _freeze(batch: Batch) -> None:
@@ -252,6 +262,33 @@ class Stage:
     def example_params(cls) -> Mapping[str, Any]:
         """Raw params for the conformance suite."""
         return {}
+
+    def warm_up_input(self) -> Mapping[str, Batch] | None:
+        """What :meth:`warm_up` feeds a copy of this stage: the example input (override where the
+        stage's params need other columns)."""
+        return _cached_example(type(self))
+
+    def warm_up(self) -> None:
+        """Load what the first batch would load (numba's machinery, the kernels' cached code, lazy
+        imports) by running :meth:`warm_up_input` through a throwaway copy with the same params.
+        Operators only (sources and sinks open files and sessions; they warm their own codecs in
+        ``_open``). Best effort: a failure is logged and changes nothing."""
+        cls = type(self)
+        if not (cls.inputs and cls.outputs):
+            return
+        try:
+            ex = self.warm_up_input()
+            if not ex:
+                return
+            copy = cls(self.params, context=replace(self.context, logger=logging.getLogger("roadstream.warmup")))
+            copy.open()
+            try:
+                copy.process(ex)
+                copy.flush()
+            finally:
+                copy.close()
+        except Exception as exc:  # noqa: BLE001 - warming is an optimisation, never a failure
+            self.log.debug("stage %r: warm-up skipped: %s", self.stage_id, exc)
 
     # ---- lifecycle -----------------------------------------------------------------
     def __init__(self, params: Any = None, resume_state: StageSnapshot | None = None,

@@ -349,3 +349,13 @@ def pack_records(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.ndar
     _pack(np.asarray(channel_id, np.int64), np.asarray(sequence, np.int64), t, t, data,
           np.asarray(off, np.int64), np.asarray(length, np.int64), out, rec_off)
     return out, rec_off
+
+
+def warm_up() -> None:
+    """Call every compiled function here once on tiny inputs (loads their cached code at open, not mid-stream)."""
+    cid = np.array([1], np.uint16)
+    t = np.array([0], np.int64)
+    records, _ = pack_messages(cid, np.zeros(1, np.uint32), t, t, [b'{"x":1.0}'])
+    scan = scan_records(records)
+    json_rows(scan.raw, scan.data_start, scan.data_len)
+    json_objects(["x"], [float_field(np.array([1.0]))])
