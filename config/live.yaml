@@ -35,6 +35,11 @@ stages:
     plugin: arbiter
     params: {mode: fusion}   # ours, calibrated per class; 'paper' is Sect. 4.2 as published (docs/RESULTS.md)
     inputs: {in: pasckf.out}
+  - id: publish
+    plugin: zenoh_sink
+    # the estimates leave first, straight after the arbiter: segment analysis and the MCAP sink run after
+    # the put, not before it (one 10 ms tick's latency, docs/BENCHMARKS.md)
+    inputs: {estimate: arbiter.out}
   - id: segments
     plugin: segments
     # IRI and class from the PASCKF's road (in-band gain ~1, and it knows the car: segment IRI error
@@ -46,6 +51,6 @@ stages:
     params: {path: ../out/demo.mcap}
     inputs: {estimate: arbiter.out, segments: segments.out, truth: vehicle.truth,
              suspension: vehicle.suspension, speed: vehicle.speed, gps: vehicle.gps}
-  - id: publish
+  - id: publish_segments
     plugin: zenoh_sink
-    inputs: {estimate: arbiter.out, segments: segments.out}
+    inputs: {segments: segments.out}

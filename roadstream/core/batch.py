@@ -27,6 +27,19 @@ class BatchError(ValueError):
     """A batch is malformed (columns of different lengths, wrong dtypes)."""
 
 
+def _checked(data: Mapping[str, object], n: int) -> dict[str, np.ndarray]:
+    """The columns as arrays, each numeric with n rows (else BatchError naming the column)."""
+    cols: dict[str, np.ndarray] = {}
+    for name, col in data.items():
+        a = col if type(col) is np.ndarray else np.asarray(col)  # (the per-batch cost of a live tick)
+        if a.dtype.kind not in "fiub":
+            raise BatchError(f"batch: column {name!r} must be numeric, got dtype {a.dtype}")
+        if a.ndim == 0 or a.shape[0] != n:
+            raise BatchError(f"batch: column {name!r} has {a.shape[:1]} rows, t_ns has {n}")
+        cols[name] = a
+    return cols
+
+
 @dataclass(frozen=True)
 class Batch:
     t_ns: np.ndarray
@@ -41,17 +54,17 @@ class Batch:
             if t.size and not np.issubdtype(t.dtype, np.integer):
                 raise BatchError(f"batch: t_ns must be integer nanoseconds, got dtype {t.dtype}")
             t = t.astype(np.int64)
-        n = t.shape[0]
-        cols: dict[str, np.ndarray] = {}
-        for name, col in self.data.items():
-            a = col if type(col) is np.ndarray else np.asarray(col)  # (the per-batch cost of a live tick)
-            if a.dtype.kind not in "fiub":
-                raise BatchError(f"batch: column {name!r} must be numeric, got dtype {a.dtype}")
-            if a.ndim == 0 or a.shape[0] != n:
-                raise BatchError(f"batch: column {name!r} has {a.shape[:1]} rows, t_ns has {n}")
-            cols[name] = a
         object.__setattr__(self, "t_ns", t)
-        object.__setattr__(self, "data", cols)
+        object.__setattr__(self, "data", _checked(self.data, t.shape[0]))
+
+    @classmethod
+    def _trusted(cls, t_ns: np.ndarray, data: dict[str, np.ndarray], meta: Mapping[str, object]) -> "Batch":
+        """A batch from parts already checked (int64 t_ns, numeric columns of its length): no checks again."""
+        b = object.__new__(cls)
+        object.__setattr__(b, "t_ns", t_ns)
+        object.__setattr__(b, "data", data)
+        object.__setattr__(b, "meta", meta)
+        return b
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
@@ -74,15 +87,15 @@ class Batch:
         return cls(np.zeros(0, np.int64), {c: np.zeros(0) for c in columns})
 
     def slice(self, start: int, stop: int) -> "Batch":
-        return Batch(self.t_ns[start:stop], {k: v[start:stop] for k, v in self.data.items()}, self.meta)
+        return Batch._trusted(self.t_ns[start:stop], {k: v[start:stop] for k, v in self.data.items()}, self.meta)
 
     def with_columns(self, **cols: np.ndarray) -> "Batch":
         merged = dict(self.data)
-        merged.update(cols)
-        return Batch(self.t_ns, merged, self.meta)
+        merged.update(_checked(cols, self.t_ns.shape[0]))
+        return Batch._trusted(self.t_ns, merged, self.meta)
 
     def select(self, names: Iterable[str]) -> "Batch":
-        return Batch(self.t_ns, {n: self[n] for n in names}, self.meta)
+        return Batch._trusted(self.t_ns, {n: self[n] for n in names}, self.meta)
 
     @staticmethod
     def concat(batches: Iterable["Batch"]) -> "Batch":
@@ -93,7 +106,7 @@ class Batch:
         for b in items[1:]:
             if b.columns != names:
                 raise BatchError(f"batch concat: columns differ: {names} vs {b.columns}")
-        return Batch(
+        return Batch._trusted(
             np.concatenate([b.t_ns for b in items]),
             {n: np.concatenate([b.data[n] for b in items]) for n in names},
             items[-1].meta,

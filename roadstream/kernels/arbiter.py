@@ -205,15 +205,14 @@ class FusionTable:
     def lookup(self, ci: np.ndarray, speed: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(weight, sigma) per sample for class index ci, speed (m/s) and sensor noise (m/s^2)."""
         n = ci.size
-        if self.noise.size > 1:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                d = np.abs(np.log(np.asarray(noise, float))[:, None] - np.log(self.noise)[None, :])
-            k = np.where(np.isfinite(noise) & (np.asarray(noise, float) > 0), np.argmin(np.nan_to_num(d, nan=np.inf),
-                                                                                       axis=1), self.noise.size - 1)
-        else:
-            k = np.zeros(n, int)
+        noise = np.asarray(noise, float)
         v = np.asarray(speed, float)
         v = np.where(np.isfinite(v), v, self.speeds[len(self.speeds) // 2])
+        if n and (ci == ci[0]).all() and ((noise == noise[0]).all() or np.isnan(noise).all()):
+            # one class and one sensor noise (a live tick, most of a replay's batches): one row of the table
+            c, kk = int(ci[0]), self._noise_row(float(noise[0]))
+            return np.interp(v, self.speeds, self.w[c, kk]), np.interp(v, self.speeds, self.s[c, kk])
+        k = np.array([self._noise_row(x) for x in noise.tolist()], int) if self.noise.size > 1 else np.zeros(n, int)
         w, s = np.empty(n), np.empty(n)
         for c in np.unique(ci):
             for kk in np.unique(k[ci == c]):
@@ -221,6 +220,14 @@ class FusionTable:
                 w[m] = np.interp(v[m], self.speeds, self.w[c, kk])
                 s[m] = np.interp(v[m], self.speeds, self.s[c, kk])
         return w, s
+
+    def _noise_row(self, noise: float) -> int:
+        """The table's noise row nearest in log to ``noise``; the largest (conservative) one when unknown."""
+        if self.noise.size <= 1:
+            return 0
+        if not (math.isfinite(noise) and noise > 0):
+            return self.noise.size - 1
+        return int(np.argmin(np.abs(math.log(noise) - np.log(self.noise))))
 
 
 def increment_blend_sos(blend_hz: float, fs: float = 100.0) -> np.ndarray:
