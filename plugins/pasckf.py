@@ -86,7 +86,46 @@ class SensorFilterParams:
 
 
 @dataclass(frozen=True)
-class FilterParams(SensorFilterParams):
+class IdentifyParams:
+    """The vehicle-identification fields of the pasckf and smoother stages."""
+
+    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "identify the car's suspension and tyre "
+                                                      "ratios (ks/ms, cs/ms, kt/mu: roadstream/kernels/vehicle_id.py) "
+                                                      "from the first identify_s of accelerations and go on with the "
+                                                      "identified car where the fit is good (else the vehicle file): "
+                                                      "pasckf switches at that sample, smoother smooths the whole "
+                                                      "record with it (its output starts this much later). 0: the "
+                                                      "vehicle file as is (the sckf baseline never identifies). P4, a car 20 % heavier than its file: "
+                                                      "smoother in-band R^2 0.957 -> 0.995", "min": 0.0, "max": 3600.0})
+    identify_antialias_hz: float | None = field(default=40.0, metadata={
+        "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
+                             "fit (the emulator's 40 Hz); null: not corrected"})
+
+
+def identify_vehicle(stage: Stage, acc_sprung: np.ndarray, acc_unsprung: np.ndarray, nominal: Any) -> Any:
+    """The stage's VehicleIdResult for these accelerations (None when they cannot be used); logged either way."""
+    from roadstream.kernels.vehicle_id import VehicleIdError, identify
+
+    p = stage.params
+    try:
+        res = identify(np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float), 100.0, nominal,
+                       noise_sigma=p.sigma_acc, antialias_hz=p.identify_antialias_hz)
+    except VehicleIdError as exc:
+        stage.log.warning("stage %r: vehicle identification not possible on %.1f s (%s): the vehicle file stays",
+                          stage.stage_id, len(acc_sprung) / 100.0, exc)
+        return None
+    if res.ok:
+        stage.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", stage.stage_id,
+                       res.duration_s, ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu"),
+                       ", ".join(res.gated) or "nothing")
+    else:
+        stage.log.warning("stage %r: vehicle identification unreliable (%s): the vehicle file stays",
+                          stage.stage_id, "; ".join(res.notes))
+    return res
+
+
+@dataclass(frozen=True)
+class FilterParams(SensorFilterParams, IdentifyParams):
     bias: str = field(default="highpass", metadata={"doc": "sensor-bias handling: 'highpass' (2nd-order high-pass "
                                                     "of the inputs at highpass_hz), 'states' (two random-walk bias "
                                                     "states in the filter) or 'none'",
@@ -104,15 +143,6 @@ class FilterParams(SensorFilterParams):
                                                            "high-pass of the 'integrated' correction (below it "
                                                            "the output is the posterior zr)", "min": 1e-4,
                                                            "max": 5.0})
-    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "pasckf only: after this much input, "
-                                                      "identify the car's suspension and tyre ratios from it "
-                                                      "(roadstream/kernels/vehicle_id.py) and filter on with the "
-                                                      "identified car where the fit is good (P4, a car 20 % "
-                                                      "heavier than its file: segment IRI error 18 % -> ~1 %); "
-                                                      "0: the vehicle file throughout", "min": 0.0, "max": 3600.0})
-    identify_antialias_hz: float | None = field(default=40.0, metadata={
-        "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
-                             "fit (the emulator's 40 Hz); null: not corrected"})
 
 
 @dataclass(frozen=True)
@@ -192,26 +222,11 @@ class Pasckf(Stage):
 
     def _identify(self) -> None:
         """The car from the first identify_s of accelerations; the filter goes on, from its state, with it."""
-        from roadstream.kernels.vehicle_id import VehicleIdError, identify
-
         acc, self.id_acc, self.identify_done = self.id_acc, None, True
         assert acc is not None
-        try:
-            res = identify(acc[:, 0], acc[:, 1], 100.0, self.kp.sckf.vehicle, noise_sigma=self.params.sigma_acc,
-                           antialias_hz=self.params.identify_antialias_hz)
-        except VehicleIdError as exc:
-            self.log.warning("stage %r: vehicle identification not possible (%s): the vehicle file stays",
-                             self.stage_id, exc)
-            return
-        self.identified = res
-        if res.ok:
-            self.kp = PasckfParams(sckf=sckf_params(self, lag=self.params.lag, vehicle=res.vehicle))
-            self.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", self.stage_id,
-                          res.duration_s, ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu"),
-                          ", ".join(res.gated) or "nothing")
-        else:
-            self.log.warning("stage %r: vehicle identification unreliable (%s): the vehicle file stays",
-                             self.stage_id, "; ".join(res.notes))
+        self.identified = identify_vehicle(self, acc[:, 0], acc[:, 1], self.kp.sckf.vehicle)
+        if self.identified is not None and self.identified.ok:
+            self.kp = PasckfParams(sckf=sckf_params(self, lag=self.params.lag, vehicle=self.identified.vehicle))
 
     def _inputs(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)

@@ -13,14 +13,15 @@ from roadstream.kernels.sckf import SckfState, sckf_init
 from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth
 
-from .pasckf import SensorFilterParams, filter_example_input, highpass_inputs, input_highpass, sckf_params
+from .pasckf import (IdentifyParams, SensorFilterParams, filter_example_input, highpass_inputs, identify_vehicle,
+                     input_highpass, sckf_params)
 
 NEW = ("smoother_elevation", "smoother_sigma")
 _Z = ("_smoother_zs", "_smoother_zu")  # the high-passed accelerations of rows waiting for their pairing
 
 
 @dataclass(frozen=True)
-class SmootherParams(SensorFilterParams):
+class SmootherParams(SensorFilterParams, IdentifyParams):
     lag_s: float = field(default=20.0, metadata={"unit": "s", "doc": "every estimate uses at least this much "
                                                  "later data (the smoother's time constant is ~8 s); the output "
                                                  "is this much behind the input", "min": 0.1, "max": 600.0})
@@ -33,16 +34,6 @@ class SmootherParams(SensorFilterParams):
                                                   "'highpass'), 'highpass' (2nd-order high-pass of the inputs at "
                                                   "highpass_hz) or 'none'",
                                                     "choices": ["highpass", "states", "none"]})
-    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "identify the car's suspension and tyre "
-                                                      "ratios (ks/ms, cs/ms, kt/mu: roadstream/kernels/vehicle_id.py) "
-                                                      "from the first identify_s of accelerations and smooth with the "
-                                                      "identified car where the fit is good (else the vehicle file); "
-                                                      "the output starts this much later. 0: the vehicle file as is "
-                                                      "(P4, a car 20 % heavier than its file: in-band R^2 0.957 -> "
-                                                      "0.996)", "min": 0.0, "max": 600.0})
-    identify_antialias_hz: float | None = field(default=40.0, metadata={
-        "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
-                             "fit (the emulator's 40 Hz); null: not corrected"})
 
 
 def _without(b: Batch, names: tuple[str, ...]) -> Batch:
@@ -121,27 +112,11 @@ class Smoother(Stage):
 
     def _identify(self, rows: Batch) -> None:
         """Vehicle identification on ``rows`` (the first identify_s of input); the filter restarts with its car."""
-        from roadstream.kernels.vehicle_id import VehicleIdError, identify
-
         self.identify_done = True
-        try:
-            res = identify(np.asarray(rows["acc_sprung"], float), np.asarray(rows["acc_unsprung"], float), 100.0,
-                           self.kp.vehicle, noise_sigma=self.params.sigma_acc,
-                           antialias_hz=self.params.identify_antialias_hz)
-        except VehicleIdError as exc:
-            self.log.warning("stage %r: vehicle identification not possible on the first %.1f s (%s): smoothing "
-                             "with the vehicle file", self.stage_id, len(rows) / 100.0, exc)
-            return
-        self.identified = res
-        scales = ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu")
-        if res.ok:
-            self.kp = sckf_params(self, vehicle=res.vehicle)
+        self.identified = identify_vehicle(self, rows["acc_sprung"], rows["acc_unsprung"], self.kp.vehicle)
+        if self.identified is not None and self.identified.ok:
+            self.kp = sckf_params(self, vehicle=self.identified.vehicle)
             self.sckf = sckf_init(self.kp)
-            self.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", self.stage_id,
-                          res.duration_s, scales, ", ".join(res.gated) or "nothing")
-        else:
-            self.log.warning("stage %r: vehicle identification unreliable (%s): smoothing with the vehicle file",
-                             self.stage_id, "; ".join(res.notes))
 
     def _z(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)

@@ -1406,13 +1406,9 @@ def write_readme_table(report: Path, readme: Path) -> None:
     m = re.search(r"<!-- bench-json (.*) -->", text)
     if m is None:
         raise SystemExit(f"{report}: no bench-json block")
-    cases = json.loads(m.group(1))["cases"]
-    doc = readme.read_text()
-    if README_START not in doc or README_END not in doc:
-        raise SystemExit(f"{readme}: no {README_START} ... {README_END} markers")
-    head, rest = doc.split(README_START, 1)
-    _old, tail = rest.split(README_END, 1)
-    readme.write_text(head + README_START + "\n" + readme_table(cases) + "\n" + README_END + tail)
+    from roadstream.report import rewrite_marked
+
+    rewrite_marked(readme, README_START, README_END, readme_table(json.loads(m.group(1))["cases"]))
 
 
 def run_from_args(args: argparse.Namespace, command: str) -> int:

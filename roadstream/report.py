@@ -189,3 +189,14 @@ def _markdown(r: dict[str, Any]) -> str:
         lines.append("")
     lines += [f"![{f}]({f})" for f in r["figures"]]
     return "\n".join(lines) + "\n"
+
+
+def rewrite_marked(path: Path, start: str, end: str, body: str) -> None:
+    """Replace the text between the marker lines ``start`` and ``end`` of ``path`` with ``body``
+    (README tables written by tools/reproduce_paper.py and tools/bench.py)."""
+    text = Path(path).read_text()
+    if start not in text or end not in text:
+        raise SystemExit(f"{path}: no {start} ... {end} markers")
+    head, rest = text.split(start, 1)
+    _old, tail = rest.split(end, 1)
+    Path(path).write_text(head + start + "\n" + body + "\n" + end + tail)

@@ -10,6 +10,18 @@ from roadstream.io.zenoh_session import free_loopback_port as free_port
 REPO = Path(__file__).resolve().parents[1]
 
 
+def run_stage(st, b, sizes=None):
+    """Feed ``b`` to an opened one-port stage (in pieces of ``sizes``), flush it, return all output concatenated."""
+    from roadstream.core.batch import Batch
+
+    parts, i = [], 0
+    for k in sizes or [len(b)]:
+        parts.append(st.process({"in": b.slice(i, i + k)}).get("out"))
+        i += k
+    parts.append(st.flush().get("out"))
+    return Batch.concat([p for p in parts if p is not None])
+
+
 
 
 def write_live_graph(directory: Path, duration_s: float, mcap: Path, zenoh: bool = False) -> Path:

@@ -330,12 +330,9 @@ def readme_table(results: dict) -> str:
 
 
 def write_readme_table(results: dict, readme: Path) -> None:
-    text = readme.read_text()
-    if README_START not in text or README_END not in text:
-        raise SystemExit(f"{readme}: no {README_START} ... {README_END} markers")
-    head, rest = text.split(README_START, 1)
-    _old, tail = rest.split(README_END, 1)
-    readme.write_text(head + README_START + "\n" + readme_table(results) + "\n" + README_END + tail)
+    from roadstream.report import rewrite_marked
+
+    rewrite_marked(readme, README_START, README_END, readme_table(results))
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import yaml
 
 from plugins.pasckf import Pasckf, Sckf
 from roadstream.analysis.iri import iri_segments
+from graph_helpers import run_stage
 from roadstream.core.batch import Batch
 from roadstream.core.stage import StageContext
 from roadstream.scenarios import get_scenario, simulate
@@ -34,13 +35,7 @@ def _stage(d, tmp_path, cls=Pasckf, state=None, **params):
     return st
 
 
-def _run(st, b: Batch, sizes=None) -> Batch:
-    parts, i = [], 0
-    for k in sizes or [len(b)]:
-        parts.append(st.process({"in": b.slice(i, i + k)}).get("out"))
-        i += k
-    parts.append(st.flush().get("out"))
-    return Batch.concat([p for p in parts if p is not None])
+_run = run_stage
 
 
 def _iri_error(d, est: np.ndarray, start_m: float) -> float:

@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from plugins.smoother import Smoother
+from graph_helpers import run_stage
 from roadstream.core.batch import Batch
 from roadstream.core.stage import StageContext
 from roadstream.evaluation import score, smooth
@@ -34,13 +35,7 @@ def _batch(d) -> Batch:
                           "speed": d.truth["speed"], "gap": np.zeros(n)})
 
 
-def _run(st: Smoother, b: Batch, sizes=None) -> Batch:
-    parts, i = [], 0
-    for k in sizes or [len(b)]:
-        parts.append(st.process({"in": b.slice(i, i + k)}).get("out"))
-        i += k
-    parts.append(st.flush().get("out"))
-    return Batch.concat([p for p in parts if p is not None])
+_run = run_stage
 
 
 def test_a_window_holding_the_record_is_the_whole_record_smoother(drive, tmp_path):
