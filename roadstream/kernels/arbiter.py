@@ -208,11 +208,18 @@ class FusionTable:
         noise = np.asarray(noise, float)
         v = np.asarray(speed, float)
         v = np.where(np.isfinite(v), v, self.speeds[len(self.speeds) // 2])
-        if n and (ci == ci[0]).all() and ((noise == noise[0]).all() or np.isnan(noise).all()):
+        one_noise = bool(n) and bool((noise == noise[0]).all() or np.isnan(noise).all())
+        if one_noise and (ci == ci[0]).all():
             # one class and one sensor noise (a live tick, most of a replay's batches): one row of the table
             c, kk = int(ci[0]), self._noise_row(float(noise[0]))
             return np.interp(v, self.speeds, self.w[c, kk]), np.interp(v, self.speeds, self.s[c, kk])
-        k = np.array([self._noise_row(x) for x in noise.tolist()], int) if self.noise.size > 1 else np.zeros(n, int)
+        if one_noise or self.noise.size <= 1:
+            k = np.full(n, self._noise_row(float(noise[0])) if n else 0, int)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                d = np.abs(np.log(noise)[:, None] - np.log(self.noise)[None, :])
+            k = np.where(np.isfinite(noise) & (noise > 0), np.argmin(np.nan_to_num(d, nan=np.inf), axis=1),
+                         self.noise.size - 1)
         w, s = np.empty(n), np.empty(n)
         for c in np.unique(ci):
             for kk in np.unique(k[ci == c]):

@@ -161,3 +161,25 @@ def test_increment_blend_equals_level_blend_while_w_holds_and_has_no_step() -> N
         ref_inc, ref_prev = blend_increments(dl[:counts[lane], lane], p0)
         np.testing.assert_array_equal(inc[:counts[lane], lane], ref_inc)
         assert prev[lane] == ref_prev or (np.isnan(prev[lane]) and np.isnan(ref_prev))
+
+
+def test_fusion_lookup_paths_agree() -> None:
+    import json
+    from importlib import resources
+
+    from roadstream.kernels.arbiter import FusionTable
+
+    table = FusionTable.from_json(json.loads((resources.files("roadstream") / "models" / "fusion_v2.json").read_text()), "v2")
+    rng = np.random.default_rng(9)
+    n = 400
+    ci = rng.integers(0, 8, n)
+    v = rng.uniform(-2, 30, n)
+    v[::17] = np.nan
+    noise = rng.choice([0.001, 0.01, 0.03, 0.2, np.nan, 0.0, -1.0], n)
+    w, s = table.lookup(ci, v, noise)  # mixed: the vectorised path
+    one = [table.lookup(ci[i:i + 1], v[i:i + 1], noise[i:i + 1]) for i in range(n)]  # one row each: the fast path
+    np.testing.assert_array_equal(w, np.concatenate([a for a, _b in one]))
+    np.testing.assert_array_equal(s, np.concatenate([b for _a, b in one]))
+    w2, _ = table.lookup(ci, v, np.full(n, 0.03))  # one noise, many classes
+    np.testing.assert_array_equal(w2, np.concatenate([table.lookup(ci[i:i + 1], v[i:i + 1], np.array([0.03]))[0]
+                                                      for i in range(n)]))
