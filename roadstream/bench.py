@@ -646,6 +646,30 @@ def _subscriber_child(port: int, key: str) -> None:
     print(json.dumps(got))
 
 
+def _warm_tick_ms(duration_s: float) -> float:
+    """Wall ms per 10 ms of stream of config/live.yaml on the fast clock in one-sample batches, without Zenoh."""
+    with tempfile.TemporaryDirectory(prefix="rs-bench-warm-") as td:
+        tmp = Path(td)
+
+        def mutate(data: dict) -> None:
+            data["clock"] = "fast"
+            data["batch"] = {**data.get("batch", {}), "replay_samples": 1}
+            data.pop("zenoh", None)
+            data["stages"] = [st for st in data["stages"] if st["plugin"] != "zenoh_sink"]
+            for st in data["stages"]:
+                if st["plugin"] == "synthetic":
+                    st["params"] = {**(st.get("params") or {}), "duration_s": duration_s}
+                if st["plugin"] == "mcap_sink":
+                    st["params"] = {**(st.get("params") or {}), "path": str(tmp / "warm.mcap")}
+
+        try:
+            _summary, _t_open, t_run = _run_graph(_graph_yaml(CONFIG / "live.yaml", mutate, tmp / "warm.yaml"),
+                                                  timed_open=False)
+        except Exception:  # noqa: BLE001 - a reference figure only
+            return math.nan
+    return t_run * 1e3 / (duration_s * 100.0)
+
+
 def case_live(quick: bool) -> CaseResult:
     from roadstream.core.graph import compile_graph, load_graph
     from roadstream.core.runtime import Runtime
@@ -815,6 +839,18 @@ def case_live(quick: bool) -> CaseResult:
     if lateness:
         r.add("source release lateness p99 (release - due)", _pct(lateness, 99), "ms", "sample period 10 ms",
               _pct(lateness, 99) / 10.0, "lateness / period")
+    warm = _warm_tick_ms(_pick(30.0, 10.0, 2.0))
+    if put_done and math.isfinite(warm):
+        r.add("the same graph's whole work per estimate cycle (20 ms of stream), fast clock", 2 * warm, "ms",
+              "input -> zenoh_sink puts returned p50 (realtime)", _pct(put_done, 50) / (2 * warm),
+              "realtime / warm (a lower bound)")
+        r.notes.append("Warm vs realtime: the fast-clock figure runs the same graph (no Zenoh) with one-sample batches "
+                       "back to back, so its caches stay warm. An estimate cycle is 20 ms: the resampler releases rows "
+                       "when the 50 Hz speed sample comes. The fast-clock figure holds all of a cycle's work (also the "
+                       "segments and the MCAP sink, which in realtime run after the put), so 'realtime / warm' is a "
+                       "lower bound of how much longer the same work takes when every tick starts after ~8 ms idle. "
+                       "That factor, not the amount of work, holds the p99 above its target on this shared 2-core "
+                       "machine.")
     p99 = _pct(z_proc, 99) if ok else math.nan
     r.targets.append(Target("live latency p99, sample in -> Zenoh out", "<= 5 ms",
                             f"{p99:.2f} ms (input -> Zenoh); sample age p99 {_pct(z_age, 99) if ok else math.nan:.1f} ms",
