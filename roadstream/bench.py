@@ -999,7 +999,12 @@ def _fleet_ingest_e2e(quick: bool) -> dict | None:
         sys.path.insert(0, str(tools))
     import fleet_ingest_bench
 
-    return fleet_ingest_bench.run_one(1000, 4.0 if quick else 20.0)
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    try:
+        return fleet_ingest_bench.run_one(1000, 4.0 if quick else 20.0)
+    finally:  # run_one pins this (the measuring) process to a CPU of its own: undo it for the cases after
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
 
 
 # ------------------------------------------------------------------------------------------
