@@ -29,6 +29,10 @@ class NarxParams:
                                                          "min": 0.01})
     initial_class: str = field(default="C", metadata={"doc": "class assumed before the first fit",
                                                       "choices": list("ABCDEFGH")})
+    class_phase: int = field(default=0, metadata={"unit": "samples", "doc": "offset of the class fits: after sample "
+                                                  "g when (g + 1 + class_phase) is a multiple of the update interval "
+                                                  "(fleet-ingest gives each vehicle its own, so a thousand cars do "
+                                                  "not all fit in one tick)", "min": 0})
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,7 @@ class Narx(Stage):
         self.model: NarxModel = load_model(self.params.model)
         self.class_params = RoadClassParams(window_s=self.params.class_window_s,
                                             update_every=max(1, int(round(self.params.class_update_s / 0.01))),
-                                            initial_class=self.params.initial_class)
+                                            initial_class=self.params.initial_class, phase=self.params.class_phase)
         by_class = self.model.metadata.get("val_residual_std_by_class_m", {}) if isinstance(
             self.model.metadata, dict) else {}
         self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in "ABCDEFGH"])

@@ -74,6 +74,7 @@ import math
 import sys
 import threading
 import time
+import zlib
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -140,6 +141,7 @@ class FleetParams:
     class_window_s: float = 10.0
     class_update_s: float = 1.0
     initial_class: str = "C"
+    stagger_class_fits: bool = True  # each vehicle's class fits at its own phase (class_phase): no fit bursts
     warmup_s: float = 5.0
     eta_threshold: float = 0.1
     converge_timeout_s: float = 10.0
@@ -333,6 +335,7 @@ class FleetEstimator:
         s["rc_ds"] = ext(s.get("rc_ds"), 0.0, (self.R,), float)
         s["rc_n"] = ext(s.get("rc_n"), 0, (), np.int64)
         s["rc_cls"] = ext(s.get("rc_cls"), -1, (), np.int64)
+        s["rc_phase"] = ext(s.get("rc_phase"), 0, (), np.int64)
         s["rc_gd"] = ext(s.get("rc_gd"), math.nan, (), float)
         nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
         s["hp_zi"] = ext(s.get("hp_zi"), 0.0, (2, nsec, 2), float)  # (channel, section, 2)
@@ -357,6 +360,7 @@ class FleetEstimator:
                 self._alloc(2 * self.cap)
             self.slot_of[vehicle_id] = i
             self.vehicles.append(vehicle_id)
+            self.rc_phase[i] = class_phase(vehicle_id, self.rcp.update_every) if self.params.stagger_class_fits else 0
         return i
 
     # ---- the step ------------------------------------------------------------------------------
@@ -522,8 +526,8 @@ class FleetEstimator:
         self.rc_y[slots[li], pos] = y[ri, li]
         self.rc_ds[slots[li], pos] = ds[ri, li]
         cls = np.broadcast_to(self.rc_cls[slots], (N, A)).copy()
-        # update after sample g when (g + 1) % U == 0 (and g + 1 >= W): row i = g - n0
-        first = (-(n0 + 1)) % U
+        # update after sample g when (g + 1 + phase) % U == 0 (and g + 1 >= W): row i = g - n0
+        first = (-(n0 + 1 + self.rc_phase[slots])) % U
         fit_rows, fit_lanes = [], []
         for k in range(N // U + 2):
             i = first + k * U
@@ -721,6 +725,13 @@ def _concat_outputs(parts: Sequence[FleetOutput]) -> FleetOutput:
                 cols[k][a:a + n, j] = p.cols[k][:n, i]
             fill[j] += n
     return FleetOutput(names, tot, cols, t)
+
+
+def class_phase(vehicle_id: str, update_every: int) -> int:
+    """The vehicle's class-fit phase in fleet-ingest (stable across restarts): its fits are spread over the
+    update interval instead of all landing in one tick. The single-vehicle chain equals a vehicle's ingest
+    with ``Narx({"class_phase": class_phase(vehicle_id, update_every)})``."""
+    return zlib.crc32(vehicle_id.encode()) % max(1, int(update_every))
 
 
 def _fit_gd(params: Any, y: np.ndarray, ds: np.ndarray) -> float:

@@ -60,11 +60,13 @@ class RoadClassParams:
     hysteresis: float = 0.2  # class widths beyond the boundary
     initial_class: str = "C"
     reference_class: str = "C"
+    phase: int = 0  # fit after sample g when (g + 1 + phase) % update_every == 0 (fleet-ingest staggers vehicles)
 
     def __post_init__(self) -> None:
         if self.initial_class not in CLASS_LETTERS or self.reference_class not in CLASS_LETTERS:
             raise ValueError(f"road class params: classes must be one of {CLASS_LETTERS!r}")
-        if not (self.window_s > 0 and self.update_every >= 1 and self.dt > 0 and 0 < self.band[0] < self.band[1]):
+        if not (self.window_s > 0 and self.update_every >= 1 and self.dt > 0 and 0 < self.band[0] < self.band[1]
+                and self.phase >= 0):
             raise ValueError(f"road class params: invalid window/update/band {self!r}")
 
     @property
@@ -124,8 +126,8 @@ def road_class_run(params: RoadClassParams, state: RoadClassState, narx_y: np.nd
     fits = np.empty(N)
     k_cls, gd = state.class_index, state.gd_fit
     start = 0
-    # global sample number of chunk sample i is state.n + i; update after sample g when (g + 1) % U == 0
-    first = (-(state.n + 1)) % params.update_every
+    # global sample number of chunk sample i is state.n + i; update after sample g when (g + 1 + phase) % U == 0
+    first = (-(state.n + 1 + params.phase)) % params.update_every
     for i in range(first, N, params.update_every):
         cls[start:i] = k_cls
         fits[start:i] = gd

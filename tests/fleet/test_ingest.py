@@ -45,7 +45,11 @@ def reference(seed: int, chunk: int = 1000) -> Batch:
     from plugins.narx import Narx
     from plugins.pasckf import Pasckf
 
-    narx, pasckf, arb = Narx({}), Pasckf({"sigma_acc": 0.001}), Arbiter({"mode": "fusion"})
+    from roadstream.fleet.ingest import class_phase
+
+    # the vehicle's class fits at its fleet-ingest phase; fleet-ingest does not identify the car (identify_s 0)
+    narx = Narx({"class_phase": class_phase(f"car{seed}", 100)})
+    pasckf, arb = Pasckf({"sigma_acc": 0.001, "identify_s": 0.0}), Arbiter({"mode": "fusion"})
     for s in (narx, pasckf, arb):
         s.open()
     out: list[Batch] = []
