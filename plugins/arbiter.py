@@ -138,31 +138,34 @@ class Arbiter(Stage):
         self.last_class, self.class_since_ns = int(cls[0]), int(since[0])
         return ramp[:, 0]
 
+    def _highpassed(self, zp_raw: np.ndarray, okp: np.ndarray) -> np.ndarray:
+        """Paper mode: the PASCKF estimate high-passed like the NARX target (NaN where it is not valid)."""
+        n = zp_raw.size
+        if self.zi is None and okp.any():
+            # start in the steady state of the first value: the filter's absolute level (unobservable,
+            # metres off) must not ring through the high-pass
+            self.zi = sosfilt_zi(self.sos) * zp_raw[np.flatnonzero(okp)[0]]
+        if self.zi is None:
+            return np.full(n, np.nan)
+        held = np.where(okp, zp_raw, np.nan)
+        idx = np.where(okp, np.arange(n), 0)
+        np.maximum.accumulate(idx, out=idx)
+        held = np.where(okp, zp_raw, held[idx])  # hold the last valid value through NaNs
+        held = np.where(np.isfinite(held), held, zp_raw[np.flatnonzero(okp)[0]] if okp.any() else 0.0)
+        zp, self.zi = sosfilt_fast(self.sos, held, self.zi)
+        return np.where(okp, zp, np.nan)
+
     def _process_batch(self, batch: Batch) -> Batch | None:
         n = len(batch)
         if n == 0:
             return None
         zp_raw = batch["pasckf_elevation"]
         okp = np.isfinite(zp_raw)
-        if self.fusion is not None:  # fusion blends the increments of pasckf - narx instead: no 0.05 Hz pass
-            zp = zp_raw
-        elif self.zi is None and okp.any():
-            # start in the steady state of the first value: the filter's absolute level (unobservable,
-            # metres off) must not ring through the high-pass
-            self.zi = sosfilt_zi(self.sos) * zp_raw[np.flatnonzero(okp)[0]]
-        if self.fusion is not None:
-            pass
-        elif self.zi is None:
-            zp = np.full(n, np.nan)
-        else:
-            held = np.where(okp, zp_raw, np.nan)
-            idx = np.where(okp, np.arange(n), 0)
-            np.maximum.accumulate(idx, out=idx)
-            held = np.where(okp, zp_raw, held[idx])  # hold the last valid value through NaNs
-            held = np.where(np.isfinite(held), held, zp_raw[np.flatnonzero(okp)[0]] if okp.any() else 0.0)
-            zp, self.zi = sosfilt_fast(self.sos, held, self.zi)
-            zp = np.where(okp, zp, np.nan)
         zn = batch["narx_elevation"]
+        if self.fusion is None:
+            zp = self._highpassed(zp_raw, okp)
+        else:  # fusion blends the increments of pasckf - narx below instead: no 0.05 Hz pass; the kernel decides validity
+            zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)
         sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)
         sp = batch["pasckf_sigma"]
         cls = batch["narx_class"] if "narx_class" in batch else np.full(n, 2.0)
@@ -173,7 +176,6 @@ class Arbiter(Stage):
             noise = batch["pasckf_sigma_acc"] if "pasckf_sigma_acc" in batch else np.full(n, np.nan)
             w, s_fused = self.fusion.lookup(ci, speed, noise)
             w = w * self._settled(batch.t_ns, ci)
-            zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)  # the kernel decides validity; the blend is below
         zn0 = np.where(np.isfinite(zn), zn, 0.0)
         self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, zn0, zp, sp,
                                       batch["eta"], batch["converged"] > 0.5, pasckf_weight=w)

@@ -108,48 +108,42 @@ class Resampler(Stage):
         t = batch.t_ns
         cols = {c: np.asarray(batch[c], float) for c in batch.columns}
         old = self.pending.get(port)
-        if (self.cut_ns is None or t[0] > self.cut_ns) and (old is None or not old[0].size or t[0] > old[0][-1]) \
-                and (t.size == 1 or bool(np.all(t[1:] > t[:-1]))) and (old is None or set(old[1]) == set(cols)):
-            # the live case: new samples after everything held, in order, no duplicates: append (what the
-            # general path below does for such input, without its sorts and searches)
-            if port == "suspension":
-                cols = self._antialias(t, cols)
-            if port == "gps":
-                self.seen_gps = True
-            if old is not None and old[0].size:
-                self.pending[port] = (np.concatenate([old[0], t]),
-                                      {c: np.concatenate([old[1][c], cols[c]]) for c in old[1]})
-            else:
-                self.pending[port] = (t, cols)
-            return
-        self.issues["out_of_order"] += int(np.sum(np.diff(t) < 0))
-        order = np.argsort(t, kind="stable")
-        t, cols = t[order], {c: a[order] for c, a in cols.items()}
-        keep = np.ones(t.size, bool)
-        keep[1:] = t[1:] != t[:-1]
-        self.issues["duplicates"] += int(np.sum(~keep))
-        if self.cut_ns is not None:
-            late = t <= self.cut_ns
-            self.issues["late"] += int(np.sum(late & keep))
-            keep &= ~late
-        if old is not None and old[0].size:
-            dup = np.isin(t, old[0]) & keep
-            keep &= ~dup
-            self.issues["duplicates"] += int(np.sum(dup))
-        t, cols = t[keep], {c: a[keep] for c, a in cols.items()}
+        held = old is not None and old[0].size > 0
+        # the live case: new samples after everything held, in order, no duplicates; nothing to sort or drop
+        in_order = ((self.cut_ns is None or t[0] > self.cut_ns) and (not held or t[0] > old[0][-1])
+                    and (t.size == 1 or bool(np.all(t[1:] > t[:-1]))))
+        if not in_order:
+            self.issues["out_of_order"] += int(np.sum(np.diff(t) < 0))
+            order = np.argsort(t, kind="stable")
+            t, cols = t[order], {c: a[order] for c, a in cols.items()}
+            keep = np.ones(t.size, bool)
+            keep[1:] = t[1:] != t[:-1]
+            self.issues["duplicates"] += int(np.sum(~keep))
+            if self.cut_ns is not None:
+                late = t <= self.cut_ns
+                self.issues["late"] += int(np.sum(late & keep))
+                keep &= ~late
+            if held:
+                dup = np.isin(t, old[0]) & keep
+                keep &= ~dup
+                self.issues["duplicates"] += int(np.sum(dup))
+            t, cols = t[keep], {c: a[keep] for c, a in cols.items()}
         if port == "suspension":
             cols = self._antialias(t, cols)
         if port == "gps":
             self.seen_gps = True
-        if old is not None and old[0].size:
+        if held:
             t_all = np.concatenate([old[0], t])
             merged = {}
             for c in set(old[1]) | set(cols):
                 a = old[1].get(c, np.full(old[0].size, np.nan))
                 b = cols.get(c, np.full(t.size, np.nan))
                 merged[c] = np.concatenate([a, b])
-            order = np.argsort(t_all, kind="stable")
-            self.pending[port] = (t_all[order], {c: a[order] for c, a in merged.items()})
+            if in_order:  # already in time order
+                self.pending[port] = (t_all, merged)
+            else:
+                order = np.argsort(t_all, kind="stable")
+                self.pending[port] = (t_all[order], {c: a[order] for c, a in merged.items()})
         else:
             self.pending[port] = (t, cols)
 

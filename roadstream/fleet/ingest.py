@@ -9,16 +9,17 @@ the same chain for ALL vehicles at once in a :class:`FleetEstimator`:
 
 * **slots**: a vehicle gets a slot (lane) the first time it is seen; capacity grows by
   doubling; every state array has the slot axis (NARX delay lines, road-class ring buffer,
-  input high-pass, SCKF, arbiter high-pass, the stages' held rows).
+  input high-pass, SCKF, the fusion blend's filter, the stages' held rows).
 * **ticks**: every ``tick_s`` (default 0.1 s) the frames that arrived are concatenated per
   vehicle and the vehicles with pending samples are the *active lanes*. Each kernel is called
   ONCE per tick over the active lanes, vehicles on the fast (last) axis: NARX
   (:func:`~roadstream.kernels.narx_batched.narx_run_batched`), the input high-pass and the
-  arbiter's high-pass (:mod:`roadstream.kernels.sos_batched`), the PASCKF
+  fusion's blend filter (:mod:`roadstream.kernels.sos_batched`), the PASCKF
   (:func:`~roadstream.kernels.sckf_batched.sckf_run_batched`, gq per vehicle per sample from
   the road class), the road-class bookkeeping and the fusion arbiter (numpy over (rows, lanes)).
   Only the road-class *fit* (a Welch PSD, once per vehicle per ``class_update_s``) runs as
-  Python per vehicle: per fit, not per sample or frame.
+  Python per vehicle: per fit, not per sample or frame. Each vehicle fits at its own phase
+  (:func:`class_phase`), so vehicles that start together do not all fit in the same tick.
 * **masking**: vehicles deliver different sample counts per tick. The tick's tables are
   padded to the largest count, ``counts[v]`` says how many rows lane v has. NARX and the
   high-passes skip padded rows (the lane's state does not move). The SCKF kernel has no
@@ -31,9 +32,9 @@ the same chain for ALL vehicles at once in a :class:`FleetEstimator`:
   q + 2 has arrived. At a vehicle's end frame the held rows are flushed with NaN estimates,
   as the stages' flush does, so every input row comes out exactly once.
 
-The result equals the single-vehicle chain narx -> pasckf -> arbiter (mode fusion) per
-vehicle (tests/fleet/test_ingest.py: 1e-9 on the elevation), except that the arbiter
-high-pass holds the last valid PASCKF value across ticks (the stage holds it within a batch).
+The result equals the single-vehicle chain narx (``class_phase`` = the vehicle's) -> pasckf
+(``identify_s`` 0: fleet-ingest does not identify vehicles) -> arbiter (mode fusion) per vehicle
+(tests/fleet/test_ingest.py: 1e-9 on the elevation).
 
 **Estimate frames** (:func:`~roadstream.io.zenoh_codec.encode_frame`, one per vehicle per tick
 with rows, port ``estimate``, ``seq`` 0, 1, ... per vehicle, an end frame after the vehicle's

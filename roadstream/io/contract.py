@@ -167,18 +167,18 @@ _SOURCE_TOKENS = [f'"{c}"'.encode() for c in SOURCE_NAMES]
 _BOOL_TOKENS = [b"false", b"true"]
 
 
-def _letters(v: np.ndarray) -> "Field":
+def _letters(v: np.ndarray) -> Field:
     ok = np.isfinite(v) & (v >= 0) & (v < len(CLASS_LETTERS))
     return token_field(_LETTER_TOKENS, np.where(ok, np.where(ok, v, 0).astype(np.int64), len(CLASS_LETTERS)))
 
 
-def _nulls(n: int) -> "Field":
+def _nulls(n: int) -> Field:
     return token_field([b"null"], np.zeros(n, np.int64))
 
 
-def encode_packed(kind: str, batch: Batch) -> "Packed | None":
+def encode_packed(kind: str, batch: Batch) -> Packed | None:
     """What :func:`encode` yields for ``batch``, encoded column by column in one pass (bytes equal,
-    order equal: tests/io/test_contract_packed.py); None for the kinds it does not cover (segments,
+    order equal: tests/io/test_mcap_fast.py); None for the kinds it does not cover (segments,
     gps, suspension rows with missing values), which :func:`encode` writes row by row."""
     n = len(batch)
     d = batch.data
@@ -199,7 +199,7 @@ def encode_packed(kind: str, batch: Batch) -> "Packed | None":
     return None
 
 
-def _packed_estimate(b: Batch) -> "Packed":
+def _packed_estimate(b: Batch) -> Packed:
     n = len(b)
     d = b.data
     dist = float_field(d["distance"]) if "distance" in d else float_field(np.zeros(n))

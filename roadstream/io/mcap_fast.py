@@ -12,7 +12,7 @@ file-level records (header, schemas, channels, chunk and summary records) stay w
 reads).
 
 >>> cid = np.array([1, 2], np.uint16); t = np.array([10, 20], np.int64)
->>> records, offsets = pack_messages(cid, np.zeros(2, np.uint32), t, t, [b'{"a":1}', b'{"a":2.5}'])
+>>> records, offsets = pack_messages(cid, np.zeros(2, np.uint32), t, [b'{"a":1}', b'{"a":2.5}'])
 >>> scan = scan_records(records)
 >>> scan.channel_id.tolist(), scan.log_time.tolist(), [bytes(p) for p in scan.payloads()]
 ([1, 2], [10, 20], [b'{"a":1}', b'{"a":2.5}'])
@@ -30,10 +30,11 @@ import numpy as np
 
 from .jsoncodec import loads
 
-__all__ = ["MESSAGE_OPCODE", "MESSAGE_HEADER", "RecordScan", "scan_records", "pack_messages", "pack_records",
+__all__ = ["MAGIC", "MESSAGE_OPCODE", "MESSAGE_HEADER", "RecordScan", "scan_records", "pack_messages", "pack_records",
            "json_rows", "float_column", "nullable_float_column", "Field", "float_field", "token_field",
            "json_objects", "Packed", "interleave"]
 
+MAGIC = b"\x89MCAP0\r\n"  # the file's first and last 8 bytes
 MESSAGE_OPCODE = 0x05
 MESSAGE_HEADER = 31  # opcode 1 + length 8 + channel 2 + sequence 4 + log_time 8 + publish_time 8
 
@@ -138,20 +139,16 @@ def _pack(cid, seq, log_time, pub_time, data, data_off, data_len, out, rec_off):
         pos += data_len[i]
 
 
-def pack_messages(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray,
+def pack_messages(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.ndarray,
                   payloads: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
-    """Message records for ``payloads`` (in the given order) as one uint8 array, and each record's offset in it."""
+    """Message records for ``payloads`` (in the given order, publish_time = log_time) as one uint8 array, and
+    each record's offset in it (:func:`pack_records` on the payloads joined)."""
     n = len(payloads)
-    data = np.frombuffer(b"".join(payloads), np.uint8)
     lens = np.fromiter(map(len, payloads), np.int64, count=n)
     offs = np.zeros(n, np.int64)
     if n > 1:
         np.cumsum(lens[:-1], out=offs[1:])
-    out = np.empty(int(lens.sum()) + MESSAGE_HEADER * n, np.uint8)
-    rec_off = np.empty(n, np.int64)
-    _pack(np.asarray(channel_id, np.int64), np.asarray(sequence, np.int64), np.asarray(log_time, np.int64),
-          np.asarray(publish_time, np.int64), data, offs, lens, out, rec_off)
-    return out, rec_off
+    return pack_records(channel_id, sequence, log_time, np.frombuffer(b"".join(payloads), np.uint8), offs, lens)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -341,7 +338,8 @@ def interleave(topics: Sequence[str], t_ns: np.ndarray, per_topic: Sequence[Fiel
 
 def pack_records(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.ndarray, data: np.ndarray,
                  off: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """As :func:`pack_messages`, payload i being ``data[off[i]:off[i] + length[i]]`` (publish_time = log_time)."""
+    """Message records (publish_time = log_time) as one uint8 array, payload i being ``data[off[i]:off[i] + length[i]]``,
+    and each record's offset in it."""
     n = int(length.size)
     out = np.empty(int(length.sum()) + MESSAGE_HEADER * n, np.uint8)
     rec_off = np.empty(n, np.int64)
@@ -355,7 +353,7 @@ def warm_up() -> None:
     """Call every compiled function here once on tiny inputs (loads their cached code at open, not mid-stream)."""
     cid = np.array([1], np.uint16)
     t = np.array([0], np.int64)
-    records, _ = pack_messages(cid, np.zeros(1, np.uint32), t, t, [b'{"x":1.0}'])
+    records, _ = pack_messages(cid, np.zeros(1, np.uint32), t, [b'{"x":1.0}'])
     scan = scan_records(records)
     json_rows(scan.raw, scan.data_start, scan.data_len)
     json_objects(["x"], [float_field(np.array([1.0]))])

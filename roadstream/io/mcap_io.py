@@ -25,10 +25,8 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .mcap_fast import Packed, pack_records
+from .mcap_fast import MAGIC, MESSAGE_HEADER, Packed, pack_records
 from .schemas import schema_bytes
-
-MAGIC = b"\x89MCAP0\r\n"
 
 __all__ = ["McapJsonWriter", "read_columns", "iter_json_messages", "topics_of"]
 
@@ -36,11 +34,11 @@ __all__ = ["McapJsonWriter", "read_columns", "iter_json_messages", "topics_of"]
 class McapJsonWriter:
     """Write JSON messages with JSON Schemas to an MCAP file. Safe to ``close()`` twice.
 
-    Messages are buffered per chunk and framed by one compiled call (:func:`~roadstream.io.mcap_fast.pack_messages`);
+    Messages are buffered per chunk and framed by one compiled call (:func:`~roadstream.io.mcap_fast.pack_records`);
     the chunk, its message indexes and the summary use the ``mcap`` library's record classes. The
     file holds the records the library's own ``Writer`` writes (schemas and channels in the chunk of
     their first message, leading it, and repeated in the summary; statistics, chunk and metadata
-    indexes, summary offsets, chunk, data and summary CRCs); tests/io/test_mcap_writer.py reads it
+    indexes, summary offsets, chunk, data and summary CRCs); tests/io/test_mcap_fast.py reads it
     back with the library.
     """
 
@@ -128,17 +126,7 @@ class McapJsonWriter:
         self.write_encoded(topic, schema_name, log_time_ns, json.dumps(message, allow_nan=False).encode())
 
     def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes) -> None:
-        cid = self.channel(topic, schema_name)
-        seq = self._seq[cid]
-        self._seq[cid] = seq + 1
-        self._cids.append(cid)
-        self._times.append(int(log_time_ns))
-        self._seqs.append(seq)
-        self._data.append(data)
-        self._bytes += len(data) + 31
-        self.messages_written += 1
-        if self._bytes + self._pending_defs.count > self.chunk_size:
-            self._finish_chunk()
+        self.write_many(((topic, int(log_time_ns), data),), {topic: schema_name})
 
     def write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
         """(topic, log_time_ns, JSON bytes) in order, each topic's schema name from ``schemas``; returns the count."""
@@ -159,7 +147,7 @@ class McapJsonWriter:
             times.append(t)
             seqs.append(s)
             data.append(payload)
-            size += len(payload) + 31
+            size += len(payload) + MESSAGE_HEADER
             total += 1
             if size > limit:
                 self._bytes = size
@@ -184,7 +172,7 @@ class McapJsonWriter:
             seq[sel] = self._seq[c] + np.arange(m)
             self._seq[c] += m
         self._loose_to_segment()
-        sizes = packed.length + 31
+        sizes = packed.length + MESSAGE_HEADER
         a = 0
         while a < n:
             cum = np.cumsum(sizes[a:])

@@ -47,14 +47,13 @@ import numpy as np
 
 from .jsoncodec import loads_lenient as fast_loads
 from .inputs import CHANNELS, FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
-from .mcap_fast import RecordScan, float_column, json_rows, scan_records
+from .mcap_fast import MAGIC, RecordScan, float_column, json_rows, scan_records
 
 if TYPE_CHECKING:
     from ..core.batch import Batch
 
 __all__ = ["V1_MAPPING", "FieldSource", "McapMapping", "McapSource", "available_decoders"]
 
-MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _OP_DATA_END = 0x0F
 
@@ -240,9 +239,6 @@ class McapSource(SensorReader):
 
     # -- scan -------------------------------------------------------------------------------
     def _scan(self, fh: Any, size: int) -> list[_Block]:
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Schema
-
         blocks: list[_Block] = []
         pos = 8
         in_summary = False
@@ -274,13 +270,7 @@ class McapSource(SensorReader):
                 _cid, _seq, log_time = struct.unpack("<HIQ", fh.read(14))
                 blocks.append(_Block(pos, length, log_time, log_time, False))
             elif op in (_OP_SCHEMA, _OP_CHANNEL):
-                try:
-                    stream = ReadDataStream(io.BytesIO(fh.read(length)))
-                    rec = Schema.read(stream) if op == _OP_SCHEMA else Channel.read(stream)
-                    self._register(rec)
-                except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
-                    self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable schema/channel record at byte {pos}: "
-                                    f"{exc}", where=f"byte {pos}")
+                self._register_bytes(op, fh.read(length), f"at byte {pos}", pos)
             elif op == _OP_DATA_END:
                 in_summary = True
             pos += 9 + length
@@ -317,9 +307,7 @@ class McapSource(SensorReader):
                 return [Message.read(stream, block.length)]
             records = breakup_chunk(Chunk.read(stream), validate_crc=True)
         except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
-            self.issues.add(IssueKind.CORRUPT, f"{self.path}: chunk at byte {block.offset} (log_time {block.start}.."
-                            f"{block.end} ns) is damaged ({type(exc).__name__}: {exc}): its messages are skipped, "
-                            "reading goes on after it", where=f"byte {block.offset}", t_ns=block.start)
+            self._damaged_chunk(block, exc)
             return []
         out = []
         for rec in records:
@@ -389,11 +377,12 @@ class McapSource(SensorReader):
                 continue
             for op, start, length in scan.other:
                 if op in (_OP_SCHEMA, _OP_CHANNEL):
-                    self._register_bytes(op, data[start + 9:start + 9 + length], block.offset)
+                    self._register_bytes(op, data[start + 9:start + 9 + length],
+                                         f"in the chunk at byte {block.offset}", block.offset)
             order = np.argsort(scan.log_time, kind="stable") if np.any(np.diff(scan.log_time) < 0) else None
             cols = self._bulk_decode(scan, order, plan, seen)
             if cols is None:  # something a check must name: this chunk message by message
-                yield from self._per_message(self._records_of(scan, order), seen, final=True)
+                yield from self._per_message(self._records_of(scan, order), seen)
                 continue
             self.fast_chunks += 1
             yield from cols
@@ -464,16 +453,17 @@ class McapSource(SensorReader):
             pieces.append(raw)
         return pieces
 
+    def _side_row(self, data: bytes) -> Any:
+        """One side-topic payload decoded; None (counted in side_skipped) when it does not decode."""
+        try:
+            return fast_loads(data)
+        except Exception:  # noqa: BLE001 - side data is optional: counted, never stops the stream
+            self.side_skipped += 1
+            return None
+
     def _side_rows(self, raw: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[Any]:
-        rows = []
         mv = memoryview(raw)
-        for s0, n0 in zip(start.tolist(), length.tolist()):
-            try:
-                rows.append(fast_loads(mv[s0:s0 + n0].tobytes()))
-            except Exception:  # noqa: BLE001 - side data is optional: counted, never stops the stream
-                self.side_skipped += 1
-                rows.append(None)
-        return rows
+        return [self._side_row(mv[s0:s0 + n0].tobytes()) for s0, n0 in zip(start.tolist(), length.tolist())]
 
     def _records_of(self, scan: RecordScan, order: np.ndarray | None) -> Iterator[Any]:
         idx = range(len(scan)) if order is None else order.tolist()
@@ -482,7 +472,8 @@ class McapSource(SensorReader):
             s0, n0 = int(scan.data_start[i]), int(scan.data_len[i])
             yield _Msg(int(scan.channel_id[i]), int(scan.log_time[i]), mv[s0:s0 + n0].tobytes())
 
-    def _register_bytes(self, op: int, body: bytes, offset: int) -> None:
+    def _register_bytes(self, op: int, body: bytes, where: str, offset: int) -> None:
+        """Register a Schema or Channel record's body; an unreadable one is a CORRUPT issue ``where`` it was."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Channel, Schema
 
@@ -490,8 +481,8 @@ class McapSource(SensorReader):
             stream = ReadDataStream(io.BytesIO(body))
             self._register(Schema.read(stream) if op == _OP_SCHEMA else Channel.read(stream))
         except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
-            self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable schema/channel record in the chunk at byte "
-                            f"{offset}: {exc}", where=f"byte {offset}")
+            self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable schema/channel record {where}: {exc}",
+                            where=f"byte {offset}")
 
     # -- decode -----------------------------------------------------------------------------
     def _decoder(self, channel_id: int) -> Callable[[bytes], Any] | None:
@@ -521,8 +512,7 @@ class McapSource(SensorReader):
         self._decoders[channel_id] = dec
         return dec
 
-    def _per_message(self, messages: Iterator[Any], seen_topics: set[str], *, final: bool
-                     ) -> Iterator[dict[str, Batch]]:
+    def _per_message(self, messages: Iterator[Any], seen_topics: set[str]) -> Iterator[dict[str, Batch]]:
         """The checked path: message by message through the row joiner (names every bad value)."""
         joiner = RowJoiner({n: s.topic for n, s in self.mapping.fields.items()}, self.issues,
                            max_age_ns=self.mapping.max_age_ns)
@@ -538,8 +528,7 @@ class McapSource(SensorReader):
             if not targets:
                 if ch.topic in self._side:
                     self._side[ch.topic][0].append(np.array([m.log_time], np.int64))
-                    self._side[ch.topic][1].extend(self._side_rows(np.frombuffer(m.data, np.uint8),
-                                                                   np.array([0]), np.array([len(m.data)])))
+                    self._side[ch.topic][1].append(self._side_row(m.data))
                 continue
             seen_topics.add(ch.topic)
             dec = self._decoder(m.channel_id)
@@ -573,7 +562,7 @@ class McapSource(SensorReader):
             n += 1
             if n % self.chunk_size == 0:
                 yield joiner.take()
-        yield joiner.take(final=final)
+        yield joiner.take(final=True)
 
     def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         seen_topics: set[str] = set()
@@ -584,7 +573,7 @@ class McapSource(SensorReader):
             if plan is not None and _disjoint(blocks):
                 yield from self._bulk_chunks(fh, blocks, plan, seen_topics)
             else:
-                yield from self._per_message(self._merge(fh, blocks), seen_topics, final=True)
+                yield from self._per_message(self._merge(fh, blocks), seen_topics)
         known = sorted({c.topic for c in self._channels.values()})
         for topic in sorted(self.mapping.topics - seen_topics):
             if topic not in known:

@@ -142,8 +142,7 @@ def test_encode_packed_other_kinds() -> None:
 
 def test_scan_records_stops_at_a_cut_record() -> None:
     records, offsets = pack_messages(np.array([1, 2, 1], np.uint16), np.zeros(3, np.uint32),
-                                     np.array([5, 6, 7], np.int64), np.array([5, 6, 7], np.int64),
-                                     [b"{}", b'{"a":1}', b"[1,2]"])
+                                     np.array([5, 6, 7], np.int64), [b"{}", b'{"a":1}', b"[1,2]"])
     assert offsets.tolist() == [0, 33, 71]
     whole = scan_records(records)
     assert whole.complete and len(whole) == 3 and whole.log_time.tolist() == [5, 6, 7]
