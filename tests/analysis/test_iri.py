@@ -83,30 +83,29 @@ def test_exact_discretisation_matches_a_fine_ode_solution() -> None:
     v = GOLDEN_CAR.speed_m_s
     x = np.arange(y.size) * dx
     s0 = (y[44] - y[0]) / 11.0
+    h = dx / v
 
     # Displacement form, profile linear between samples, started in steady state on slope s0.
-    def rhs(t: float, state: np.ndarray) -> np.ndarray:
-        return a @ state + b * np.interp(v * t, x, y)
+    # The input has a kink at every sample, so the solver is restarted there: on each interval
+    # the right-hand side is smooth and DOP853 converges at its nominal order. (Integrating
+    # across the kinks in one call made the error at one sample depend on the platform's step
+    # choice: 1.4e-7 m/s against a 1e-8 tolerance on one machine, in tolerance on another.)
+    state = np.array([y[0], s0 * v, y[0], s0 * v])
+    stroke_rate = []
+    iri_ode = 0.0
+    for k in range(y.size - 1):
+        slope = (y[k + 1] - y[k]) / h
 
-    x0 = np.array([y[0], s0 * v, y[0], s0 * v])
-    sol = solve_ivp(
-        rhs, (0, x[-1] / v), x0, t_eval=x / v, rtol=1e-11, atol=1e-13, method="DOP853", max_step=dx / v / 4
-    )
-    stroke_rate = sol.y[1] - sol.y[3]
-    # IRI = (1/L) integral |zs' - zu'| / V dx; trapezoid on the dense solution vs the discrete sum
-    dense = solve_ivp(
-        rhs,
-        (0, x[-1] / v),
-        x0,
-        dense_output=True,
-        rtol=1e-11,
-        atol=1e-13,
-        method="DOP853",
-        max_step=dx / v / 4,
-    )
-    tt = np.linspace(0, x[-1] / v, 200001)
-    st = dense.sol(tt)
-    iri_ode = 1000 * np.trapezoid(np.abs(st[1] - st[3]), tt) / x[-1]
+        def rhs(t: float, s: np.ndarray, k: int = k, slope: float = slope) -> np.ndarray:
+            return a @ s + b * (y[k] + slope * t)
+
+        sol = solve_ivp(rhs, (0.0, h), state, method="DOP853", rtol=1e-12, atol=1e-14, dense_output=True)
+        tt = np.linspace(0.0, h, 201)
+        st = sol.sol(tt)
+        iri_ode += float(np.trapezoid(np.abs(st[1] - st[3]), tt))
+        state = sol.y[:, -1]
+        stroke_rate.append(state[1] - state[3])
+    iri_ode *= 1000 / x[-1]
     # The discrete algorithm samples |z1 - z3| at the sample points: compare the stroke rate there.
     st_m, pr_m = golden_car_matrices(dx)
     z = np.array([s0, 0.0, s0, 0.0])
@@ -114,7 +113,10 @@ def test_exact_discretisation_matches_a_fine_ode_solution() -> None:
     for k in range(y.size - 1):
         z = st_m @ z + pr_m * (y[k + 1] - y[k]) / dx
         samples.append(z[0] - z[2])
-    np.testing.assert_allclose(np.array(samples) * v, stroke_rate[1:], atol=1e-8)
+    rate = np.array(stroke_rate)
+    # Relative to the signal's scale (0.1-0.3 m/s): 1e-9 of it holds with any IEEE-754 platform's
+    # solver steps (the two sides agree to ~1e-12 here); a wrong discretisation misses by > 1e-3.
+    np.testing.assert_allclose(np.array(samples) * v, rate, rtol=0, atol=1e-9 * np.abs(rate).max())
     assert iri_cumulative(y, dx)[-1] == pytest.approx(iri_ode, rel=0.05)
 
 

@@ -182,6 +182,20 @@ def test_graph_level_change_is_refused_and_stages_can_be_added_and_removed():
     check_continuous(rt.stage("sink").result().t_ns)
 
 
+def _bump_mtime(path, k: int) -> None:
+    # Two writes within the file system's mtime granularity look like one: move the mtime on
+    # explicitly so that every edit is seen, whatever the machine's clock resolution and load.
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + k * 10_000_000))
+
+
+def _wait_for(cond, timeout_s: float = 60.0) -> None:
+    # A generous deadline that only guards against a hang: nothing here asserts a timing.
+    t_end = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < t_end:
+        time.sleep(0.01)
+
+
 def test_watcher_swaps_on_graph_edit_and_rejects_a_bad_edit(tmp_path):
     g = endless(0.1)
     path = write_graph(tmp_path / "g.yaml", g)
@@ -192,13 +206,13 @@ def test_watcher_swaps_on_graph_edit_and_rejects_a_bad_edit(tmp_path):
     try:
         run.wait_samples(200)
         write_graph(path, swapped(g, alpha=0.3))
-        t_end = time.monotonic() + 5
-        while not watcher.results and time.monotonic() < t_end:
-            time.sleep(0.01)
+        _bump_mtime(path, 1)
+        _wait_for(lambda: len(watcher.results) >= 1)
         assert watcher.results and watcher.results[0].ok, reports
         write_graph(path, swapped(g, alpha="x"))
-        while len(watcher.results) < 2 and time.monotonic() < t_end:
-            time.sleep(0.01)
+        _bump_mtime(path, 2)
+        _wait_for(lambda: len(watcher.results) >= 2)
+        assert len(watcher.results) >= 2, reports
         assert not watcher.results[1].ok and "stage 'mid'" in watcher.results[1].message
         assert "hot swap FAILED" in reports[1]
         run.wait_samples(rt.status()["stages"]["sink"]["samples_in"] + 100)
