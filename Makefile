@@ -1,19 +1,21 @@
 # roadstream: `make demo` runs the main job, `make test` runs the tests.
 # Both create the virtual environment in .venv when it is missing (torch 2.13.0 CPU first).
+# Every dependency is pinned by constraints.txt, so a fresh machine gets what CI tested.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+PIP_VERSION := 26.3.1
 STAMP := $(VENV)/.roadstream-installed
 
-.PHONY: demo test venv bench reproduce clean
+.PHONY: demo test lint venv bench reproduce fuzz constraints clean
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,train,dask]'
+	$(PY) -m pip install -q pip==$(PIP_VERSION)
+	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
+	$(PY) -m pip install -q -c constraints.txt -e '.[test,train,dask,lint]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -25,11 +27,22 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest
 
+lint: $(STAMP)
+	$(VENV)/bin/ruff check roadstream plugins tools tests
+	$(VENV)/bin/mypy
+
 bench: $(STAMP)
 	$(PY) tools/bench.py
 
 reproduce: $(STAMP)
 	$(PY) tools/reproduce_paper.py
+
+# Regenerate constraints.txt from the current environment (after a dependency change).
+constraints: $(STAMP)
+	( echo "# Every dependency pinned to what CI tested (pip freeze of .venv); the Makefile installs with -c constraints.txt."; \
+	  echo "# Regenerate: make constraints (after changing pyproject.toml's dependencies)."; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v '^-e' | sed 's/^torch==\(.*\)+cpu$$/torch==\1/' ) > constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 clean:
 	rm -rf out .pytest_cache
