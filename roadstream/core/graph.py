@@ -6,6 +6,13 @@ paths resolved against the graph's folder). ``compile_graph`` turns a spec into 
 topological order -- without opening anything. Every error is a :class:`GraphError` that
 names the stage, the field and the value.
 
+Graph text is untrusted input (it also arrives over the Zenoh control queryable):
+:func:`load_yaml` refuses YAML anchors and aliases (no "billion laughs"), and limits the
+text's size, nesting depth and node count. ``compile_graph`` checks the graph's structure
+-- ids, plugin names against the spec's :class:`~roadstream.core.registry.PluginPolicy`,
+wiring to known stages, cycles -- before it imports any plugin, so a rejected graph runs no
+plugin code; local-file and ``module:Class`` plugins need ``allow_local_plugins``.
+
 Example graph (see ``config/`` for complete ones)::
 
     # yaml-language-server: $schema=../roadstream/schemas/graph.schema.json
@@ -35,16 +42,78 @@ import yaml
 
 from .errors import GraphError, ParamError, PluginError
 from .params import build_params
-from .registry import local_file_of, resolve
+from .registry import TRUSTED, PluginPolicy, check_name, local_file_of, resolve
 from .stage import VARIADIC, Stage, ports_compatible
 
 __all__ = [
     "InputSpec", "StageSpec", "ZenohSettings", "GraphSpec", "StagePlan", "GraphPlan",
     "graph_schema", "load_graph", "parse_graph", "compile_graph", "validate_graph_file", "draw_graph",
-    "apply_overrides",
+    "apply_overrides", "load_yaml", "MAX_GRAPH_BYTES",
 ]
 
 DEFAULT_QUEUE_SIZE = 16
+
+MAX_GRAPH_BYTES = 1 << 20
+"""Largest graph file (bytes) ``load_graph`` reads; the control queryable's own limit is lower."""
+MAX_YAML_DEPTH = 32
+MAX_YAML_NODES = 100_000
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` without anchors or aliases, with a depth and node budget."""
+
+    max_depth = MAX_YAML_DEPTH
+    max_nodes = MAX_YAML_NODES
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed in graph files",
+                                              event.start_mark)
+        if getattr(event, "anchor", None) is not None:
+            raise yaml.composer.ComposerError(None, None, "YAML anchors (&name) are not allowed in graph files",
+                                              event.start_mark)
+        self._nodes += 1
+        if self._nodes > self.max_nodes:
+            raise yaml.composer.ComposerError(None, None, f"more than {self.max_nodes} YAML nodes",
+                                              event.start_mark)
+        self._depth += 1
+        try:
+            if self._depth > self.max_depth:
+                raise yaml.composer.ComposerError(None, None, f"YAML nested deeper than {self.max_depth}",
+                                                  event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def load_yaml(text: str | bytes, name: str = "graph", max_bytes: int = MAX_GRAPH_BYTES) -> Any:
+    """``yaml.safe_load`` for untrusted text: no anchors/aliases, at most ``max_bytes``, depth and node limits.
+
+    >>> load_yaml("a: [1, 2]")
+    {'a': [1, 2]}
+    >>> load_yaml("a: &x [1]\nb: *x")
+    Traceback (most recent call last):
+    ...
+    roadstream.core.errors.GraphError: graph: invalid YAML: YAML anchors (&name) are not allowed ...
+    """
+    size = len(text.encode("utf-8", "replace") if isinstance(text, str) else text)
+    if size > max_bytes:
+        raise GraphError(f"{name}: graph text is {size} bytes, more than the limit of {max_bytes}")
+    loader = _StrictLoader(text)
+    try:
+        return loader.get_single_data()
+    except yaml.YAMLError as exc:
+        raise GraphError(f"{name}: invalid YAML: {exc}") from None
+    except RecursionError:
+        raise GraphError(f"{name}: invalid YAML: nested too deeply") from None
+    finally:
+        loader.dispose()
 
 
 @lru_cache(maxsize=1)
@@ -83,7 +152,9 @@ class ZenohSettings:
     scouting_multicast: bool = False
     tls: Mapping[str, Any] = field(default_factory=dict)
     status_period_s: float = 1.0
-    control: bool = True
+    control: bool = False  # the hot-swap queryable: off unless asked for (and then it needs mTLS + ACL)
+    config_file: str | None = None  # a Zenoh JSON5 config the settings above are applied on top of
+    acl_file: str | None = None  # a JSON5 file with Zenoh's ``access_control`` section (docs/SECURITY.md)
 
 
 @dataclass(frozen=True)
@@ -102,6 +173,7 @@ class GraphSpec:
     max_restarts: int = 3
     path: Path | None = None
     base_dir: Path = field(default_factory=Path.cwd)
+    plugin_policy: PluginPolicy = field(default_factory=PluginPolicy)
 
     def stage(self, stage_id: str) -> StageSpec:
         for s in self.stages:
@@ -171,8 +243,12 @@ def _schema_error_message(err: jsonschema.ValidationError, data: Any, name: str)
     return f"{prefix}: field {where!r} = {value!r}: {msg}"
 
 
-def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = None) -> GraphSpec:
-    """Check ``data`` (a mapping from YAML) against the schema and build a :class:`GraphSpec`."""
+def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = None, *,
+                allow_local_plugins: bool = False) -> GraphSpec:
+    """Check ``data`` (a mapping from YAML) against the schema and build a :class:`GraphSpec`.
+
+    ``allow_local_plugins``: the spec may name ``path/file.py:Class`` and ``module:Class`` plugins.
+    """
     name = str(path) if path else "graph"
     base_dir = (base_dir or (path.parent if path else Path.cwd())).resolve()
     if not isinstance(data, Mapping):
@@ -212,7 +288,7 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
             tls[k] = v
         zenoh = ZenohSettings(z.get("mode", "peer"), tuple(z.get("listen", ())), tuple(z.get("connect", ())),
                               bool(z.get("scouting_multicast", False)), tls,
-                              float(z.get("status_period_s", 1.0)), bool(z.get("control", True)))
+                              float(z.get("status_period_s", 1.0)), bool(z.get("control", False)))
     return GraphSpec(
         stages=tuple(stages),
         version=int(data["version"]),
@@ -226,6 +302,7 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
         max_restarts=int(data.get("max_restarts", 3)),
         path=path,
         base_dir=base_dir,
+        plugin_policy=TRUSTED if allow_local_plugins else PluginPolicy(),
     )
 
 
@@ -242,8 +319,8 @@ def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str
             if not sep:
                 raise GraphError(f"override {text!r}: expected 'stage.param=value'")
             try:
-                items.append((key.strip(), yaml.safe_load(value)))
-            except yaml.YAMLError as exc:
+                items.append((key.strip(), load_yaml(value, name=f"override {key.strip()!r}", max_bytes=64 * 1024)))
+            except GraphError as exc:
                 raise GraphError(f"override {text!r}: value is not valid YAML: {exc}") from None
     stages = {s.id: s for s in spec.stages}
     for key, value in items:
@@ -256,19 +333,25 @@ def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str
 
 
 def load_graph(path: str | Path, *, fast: bool | None = None, vehicle_id: str | None = None,
-               overrides: Mapping[str, Any] | Iterable[str] | None = None, text: str | None = None) -> GraphSpec:
-    """Read a graph file (``yaml.safe_load``), validate it against the schema, apply CLI overrides."""
+               overrides: Mapping[str, Any] | Iterable[str] | None = None, text: str | None = None,
+               allow_local_plugins: bool = False, max_bytes: int = MAX_GRAPH_BYTES) -> GraphSpec:
+    """Read a graph file (:func:`load_yaml`), validate it against the schema, apply CLI overrides.
+
+    ``allow_local_plugins``: trust ``path/file.py:Class`` and ``module:Class`` plugins (``--allow-local-plugins``).
+    """
     path = Path(path).expanduser().resolve()
     if text is None:
         try:
+            size = path.stat().st_size
+            if size > max_bytes:
+                raise GraphError(f"{path}: graph file is {size} bytes, more than the limit of {max_bytes}")
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise GraphError(f"{path}: cannot read graph file: {exc.strerror or exc}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise GraphError(f"{path}: invalid YAML: {exc}") from None
-    spec = parse_graph(data, path.parent, path)
+        except UnicodeDecodeError:
+            raise GraphError(f"{path}: cannot read graph file: not UTF-8 text") from None
+    data = load_yaml(text, str(path), max_bytes)
+    spec = parse_graph(data, path.parent, path, allow_local_plugins=allow_local_plugins)
     if fast is not None:
         spec = replace(spec, clock="fast" if fast else "realtime")
     if vehicle_id is not None:
@@ -303,21 +386,54 @@ def _find_cycle(ids: list[str], deps: dict[str, list[str]]) -> list[str]:
     return []
 
 
-def compile_graph(spec: GraphSpec) -> GraphPlan:
-    """Check the graph's meaning; open nothing. Raises :class:`GraphError` naming stage, field and value."""
+def _check_structure(spec: GraphSpec, preloaded: Mapping[str, type[Stage]]) -> None:
+    """Everything that can be checked without importing a plugin: ids, plugin names, wiring, cycles."""
     name = spec.name
-    if spec.vehicle_params is not None and not spec.vehicle_params.is_file():
-        raise GraphError(f"{name}: field 'vehicle.params' = {str(spec.vehicle_params)!r}: file does not exist")
     seen: set[str] = set()
     for s in spec.stages:
         if s.id in seen:
             raise GraphError(f"{name}: stage {s.id!r}: field 'id' = {s.id!r} is used twice")
         seen.add(s.id)
+    for s in spec.stages:
+        if s.plugin in preloaded:
+            continue
+        try:
+            check_name(s.plugin, spec.base_dir, spec.plugin_policy)
+        except PluginError as exc:
+            raise GraphError(f"{name}: stage {s.id!r}: field 'plugin' = {s.plugin!r}: {exc}") from None
+    for s in spec.stages:
+        for inp in s.inputs:
+            if inp.stage not in seen:
+                raise GraphError(f"{name}: stage {s.id!r}: field {f'inputs.{inp.port}'!r} = "
+                                 f"{f'{inp.stage}.{inp.src_port}'!r} comes from unknown stage {inp.stage!r}; "
+                                 f"known: {sorted(seen)}")
+    cycle = _find_cycle([s.id for s in spec.stages], {s.id: [i.stage for i in s.inputs] for s in spec.stages})
+    if cycle:
+        flow = list(reversed(cycle))  # deps point downstream -> upstream; show the data flow direction
+        raise GraphError(f"{name}: stage {flow[0]!r}: field 'inputs': cycle {' -> '.join(flow)}")
+    if spec.vehicle_params is not None and not spec.vehicle_params.is_file():
+        raise GraphError(f"{name}: field 'vehicle.params' = {str(spec.vehicle_params)!r}: file does not exist")
+
+
+def compile_graph(spec: GraphSpec, *, preloaded: Mapping[str, type[Stage]] | None = None) -> GraphPlan:
+    """Check the graph's meaning; open nothing. Raises :class:`GraphError` naming stage, field and value.
+
+    The structure is checked first (:func:`_check_structure`): a graph rejected there imports no
+    plugin. ``preloaded`` maps plugin names to classes already loaded (the running graph's, for a
+    swap over control): those are used as they are, neither checked against the policy nor re-imported.
+    """
+    name = spec.name
+    preloaded = dict(preloaded or {})
+    _check_structure(spec, preloaded)
 
     plans: dict[str, StagePlan] = {}
-    for s in spec.stages:
+    # built-ins and entry points first: a param error there rejects the graph before a local file runs
+    trusted_first = sorted(spec.stages, key=lambda st: st.plugin not in preloaded
+                           and local_file_of(st.plugin, spec.base_dir) is not None)
+    for s in trusted_first:
         try:
-            cls = resolve(s.plugin, spec.base_dir)
+            cls = preloaded[s.plugin] if s.plugin in preloaded else resolve(s.plugin, spec.base_dir,
+                                                                             spec.plugin_policy)
         except PluginError as exc:
             raise GraphError(f"{name}: stage {s.id!r}: field 'plugin' = {s.plugin!r}: {exc}") from None
         try:
@@ -330,6 +446,7 @@ def compile_graph(spec: GraphSpec) -> GraphPlan:
             raise GraphError(f"{name}: stage {s.id!r}: plugin {s.plugin!r} cannot list its ports: {exc}") from None
         plans[s.id] = StagePlan(s, cls, params, ins, outs, local_file_of(s.plugin, spec.base_dir))
 
+    plans = {s.id: plans[s.id] for s in spec.stages}
     for s in spec.stages:
         p = plans[s.id]
         if not p.in_ports and s.inputs:
@@ -359,12 +476,7 @@ def compile_graph(spec: GraphSpec) -> GraphPlan:
                              f"{sorted(p.in_ports)}")
 
     ids = [s.id for s in spec.stages]
-    deps = {s.id: [i.stage for i in s.inputs] for s in spec.stages}
-    cycle = _find_cycle(ids, deps)
-    if cycle:
-        # deps point downstream -> upstream; show the data flow direction
-        flow = list(reversed(cycle))
-        raise GraphError(f"{name}: stage {flow[0]!r}: field 'inputs': cycle {' -> '.join(flow)}")
+    deps = {s.id: [i.stage for i in s.inputs] for s in spec.stages}  # acyclic: checked by _check_structure
     order: list[str] = []
     placed: set[str] = set()
     while len(order) < len(ids):

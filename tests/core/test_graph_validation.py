@@ -127,6 +127,10 @@ def test_duplicate_id_and_source_with_inputs_and_unconnected_operator(tmp_path):
     check(tmp_path, g, "stage 'mid'", "used twice")
     g = chain()
     g["stages"][0]["inputs"] = {"in": "mid.out"}
+    check(tmp_path, g, "stage 'src'", "cycle src -> mid -> src")  # structure first: found before any import
+    g = chain()
+    g["stages"].insert(0, {"id": "src0", "plugin": "testing.counter"})
+    g["stages"][1]["inputs"] = {"in": "src0.out"}
     check(tmp_path, g, "stage 'src'", "is a source")
     g = chain()
     del g["stages"][2]["inputs"]
@@ -154,12 +158,16 @@ def test_relative_paths_resolve_against_the_graph_folder(tmp_path):
         "class Echo(Stage):\n    '''Echo.'''\n    Params = P\n    def _process_batch(self, b):\n        return b\n")
     g = chain(middle={"id": "mid", "plugin": "my_stage.py:Echo", "params": {"file": "data/in.bin"}})
     g["vehicle"] = {"id": "car1", "params": "car.yaml"}
-    plan = validate_graph_file(write_graph(sub / "g.yaml", g))
+    plan = validate_graph_file(write_graph(sub / "g.yaml", g), allow_local_plugins=True)
     assert plan.spec.vehicle_params == (sub / "car.yaml").resolve()
     assert plan.stages["mid"].params.file == sub.resolve() / "data" / "in.bin"
     assert plan.stages["mid"].local_file == (sub / "my_stage.py").resolve()
     g["vehicle"]["params"] = "nope.yaml"
-    check(sub, g, "vehicle.params", "nope.yaml", "does not exist")
+    path = write_graph(sub / "g.yaml", g)
+    with pytest.raises(GraphError, match=r"vehicle.params.*nope.yaml.*does not exist"):
+        validate_graph_file(path, allow_local_plugins=True)
+    g["vehicle"]["params"] = "car.yaml"
+    check(sub, g, "stage 'mid'", "local-file plugins", "--allow-local-plugins")  # refused by default
 
 
 def test_overrides_fast_and_vehicle_id(tmp_path):

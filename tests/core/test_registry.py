@@ -59,26 +59,31 @@ def test_entry_point(monkeypatch):
     assert rows["third_party_bad"].cls is None
 
 
-def test_module_spec():
-    assert registry.resolve("plugins.testing:Iir").__name__ == "Iir"
+def test_module_spec_needs_the_trusted_policy():
+    with pytest.raises(PluginError, match="'module:Class' plugins are refused"):
+        registry.resolve("plugins.testing:Iir")
+    assert registry.resolve("plugins.testing:Iir", policy=registry.TRUSTED).__name__ == "Iir"
 
 
 def test_local_file_plugin_and_reload_on_change(tmp_path):
     f = tmp_path / "my_stage.py"
     f.write_text(STAGE_FILE.format(offset=1))
-    cls1 = registry.resolve("my_stage.py:Offset", tmp_path)
+    with pytest.raises(PluginError, match="local-file plugins .* are refused"):
+        registry.resolve("my_stage.py:Offset", tmp_path)
+    resolve = lambda name, base=None: registry.resolve(name, base, registry.TRUSTED)  # noqa: E731
+    cls1 = resolve("my_stage.py:Offset", tmp_path)
     assert issubclass(cls1, Stage) and cls1.__doc__ == "Adds 1 to every column."
-    assert registry.resolve(f"{f}:Offset") is cls1  # same file, unchanged: cached
+    assert resolve(f"{f}:Offset") is cls1  # same file, unchanged: cached
     f.write_text(STAGE_FILE.format(offset=22))
     st = f.stat()
     os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
-    cls2 = registry.resolve("my_stage.py:Offset", tmp_path)
+    cls2 = resolve("my_stage.py:Offset", tmp_path)
     assert cls2 is not cls1 and cls2.__doc__ == "Adds 22 to every column."
     assert cls2.state_kind() == cls1.state_kind()  # a reloaded class resumes its old state
     with pytest.raises(PluginError, match="has no class 'Nope'"):
-        registry.resolve("my_stage.py:Nope", tmp_path)
+        resolve("my_stage.py:Nope", tmp_path)
     with pytest.raises(PluginError, match="does not exist"):
-        registry.resolve("missing.py:X", tmp_path)
+        resolve("missing.py:X", tmp_path)
     (tmp_path / "syntax.py").write_text("def (:\n")
     with pytest.raises(PluginError, match="failed to import: SyntaxError"):
-        registry.resolve("syntax.py:X", tmp_path)
+        resolve("syntax.py:X", tmp_path)
