@@ -97,7 +97,7 @@ def load_yaml(text: str | bytes, name: str = "graph", max_bytes: int = MAX_GRAPH
 
     >>> load_yaml("a: [1, 2]")
     {'a': [1, 2]}
-    >>> load_yaml("a: &x [1]\nb: *x")
+    >>> load_yaml("a: &x [1]\\nb: *x")
     Traceback (most recent call last):
     ...
     roadstream.core.errors.GraphError: graph: invalid YAML: YAML anchors (&name) are not allowed ...
