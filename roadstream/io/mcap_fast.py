@@ -55,7 +55,8 @@ def _scan(buf):  # pragma: no cover - compiled
     end = 0  # bytes of complete records
     while pos + 9 <= n:
         length = _u64(buf, pos + 1)
-        if length < 0 or pos + 9 + length > n:
+        # length is a u64 read as int64: >= 2**63 is negative; compare without adding (no overflow)
+        if length < 0 or length > n - pos - 9:
             break
         count += 1
         pos += 9 + length
@@ -82,7 +83,9 @@ def _scan(buf):  # pragma: no cover - compiled
 class RecordScan:
     """The records of one chunk's uncompressed data. ``channel_id``/``log_time``/``data_start``/``data_len``
     are the Message records only (file order); ``other`` lists (opcode, start, length) of the rest
-    (schemas, channels); ``complete`` is False when the data ends inside a record."""
+    (schemas, channels); ``complete`` is False when the data ends inside a record (or a record's
+    length runs past the data: the scan stops there, at byte ``end``). ``log_time`` is the u64 field
+    read as int64: a value >= 2**63 comes back negative, which the reader rejects per chunk."""
 
     raw: np.ndarray
     channel_id: np.ndarray
@@ -91,9 +94,15 @@ class RecordScan:
     data_len: np.ndarray
     other: list[tuple[int, int, int]]
     complete: bool
+    end: int = -1  # bytes of complete records (the offset of the record that does not fit, if any)
 
     def __len__(self) -> int:
         return int(self.channel_id.size)
+
+    def select(self, keep: np.ndarray) -> RecordScan:
+        """The same scan with only the Message records where ``keep`` is True."""
+        return RecordScan(self.raw, self.channel_id[keep], self.log_time[keep], self.data_start[keep],
+                          self.data_len[keep], self.other, self.complete, self.end)
 
     def payloads(self, index: np.ndarray | None = None) -> list[memoryview]:
         mv = memoryview(self.raw)
@@ -109,7 +118,7 @@ def scan_records(data: bytes | bytearray | memoryview | np.ndarray) -> RecordSca
     msg = (op == MESSAGE_OPCODE) & (cid >= 0)
     other = [(int(o), int(s), int(n)) for o, s, n in zip(op[~msg], start[~msg], rec_len[~msg])]
     return RecordScan(raw, cid[msg].astype(np.uint16), log_time[msg], start[msg] + MESSAGE_HEADER,
-                      rec_len[msg] - (MESSAGE_HEADER - 9), other, bool(end == raw.shape[0]))
+                      rec_len[msg] - (MESSAGE_HEADER - 9), other, bool(end == raw.shape[0]), int(end))
 
 
 @nb.njit(cache=True, nogil=True)
@@ -153,6 +162,8 @@ def pack_messages(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.nda
 
 @nb.njit(cache=True, nogil=True)
 def _join(buf, start, length, out):  # pragma: no cover - compiled
+    # "[p0,p1,...]"; False unless every payload is self-contained: outside any string at its end,
+    # its brackets never closing more than it opened and all closed at its end (see json_rows)
     pos = 1
     out[0] = 0x5B  # [
     for i in range(start.shape[0]):
@@ -160,23 +171,54 @@ def _join(buf, start, length, out):  # pragma: no cover - compiled
             out[pos] = 0x2C  # ,
             pos += 1
         s = start[i]
+        depth = 0
+        in_str = False
+        esc = False
         for k in range(length[i]):
-            out[pos + k] = buf[s + k]
+            c = buf[s + k]
+            out[pos + k] = c
+            if in_str:
+                if esc:
+                    esc = False
+                elif c == 0x5C:  # backslash
+                    esc = True
+                elif c == 0x22:  # "
+                    in_str = False
+            elif c == 0x22:
+                in_str = True
+            elif c == 0x7B or c == 0x5B:  # { [
+                depth += 1
+            elif c == 0x7D or c == 0x5D:  # } ]
+                depth -= 1
+                if depth < 0:
+                    return False
+        if in_str or depth != 0:
+            return False
         pos += length[i]
     out[pos] = 0x5D  # ]
+    return True
 
 
 def json_rows(raw: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[Any] | None:
     """The JSON payloads at ``raw[start:start+length]`` decoded in one call (as one JSON array);
-    None when they are not, together, valid strict JSON (the caller then decodes them one by one)."""
+    None unless each payload is, on its own, one valid strict JSON value (the caller then decodes
+    them one by one and names the bad ones).
+
+    Joining alone is not enough: ``{"a":1},{"a":2`` and ``"x":3}`` are both invalid, yet join into a
+    valid two-element array. So the join also checks, per payload and in the same compiled pass,
+    that it ends outside any string with all its brackets closed and none closed that it did not
+    open. Then every comma the join inserts sits at the array's top level, each payload holds at
+    least one top-level value (an empty one makes the array invalid) and the element count equals
+    the payload count only if each holds exactly one."""
     n = int(start.size)
     if n == 0:
         return []
     out = np.empty(int(length.sum()) + n + 1, np.uint8)
-    _join(raw, np.asarray(start, np.int64), np.asarray(length, np.int64), out)
+    if not _join(raw, np.asarray(start, np.int64), np.asarray(length, np.int64), out):
+        return None
     try:
         rows = loads(out.tobytes())
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     return rows if isinstance(rows, list) and len(rows) == n else None
 

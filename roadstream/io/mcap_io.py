@@ -324,32 +324,53 @@ def _clean(v: Any) -> Any:
 
 
 def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, dict]]:
-    """(topic, log_time_ns, decoded JSON) in log_time order."""
-    from mcap.reader import make_reader
+    """(topic, log_time_ns, decoded JSON) in log_time order.
 
-    with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        for _schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None,
-                                                                log_time_order=True):
-            if channel.message_encoding != "json":
-                continue
-            yield channel.topic, message.log_time, json.loads(message.data)
+    Read with :class:`~roadstream.io.mcap_source.McapSource`'s scan (no summary needed: a file whose
+    summary holds no channel copies reads the same; damage is logged and skipped, as in a replay). A
+    payload that is not JSON is logged and skipped."""
+    src = _open_source(path)
+    wanted = set(topics) if topics else None
+    for ch, t, data in src.raw_messages(wanted):
+        if ch.message_encoding != "json":
+            continue
+        try:
+            msg = json.loads(data)
+        except (ValueError, RecursionError) as exc:
+            from .inputs import IssueKind
+
+            src.issues.add(IssueKind.MALFORMED_RECORD, f"{path}: {ch.topic} message at log_time {t} does not "
+                           f"decode ({exc}): skipped", t_ns=t)
+            continue
+        yield ch.topic, t, msg
+
+
+def _open_source(path: str | Path) -> Any:
+    from .inputs import InputError
+    from .mcap_source import McapMapping, McapSource
+
+    try:
+        return McapSource(path, McapMapping(fields={}))
+    except InputError as exc:
+        raise ValueError(f"{str(path)!r} is not a readable MCAP file: {exc}") from None
 
 
 def topics_of(path: str | Path) -> dict[str, str]:
-    """{topic: schema name} of an MCAP file, from its summary."""
-    from mcap.exceptions import McapError
+    """{topic: schema name} of an MCAP file: from its summary when that lists every channel with messages,
+    else from a scan of the file (chunks included)."""
     from mcap.reader import make_reader
 
-    with open(path, "rb") as fh:
-        try:
+    try:
+        with open(path, "rb") as fh:
             summary = make_reader(fh).get_summary()
-        except McapError as exc:
-            raise ValueError(f"{str(path)!r} is not a readable MCAP file: {exc}") from None
-    if summary is None:
-        return {}
-    return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
-            for ch in summary.channels.values()}
+    except Exception:  # noqa: BLE001 - no or unreadable summary: scan instead
+        summary = None
+    if summary is not None and summary.channels and summary.statistics is not None and set(
+            summary.statistics.channel_message_counts) <= set(summary.channels):
+        return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
+                for ch in summary.channels.values()}
+    src = _open_source(path)
+    return {ch.topic: src.schema_name(ch) for ch in src.channels().values()}
 
 
 def read_columns(path: str | Path, topic: str, fields: Iterable[str] | None = None) -> dict[str, np.ndarray]:

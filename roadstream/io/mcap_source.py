@@ -38,6 +38,7 @@ import io
 import json
 import math
 import struct
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,10 +53,82 @@ from .mcap_fast import MAGIC, RecordScan, float_column, json_rows, scan_records
 if TYPE_CHECKING:
     from ..core.batch import Batch
 
-__all__ = ["V1_MAPPING", "FieldSource", "McapMapping", "McapSource", "available_decoders"]
+__all__ = ["MAX_CHUNK_BYTES", "V1_MAPPING", "ChunkError", "FieldSource", "McapMapping", "McapSource",
+           "available_decoders", "chunk_records"]
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _OP_DATA_END = 0x0F
+_MESSAGE_FIXED = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
+_CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8  # start, end, uncompressed_size, crc, compression string length, records length
+_T_MAX = (1 << 63) - 1  # log_time is u64 in MCAP, int64 ns here: larger ones are rejected
+
+#: the most bytes one chunk may declare (and inflate to), and the largest record read into memory; a chunk
+#: that declares more is skipped as damaged without decompressing it (writers use 1-64 MiB chunks)
+MAX_CHUNK_BYTES = 256 << 20
+
+
+class ChunkError(ValueError):
+    """A chunk that cannot be used: cut short, unknown compression, does not inflate to its declared size, bad CRC."""
+
+
+def _inflate(compression: str, data: bytes | memoryview, size: int) -> bytes:
+    """``data`` decompressed to at most ``size`` bytes (more is an error: nothing beyond ``size + 1`` is made)."""
+    if compression == "":
+        out = bytes(data)
+    elif compression == "zstd":
+        import zstandard
+
+        try:
+            dctx = zstandard.ZstdDecompressor(max_window_size=1 << 27)
+            with dctx.stream_reader(data, read_across_frames=True) as reader:
+                parts, got = [], 0
+                while got <= size:
+                    part = reader.read(size + 1 - got)
+                    if not part:
+                        break
+                    parts.append(part)
+                    got += len(part)
+            out = b"".join(parts)
+        except zstandard.ZstdError as exc:
+            raise ChunkError(f"zstd: {exc}") from None
+    elif compression == "lz4":
+        import lz4.frame
+
+        try:
+            d = lz4.frame.LZ4FrameDecompressor()
+            out = d.decompress(bytes(data), max_length=size + 1)
+        except RuntimeError as exc:
+            raise ChunkError(f"lz4: {exc}") from None
+    else:
+        raise ChunkError(f"unknown compression {compression[:40]!r} (readable: '', 'zstd', 'lz4')")
+    if len(out) > size:
+        raise ChunkError(f"{compression or 'uncompressed'} data inflates beyond the {size} bytes the chunk declares")
+    if len(out) < size:
+        raise ChunkError(f"{compression or 'uncompressed'} data gives {len(out)} bytes, the chunk declares {size}")
+    return out
+
+
+def chunk_records(body: bytes | memoryview, *, limit: int = MAX_CHUNK_BYTES) -> bytes:
+    """A Chunk record's body -> its records: decompressed, bounded by the declared ``uncompressed_size``
+    (itself at most ``limit``) and CRC-checked. Raises :class:`ChunkError` saying why not."""
+    n = len(body)
+    if n < _CHUNK_FIXED:
+        raise ChunkError(f"chunk record of {n} bytes is shorter than its {_CHUNK_FIXED}-byte fixed fields")
+    _t0, _t1, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
+    if clen > n - _CHUNK_FIXED:
+        raise ChunkError(f"compression name of {clen} bytes runs past the record")
+    comp = bytes(body[32:32 + clen]).decode("utf-8", "replace")
+    (rlen,) = struct.unpack_from("<Q", body, 32 + clen)
+    p = 40 + clen
+    if rlen > n - p:
+        raise ChunkError(f"records of {rlen} bytes run past the record ({n - p} left)")
+    if size > limit:
+        raise ChunkError(f"declares {size} bytes uncompressed, more than the limit of {limit} bytes "
+                         "(McapSource max_chunk_bytes)")
+    out = _inflate(comp, memoryview(body)[p:p + rlen], size)
+    if crc != 0 and zlib.crc32(out) != crc:
+        raise ChunkError(f"CRC of the uncompressed records is {zlib.crc32(out):#010x}, the chunk says {crc:#010x}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -205,11 +278,13 @@ class McapSource(SensorReader):
     """MCAP file -> :class:`~roadstream.io.inputs.SensorStreams` chunks (``chunk_size`` mapped messages each)."""
 
     def __init__(self, path: str | Path, mapping: McapMapping | None = None, *, checks: CheckConfig | None = None,
-                 chunk_size: int = 10_000, side_topics: tuple[str, ...] = ()) -> None:
+                 chunk_size: int = 10_000, side_topics: tuple[str, ...] = (),
+                 max_chunk_bytes: int = MAX_CHUNK_BYTES) -> None:
         self.path = Path(path)
         super().__init__(str(self.path), checks=checks)
         self.mapping = mapping or McapMapping()
         self.chunk_size = max(1, int(chunk_size))
+        self.max_chunk_bytes = int(max_chunk_bytes)
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such file")
         with open(self.path, "rb") as fh:
@@ -253,27 +328,48 @@ class McapSource(SensorReader):
             op, length = hdr[0], struct.unpack("<Q", hdr[1:])[0]
             if op == _OP_FOOTER:
                 return blocks
-            if not (0x01 <= op <= 0x0F or op >= 0x80):
+            # opcodes 0x01-0x0F are MCAP's records, 0x80-0xFF private ones; 0x10-0x7F are reserved for
+            # future records, which the spec says readers skip; 0x00 is never a record
+            known = 0x01 <= op <= 0x0F or op >= 0x80
+            if op == 0x00 or (not known and length > size - pos - 9):
                 if not in_summary:
                     self._damage(IssueKind.CORRUPT, pos, size, blocks, f"garbage at byte {pos} (opcode 0x{op:02X} "
-                                 "is not an MCAP record)")
+                                 f"with a length of {length} bytes is not an MCAP record)")
                 return blocks
-            if pos + 9 + length > size:
+            if length > size - pos - 9:
                 if not in_summary:
                     self._damage(IssueKind.TRUNCATED, pos, size, blocks, f"record (opcode 0x{op:02X}) at byte {pos} "
                                  f"needs {length} bytes but the file ends at byte {size}")
                 return blocks
-            if op == _OP_CHUNK and not in_summary:
-                start, end = struct.unpack("<QQ", fh.read(16))
-                blocks.append(_Block(pos, length, start, end, True))
-            elif op == _OP_MESSAGE and not in_summary:
-                _cid, _seq, log_time = struct.unpack("<HIQ", fh.read(14))
-                blocks.append(_Block(pos, length, log_time, log_time, False))
-            elif op in (_OP_SCHEMA, _OP_CHANNEL):
-                self._register_bytes(op, fh.read(length), f"at byte {pos}", pos)
+            if in_summary or not known:
+                pass
+            elif op == _OP_CHUNK:
+                if length < _CHUNK_FIXED:
+                    self._bad_record(pos, f"chunk record of {length} bytes is shorter than its fixed fields")
+                else:
+                    start, end = struct.unpack("<QQ", fh.read(16))
+                    blocks.append(_Block(pos, length, start, end, True))
+            elif op == _OP_MESSAGE:
+                if length < _MESSAGE_FIXED:
+                    self._bad_record(pos, f"message record of {length} bytes is shorter than its {_MESSAGE_FIXED}-"
+                                     "byte header")
+                else:
+                    _cid, _seq, log_time = struct.unpack("<HIQ", fh.read(14))
+                    blocks.append(_Block(pos, length, log_time, log_time, False))
+            if op in (_OP_SCHEMA, _OP_CHANNEL):
+                if length > self.max_chunk_bytes:
+                    self._bad_record(pos, f"schema/channel record of {length} bytes is over the "
+                                     f"{self.max_chunk_bytes}-byte limit")
+                else:
+                    fh.seek(pos + 9)
+                    self._register_bytes(op, fh.read(length), f"at byte {pos}", pos)
             elif op == _OP_DATA_END:
                 in_summary = True
             pos += 9 + length
+
+    def _bad_record(self, pos: int, what: str) -> None:
+        self.issues.add(IssueKind.CORRUPT, f"{self.path}: {what} (at byte {pos}): skipped, reading goes on after it",
+                        where=f"byte {pos}")
 
     def _damage(self, kind: IssueKind, pos: int, size: int, blocks: list[_Block], what: str) -> None:
         if blocks:
@@ -295,27 +391,21 @@ class McapSource(SensorReader):
     # -- read blocks ------------------------------------------------------------------------
     def _load(self, fh: Any, block: _Block) -> list[Any]:
         """The Message records of one block (registering schemas/channels found in it); [] if damaged."""
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Chunk, Message
-        from mcap.stream_reader import breakup_chunk
-
-        fh.seek(block.offset + 9)
-        content = fh.read(block.length)
-        try:
-            stream = ReadDataStream(io.BytesIO(content))
-            if not block.is_chunk:
-                return [Message.read(stream, block.length)]
-            records = breakup_chunk(Chunk.read(stream), validate_crc=True)
-        except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
-            self._damaged_chunk(block, exc)
+        if block.is_chunk:
+            data = self._chunk_data(fh, block)
+            return [] if data is None else list(self._records_of(self._scan_chunk(data, block), None))
+        if block.length > self.max_chunk_bytes:
+            self._bad_record(block.offset, f"message record of {block.length} bytes is over the "
+                             f"{self.max_chunk_bytes}-byte limit")
             return []
-        out = []
-        for rec in records:
-            if isinstance(rec, Message):
-                out.append(rec)
-            else:
-                self._register(rec)
-        return out
+        fh.seek(block.offset + 9)
+        body = fh.read(block.length)
+        cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
+        if log_time > _T_MAX:
+            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: message at byte {block.offset}: log_time "
+                            f"{log_time} ns is beyond int64 ns (max {_T_MAX}): skipped", where=f"byte {block.offset}")
+            return []
+        return [_Msg(cid, log_time, body[_MESSAGE_FIXED:])]
 
     def _merge(self, fh: Any, blocks: list[_Block]) -> Iterator[Any]:
         """Message records of ``blocks`` (sorted by start) in log_time order (ties: file order)."""
@@ -330,19 +420,45 @@ class McapSource(SensorReader):
                 yield heapq.heappop(heap)[3]
 
     def _chunk_data(self, fh: Any, block: _Block) -> bytes | None:
-        """A chunk's records, decompressed and CRC-checked; None (and an issue) when damaged."""
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Chunk
-        from mcap.stream_reader import get_chunk_data_stream
-
-        fh.seek(block.offset + 9)
+        """A chunk's records, decompressed (bounded: :func:`chunk_records`) and CRC-checked; None (and an
+        issue) when damaged."""
         try:
-            stream, length = get_chunk_data_stream(Chunk.read(ReadDataStream(io.BytesIO(fh.read(block.length)))),
-                                                   validate_crc=True)
-            return stream.read(length)
+            if block.length > self.max_chunk_bytes + 4096:  # compressed data larger than the cap: not read
+                raise ChunkError(f"chunk record of {block.length} bytes is over the {self.max_chunk_bytes}-byte limit")
+            fh.seek(block.offset + 9)
+            return chunk_records(fh.read(block.length), limit=self.max_chunk_bytes)
         except Exception as exc:  # noqa: BLE001 - bad input must not stop the stream
             self._damaged_chunk(block, exc)
             return None
+
+    def _scan_chunk(self, data: bytes, block: _Block) -> RecordScan:
+        """A chunk's records scanned (one compiled pass): schemas/channels registered; a record that runs
+        past the chunk ends it (the records before it are kept); Message records too short for their
+        header, or with a log_time beyond int64 ns, are counted and dropped (checks per chunk, vectorised)."""
+        scan = scan_records(data)
+        where = f"the chunk at byte {block.offset}"
+        if not scan.complete:
+            e = scan.end
+            what = (f"record at byte {e} of its {len(data)} bytes claims {struct.unpack_from('<Q', data, e + 1)[0]}"
+                    " bytes, past its end" if e + 9 <= len(data) else f"a record header is cut short at byte {e}")
+            self.issues.add(IssueKind.CORRUPT, f"{self.path}: {where} (log_time {block.start}..{block.end} ns): "
+                            f"{what}: the rest of the chunk is skipped, the {len(scan)} messages before it are read",
+                            where=f"byte {block.offset}", t_ns=block.start)
+        for op, start, length in scan.other:
+            if op in (_OP_SCHEMA, _OP_CHANNEL):
+                self._register_bytes(op, data[start + 9:start + 9 + length], f"in {where}", block.offset)
+            elif op == _OP_MESSAGE:
+                self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: message record of {length} bytes in "
+                                f"{where} is shorter than its {_MESSAGE_FIXED}-byte header: skipped",
+                                where=f"byte {block.offset}")
+        bad = scan.log_time < 0  # u64 >= 2**63 read as int64
+        if bad.any():
+            first = int(scan.log_time[bad][0]) + (1 << 64)
+            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: {int(bad.sum())} messages in {where} have a "
+                            f"log_time beyond int64 ns (first {first}, max {_T_MAX}): skipped",
+                            where=f"byte {block.offset}", count=int(bad.sum()))
+            scan = scan.select(~bad)
+        return scan
 
     def _damaged_chunk(self, block: _Block, exc: Exception) -> None:
         self.issues.add(IssueKind.CORRUPT, f"{self.path}: chunk at byte {block.offset} (log_time {block.start}.."
@@ -371,14 +487,7 @@ class McapSource(SensorReader):
             data = self._chunk_data(fh, block)
             if data is None:
                 continue
-            scan = scan_records(data)
-            if not scan.complete:
-                self._damaged_chunk(block, ValueError(f"records end inside a record ({len(data)} bytes)"))
-                continue
-            for op, start, length in scan.other:
-                if op in (_OP_SCHEMA, _OP_CHANNEL):
-                    self._register_bytes(op, data[start + 9:start + 9 + length],
-                                         f"in the chunk at byte {block.offset}", block.offset)
+            scan = self._scan_chunk(data, block)
             order = np.argsort(scan.log_time, kind="stable") if np.any(np.diff(scan.log_time) < 0) else None
             cols = self._bulk_decode(scan, order, plan, seen)
             if cols is None:  # something a check must name: this chunk message by message
@@ -563,6 +672,37 @@ class McapSource(SensorReader):
             if n % self.chunk_size == 0:
                 yield joiner.take()
         yield joiner.take(final=True)
+
+    # -- raw access (report, batch replay): the same bounded, checked reading, without a mapping ----------
+    def raw_messages(self, topics: set[str] | None = None) -> Iterator[tuple[Any, int, bytes]]:
+        """(channel record, log_time, payload) of every message (of ``topics``) in log_time order; damage is
+        counted in ``issues`` (and logged) as for :meth:`chunks`. Needs no summary section."""
+        with open(self.path, "rb") as fh:
+            size = fh.seek(0, io.SEEK_END)
+            blocks = sorted(self._scan(fh, size), key=lambda b: (b.start, b.offset))
+            for m in self._merge(fh, blocks):
+                ch = self._channels.get(m.channel_id)
+                if ch is None:
+                    self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}: message at log_time {m.log_time} on "
+                                    f"channel id {m.channel_id}, which no channel record defines: skipped",
+                                    t_ns=m.log_time)
+                elif topics is None or ch.topic in topics:
+                    yield ch, int(m.log_time), m.data
+
+    def channels(self) -> dict[int, Any]:
+        """Every channel record of the file, in its data section (chunks included) or summary: {id: Channel}."""
+        with open(self.path, "rb") as fh:
+            size = fh.seek(0, io.SEEK_END)
+            for block in self._scan(fh, size):
+                if block.is_chunk:
+                    data = self._chunk_data(fh, block)
+                    if data is not None:
+                        self._scan_chunk(data, block)
+        return dict(self._channels)
+
+    def schema_name(self, channel: Any) -> str:
+        sc = self._schemas.get(channel.schema_id)
+        return sc.name if sc is not None else ""
 
     def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         seen_topics: set[str] = set()
