@@ -127,6 +127,7 @@ from roadstream.kernels.road_model import (
     process_noise_table,
     stationary_std,
 )
+from roadstream.kernels.force_law import accelerations_np
 from roadstream.physics.vehicle import VehicleParams
 
 __all__ = [
@@ -409,12 +410,7 @@ def tria_numpy(A: np.ndarray) -> np.ndarray:
 
 
 def _accel(veh: VehicleParams, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d = X[0] - X[2]
-    w = X[1] - X[3]
-    fs = veh.ks_l * d + veh.ks_n * d * d * d
-    fd = veh.cs_l * w + veh.cs_n * np.sqrt(np.abs(w)) * np.sign(w) - veh.cs_a * np.abs(w)
-    ft = veh.kt * (X[2] - X[4])
-    return (-fs - fd) / veh.ms, (fs + fd - ft) / veh.mu
+    return accelerations_np(veh.packed, X[0], X[1], X[2], X[3], X[4])
 
 
 def _deriv(veh: VehicleParams, X: np.ndarray, a_t: float) -> np.ndarray:

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from roadstream.kernels.force_law import accel as _accel  # the one force law (Eq. 3-5)
 from roadstream.kernels.sckf import (
     C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAGCORE, C_LAM, C_LO, C_MAXGAP, C_NLAG, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
     C_USEQM, C_VELB, C_VMAX, C_WARM, FLAG_CONVERGED, FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED,
@@ -82,18 +83,6 @@ def tria_nb(W: np.ndarray, n: int, m: int, L: np.ndarray) -> None:
         sgn = -1.0 if W[i, i] < 0.0 else 1.0
         for r in range(n):
             L[r, i] = W[r, i] * sgn if r >= i else 0.0
-
-
-@_jit
-def _accel(veh: np.ndarray, zs: float, vs: float, zu: float, vu: float, zr: float) -> tuple[float, float]:
-    d = zs - zu
-    w = vs - vu
-    aw = abs(w)
-    sg = 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)
-    fs = veh[2] * d + veh[3] * d * d * d  # Fs = ks_l d + ks_n d^3
-    fd = veh[4] * w + veh[5] * math.sqrt(aw) * sg - veh[6] * aw  # Fd = cs_l w + cs_n sqrt|w| sgn w - cs_a |w|
-    ft = veh[7] * (zu - zr)  # Ft = kt (zu - zr)
-    return (-fs - fd) / veh[0], (fs + fd - ft) / veh[1]
 
 
 @_jit

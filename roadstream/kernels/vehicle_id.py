@@ -81,12 +81,13 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from roadstream.physics.vehicle import VehicleParams
+from roadstream.physics.vehicle import VehicleParams, damper_monotonic
 
 if TYPE_CHECKING:
     from roadstream.scenarios import Drive
 
-__all__ = ["VehicleIdError", "VehicleIdResult", "identify", "identify_drive", "suspension_fit", "tyre_fit"]
+__all__ = ["SuspensionFit", "VehicleIdError", "VehicleIdResult", "identify", "identify_drive", "sensor_bias",
+           "suspension_fit", "tyre_fit"]
 
 Hold = Literal["mu_ks", "mu"]
 MIN_DURATION_S = 8.0
@@ -122,6 +123,17 @@ class VehicleIdResult:
     ok: bool
     gated: tuple[str, ...] = field(default=())
     notes: tuple[str, ...] = field(default=())
+    coefficients: dict[str, float] = field(default_factory=dict)
+    coef_stderr: dict[str, float] = field(default_factory=dict)
+    sensors: dict[str, float] = field(default_factory=dict)
+
+    def to_message(self) -> dict[str, Any]:
+        """The ``/vehicle/identified`` message: the identified force law (per unit masses), its
+        standard errors, the sensors' noise and biases, and the car it implies."""
+        return {"ok": self.ok, "duration_s": self.duration_s, "hold": self.hold,
+                "coefficients": self.coefficients, "stderr": self.coef_stderr, "sensors": self.sensors,
+                "suspension_r2": self.suspension_r2, "gated": list(self.gated), "notes": list(self.notes),
+                "vehicle": self.vehicle.to_dict()}
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -148,12 +160,17 @@ def _fft_filter(x: np.ndarray, weight: np.ndarray, integrate: int = 0, fs: float
     return np.fft.irfft(X, x.size)
 
 
-def _spring(p: VehicleParams, d: np.ndarray) -> np.ndarray:
-    return p.ks_l * d + p.ks_n * d**3
+TERMS = ("ks_l", "ks_n", "cs_l", "cs_a", "cs_n")  # the force law's coefficients, each per unit sprung mass
 
 
-def _damper(p: VehicleParams, v: np.ndarray) -> np.ndarray:
-    return p.cs_l * v + p.cs_n * np.sqrt(np.abs(v)) * np.sign(v) - p.cs_a * np.abs(v)
+def _regressors(d: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The force law's basis (Eq. 3-4): Fs + Fd = [d, d^3, v, |v|, sqrt|v| sgn v] . [ks_l, ks_n, cs_l, cs_a, cs_n]."""
+    return np.stack([d, d**3, v, np.abs(v), np.sqrt(np.abs(v)) * np.sign(v)], axis=1)
+
+
+def _nominal_theta(p: VehicleParams) -> np.ndarray:
+    """The vehicle file's coefficients per unit sprung mass (curves: their parametric fields)."""
+    return np.array([p.ks_l, p.ks_n, p.cs_l, p.cs_a, p.cs_n]) / p.ms
 
 
 def _jackknife(values: Sequence[Any]) -> np.ndarray:
@@ -181,43 +198,172 @@ def _check(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float) -> tuple
 
 # ------------------------------------------------------------------------------------ 2. suspension fit
 
+@dataclass(frozen=True)
+class SuspensionFit:
+    """The force law per unit sprung mass, fitted: ``theta`` = [ks_l, ks_n, cs_l, cs_a, cs_n] / ms
+    (:data:`TERMS`), ``stderr`` their jackknife standard errors, ``fixed`` the terms held at the
+    vehicle file's value (not significant, or fitted outside their physical range), ``r2`` the
+    share of the band-passed sprung acceleration explained, ``resid_sigma`` the residual's rms
+    in the noise band (``noise_band``, Hz): the sprung sensor's white noise, scaled to all of
+    0..fs/2 (the road's forces are in the model, so what is left is the sensor)."""
+
+    theta: np.ndarray
+    stderr: np.ndarray
+    fixed: tuple[str, ...]
+    r2: float
+    resid_sigma: float
+
+
+def _stroke(a_s: np.ndarray, a_u: np.ndarray, fs: float, w_rec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dd = a_s - a_u
+    dd = dd - dd.mean()
+    return _fft_filter(dd, w_rec, 2, fs), _fft_filter(dd, w_rec, 1, fs)
+
+
+def _lstsq_fixed(x: np.ndarray, y: np.ndarray, theta0: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """y = -x theta with the entries where ``free`` is False held at theta0."""
+    theta = theta0.copy()
+    rhs = y + x[:, ~free] @ theta0[~free]
+    theta[free] = -np.linalg.lstsq(x[:, free], rhs, rcond=None)[0]
+    return theta
+
+
 def suspension_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
                    band: tuple[float, float] = (0.8, 20.0), reconstruction_band: tuple[float, float] = (0.25, 40.0),
-                   edge_s: float = 2.0, n_blocks: int = 6) -> tuple[np.ndarray, float, np.ndarray]:
-    """(alpha, beta), R^2 and their jackknife standard errors; see the module docstring, point 2.
+                   noise_band: tuple[float, float] = (22.0, 38.0), edge_s: float = 2.0, n_blocks: int = 6,
+                   gate_sigma: float = 2.0) -> SuspensionFit:
+    """The whole force law per unit sprung mass from the two accelerations; module docstring, point 2.
 
-    alpha = (ks/ms)/(ks0/ms0), beta = (cs/ms)/(cs0/ms0). The stroke and its rate are rebuilt over
-    the wide ``reconstruction_band`` (the nonlinear forces need all of their content); the fit
-    itself uses ``band``, whose lower edge stays above the low frequencies where the doubly
-    integrated sensor noise and the truncated stroke bias the spring term (0.5 Hz: -1 %, 0.8 Hz: 0.1 %).
+    Eq. 3 divided by ms is linear in the coefficients: a_s = -[d, d^3, v, |v|, sqrt|v| sgn v] . theta.
+    The stroke d and its rate v are rebuilt from a_s - a_u over the wide ``reconstruction_band``
+    (the nonlinear forces need all of their content); the fit uses ``band`` on both sides (exact for
+    the linear terms), whose lower edge stays above where doubly integrated noise and the truncated
+    stroke bias the spring. Terms not significantly different from the vehicle file
+    (``gate_sigma`` jackknife standard errors) or fitted outside their physical range (ks_n, cs_n < 0,
+    a damper force that falls with |v|) are held at the file's value and the rest refitted.
     """
     a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
     n = a_s.size
     f = np.fft.rfftfreq(n, 1.0 / fs)
     w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
     w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
-    dd = a_s - a_u
-    dd = dd - dd.mean()
-    d = _fft_filter(dd, w_rec, 2, fs)  # stroke (band-limited)
-    v = _fft_filter(dd, w_rec, 1, fs)  # stroke rate
-    # the target gets both filters, the nonlinear forces the fit filter: exact for the linear terms
-    x = np.stack([-_fft_filter(_spring(nominal, d), w_fit, 0, fs), -_fft_filter(_damper(nominal, v), w_fit, 0, fs)], 1)
-    x /= nominal.ms
+    d, v = _stroke(a_s, a_u, fs, w_rec)
+    phi = _regressors(d, v)
+    x = np.stack([_fft_filter(phi[:, j], w_fit, 0, fs) for j in range(phi.shape[1])], 1)
     y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)
     e = min(round(edge_s * fs), n // 4)  # the FFT's circular wrap spoils the ends
     x, y = x[e:n - e], y[e:n - e]
-    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
-    resid = y - x @ coef
-    r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
-    blocks = np.array_split(np.arange(y.size), max(1, n_blocks))
-    loo = []
-    if len(blocks) >= 3:
+    scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300  # conditioning: columns of unit rms
+    xs = x / scale
+    theta0 = _nominal_theta(nominal) * scale
+    blocks = np.array_split(np.arange(y.size), max(3, n_blocks))
+
+    def fit(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        th = _lstsq_fixed(xs, y, theta0, free)
+        loo = []
         for b in blocks:
             keep = np.ones(y.size, bool)
             keep[b] = False
-            loo.append(np.linalg.lstsq(x[keep], y[keep], rcond=None)[0])
-    se = _jackknife(loo) if loo else np.full(2, np.nan)
-    return coef, r2, se
+            loo.append(_lstsq_fixed(xs[keep], y[keep], theta0, free))
+        return th, _jackknife(loo)
+
+    free = np.ones(len(TERMS), bool)
+    for _ in range(len(TERMS)):
+        th, se = fit(free)
+        t = th / scale
+        bad = np.zeros(len(TERMS), bool)
+        bad[1] = t[1] < 0  # ks_n
+        bad[4] = t[4] < 0  # cs_n
+        bad[3] = not damper_monotonic(t[2], t[3], t[4])  # a dissipative damper
+        z = np.abs(th - theta0) / np.where(se > 0, se, np.inf)
+        weak = free & (z < gate_sigma)
+        weak[2] = False  # the linear damper is always fitted (it carries the damping)
+        weak[0] = False  # and the linear spring
+        drop = free & (bad | weak)
+        if not drop.any():
+            break
+        # hold the least significant offending term and refit (one at a time: correlated terms)
+        cand = np.where(drop)[0]
+        free[cand[np.argmin(np.where(bad[cand], -1.0, z[cand]))]] = False
+    resid = y - (-xs @ th)
+    r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
+    # the sensor noise: the fitted model over the noise band, the residual is the sprung sensor's noise
+    w_nb = _band_weight(f, noise_band[0], min(noise_band[1], 0.45 * fs), taper=0.05)
+    phi_nb = np.stack([_fft_filter(phi[:, j], w_nb, 0, fs) for j in range(phi.shape[1])], 1)[e:n - e]
+    r_nb = _fft_filter(a_s - a_s.mean(), w_nb, 0, fs)[e:n - e] + phi_nb @ (th / scale)
+    frac = float(np.sum(w_nb**2) / max(w_nb.size - 1, 1))  # the band's share of 0..fs/2
+    resid_sigma = float(np.sqrt(np.mean(r_nb**2) / frac)) if frac > 0 else float("nan")
+    fixed = tuple(TERMS[i] for i in range(len(TERMS)) if not free[i])
+    se_t = np.where(free, se / scale, 0.0)
+    return SuspensionFit(th / scale, se_t, fixed, r2, resid_sigma)
+
+
+CURVE_NODES = (0.02, 0.05, 0.1, 0.2, 0.4, 0.8)  # m/s: the damper curve's nodes per direction (dyno-sheet spacing)
+
+
+@dataclass(frozen=True)
+class DamperCurveFit:
+    """The damper as a measured curve would give it, fitted: ``nodes`` (signed stroke rates, m/s,
+    0 included) and ``force`` per unit sprung mass (m/s^2) at them, non-decreasing (dissipative);
+    the spring's ks_l/ms, ks_n/ms; ``r2`` as :class:`SuspensionFit`."""
+
+    nodes: np.ndarray
+    force: np.ndarray
+    spring: np.ndarray
+    r2: float
+
+
+def _hat(v: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Piecewise-linear interpolation weights of v on nodes (linear extrapolation at the ends)."""
+    n = nodes.size
+    i = np.clip(np.searchsorted(nodes, v, side="right") - 1, 0, n - 2)
+    w = (v - nodes[i]) / (nodes[i + 1] - nodes[i])
+    h = np.zeros((v.size, n))
+    h[np.arange(v.size), i] = 1.0 - w
+    h[np.arange(v.size), i + 1] = w
+    return h
+
+
+def damper_curve_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, *,
+                     band: tuple[float, float] = (0.8, 20.0), reconstruction_band: tuple[float, float] = (0.25, 40.0),
+                     edge_s: float = 2.0) -> DamperCurveFit:
+    """The damper as a curve (force at :data:`CURVE_NODES` in rebound and compression, within the
+    stroke rates the record reaches), with the spring's two terms: for dampers Eq. 3 cannot
+    follow (digressive valves, an asymmetry that is not linear in |v|). Linear in the node forces
+    (hat functions), fitted as non-decreasing increments outward from F(0) = 0 (bounded least squares)."""
+    from scipy.optimize import lsq_linear
+
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    n = a_s.size
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
+    w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
+    d, v = _stroke(a_s, a_u, fs, w_rec)
+    vmax_r, vmax_c = np.quantile(v, 0.998), -np.quantile(v, 0.002)
+    pos = [x for x in CURVE_NODES if x < vmax_r] + [max(vmax_r, CURVE_NODES[0])]
+    neg = [x for x in CURVE_NODES if x < vmax_c] + [max(vmax_c, CURVE_NODES[0])]
+    nodes = np.array([-x for x in neg[::-1]] + [0.0] + pos)
+    k0 = len(neg)  # index of v = 0
+    hat = _hat(v, nodes)
+    # F at node j = sum of the increments between 0 and j (negative side: minus the sum): columns
+    m = nodes.size - 1
+    inc = np.zeros((nodes.size, m))
+    for j in range(nodes.size):
+        if j > k0:
+            inc[j, k0:j] = 1.0
+        elif j < k0:
+            inc[j, j:k0] = -1.0
+    phi = np.concatenate([np.stack([d, d**3], 1), hat @ inc], 1)
+    x = np.stack([_fft_filter(phi[:, j], w_fit, 0, fs) for j in range(phi.shape[1])], 1)
+    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)
+    e = min(round(edge_s * fs), n // 4)
+    x, y = x[e:n - e], y[e:n - e]
+    scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300
+    sol = lsq_linear(-x / scale, y, bounds=(0.0, np.inf))
+    c = sol.x / scale
+    resid = y + x @ c
+    r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
+    return DamperCurveFit(nodes, inc @ c[2:], c[:2], r2)
 
 
 # ------------------------------------------------------------------------------------------ 3. tyre fit
@@ -326,97 +472,143 @@ def tyre_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
 
 # -------------------------------------------------------------------------------------------- identify
 
-def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
-             hold: Hold = "mu_ks", noise_sigma: float = 0.0, suspension_band: tuple[float, float] = (0.8, 20.0),
-             tyre_band: tuple[float, float] = (3.0, 25.0), waviness: float = 2.0, block_s: float = 5.0,
-             antialias_hz: float | None = None, gate_sigma: float = 2.0,
-             max_stderr: float = 0.03) -> VehicleIdResult:
-    """Identify the car's parameter ratios from ``acc_sprung`` and ``acc_unsprung`` sampled at ``fs`` Hz.
+def sensor_bias(acc_sprung: np.ndarray, acc_unsprung: np.ndarray) -> tuple[float, float]:
+    """The accelerometers' biases (m/s^2): a car that stays on the road does not accelerate on
+    average, so each channel's mean over the record is its bias (to the road's mean curvature)."""
+    return float(np.mean(acc_sprung)), float(np.mean(acc_unsprung))
 
-    ``nominal``: the vehicle file (the nonlinear shapes of spring and damper, and the held
-    parameters). ``noise_sigma``: the accelerometers' white-noise sigma (m/s^2). ``antialias_hz``:
-    the sensors' common 4th-order Butterworth anti-alias corner, divided out of the tyre fit (None:
-    not corrected). ``gate_sigma``: a ratio within ``gate_sigma`` jackknife standard errors of 1
-    (or without a standard error) keeps the vehicle file's value in ``scales``/``vehicle`` (listed
-    in ``gated``; ``ratios`` always holds the raw estimate): a random kt/mu error of 3-4 % on a car
-    that matches its file is worse than none. ``ok`` is True when the suspension fit explains
-    >= 95 % of the band-passed a_s and the standard errors of ks/ms and cs/ms are below ``max_stderr``.
+
+def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
+             hold: Hold = "mu", noise_sigma: float | None = None,
+             suspension_band: tuple[float, float] = (0.8, 20.0), tyre_band: tuple[float, float] = (3.0, 25.0),
+             waviness: float = 2.0, block_s: float = 5.0, antialias_hz: float | None = None,
+             gate_sigma: float = 2.0, max_stderr: float = 0.03, max_r_stderr: float = 0.15,
+             damper: Literal["auto", "parametric", "curve"] = "auto", curve_margin: float = 0.005) -> VehicleIdResult:
+    """Identify the car from ``acc_sprung`` and ``acc_unsprung`` sampled at ``fs`` Hz.
+
+    The whole force law per unit sprung mass (:func:`suspension_fit`: ks_l, ks_n, cs_l, cs_a, cs_n
+    over ms, with standard errors), kt/mu and ms/mu from the road acceleration's spectral shape
+    (:func:`tyre_fit`), the sprung sensor's noise sigma (the suspension fit's residual above the
+    road's band) and both channels' biases. ``nominal``: the vehicle file (the values held where a
+    term cannot be told from the data, and the masses' scale). ``noise_sigma``: the accelerometers'
+    white-noise sigma (m/s^2); None: the estimated one. ``antialias_hz``: the sensors' common
+    4th-order Butterworth anti-alias corner, divided out of the tyre fit (None: not corrected).
+
+    ``hold``: what fixes the scale (only ratios are identifiable). "mu" (default): the unsprung
+    mass is the file's; ms/mu from the free tyre fit when its jackknife standard error is below
+    ``max_r_stderr`` (relative; else the file's ms/mu, listed in ``gated``). "mu_ks": the unsprung
+    mass and the linear spring are the file's, so ms = ks_l0 / (ks_l/ms) (the "load" model).
+    kt/mu within ``gate_sigma`` standard errors of the file's keeps the file's value, and so when
+    the free fit contradicts the road prior. ``ok``: the suspension fit explains >= 95 % of the
+    band-passed a_s and the standard errors of ks_l/ms and cs_l/ms are below ``max_stderr`` (relative).
+
+    ``damper``: "parametric" is Eq. 3's form; "curve" a measured-curve damper (:func:`damper_curve_fit`);
+    "auto" (default) the curve only where Eq. 3's form cannot follow the car: its fit is not
+    dissipative, or the curve explains ``curve_margin`` more of the sprung acceleration.
     """
+    if damper not in ("auto", "parametric", "curve"):
+        raise VehicleIdError(f"vehicle id: damper {damper!r} unknown; known: 'auto', 'parametric', 'curve'")
     if hold not in ("mu_ks", "mu"):
         raise VehicleIdError(f"vehicle id: hold {hold!r} unknown; known: 'mu_ks', 'mu'")
     a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
     duration = a_s.size / fs
     n_blocks = int(min(10, max(3, duration // block_s)))
-    (alpha, beta), r2, se_ab = suspension_fit(a_s, a_u, fs, nominal, band=suspension_band, n_blocks=n_blocks)
-    if not (alpha > 0 and beta > 0):
-        raise VehicleIdError(f"vehicle id: suspension fit gave ks/ms x {alpha:.3g}, cs/ms x {beta:.3g}: not physical")
-    gated: list[str] = []
+    bias_s, bias_u = sensor_bias(a_s, a_u)
+    sf = suspension_fit(a_s, a_u, fs, nominal, band=suspension_band, n_blocks=n_blocks, gate_sigma=gate_sigma)
+    th, th_se = sf.theta, sf.stderr
+    if not (th[0] > 0 and th[2] > 0):
+        raise VehicleIdError(f"vehicle id: suspension fit gave ks_l/ms {th[0]:.4g}, cs_l/ms {th[2]:.4g} 1/s^2, "
+                             "1/s: not physical")
+    sigma = float(sf.resid_sigma) if noise_sigma is None else float(noise_sigma)
+    gated: list[str] = list(sf.fixed)
+    notes: list[str] = []
+    th0 = _nominal_theta(nominal)
 
-    def gate(name: str, value: float, se: float) -> float:
-        if np.isfinite(se) and abs(value - 1.0) > gate_sigma * se:
-            return value
-        gated.append(name)
-        return 1.0
-
-    # at least 4 spectral blocks, for the per-block levels and the jackknife
-    ts = _tyre_spectra(a_s, a_u, fs, band=tyre_band, noise_sigma=noise_sigma, waviness=waviness,
-                       block_s=min(block_s, duration / 4), nperseg=128, antialias_hz=antialias_hz, antialias_order=4)
+    ts = _tyre_spectra(a_s, a_u, fs, band=tyre_band, noise_sigma=sigma if np.isfinite(sigma) else 0.0,
+                       waviness=waviness, block_s=min(block_s, duration / 4), nperseg=128,
+                       antialias_hz=antialias_hz, antialias_order=4)
     r0, w2_0 = nominal.ms / nominal.mu, nominal.kt / nominal.mu
     r_free, w2_free, c_free = _fit_r_w2(ts, r0, w2_0)
     rows_all = np.arange(ts.sss.shape[0])
     groups = np.array_split(rows_all, min(10, rows_all.size)) if rows_all.size >= 3 else []
     loo_free = [_fit_r_w2(ts, r0, w2_0, np.setdiff1d(rows_all, g), start=(r_free, w2_free))[:2] for g in groups]
     se_free = _jackknife(loo_free) / np.array([r_free, w2_free]) if loo_free else np.full(2, np.nan)
-    alpha_u = gate("ks/ms", float(alpha), float(se_ab[0]))
-    beta_u = gate("cs/ms", float(beta), float(se_ab[1]))
 
     if hold == "mu_ks":
-        r = r0 / alpha_u  # ms = ms0 / alpha with ks = ks0, mu = mu0
-        w2, c = _fit_w2(ts, r, w2_0)
-        loo_w2 = [_fit_w2(ts, r, w2_0, np.setdiff1d(rows_all, g))[0] for g in groups]
-        se_w2 = float(_jackknife([[x] for x in loo_w2])[0] / w2) if loo_w2 else float("nan")
-        se_r = float(se_ab[0] / alpha)
-        ms_s = 1.0 / alpha_u
-        scales = {"ms": ms_s, "mu": 1.0, "ks": 1.0, "cs": beta_u * ms_s,
-                  "kt": gate("kt/mu", w2 / w2_0, se_w2)}
-        r_raw = r0 / alpha
+        r = nominal.ks_l / (th[0] * nominal.mu)
+        se_r = float(th_se[0] / th[0])
+        if abs(th[0] / th0[0] - 1.0) <= gate_sigma * se_r:
+            r, _ = r0, gated.append("ms/mu")
+    elif np.isfinite(se_free[0]) and se_free[0] <= max_r_stderr and 0.2 < r_free / r0 < 5.0:
+        r, se_r = r_free, float(se_free[0])
     else:
-        r, w2, c = r_free, w2_free, c_free
-        se_w2, se_r = float(se_free[1]), float(se_free[0])
-        ms_s = gate("ms/mu", r / r0, se_r)
-        scales = {"ms": ms_s, "mu": 1.0, "ks": alpha_u * ms_s, "cs": beta_u * ms_s,
-                  "kt": gate("kt/mu", w2 / w2_0, se_w2)}
-        r_raw = r
-    ratios = {"ks/ms": float(alpha), "cs/ms": float(beta), "kt/mu": w2 / w2_0, "ms/mu": r_raw / r0}
-    stderr = {"ks/ms": float(se_ab[0]), "cs/ms": float(se_ab[1]), "kt/mu": se_w2, "ms/mu": se_r,
-              "ms/mu_free": float(se_free[0])}
-    notes: list[str] = []
-    if not r2 >= 0.95:
-        notes.append(f"suspension fit explains only {100 * r2:.1f} % of the sprung acceleration")
-    for k in ("ks/ms", "cs/ms"):
-        if not stderr[k] <= max_stderr:
-            notes.append(f"{k} standard error {stderr[k]:.3f} above {max_stderr}")
-    if hold == "mu_ks" and np.isfinite(se_free[0]) and abs(r_free / r_raw - 1) > 3 * max(se_free[0], 0.02):
-        notes.append(f"free tyre fit's ms/mu x {r_free / r0:.3f} disagrees with ms0/alpha x {r_raw / r0:.3f}: "
+        r, se_r = r0, float(se_free[0])
+        gated.append("ms/mu")
+        notes.append(f"ms/mu from the tyre fit x {r_free / r0:.3f} (standard error {se_free[0]:.3f}) not used: "
+                     "the vehicle file's ms/mu stays")
+    w2, c = _fit_w2(ts, r, w2_0)
+    loo_w2 = [_fit_w2(ts, r, w2_0, np.setdiff1d(rows_all, g))[0] for g in groups]
+    se_w2 = float(_jackknife([[x] for x in loo_w2])[0] / w2) if loo_w2 else float("nan")
+    kt_mu = w2
+    if not (np.isfinite(se_w2) and abs(w2 / w2_0 - 1) > gate_sigma * se_w2):
+        kt_mu = w2_0
+        gated.append("kt/mu")
+    if hold == "mu_ks" and np.isfinite(se_free[0]) and abs(r_free / r - 1) > 3 * max(se_free[0], 0.02):
+        notes.append(f"free tyre fit's ms/mu x {r_free / r0:.3f} disagrees with ks0/(ks/ms) x {r / r0:.3f}: "
                      "the spring or the unsprung mass may differ from the vehicle file, or the road is not of "
                      f"waviness {waviness:g}; kt is kept from the vehicle file")
         if "kt/mu" not in gated:  # the road prior the tyre fit rests on is contradicted: do not use it
             gated.append("kt/mu")
-            scales["kt"] = 1.0
-    ok = r2 >= 0.95 and all(stderr[k] <= max_stderr for k in ("ks/ms", "cs/ms"))
-    vehicle = nominal.scaled(ms=scales["ms"], mu=scales["mu"], ks_l=scales["ks"], ks_n=scales["ks"],
-                             cs_l=scales["cs"], cs_n=scales["cs"], cs_a=scales["cs"], kt=scales["kt"])
+            kt_mu = w2_0
+
+    ms = r * nominal.mu
+    law = dict(ks_l=th[0] * ms, ks_n=th[1] * ms, cs_l=th[2] * ms, cs_a=th[3] * ms, cs_n=th[4] * ms)
+    r2 = sf.r2
+    curve: tuple[tuple[float, float], ...] | None = None
+    if damper in ("auto", "curve"):
+        cf = damper_curve_fit(a_s, a_u, fs, band=suspension_band)
+        param_ok = damper_monotonic(th[2], th[3], th[4])
+        if damper == "curve" or not param_ok or cf.r2 - sf.r2 > curve_margin:
+            curve = tuple((float(v), float(F * ms)) for v, F in zip(cf.nodes, cf.force, strict=True))
+            r2 = cf.r2
+            notes.append(f"damper identified as a curve ({cf.nodes.size} nodes): explains {100 * cf.r2:.2f} % "
+                         f"of the sprung acceleration, Eq. 3's form {100 * sf.r2:.2f} %")
+            if not param_ok:  # keep a valid parametric stand-in (linear equivalents) beside the curve
+                law.update(cs_a=0.0, cs_n=0.0)
+    vehicle = VehicleParams(ms=ms, mu=nominal.mu, kt=kt_mu * nominal.mu, damper_curve=curve, **law)
+    scales = {"ms": ms / nominal.ms, "mu": 1.0, "ks": vehicle.ks_l / nominal.ks_l,
+              "cs": vehicle.cs_l / nominal.cs_l, "kt": vehicle.kt / nominal.kt}
+    ratios = {"ks/ms": float(th[0] / th0[0]), "cs/ms": float(th[2] / th0[2]), "kt/mu": w2 / w2_0,
+              "ms/mu": r / r0}
+    stderr = {"ks/ms": float(th_se[0] / th[0]), "cs/ms": float(th_se[2] / th[2]), "kt/mu": se_w2,
+              "ms/mu": se_r, "ms/mu_free": float(se_free[0])}
+    coefficients = {f"{k}/ms": float(t) for k, t in zip(TERMS, th, strict=True)}
+    coefficients.update({"kt/mu": float(w2), "ms/mu": float(r)})
+    coef_stderr = {f"{k}/ms": float(e) for k, e in zip(TERMS, th_se, strict=True)}
+    coef_stderr.update({"kt/mu": se_w2 * w2, "ms/mu": se_r * r})
+    if not r2 >= 0.95:
+        notes.append(f"suspension fit explains only {100 * r2:.1f} % of the sprung acceleration")
+    needed = ("ks/ms",) if curve is not None else ("ks/ms", "cs/ms")  # a curve damper has no cs_l to pin
+    for k in needed:
+        if not stderr[k] <= max_stderr:
+            notes.append(f"{k} standard error {stderr[k]:.3f} above {max_stderr}")
+    ok = r2 >= 0.95 and all(stderr[k] <= max_stderr for k in needed)
+    sensors = {"sigma_sprung": sf.resid_sigma, "sigma_used": sigma, "bias_sprung": bias_s, "bias_unsprung": bias_u}
     return VehicleIdResult(vehicle, {k: float(v) for k, v in scales.items()}, ratios, stderr, float(r2),
-                           math.sqrt(c), r_free / r0, duration, hold, bool(ok), tuple(gated), tuple(notes))
+                           math.sqrt(c), r_free / r0, duration, hold, bool(ok), tuple(gated), tuple(notes),
+                           coefficients, coef_stderr, sensors)
 
 
-def identify_drive(drive: Drive, *, hold: Hold = "mu_ks", seconds: float | None = None) -> VehicleIdResult:
+def identify_drive(drive: Drive, *, hold: Hold = "mu", seconds: float | None = None,
+                   known_noise: bool = False) -> VehicleIdResult:
     """:func:`identify` on a simulated :class:`roadstream.scenarios.Drive` (its told vehicle as nominal).
 
-    Uses only the drive's accelerations, its sensor rate and its scenario's noise sigma (the road
-    truth and the truth vehicle are never read). ``seconds`` uses only the first seconds.
+    Uses only the drive's accelerations and its sensor rate (and with ``known_noise`` its scenario's
+    noise sigma; else it is estimated); the road truth and the truth vehicle are never read.
+    ``seconds`` uses only the first seconds.
     """
     sus, sc = drive.suspension, drive.scenario
     n = sus["acc_sprung"].size if seconds is None else round(seconds * sc.fs_sensor)
     return identify(sus["acc_sprung"][:n], sus["acc_unsprung"][:n], sc.fs_sensor, drive.vehicle,
-                    hold=hold, noise_sigma=sc.noise_sigma, antialias_hz=None if sc.twin else 40.0)
+                    hold=hold, noise_sigma=sc.noise_sigma if known_noise else None,
+                    antialias_hz=None if sc.twin else 40.0)

@@ -27,22 +27,12 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from roadstream.kernels.force_law import accel as _acc
+
 from .road import RoadProfile
 from .vehicle import VehicleParams
 
 __all__ = ["Integration", "integrate"]
-
-
-@numba.njit(cache=True, inline="always")
-def _acc(p: np.ndarray, zs: float, vs: float, zu: float, vu: float, zr: float) -> tuple[float, float]:
-    ms, mu, ks_l, ks_n, cs_l, cs_n, cs_a, kt = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]
-    d = zs - zu
-    v = vs - vu
-    av = abs(v)
-    fs = ks_l * d + ks_n * d * d * d
-    fd = cs_l * v + cs_n * np.sqrt(av) * (1.0 if v > 0 else (-1.0 if v < 0 else 0.0)) - cs_a * av
-    ft = kt * (zu - zr)
-    return (-fs - fd) / ms, (fs + fd - ft) / mu
 
 
 @numba.njit(cache=True)

@@ -24,7 +24,7 @@ def _acc(veh, zs, vs, zu, vu, zr):
     aw = abs(w)
     sg = 1.0 if w > 0 else (-1.0 if w < 0 else 0.0)
     fs = veh[2] * d + veh[3] * d * d * d
-    fd = veh[4] * w + veh[5] * math.sqrt(aw) * sg - veh[6] * aw
+    fd = veh[4] * w + veh[5] * math.sqrt(aw) * sg + veh[6] * aw  # Eq. 3 as printed: +cs_a |v|
     ft = veh[7] * (zu - zr)
     return (-fs - fd) / veh[0], (fs + fd - ft) / veh[1]
 

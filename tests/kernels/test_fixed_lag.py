@@ -71,7 +71,9 @@ def test_numba_equals_numpy_lag(estimate_bias: bool, rule: str) -> None:
     sa, a = sckf_run_numpy(sckf_init(p), t, z, v, p)
     sb, b = sckf_run(sckf_init(p), t, z, v, p)
     close_lag(a, b)
-    np.testing.assert_allclose(sa.S, sb.S, rtol=1e-9, atol=1e-15)
+    # numpy's LAPACK QR and the compiled Householder round differently; on this hostile input
+    # with Eq. 3's +cs_a the two square roots part by 1.0e-8 relative at worst (9e-11 with -cs_a)
+    np.testing.assert_allclose(sa.S, sb.S, rtol=1e-7, atol=1e-15)
     assert (sa.t_ns, sa.n_reinit, sa.n_since_init) == (sb.t_ns, sb.n_reinit, sb.n_since_init)
 
 
