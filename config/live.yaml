@@ -13,7 +13,10 @@ zenoh:
   connect: []
   scouting_multicast: false
   status_period_s: 1.0
-  control: true
+  # the hot-swap queryable .../control: off. On, it needs mutual TLS and an ACL (docs/SECURITY.md):
+  #   roadstream run config/live.yaml --tls-ca ca.pem --tls-cert car.pem --tls-key car.key
+  #       --acl config/security/acl_vehicle.json5   (and tls/ endpoints above)
+  control: false
 stages:
   - id: vehicle
     plugin: synthetic

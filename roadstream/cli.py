@@ -124,6 +124,77 @@ def _core(name: str) -> Callable[..., int]:
     return getattr(commands, name)
 
 
+_LOCAL_PLUGINS_HELP = ("trust the graph's local-file ('path/file.py:Class') and 'module:Class' plugins: they run "
+                       "with your rights (default: built-ins and installed roadstream.plugins entry points only)")
+
+
+def _config_error_exit(command: str, fn: Callable[[], int]) -> int:
+    from .core.errors import ConfigError
+
+    try:
+        return int(fn() or 0)
+    except ConfigError as exc:
+        print(f"roadstream {command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    from .io.zenoh_session import security_from_args
+
+    return _config_error_exit("run", lambda: _core("cmd_run")(
+        a.graph, watch=a.watch, duration=a.duration, fast=True if a.fast else None, vehicle_id=a.vehicle_id,
+        overrides=a.set or None, allow_local_plugins=a.allow_local_plugins, security=security_from_args(a),
+        allow_insecure=a.allow_insecure, control_dirs=a.control_dir, control_allow_graph=a.control_allow_graph))
+
+
+def _cmd_replay(a: argparse.Namespace, batch_func: Callable[[argparse.Namespace], int]) -> int:
+    """Single-file replay honours --allow-local-plugins; batch replay (fleet/batch_replay.py) takes built-ins only."""
+    if not a.allow_local_plugins:
+        return batch_func(a)
+    batch = len(a.input) > 1 or a.workers or a.engine != "process" or a.map or a.geojson  # as cmd_replay_any
+    if batch:
+        print("roadstream replay: error: --allow-local-plugins applies to single-file replay only",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return int(_core("cmd_replay")(a.input[0], out_path=a.out, graph=a.graph, rate=a.rate,
+                                   allow_local_plugins=True))
+
+
+def _secured(command: str, func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Run a fleet command with the security options applied to every session it opens, and plaintext
+    endpoints off loopback refused unless --allow-insecure."""
+    def run(a: argparse.Namespace) -> int:
+        from .core.graph import ZenohSettings
+        from .io.zenoh_session import check_network_exposure, security_defaults, security_from_args, with_security
+
+        def go() -> int:
+            security = security_from_args(a)
+            if not getattr(a, "export_geojson", None):
+                settings = with_security(ZenohSettings(mode=getattr(a, "mode", "peer"),
+                                                       listen=tuple(a.listen or ()), connect=tuple(a.connect or ()),
+                                                       scouting_multicast=bool(getattr(a, "multicast", False))),
+                                         security)
+                check_network_exposure(settings, a.allow_insecure)
+            if security.get("tls") and not security.get("acl_file") and not security.get("config_file"):
+                print(f"roadstream {command}: warning: TLS without --acl: every peer with a certificate from the "
+                      "CA may publish under any vehicle id (docs/SECURITY.md)", file=sys.stderr)
+            with security_defaults(security):
+                return int(func(a) or 0)
+        return _config_error_exit(command, go)
+    return run
+
+
+def _add_security_to_fleet_commands(sub: argparse._SubParsersAction) -> None:
+    from .io.zenoh_session import add_security_arguments
+
+    for name in ("fleet", "fleet-ingest"):
+        s = sub.choices.get(name)
+        if s is None:
+            continue
+        add_security_arguments(s)
+        s.set_defaults(func=_secured(name, s.get_default("func")))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="roadstream", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--version", action="version", version=f"roadstream {__import__('roadstream').__version__}")
@@ -173,9 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vehicle-id")
     s.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                    help="override a stage parameter (value parsed as YAML); repeatable")
-    s.set_defaults(func=lambda a: _core("cmd_run")(a.graph, watch=a.watch, duration=a.duration,
-                                                   fast=True if a.fast else None, vehicle_id=a.vehicle_id,
-                                                   overrides=a.set or None))
+    s.add_argument("--allow-local-plugins", action="store_true", help=_LOCAL_PLUGINS_HELP)
+    s.add_argument("--control-dir", action="append", default=[], metavar="DIR",
+                   help="with zenoh.control: file paths in params changed over control must lie in DIR (repeatable; "
+                        "default: none may change)")
+    s.add_argument("--control-allow-graph", action="store_true",
+                   help="with zenoh.control: allow whole-graph replacement (default: stage param patches only)")
+    from .io.zenoh_session import add_security_arguments
+
+    add_security_arguments(s)
+    s.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("replay", help="reprocess a recording (MCAP, CAN log, CSV) through a graph")
     s.add_argument("input", help="recording: .mcap, .asc, .blf, .log, .trc, .csv")
@@ -183,18 +261,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--graph", help="graph file (default: config/replay.yaml)")
     s.add_argument("--rate", type=_positive(), help="paced replay at RATE x real time (default: as fast as possible)")
     s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph, rate=a.rate))
+    s.add_argument("--allow-local-plugins", action="store_true", help=_LOCAL_PLUGINS_HELP)
     from .fleet import add_fleet_commands, add_replay_batch_args
 
     add_replay_batch_args(s)  # several recordings / --workers: batch reprocessing into one map
+    batch_func = s.get_default("func")
+    s.set_defaults(func=lambda a: _cmd_replay(a, batch_func))
 
-    s = sub.add_parser("graph", help="validate a graph file and draw it as text")
+    s = sub.add_parser("graph", help="validate a graph file and draw it as text (imports no plugin of a graph "
+                                     "whose structure is invalid)")
     s.add_argument("graph")
-    s.set_defaults(func=lambda a: _core("cmd_graph")(a.graph))
+    s.add_argument("--allow-local-plugins", action="store_true", help=_LOCAL_PLUGINS_HELP)
+    s.set_defaults(func=lambda a: _core("cmd_graph")(a.graph, allow_local_plugins=a.allow_local_plugins))
 
     s = sub.add_parser("plugins", help="list the registered stages and their parameters")
     s.set_defaults(func=lambda a: _core("cmd_plugins")())
 
     add_fleet_commands(sub)
+    _add_security_to_fleet_commands(sub)  # --zenoh-config/--tls-*/--acl/--allow-insecure on fleet, fleet-ingest
 
     s = sub.add_parser("bench", help="speed benchmarks: print a table and write docs/BENCHMARKS.md")
     from .bench import add_arguments as _bench_arguments

@@ -39,9 +39,27 @@ def _exit_code(exc: BaseException) -> int:
     return EXIT_BAD_INPUT if isinstance(exc, ConfigError) else EXIT_FAILURE
 
 
+def _secure_spec(spec: GraphSpec, security: Mapping[str, Any] | None, allow_insecure: bool) -> GraphSpec:
+    """The spec with the CLI's Zenoh security options; refuses plaintext off loopback unless allowed."""
+    from roadstream.io.zenoh_session import check_network_exposure, with_security
+
+    if security:
+        if spec.zenoh is None:
+            raise ConfigError(f"{spec.name}: Zenoh security options given, but the graph has no 'zenoh' section")
+        spec = replace(spec, zenoh=with_security(spec.zenoh, dict(security)))
+    if spec.zenoh is not None:
+        check_network_exposure(spec.zenoh, allow_insecure)
+    return spec
+
+
 def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = None, duration: float | None = None,
-             status: bool | None = None, out: IO[str] | None = None, rate: float | None = None) -> int:
-    """Run a loaded spec with its Zenoh services, optional file watch, signals; print the summary."""
+             status: bool | None = None, out: IO[str] | None = None, rate: float | None = None,
+             control_policy: Any = None) -> int:
+    """Run a loaded spec with its Zenoh services, optional file watch, signals; print the summary.
+
+    ``control_policy``: the :class:`~roadstream.core.hotswap.ControlPolicy` of the control queryable
+    (when the graph turns ``zenoh.control`` on; it then needs mTLS and an ACL, docs/SECURITY.md).
+    """
     from roadstream.io.zenoh_session import SharedSession, StatusPublisher
 
     from .hotswap import ControlServer, GraphWatcher
@@ -50,6 +68,13 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
     err = out or sys.stderr
     try:
         plan = compile_graph(spec)
+        if spec.zenoh is not None and spec.zenoh.control and getattr(control_policy, "require_auth", True):
+            from roadstream.io.zenoh_session import security_problems
+
+            problems = security_problems(spec.zenoh)
+            if problems:
+                raise ConfigError("zenoh.control: true needs mutual TLS and access control: " + "; ".join(problems)
+                                  + " (docs/SECURITY.md; or set zenoh.control: false)")
     except ConfigError as exc:
         _err(str(exc), err)
         return EXIT_BAD_INPUT
@@ -67,15 +92,17 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
     try:
         rt.open()
         if provider is not None and spec.zenoh is not None:
-            if spec.zenoh.status_period_s > 0:
-                publisher = StatusPublisher(provider(), spec.vehicle_id)
-                rt.status_listeners.append(publisher)
             if spec.zenoh.control:
                 text_loader = None
                 if reload is not None:
                     def text_loader(text: str) -> GraphSpec:
                         return reload(text)
-                control = ControlServer(rt, provider(), spec_from_text=text_loader).start()
+                control = ControlServer(rt, provider(), spec_from_text=text_loader, settings=provider.settings,
+                                        policy=control_policy).start()
+            if spec.zenoh.status_period_s > 0:
+                extra = {"control": control.stats} if control is not None else None
+                publisher = StatusPublisher(provider(), spec.vehicle_id, extra=extra)
+                rt.status_listeners.append(publisher)
         if watch_path is not None:
             watcher = GraphWatcher(rt, watch_path, load=reload and (lambda: reload(None)),
                                    report=lambda m: print(f"roadstream: {m}", file=err)).start()
@@ -107,30 +134,46 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
 
 def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None = None, fast: bool | None = None,
             vehicle_id: str | None = None, overrides: Mapping[str, Any] | Iterable[str] | None = None,
-            status: bool | None = None, out: IO[str] | None = None) -> int:
+            status: bool | None = None, out: IO[str] | None = None, *, allow_local_plugins: bool = False,
+            security: Mapping[str, Any] | None = None, allow_insecure: bool = False,
+            control_dirs: Iterable[str | Path] = (), control_allow_graph: bool = False) -> int:
     """``roadstream run GRAPH [--watch] [--duration S] [--fast] [--vehicle-id ID] [--set stage.param=value]``.
 
     ``duration`` is in stream seconds (sample time); ``fast`` overrides the graph's clock;
     ``status`` forces the status line on or off (default: on when stderr is a terminal).
+    ``allow_local_plugins``: trust ``file.py:Class`` and ``module:Class`` plugins (``--allow-local-plugins``);
+    ``security``: the fields of ``zenoh_session.security_from_args`` (``--tls-*``, ``--acl``, ``--zenoh-config``);
+    ``allow_insecure``: allow plaintext endpoints off loopback; ``control_dirs`` / ``control_allow_graph``:
+    the control queryable's :class:`~roadstream.core.hotswap.ControlPolicy`.
     """
+    from .hotswap import ControlPolicy
+
     path = Path(graph_path)
 
     def reload(text: str | None) -> GraphSpec:
-        return load_graph(path, fast=fast, vehicle_id=vehicle_id, overrides=overrides, text=text)
+        spec = load_graph(path, fast=fast, vehicle_id=vehicle_id, overrides=overrides, text=text,
+                          allow_local_plugins=allow_local_plugins)
+        return _secure_spec(spec, security, allow_insecure)
 
     try:
         spec = reload(None)
     except ConfigError as exc:
         _err(str(exc), out)
         return EXIT_BAD_INPUT
+    policy = ControlPolicy(allowed_dirs=tuple(Path(d).expanduser().resolve() for d in control_dirs),
+                           allow_graph=control_allow_graph)
     return run_spec(spec, watch_path=path if watch else None, reload=reload, duration=duration, status=status,
-                    out=out)
+                    out=out, control_policy=policy)
 
 
-def cmd_graph(graph_path: str | Path, out: IO[str] | None = None) -> int:
-    """``roadstream graph GRAPH``: validate, then draw the graph as text on stdout."""
+def cmd_graph(graph_path: str | Path, out: IO[str] | None = None, *, allow_local_plugins: bool = False) -> int:
+    """``roadstream graph GRAPH [--allow-local-plugins]``: validate, then draw the graph as text on stdout.
+
+    The graph's structure is checked before any plugin is imported; local-file and ``module:Class``
+    plugins are refused (and never run) without ``allow_local_plugins``.
+    """
     try:
-        plan = compile_graph(load_graph(graph_path))
+        plan = compile_graph(load_graph(graph_path, allow_local_plugins=allow_local_plugins))
     except ConfigError as exc:
         _err(str(exc), out if out is not None else None)
         return EXIT_BAD_INPUT
@@ -176,7 +219,8 @@ def cmd_plugins(out: IO[str] | None = None) -> int:
 
 
 def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: str | Path | None = None,
-               status: bool | None = None, out: IO[str] | None = None, rate: float | None = None) -> int:
+               status: bool | None = None, out: IO[str] | None = None, rate: float | None = None, *,
+               allow_local_plugins: bool = False) -> int:
     """``roadstream replay IN.mcap [--out OUT.mcap] [--graph G]`` (fast clock).
 
     Convention: the graph (default ``config/replay.yaml`` next to the package's config) has a
@@ -191,7 +235,7 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
     out_file = Path(out_path).resolve() if out_path else in_path.with_suffix(".replay.mcap")
     graph_path = Path(graph) if graph else Path(__file__).resolve().parents[2] / "config" / "replay.yaml"
     try:
-        spec = load_graph(graph_path, fast=True)
+        spec = load_graph(graph_path, fast=True, allow_local_plugins=allow_local_plugins)
         stages = []
         found = {"mcap_source": False, "mcap_sink": False}
         for s in spec.stages:

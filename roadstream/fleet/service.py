@@ -20,6 +20,13 @@
 * optionally rewrites a GeoJSON file every ``export_every_s`` seconds when the map changed
   (and always on ``stop()``).
 
+What it accepts is limited per vehicle (:class:`IngestLimits`, docs/SECURITY.md): a segment
+message larger than ``max_payload_bytes``, from a key whose vehicle id is not a plain id, or
+beyond the vehicle's token bucket (``rate_per_s`` sustained, ``burst`` at once) is dropped in
+the Zenoh callback and counted (``map/stats``: ``refused_size``, ``refused_key``,
+``refused_rate``, ``refused_queue``). Who may publish under which vehicle id is the ACL's job
+(mutual TLS, certificate common name = vehicle id: ``config/security/acl.json5``).
+
 The service never reads a clock inside the fusion: a segment's time is the Zenoh sample's
 timestamp when the publisher sets one, else the time it arrived (``clock``, injectable).
 
@@ -33,9 +40,11 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,12 +53,27 @@ from roadstream.core.errors import ConfigError
 from .geojson import cell_feature, feature_collection, write_geojson
 from .store import MapStore
 
-__all__ = ["MAP_PREFIX", "SEGMENTS_KEY", "FleetService", "map_geojson", "parse_bbox", "query_map"]
+__all__ = ["MAP_PREFIX", "SEGMENTS_KEY", "FleetService", "IngestLimits", "map_geojson", "parse_bbox", "query_map"]
 
 log = logging.getLogger("roadstream.fleet")
 
 MAP_PREFIX = "roadstream/@v1/map"
 SEGMENTS_KEY = "roadstream/@v1/vehicle/*/segments"
+VEHICLE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+
+@dataclass(frozen=True)
+class IngestLimits:
+    """Per-vehicle limits on segment messages (a car makes about one per 100 m: < 1/s).
+
+    ``rate_per_s <= 0`` turns the token bucket off; ``max_vehicles`` buckets are kept at most.
+    """
+
+    max_payload_bytes: int = 64 * 1024
+    rate_per_s: float = 50.0
+    burst: float = 500.0
+    max_vehicles: int = 10_000
+    max_queue: int = 100_000
 
 
 def parse_bbox(text: str) -> tuple[float, float, float, float]:
@@ -80,8 +104,13 @@ class FleetService:
 
     def __init__(self, store: MapStore, session: Any, *, geojson_path: str | Path | None = None,
                  export_every_s: float = 0.0, batch_max: int = 500,
-                 clock: Callable[[], int] = time.time_ns) -> None:
+                 clock: Callable[[], int] = time.time_ns, limits: IngestLimits | None = None) -> None:
+        from roadstream.io.zenoh_session import RateLimiter
+
         self.store = store
+        self.limits = limits or IngestLimits()
+        self._limiter = RateLimiter(self.limits.rate_per_s, self.limits.burst, self.limits.max_vehicles)
+        self._refused = {"refused_size": 0, "refused_key": 0, "refused_rate": 0, "refused_queue": 0}
         self.session = session
         self.geojson_path = Path(geojson_path) if geojson_path else None
         self.export_every_s = export_every_s
@@ -143,10 +172,30 @@ class FleetService:
         return True
 
     # ---- ingest -------------------------------------------------------------------------
+    def _refuse(self, what: str, vehicle: str) -> None:
+        with self._cond:
+            self._refused[what] += 1
+            self._handled += 1
+            self._cond.notify_all()
+        if self._refused[what] in (1, 10, 100, 1000) or self._refused[what] % 10_000 == 0:
+            log.warning("fleet: %s (vehicle %r): %d so far", what, vehicle[:64], self._refused[what])
+
     def _on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
         parts = key.split("/")
         vehicle = parts[3] if len(parts) > 4 else "?"
+        if not VEHICLE_ID.match(vehicle):
+            self._refuse("refused_key", vehicle)
+            return
+        if len(sample.payload) > self.limits.max_payload_bytes:
+            self._refuse("refused_size", vehicle)
+            return
+        if not self._limiter.allow(vehicle):
+            self._refuse("refused_rate", vehicle)
+            return
+        if self._queue.qsize() >= self.limits.max_queue:
+            self._refuse("refused_queue", vehicle)
+            return
         t_ns = None
         ts = getattr(sample, "timestamp", None)
         if ts is not None:
@@ -214,8 +263,10 @@ class FleetService:
         return write_geojson(self.geojson_path, map_geojson(self.store))
 
     def stats(self) -> dict[str, Any]:
+        with self._cond:
+            refused = dict(self._refused)
         return {**self.store.stats(), "handled": self._handled, "unreadable": self._errors,
-                "queued": self._queue.qsize()}
+                "queued": self._queue.qsize(), **refused}
 
     # ---- queries ------------------------------------------------------------------------
     def answer(self, key: str, params: dict[str, str]) -> tuple[str, Any]:
@@ -277,24 +328,34 @@ def query_map(session: Any, selector: str, timeout: float = 5.0) -> Any:
 
 def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[str, ...] = (),
                 mode: str = "peer", geojson: str | Path | None = None, export_every_s: float = 5.0,
-                multicast: bool = False, stop: threading.Event | None = None) -> int:
-    """``roadstream fleet``: run until SIGINT/SIGTERM (or ``stop`` is set). Returns an exit code."""
+                multicast: bool = False, stop: threading.Event | None = None,
+                security: dict[str, Any] | None = None, limits: IngestLimits | None = None) -> int:
+    """``roadstream fleet``: run until SIGINT/SIGTERM (or ``stop`` is set). Returns an exit code.
+
+    ``security``: ZenohSettings fields from ``zenoh_session.security_from_args`` (mTLS, ACL, config file);
+    ``limits``: the per-vehicle :class:`IngestLimits`.
+    """
     import signal
 
     from roadstream.core.graph import ZenohSettings
-    from roadstream.io.zenoh_session import open_session
+    from roadstream.io.zenoh_session import open_session, with_security
 
     if not listen and not connect and not multicast:
         raise ConfigError("roadstream fleet: give --listen or --connect endpoints (or --multicast)")
+    settings = with_security(ZenohSettings(mode=mode, listen=tuple(listen), connect=tuple(connect),
+                                           scouting_multicast=multicast), dict(security or {}))
     store = MapStore(db)
-    session = open_session(ZenohSettings(mode=mode, listen=tuple(listen), connect=tuple(connect),
-                                         scouting_multicast=multicast))
+    try:
+        session = open_session(settings)
+    except BaseException:
+        store.close()
+        raise
     stop = stop or threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    svc = FleetService(store, session, geojson_path=geojson, export_every_s=export_every_s)
+    svc = FleetService(store, session, geojson_path=geojson, export_every_s=export_every_s, limits=limits)
     try:
         svc.start()
         s = store.stats()
