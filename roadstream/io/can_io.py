@@ -52,6 +52,7 @@ from .inputs import (
     SensorReader,
     default_dbc_path,
     seconds_to_ns,
+    time_in_range,
     unit_factor,
 )
 
@@ -181,11 +182,17 @@ class CanDecoder:
         self.frames = 0
         self._unknown_ids: set[int] = set()
 
-    def feed(self, msg: can.Message, where: str | None = None) -> None:
-        """Decode one frame; problems are counted in ``issues``, never raised."""
+    def feed(self, msg: can.Message, where: str | None = None, offset_ns: int = 0) -> None:
+        """Decode one frame; problems are counted in ``issues``, never raised. ``offset_ns`` is added to the
+        frame's time (an ASC log's absolute start: its times are relative to it)."""
         self.frames += 1
         at = f" ({where})" if where else ""
-        t_ns = seconds_to_ns(msg.timestamp) if math.isfinite(msg.timestamp) else None
+        t_ns = seconds_to_ns(msg.timestamp) + offset_ns if math.isfinite(msg.timestamp) else None
+        if t_ns is not None and not time_in_range(t_ns):
+            self.issues.add(IssueKind.MALFORMED_FRAME, f"frame 0x{msg.arbitration_id:X} at t={msg.timestamp!r} s: "
+                            f"time {t_ns} ns is outside 0..{(1 << 63) - 1} ns (int64, MCAP log_time): dropped{at}",
+                            where=where)
+            return
         if msg.is_error_frame:
             self.issues.add(IssueKind.ERROR_FRAME, f"error frame at t={msg.timestamp!r} s{at}", t_ns=t_ns, where=where)
             return
@@ -253,15 +260,69 @@ _BENIGN = re.compile(r"^\s*($|//|;|\$|date\s|base\s|(no\s+)?internal\s+events|be
                      r"end\s+triggerblock|([\d.]+\s+)?start\s+of\s+measurement|timestamp,arbitration_id)", re.IGNORECASE)
 
 
-class _LineTap:
-    """A text file as a line iterator that remembers line numbers and the lines since the last frame."""
+_ASC_DATE = re.compile(r"^\s*(?:(begin\s+triggerblock)|date)\s+\w+\s+(\w+)\s+(\d{1,2})\s+(\d{1,2}):(\d{2}):(\d{2})"
+                       r"(?:\.(\d+))?(?:\s+([ap]m))?\s+(\d{4})\s*$", re.IGNORECASE)
+_MONTHS = {m: i + 1 for i, m in enumerate(("jan", "feb", "mar", "apr", "may", "jun", "jul", "aug", "sep", "oct", "nov",
+                                           "dec"))}
+_MONTHS.update({"mär": 3, "mrz": 3, "mai": 5, "okt": 10, "dez": 12})
+#: the longest text line read whole; a longer one is read piecewise and reported (memory stays bounded)
+MAX_LINE_CHARS = 1 << 17
 
-    def __init__(self, fh: TextIO) -> None:
+
+def asc_start_ns(line: str) -> tuple[bool, int] | None:
+    """(is a triggerblock line, its date as int ns since the epoch, local time) of an ASC ``date`` or
+    ``Begin Triggerblock`` line; None if the line is neither or its date is not understood.
+
+    The fraction of the seconds is milliseconds: CANoe writes three digits; python-can's writer writes
+    the milliseconds unpadded (``.5`` for 5 ms), so fewer than three digits are read as a number of ms.
+
+    >>> asc_start_ns("Begin Triggerblock Thu Jan 01 00:00:00.5 1970")[1] - asc_start_ns("date Thu Jan 01 00:00:00 1970")[1]
+    5000000
+    """
+    import datetime as dt
+
+    m = _ASC_DATE.match(line)
+    if m is None:
+        return None
+    trig, mon, day, hh, mm, ss, frac, ampm, year = m.groups()
+    month = _MONTHS.get(mon[:3].lower()) or _MONTHS.get(mon.lower())
+    if month is None:
+        return None
+    h = int(hh)
+    if ampm:
+        h = h % 12 + (12 if ampm.lower() == "pm" else 0)
+    try:
+        base = dt.datetime(int(year), month, int(day), h, int(mm), int(ss))
+        sec = int(base.timestamp())  # local time, as the writers (CANoe, python-can) write it
+    except (ValueError, OverflowError, OSError):
+        return None
+    if not frac:
+        sub = 0
+    elif len(frac) < 3:
+        sub = int(frac) * 1_000_000
+    else:
+        sub = int(frac[:9].ljust(9, "0"))
+    return trig is not None, sec * 1_000_000_000 + sub
+
+
+class _LineTap:
+    """A text file as a line iterator that remembers line numbers and the lines since the last frame.
+
+    Lines are read at most ``MAX_LINE_CHARS`` at a time: a longer one is skipped (its number kept in
+    ``too_long``) and comes out as an empty line. For ASC logs (``asc=True``) it follows the ``date`` /
+    ``Begin Triggerblock`` lines: ``start_ns`` is the absolute start the frames' times are relative to."""
+
+    def __init__(self, fh: TextIO, *, asc: bool = False) -> None:
         self._fh = fh
         self.lineno = 0
         self.since: list[tuple[int, str]] = []
         self.header: list[str] | None = None  # lines before the first frame, replayed on a restart
         self._replay: list[str] = []
+        self.too_long: list[tuple[int, int]] = []
+        self.asc = asc
+        self.start_ns = 0
+        self.bad_dates: list[tuple[int, str]] = []
+        self._trigger_seen = False
 
     def __iter__(self) -> _LineTap:
         return self
@@ -269,10 +330,37 @@ class _LineTap:
     def __next__(self) -> str:
         if self._replay:
             return self._replay.pop(0)
-        line = next(self._fh)
+        line = self._fh.readline(MAX_LINE_CHARS + 1)
+        if not line:
+            raise StopIteration
         self.lineno += 1
+        if len(line) > MAX_LINE_CHARS and line[-1] not in "\r\n":
+            n = len(line)
+            while True:
+                more = self._fh.readline(1 << 16)
+                n += len(more)
+                if not more or more[-1] in "\r\n":
+                    break
+            self.too_long.append((self.lineno, n))
+            line = "\n"
+        elif self.asc and line[:40].lstrip()[:1] in ("b", "B", "d", "D"):
+            self._asc_date(line)
         self.since.append((self.lineno, line))
         return line
+
+    def _asc_date(self, line: str) -> None:
+        head = line.lstrip().lower()
+        if not (head.startswith("date") or head.startswith("begin")):
+            return
+        got = asc_start_ns(line)
+        if got is None:
+            if head.startswith("date") or re.match(r"begin\s+triggerblock", head):
+                self.bad_dates.append((self.lineno, line.strip()[:80]))
+            return
+        trig, t = got
+        if trig or not self._trigger_seen:  # a triggerblock's date wins over the file's date header
+            self.start_ns = t
+            self._trigger_seen = self._trigger_seen or trig
 
     def replay_header(self) -> None:
         self._replay = list(self.header or [])
@@ -310,8 +398,9 @@ class CanLogReader(SensorReader):
 
     def _chunks(self) -> Iterator[Mapping[str, Batch]]:
         frames = self._frames_blf() if self.ext == ".blf" else self._frames_text()
+        self._offset_ns = 0
         for n, (msg, where) in enumerate(frames, 1):
-            self.decoder.feed(msg, where)
+            self.decoder.feed(msg, where, self._offset_ns)
             if n % self.chunk_size == 0:
                 yield self.decoder.take()
         yield self.decoder.take(final=True)
@@ -321,7 +410,7 @@ class CanLogReader(SensorReader):
 
         cls = getattr(can, _TEXT_READERS[self.ext])
         with open(self.path, encoding="utf-8", errors="replace", newline=None) as fh:
-            tap = _LineTap(fh)
+            tap = _LineTap(fh, asc=self.ext == ".asc")
             last_fail = -1
             while True:
                 reader = cls(tap)  # type: ignore[arg-type]
@@ -331,6 +420,7 @@ class CanLogReader(SensorReader):
                             tap.header = [text for _, text in tap.since[:-1] if _BENIGN.match(text)]
                             tap.since = tap.since[-1:]
                         self._skipped(tap, keep_last=True)
+                        self._offset_ns = tap.start_ns
                         yield msg, f"line {tap.lineno}"
                     self._skipped(tap, keep_last=False)
                     return
@@ -351,6 +441,14 @@ class CanLogReader(SensorReader):
                     tap.replay_header()
 
     def _skipped(self, tap: _LineTap, *, keep_last: bool) -> None:
+        for lineno, n in tap.too_long:
+            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{lineno}: line of {n} characters, more than "
+                            f"{MAX_LINE_CHARS}: skipped", where=f"line {lineno}")
+        tap.too_long = []
+        for lineno, text in tap.bad_dates:
+            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{lineno}: ASC start date {text!r} not "
+                            "understood: times stay relative to the previous start", where=f"line {lineno}")
+        tap.bad_dates = []
         lines = tap.since[:-1] if keep_last else tap.since
         for lineno, text in lines:
             if not _BENIGN.match(text):
@@ -362,6 +460,8 @@ class CanLogReader(SensorReader):
         import can
 
         with open(self.path, "rb") as fh:
+            size = fh.seek(0, 2)
+            fh.seek(0)
             count, last_t = 0, None
             try:
                 reader = can.BLFReader(fh)
@@ -374,6 +474,16 @@ class CanLogReader(SensorReader):
                 self.issues.add(IssueKind.CORRUPT, f"{self.path}: unreadable at or before byte {pos} "
                                 f"({type(exc).__name__}: {exc or 'bad data'}); read {count} frames, the last at "
                                 f"t={last_t!r} s; the rest of the file is lost", where=f"byte {pos}")
+                return
+            # python-can stops quietly where a cut file ends: the header's file size and an object left
+            # half read (the reader's tail) tell
+            declared = int(getattr(reader, "file_size", 0) or 0)
+            tail = len(getattr(reader, "_tail", b"") or b"")
+            if (declared and size < declared) or tail:
+                what = (f"ends at byte {size}, its header says {declared} bytes" if declared and size < declared
+                        else f"its last {tail} bytes are an object cut short")
+                self.issues.add(IssueKind.TRUNCATED, f"{self.path}: the BLF file {what}: read {count} frames, the "
+                                f"last at t={last_t!r} s; the rest is lost", where=f"byte {size}")
 
 
 # -- live buses ------------------------------------------------------------------------------

@@ -36,22 +36,55 @@ import csv
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from decimal import ROUND_HALF_EVEN, Decimal, InvalidOperation
+from decimal import ROUND_HALF_EVEN, Decimal, DecimalException
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..core.batch import Batch
-from .inputs import CHANNELS, FIELDS, CheckConfig, InputError, IssueKind, SensorReader, to_float, unit_factor
+from .inputs import (CHANNELS, FIELDS, T_MAX_NS, T_MIN_NS, CheckConfig, InputError, IssueKind, SensorReader, to_float,
+                     unit_factor)
 
 if TYPE_CHECKING:
     from ..scenarios import Drive
 
-__all__ = ["TIME_UNITS", "CsvColumn", "CsvMapping", "CsvSource", "write_csv"]
+__all__ = ["MAX_LINE_CHARS", "TIME_UNITS", "CsvColumn", "CsvMapping", "CsvSource", "write_csv"]
 
 TIME_UNITS = {"s": 10**9, "ms": 10**6, "us": 10**3, "µs": 10**3, "ns": 1}
 _NULLS = {"null", "none", "na", "n/a"}
+#: a longer line is skipped (counted) without being held in memory whole; the csv module's own field limit
+MAX_LINE_CHARS = csv.field_size_limit()
+
+
+class _Lines:
+    """A text file's lines, each at most ``limit`` characters: a longer one is consumed piecewise and
+    replaced by an empty line, its number kept in ``too_long`` (so memory stays bounded)."""
+
+    def __init__(self, fh: Any, limit: int = MAX_LINE_CHARS) -> None:
+        self._fh = fh
+        self.limit = limit
+        self.lineno = 0
+        self.too_long: dict[int, int] = {}  # line number -> its length in characters
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        line = self._fh.readline(self.limit + 1)
+        if not line:
+            raise StopIteration
+        self.lineno += 1
+        if len(line) <= self.limit or line[-1] in "\r\n":
+            return line
+        n = len(line)
+        while True:  # skip the rest of the line
+            more = self._fh.readline(1 << 16)
+            n += len(more)
+            if not more or more[-1] in "\r\n":
+                break
+        self.too_long[self.lineno] = n
+        return "\n"
 
 
 @dataclass(frozen=True)
@@ -122,9 +155,16 @@ class CsvMapping:
 
 
 def _parse_time(text: str, unit_ns: int) -> int:
-    d = Decimal(text.strip()) * unit_ns
+    """Decimal text in ``unit_ns`` -> int ns; ValueError (saying why) when it is no number or outside
+    ``T_MIN_NS..T_MAX_NS`` (checked before converting, so ``1e999999`` costs nothing)."""
+    try:
+        d = Decimal(text.strip()) * unit_ns
+    except (DecimalException, ValueError):
+        raise ValueError("is not a number") from None
     if not d.is_finite():
-        raise InvalidOperation
+        raise ValueError("is not a number")
+    if not T_MIN_NS <= d <= T_MAX_NS:
+        raise ValueError(f"is outside {T_MIN_NS}..{T_MAX_NS} ns (int64, MCAP log_time)")
     return int(d.to_integral_value(rounding=ROUND_HALF_EVEN))
 
 
@@ -140,7 +180,14 @@ class CsvSource(SensorReader):
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such file")
         with open(self.path, encoding="utf-8", errors="replace", newline="") as fh:
-            header = next(csv.reader(fh, delimiter=self.mapping.delimiter), None)
+            lines = _Lines(fh)
+            try:
+                header = next(csv.reader(lines, delimiter=self.mapping.delimiter), None)
+            except csv.Error as exc:
+                raise InputError(f"{self.path}:1: the header line cannot be read: {exc}") from None
+            if lines.too_long:
+                raise InputError(f"{self.path}:1: the header line is {lines.too_long[1]} characters long, more "
+                                 f"than {MAX_LINE_CHARS}: not a CSV header")
         if not header:
             raise InputError(f"{self.path}: empty file; a header line is required")
         self.header = [h.strip() for h in header]
@@ -170,12 +217,26 @@ class CsvSource(SensorReader):
                        for ch, cols in CHANNELS.items()}
         rows: dict[str, tuple[list[int], list[list[float]]]] = {ch: ([], []) for ch in CHANNELS}
         with open(self.path, encoding="utf-8", errors="replace", newline="") as fh:
-            reader = csv.reader(fh, delimiter=self.mapping.delimiter)
+            lines = _Lines(fh)
+            reader = csv.reader(lines, delimiter=self.mapping.delimiter)
             next(reader, None)
             n = 0
-            for cells in reader:
+            while True:
+                try:
+                    cells = next(reader)
+                except StopIteration:
+                    break
+                except csv.Error as exc:  # a field over the csv module's limit (a quoted one over lines), ...
+                    line = reader.line_num
+                    self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: unreadable row ({exc}): "
+                                    "row skipped", where=f"line {line}")
+                    continue
                 line = reader.line_num
                 if not cells or (len(cells) == 1 and not cells[0].strip()):
+                    if line in lines.too_long:
+                        self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: line of "
+                                        f"{lines.too_long.pop(line)} characters, more than {MAX_LINE_CHARS}: "
+                                        "row skipped", where=f"line {line}")
                     continue
                 if len(cells) != n_cols:
                     self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: {len(cells)} fields, the header "
@@ -183,9 +244,9 @@ class CsvSource(SensorReader):
                     continue
                 try:
                     t = _parse_time(cells[t_idx], unit_ns)
-                except (InvalidOperation, ValueError):
+                except ValueError as exc:
                     self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: time "
-                                    f"{self.mapping.time_column!r} = {cells[t_idx]!r} is not a number: row skipped",
+                                    f"{self.mapping.time_column!r} = {cells[t_idx][:40]!r} {exc}: row skipped",
                                     where=f"line {line}")
                     continue
                 for ch, specs in per_channel.items():
@@ -214,7 +275,7 @@ class CsvSource(SensorReader):
         try:
             raw = float(s)
         except ValueError:
-            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: column {col.column!r} value {s!r} is "
+            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: column {col.column!r} value {s[:40]!r} is "
                             "not a number", channel=channel, t_ns=t, where=where)
             return math.nan
         x = to_float(raw, self.issues, f"{self.path}:{line}: column {col.column!r}", t_ns=t, channel=channel,

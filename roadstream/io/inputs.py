@@ -80,6 +80,7 @@ __all__ = [
     "open_recording",
     "read_recording",
     "seconds_to_ns",
+    "time_in_range",
     "unit_factor",
 ]
 
@@ -136,6 +137,15 @@ def unit_factor(unit: str | None, field_name: str, where: str = "") -> float:
         ok = sorted(u for u, (q, _) in UNITS.items() if q == _QUANTITY[si])
         raise InputError(f"{where}{field_name}: unit {unit!r} is not a unit of {_QUANTITY[si]}; use one of {ok}")
     return entry[1]
+
+
+#: the time range every reader accepts, int ns: MCAP's log_time is u64, the batches hold int64
+T_MIN_NS, T_MAX_NS = 0, (1 << 63) - 1
+
+
+def time_in_range(t_ns: int) -> bool:
+    """``T_MIN_NS <= t_ns <= T_MAX_NS``: a sample time a Batch (int64) and an MCAP file (u64) both hold."""
+    return T_MIN_NS <= t_ns <= T_MAX_NS
 
 
 def seconds_to_ns(ts: float) -> int:
@@ -550,7 +560,13 @@ def to_float(value: Any, issues: IssueLog, what: str, *, t_ns: int | None = None
         issues.add(IssueKind.MALFORMED_RECORD, f"{what}: {value!r} is not a number", t_ns=t_ns, channel=channel,
                    where=where)
         return math.nan
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond float64 (e.g. 400 digits): a value, not a reason to stop
+        text = str(value)
+        issues.add(IssueKind.NON_FINITE, f"{what}: integer {text[:24]}... ({len(text)} digits) is beyond float64",
+                   t_ns=t_ns, channel=channel, where=where)
+        return math.nan
     if not math.isfinite(x):
         issues.add(IssueKind.NON_FINITE, f"{what}: {x!r}", t_ns=t_ns, channel=channel, where=where)
         return math.nan
