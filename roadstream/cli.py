@@ -160,6 +160,32 @@ def _cmd_replay(a: argparse.Namespace, batch_func: Callable[[argparse.Namespace]
                                    allow_local_plugins=True))
 
 
+def cmd_acl(args: argparse.Namespace) -> int:
+    """Print a Zenoh access_control section (JSON5) for the fleet's hub or for one vehicle."""
+    from .io.zenoh_session import acl_json5, fleet_acl, vehicle_acl
+
+    def go() -> int:
+        ops = args.operator or ["operator"]
+        if args.node == "hub":
+            if not args.vehicle:
+                raise UsageError("acl --for hub: give every vehicle id with --vehicle (one rule per vehicle)")
+            acl = fleet_acl(args.vehicle, aggregator=args.aggregator, operators=ops)
+            what = f"the fleet hub (roadstream fleet, or a router); vehicles {args.vehicle}"
+        else:
+            if not args.vehicle or len(args.vehicle) != 1:
+                raise UsageError("acl --for vehicle: give the one vehicle id with --vehicle")
+            acl = vehicle_acl(args.vehicle[0], operators=ops, aggregator=args.aggregator)
+            what = f"vehicle {args.vehicle[0]!r} (roadstream run with zenoh.control)"
+        text = acl_json5(acl, f"Zenoh access_control for {what}: `roadstream {' '.join(sys.argv[1:]) or 'acl'}`\n"
+                              "subjects are certificate common names (mutual TLS); see docs/SECURITY.md")
+        if args.out:
+            Path(args.out).write_text(text)
+        else:
+            sys.stdout.write(text)
+        return EXIT_OK
+    return _config_error_exit("acl", go)
+
+
 def _secured(command: str, func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Run a fleet command with the security options applied to every session it opens, and plaintext
     endpoints off loopback refused unless --allow-insecure."""
@@ -278,7 +304,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=lambda a: _core("cmd_plugins")())
 
     add_fleet_commands(sub)
-    _add_security_to_fleet_commands(sub)  # --zenoh-config/--tls-*/--acl/--allow-insecure on fleet, fleet-ingest
+    _add_security_to_fleet_commands(sub)
+
+    s = sub.add_parser("acl", help="write a Zenoh access-control section (--acl FILE) for the fleet hub or a vehicle")
+    s.add_argument("--for", dest="node", choices=["hub", "vehicle"], default="hub",
+                   help="hub: roadstream fleet (or a router); vehicle: a vehicle's own session (default: hub)")
+    s.add_argument("--vehicle", action="append", default=[], metavar="ID",
+                   help="vehicle id = its certificate's common name (repeatable)")
+    s.add_argument("--aggregator", default="aggregator", help="the aggregator's certificate common name")
+    s.add_argument("--operator", action="append", default=[], metavar="CN",
+                   help="common names that may query control/state (repeatable; default: operator)")
+    s.add_argument("--out", help="write here instead of stdout")
+    s.set_defaults(func=cmd_acl)  # --zenoh-config/--tls-*/--acl/--allow-insecure on fleet, fleet-ingest
 
     s = sub.add_parser("bench", help="speed benchmarks: print a table and write docs/BENCHMARKS.md")
     from .bench import add_arguments as _bench_arguments

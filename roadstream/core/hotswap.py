@@ -381,6 +381,8 @@ class ControlServer:
     def _plan_for(self, spec: GraphSpec) -> GraphPlan:
         """Compile a requested spec: never a local-file/module plugin, except the running graph's own (not reloaded)."""
         running = self.runtime.plan
+        if spec.settings_key() != running.spec.settings_key():  # before compile: no file-existence oracle
+            raise ConfigError("graph-level settings (vehicle, clock, batch, zenoh) cannot change over control")
         preloaded = {}
         for sid, p in running.stages.items():
             if plugin_kind(p.spec.plugin, running.spec.base_dir) in ("local", "module"):

@@ -340,8 +340,8 @@ def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[
     from roadstream.core.graph import ZenohSettings
     from roadstream.io.zenoh_session import open_session, with_security
 
-    if not listen and not connect and not multicast:
-        raise ConfigError("roadstream fleet: give --listen or --connect endpoints (or --multicast)")
+    if not listen and not connect and not multicast and not (security or {}).get("config_file"):
+        raise ConfigError("roadstream fleet: give --listen or --connect endpoints (or --multicast, --zenoh-config)")
     settings = with_security(ZenohSettings(mode=mode, listen=tuple(listen), connect=tuple(connect),
                                            scouting_multicast=multicast), dict(security or {}))
     store = MapStore(db)

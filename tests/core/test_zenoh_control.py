@@ -1,4 +1,4 @@
-"""Zenoh: hermetic loopback sessions, the control queryable and the status publisher."""
+"""Zenoh: hermetic loopback sessions, the control queryable (mTLS + ACL) and the status publisher."""
 
 from __future__ import annotations
 
@@ -17,11 +17,17 @@ from roadstream.core.runtime import Runtime
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.io.zenoh_session import SharedSession, StatusPublisher, open_session, vehicle_key  # noqa: E402
+from roadstream.io.zenoh_session import (  # noqa: E402
+    SharedSession, StatusPublisher, open_session, vehicle_acl, vehicle_key)
 
 
-def client(port: int):
-    return open_session(ZenohSettings(mode="peer", connect=(f"tcp/127.0.0.1:{port}",)))
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    from hostile import make_pki, openssl_available
+
+    if not openssl_available():
+        pytest.skip("the openssl CLI is needed to make test certificates")
+    return make_pki(tmp_path_factory.mktemp("pki"), ["car1", "operator"])
 
 
 def query(session, key: str, request: dict, timeout: float = 10.0) -> dict:
@@ -31,15 +37,18 @@ def query(session, key: str, request: dict, timeout: float = 10.0) -> dict:
     raise AssertionError("no reply")
 
 
-def test_control_queryable_swaps_params_and_status_is_published():
-    port = free_port()
-    shared = SharedSession(ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",)))
+def test_control_queryable_swaps_params_and_status_is_published(pki, tmp_path):
+    from hostile import write_acl
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    acl = write_acl(tmp_path / "acl.json5", vehicle_acl("car1", operators=["operator"]))
+    shared = SharedSession(pki.settings("car1", listen=(ep,), acl=acl))
     g = chain(n=0, batch=10, middle={"id": "mid", "plugin": "testing.iir", "params": {"alpha": 0.1}})
     rt = Runtime(plan_of(g), zenoh_provider=shared, status_interval_s=0.05)
-    server = ControlServer(rt, shared()).start()
-    pub = StatusPublisher(shared(), "car1")
+    server = ControlServer(rt, shared(), settings=shared.settings).start()
+    pub = StatusPublisher(shared(), "car1", extra={"control": server.stats})
     rt.status_listeners.append(pub)
-    cli = client(port)
+    cli = open_session(pki.settings("operator", connect=(ep,)))
     statuses: list[dict] = []
     sub = cli.declare_subscriber(vehicle_key("car1", "status"),
                                  lambda s: statuses.append(json.loads(s.payload.to_string())))
@@ -53,9 +62,10 @@ def test_control_queryable_swaps_params_and_status_is_published():
         bad = query(cli, control_key("car1"), {"stage": "mid", "params": {"alpha": 3}})
         assert not bad["ok"] and "above max" in bad["message"]
         t_end = time.monotonic() + 5
-        while not statuses and time.monotonic() < t_end:
+        while not (statuses and statuses[-1]["control"]["rejected"]) and time.monotonic() < t_end:
             time.sleep(0.02)
         assert statuses and statuses[-1]["vehicle"] == "car1" and "mid" in statuses[-1]["stages"]
+        assert statuses[-1]["control"]["accepted"] >= 1 and statuses[-1]["control"]["rejected"] >= 1
     finally:
         rt.stop()
         thread.join(10)

@@ -108,3 +108,35 @@ def run_py(code: str, timeout: float = 180, env: dict[str, str] | None = None) -
 def run_cli(args: Sequence[str], timeout: float = 300, preexec: object = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "roadstream", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=str(REPO), preexec_fn=preexec)  # type: ignore[arg-type]
+
+
+def _vm_size() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+class memory_cap:  # noqa: N801 - a context manager, used like a function
+    """Cap this process's address space at its current size + ``extra`` bytes while inside (RLIMIT_AS,
+    soft limit only: restored on exit), so a runaway allocation is a MemoryError, not a machine out of RAM."""
+
+    def __init__(self, extra: int = 1 << 30) -> None:
+        self.extra = extra
+
+    def __enter__(self) -> "memory_cap":
+        import resource
+
+        self._old = resource.getrlimit(resource.RLIMIT_AS)
+        soft, hard = self._old
+        cap = _vm_size() + self.extra
+        if hard != resource.RLIM_INFINITY:
+            cap = min(cap, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, self._old)
