@@ -40,7 +40,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numba as nb
 import numpy as np
@@ -50,8 +50,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from roadstream.analysis.metrics import m2_inband  # noqa: E402
-from roadstream.kernels.narx import NarxModel, NarxState, aligned_estimate, narx_init_state, narx_run  # noqa: E402
+from roadstream.kernels.narx import (  # noqa: E402
+    NarxModel, NarxState, aligned_estimate, car_inputs, narx_init_state, narx_run,
+)
+from roadstream.physics.vehicle import VehicleParams  # noqa: E402
 from roadstream.scenarios import custom_scenario, get_scenario, simulate  # noqa: E402
+from tools.population.cars import TRAINING_SEEDS, car_params  # noqa: E402
+
+NOMINAL_CAR = VehicleParams()
+REFERENCE = (NOMINAL_CAR.ms / NOMINAL_CAR.mu, NOMINAL_CAR.kt / NOMINAL_CAR.mu)  # (ms/mu, kt/mu) of car_inputs
 
 FS = 100.0
 HP_HZ = 0.05
@@ -86,11 +93,60 @@ def band_sos() -> np.ndarray:
     return signal.butter(4, BAND_HZ, "bandpass", fs=FS, output="sos")
 
 
+def _add_drive(sets: dict[str, list[Block]], h: Any, sos: np.ndarray, acc: np.ndarray, y: np.ndarray, cls: str,
+               noise: float, split: bool = True) -> None:
+    h.update(acc.tobytes())
+    h.update(y.tobytes())
+    w = 1.0 / float(np.std(signal.sosfiltfilt(sos, y)))
+    if not split:
+        sets["val"].append(Block(acc, y, w, cls, noise))
+        return
+    n = acc.shape[0]
+    cuts = np.round(np.cumsum([0, *SPLIT]) * n).astype(int)
+    for name, lo, hi in zip(("train", "val", "test"), cuts[:-1], cuts[1:], strict=True):
+        sets[name].append(Block(acc[lo:hi], y[lo:hi], w, cls, noise))
+
+
+def _population_drive(seed: int, cls: str, kmh: float, noise: float, n: int, rng: np.random.Generator,
+                      id_error: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """One drive of population car ``seed`` (roadstream's simulator), its a_s fed through car_inputs with
+    the car's (ms/mu, kt/mu) off by the identification's typical error (lognormal sigmas ``id_error``)."""
+    truth = VehicleParams(**car_params(seed))
+    sc = custom_scenario(f"{cls}:{n / FS * kmh / 3.6 + 20:.0f}", speed_kmh=kmh, noise_sigma=noise)
+    d = simulate(sc, seed=seed, duration_s=n / FS, truth_vehicle=truth)
+    r = truth.ms / truth.mu * math.exp(rng.normal(0, id_error[0]))
+    w2 = truth.kt / truth.mu * math.exp(rng.normal(0, id_error[1]))
+    a_s = car_inputs(d.suspension["acc_sprung"], d.suspension["acc_unsprung"], (r, w2), REFERENCE)
+    acc = np.column_stack([a_s, d.suspension["acc_unsprung"]])[:n]
+    return acc, target_of(d.truth["elevation"])[:n]
+
+
 def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0: int,
-                 speeds: tuple[float, ...] = (30.0,)) -> tuple[dict[str, list[Block]], str]:
+                 speeds: tuple[float, ...] = (30.0,), population: int = 0,
+                 id_error: tuple[float, float] = (0.06, 0.03)) -> tuple[dict[str, list[Block]], str]:
+    """The drives. ``population`` = 0: the nominal car (the paper's protocol), every class x noise x
+    speed. ``population`` = K > 0: K drives, each of its own population car (tools/population/cars.py,
+    training seeds seed0 + i), class cycling through ``classes``, speed uniform over [min, max] of
+    ``speeds``, noise uniform over [min, max] of ``noises``; inputs through car_inputs."""
     sets: dict[str, list[Block]] = {"train": [], "val": [], "test": []}
     h = hashlib.sha256()
     sos = band_sos()
+    if population:
+        rng = np.random.default_rng(seed0)
+        for i in range(population):
+            seed = seed0 + i
+            assert seed in TRAINING_SEEDS
+            cls = classes[i % len(classes)]
+            kmh = float(rng.uniform(min(speeds), max(speeds)))
+            noise = float(rng.uniform(min(noises), max(noises)))
+            acc, y = _population_drive(seed, cls, kmh, noise, n_samples, rng, id_error)
+            _add_drive(sets, h, sos, acc, y, cls, noise)
+        for j, cls in enumerate(classes):  # per class one longer validation drive, run closed loop whole
+            n_long = 4 * n_samples // 3
+            acc, y = _population_drive(seed0 + 500 + j, cls, float(rng.uniform(min(speeds), max(speeds))),
+                                       min(noises), n_long, rng, id_error)
+            _add_drive(sets, h, sos, acc, y, cls, min(noises), split=False)
+        return sets, h.hexdigest()
     i = 0
     for cls, kmh in [(c, v) for c in classes for v in speeds]:
         for noise in noises:
@@ -98,13 +154,7 @@ def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0:
             d = simulate(sc, seed=seed0 + i, duration_s=n_samples / FS)
             i += 1
             acc = np.column_stack([d.suspension["acc_sprung"], d.suspension["acc_unsprung"]])[:n_samples]
-            y = target_of(d.truth["elevation"])[:n_samples]
-            h.update(acc.tobytes())
-            h.update(y.tobytes())
-            w = 1.0 / float(np.std(signal.sosfiltfilt(sos, y)))
-            cuts = np.round(np.cumsum([0, *SPLIT]) * n_samples).astype(int)
-            for name, lo, hi in zip(("train", "val", "test"), cuts[:-1], cuts[1:]):
-                sets[name].append(Block(acc[lo:hi], y[lo:hi], w, cls, noise))
+            _add_drive(sets, h, sos, acc, target_of(d.truth["elevation"])[:n_samples], cls, noise)
     # plus, per class, one longer validation drive (60 s, paper noise, own seed) run closed-loop as a
     # whole: 7.5 s blocks alone do not reveal a loop that goes unstable after a minute
     for j, cls in enumerate(classes):
@@ -112,10 +162,7 @@ def make_dataset(n_samples: int, classes: str, noises: tuple[float, ...], seed0:
         sc = custom_scenario(f"{cls}:{n_long / FS * 30 / 3.6 + 20:.0f}", speed_kmh=30.0, noise_sigma=noises[0])
         d = simulate(sc, seed=seed0 + 500 + j, duration_s=n_long / FS)
         acc = np.column_stack([d.suspension["acc_sprung"], d.suspension["acc_unsprung"]])[:n_long]
-        y = target_of(d.truth["elevation"])[:n_long]
-        h.update(acc.tobytes())
-        h.update(y.tobytes())
-        sets["val"].append(Block(acc, y, 1.0 / float(np.std(signal.sosfiltfilt(sos, y))), cls, noises[0]))
+        _add_drive(sets, h, sos, acc, target_of(d.truth["elevation"])[:n_long], cls, noises[0], split=False)
     return sets, h.hexdigest()
 
 
@@ -434,14 +481,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-seed", type=int, default=7)
     ap.add_argument("--name", default="narx_v1", help="file name of the NARX model (without .json)")
     ap.add_argument("--speeds", type=str, default="30",
-                    help="comma-separated km/h of the training drives (the paper: 30 only)")
+                    help="comma-separated km/h of the training drives (the paper: 30 only); with --population "
+                         "the range [min, max] the speeds are drawn from")
+    ap.add_argument("--noises", type=str, default="0.001,0.03",
+                    help="comma-separated sensor noise sigmas (m/s^2); with --population the range drawn from")
+    ap.add_argument("--population", type=int, default=0,
+                    help="K > 0: K drives of K population cars (tools/population/cars.py, training seeds from "
+                         "--data-seed), inputs through car_inputs (the car-independent NARX)")
+    ap.add_argument("--data-seed", type=int, default=1000, help="first seed of the training drives")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    classes, noises, n, epochs, ep_open = "ABCDE", (0.001, 0.03), args.samples, args.epochs, args.epochs_open
+    noises = tuple(float(x) for x in args.noises.split(","))
+    classes, n, epochs, ep_open = "ABCDE", args.samples, args.epochs, args.epochs_open
     if args.quick:
         classes, noises, n, epochs, ep_open = "BD", (0.001,), 1500, 5, 5
     speeds = tuple(float(v) for v in args.speeds.split(","))
-    sets, data_hash = make_dataset(n, classes, noises, seed0=1000, speeds=speeds)
+    sets, data_hash = make_dataset(n, classes, noises, seed0=args.data_seed, speeds=speeds, population=args.population)
     norm = fit_norm(sets["train"])
     rng = np.random.default_rng(args.seed)
     print(f"dataset: {len(sets['train'])} drives x {n} samples, sha256 {data_hash[:16]}, "
@@ -471,7 +526,10 @@ def main(argv: list[str] | None = None) -> int:
         "drives": f"classes {classes} x noise {list(noises)} m/s^2 x speeds {list(speeds)} km/h, {n} samples each "
                   "(100 Hz)",
         "split": "time blocks 70/15/15 within each drive",
-        "data_seeds": f"1000..{999 + len(classes) * len(noises) * len(speeds)}",
+        "data_seeds": (f"{args.data_seed}..{args.data_seed + args.population - 1} (population cars), "
+                       f"{args.data_seed + 500}..{args.data_seed + 504} (validation)") if args.population else
+                      f"{args.data_seed}..{args.data_seed - 1 + len(classes) * len(noises) * len(speeds)}",
+        "population": args.population,
         "target": f"zr high-passed in time, 2nd-order Butterworth {HP_HZ} Hz, {DELAY} sample late",
         "loss_band_hz": list(BAND_HZ), "loss_full_band_weight": ANCHOR}, "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
         "n_hidden": N_HIDDEN}
@@ -483,6 +541,10 @@ def main(argv: list[str] | None = None) -> int:
     ):
         meta = {**common, **extra, "model": name, "epochs": len(hist) - 1,
                 "final_train_loss": hist[-1]["train"], "best_val_loss": min(h["val"] for h in hist)}
+        if args.population:
+            meta["car_inputs"] = {"reference": {"ms_mu": REFERENCE[0], "kt_mu": REFERENCE[1]},
+                                  "doc": "a_s is fed through roadstream.kernels.narx.car_inputs with the car's "
+                                         "(ms/mu, kt/mu)"}
         model = make_model(theta, norm, nfb, meta, math.nan)
         rs, rs_cls = residual_std(model, sets["val"])
         ts, _ = residual_std(model, sets["test"])

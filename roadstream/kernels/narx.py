@@ -57,6 +57,7 @@ __all__ = [
     "narx_run",
     "narx_run_numpy",
     "aligned_estimate",
+    "car_inputs",
 ]
 
 INPUT_CLIP = 100.0  # m/s^2; beyond any suspension accelerometer's range
@@ -290,6 +291,29 @@ def narx_run_numpy(model: NarxModel, state: NarxState, acc_sprung: np.ndarray,
         hs, hu = hs[:2], hu[:2]
         yh = ([y] + yh)[: model.n_feedback]
     return NarxState(np.array([hs, hu]), np.array(yh), state.n + a.size), out
+
+
+def car_inputs(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, car: tuple[float, float],
+               reference: tuple[float, float]) -> np.ndarray:
+    """The sprung acceleration the reference car would have felt under the same tyre force.
+
+    ``car`` and ``reference``: (ms/mu, kt/mu) of the car driven and of the car the net was
+    trained for. Eq. 5 gives the road exactly from the accelerations, whatever the suspension:
+
+        zr = zu + (a_u + r a_s) / W^2,    r = ms/mu, W^2 = kt/mu,  zu'' = a_u
+
+    so feeding the net a_u and a_s' = ((W0^2 / W^2)(a_u + r a_s) - a_u) / r0 makes the reference
+    car's relation give this car's road: the net never sees which suspension produced the
+    accelerations (a net trained on a population of cars with this input learns that relation,
+    not one car's dynamics). The identity for car == reference.
+    """
+    r, w2 = car
+    r0, w20 = reference
+    a_s = np.asarray(acc_sprung, float)
+    a_u = np.asarray(acc_unsprung, float)
+    if r == r0 and w2 == w20:
+        return a_s
+    return ((w20 / w2) * (a_u + r * a_s) - a_u) / r0
 
 
 def aligned_estimate(model: NarxModel, y: np.ndarray) -> np.ndarray:

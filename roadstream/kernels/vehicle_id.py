@@ -126,13 +126,14 @@ class VehicleIdResult:
     coefficients: dict[str, float] = field(default_factory=dict)
     coef_stderr: dict[str, float] = field(default_factory=dict)
     sensors: dict[str, float] = field(default_factory=dict)
+    damper_model: str = "parametric"  # or "curve" (vehicle.damper_curve holds the identified curve)
 
     def to_message(self) -> dict[str, Any]:
         """The ``/vehicle/identified`` message: the identified force law (per unit masses), its
         standard errors, the sensors' noise and biases, and the car it implies."""
         return {"ok": self.ok, "duration_s": self.duration_s, "hold": self.hold,
                 "coefficients": self.coefficients, "stderr": self.coef_stderr, "sensors": self.sensors,
-                "suspension_r2": self.suspension_r2, "gated": list(self.gated), "notes": list(self.notes),
+                "suspension_r2": self.suspension_r2, "damper_model": self.damper_model, "gated": list(self.gated), "notes": list(self.notes),
                 "vehicle": self.vehicle.to_dict()}
 
 
@@ -596,7 +597,7 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     sensors = {"sigma_sprung": sf.resid_sigma, "sigma_used": sigma, "bias_sprung": bias_s, "bias_unsprung": bias_u}
     return VehicleIdResult(vehicle, {k: float(v) for k, v in scales.items()}, ratios, stderr, float(r2),
                            math.sqrt(c), r_free / r0, duration, hold, bool(ok), tuple(gated), tuple(notes),
-                           coefficients, coef_stderr, sensors)
+                           coefficients, coef_stderr, sensors, "parametric" if curve is None else "curve")
 
 
 def identify_drive(drive: Drive, *, hold: Hold = "mu", seconds: float | None = None,
