@@ -109,6 +109,7 @@ ESTIMATE_COLUMNS = ("elevation", "sigma", "source", "source_reason", "weight", "
                     "narx_sigma", "narx_gq", "pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma",
                     "stroke_rate", "speed", "distance", "latitude", "longitude")
 _CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (plugins/arbiter.py)
+_SCKF_FIELDS = ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")
 
 
 class IngestError(ValueError):
@@ -183,6 +184,15 @@ class _Delay:
         self.h = np.concatenate([self.h, np.zeros(cap - self.h.size, np.int64)])
         for k, v in self.held.items():
             self.held[k] = np.concatenate([v, np.zeros((self.D, cap - v.shape[1]), v.dtype)], axis=1)
+
+    def take(self, idx: np.ndarray) -> None:
+        self.h = self.h[idx]
+        self.held = {k: v[:, idx] for k, v in self.held.items()}
+
+    def reset(self, i: int) -> None:
+        self.h[i] = 0
+        for v in self.held.values():
+            v[:, i] = 0
 
     def _store(self, name: str, dtype: np.dtype) -> np.ndarray:
         if name not in self.held:
@@ -297,8 +307,10 @@ class FleetEstimator:
         self.W = self.rcp.window_samples
         self.R = self.W + p.max_rows  # ring length: a fit's window is never overwritten within a step
         self.slot_of: dict[str, int] = {}
-        self.vehicles: list[str] = []
+        self.vehicles: list[str | None] = []  # by slot; None: a freed slot
+        self._free: list[int] = []  # freed slots below len(vehicles) (a heap)
         self.cap = 0
+        self._cap0 = max(1, capacity)
         self.timers = {"narx": 0.0, "road_class": 0.0, "pasckf": 0.0, "arbiter": 0.0, "assemble": 0.0}
         self.fits = 0
         self._alloc(max(1, capacity))
@@ -327,40 +339,121 @@ class FleetEstimator:
 
             self.narx = NarxBatchState(*(np.concatenate([g(self.narx, f), g(nb, f)]) for f in ("acc", "y", "n")))
             s0 = batch_init(self.kp.sckf, n)
-            self.sckf = SckfBatchState(**{f: np.concatenate([g(self.sckf, f), g(s0, f)]) for f in (
-                "x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")})
+            self.sckf = SckfBatchState(**{f: np.concatenate([g(self.sckf, f), g(s0, f)]) for f in _SCKF_FIELDS})
             self.d_narx.grow(cap)
             self.d_pasckf.grow(cap)
         s = self.__dict__
-        s["rc_y"] = ext(s.get("rc_y"), 0.0, (self.R,), float)
-        s["rc_ds"] = ext(s.get("rc_ds"), 0.0, (self.R,), float)
-        s["rc_n"] = ext(s.get("rc_n"), 0, (), np.int64)
-        s["rc_cls"] = ext(s.get("rc_cls"), -1, (), np.int64)
-        s["rc_phase"] = ext(s.get("rc_phase"), 0, (), np.int64)
-        s["rc_gd"] = ext(s.get("rc_gd"), math.nan, (), float)
-        nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
-        s["hp_zi"] = ext(s.get("hp_zi"), 0.0, (2, nsec, 2), float)  # (channel, section, 2)
-        s["el_t"] = ext(s.get("el_t"), 0, (), np.int64)
-        s["el_last"] = ext(s.get("el_last"), 0.0, (3,), float)
-        s["el_started"] = ext(s.get("el_started"), False, (), bool)
-        s["el_zi"] = ext(s.get("el_zi"), 0.0, (self.sos_el.shape[0], 2), float)
-        s["arb_zi"] = ext(s.get("arb_zi"), 0.0, (self.sos_arb.shape[0], 2), float)
-        s["arb_dprev"] = ext(s.get("arb_dprev"), math.nan, (), float)  # the lane's last pasckf - narx
-        s["arb_t0"] = ext(s.get("arb_t0"), -1, (), np.int64)
-        s["arb_cls"] = ext(s.get("arb_cls"), -1, (), np.int64)  # NARX class of the lane's last row
-        s["arb_since"] = ext(s.get("arb_since"), 0, (), np.int64)  # ... and since when (ns)
-        s["last_t"] = ext(s.get("last_t"), np.iinfo(np.int64).min, (), np.int64)
+        for name, fill, shape, dtype in self._lane_specs():
+            s[name] = ext(s.get(name), fill, shape, dtype)
         self.cap = cap
 
+    def _lane_specs(self) -> tuple[tuple[str, Any, tuple[int, ...], Any], ...]:
+        """(attribute, initial value, per-lane shape, dtype) of every per-slot array besides narx/sckf/delays."""
+        nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
+        return (
+            ("rc_y", 0.0, (self.R,), float), ("rc_ds", 0.0, (self.R,), float), ("rc_n", 0, (), np.int64),
+            ("rc_cls", -1, (), np.int64), ("rc_phase", 0, (), np.int64), ("rc_gd", math.nan, (), float),
+            ("hp_zi", 0.0, (2, nsec, 2), float),  # (channel, section, 2)
+            ("el_t", 0, (), np.int64), ("el_last", 0.0, (3,), float), ("el_started", False, (), bool),
+            ("el_zi", 0.0, (self.sos_el.shape[0], 2), float), ("arb_zi", 0.0, (self.sos_arb.shape[0], 2), float),
+            ("arb_dprev", math.nan, (), float),  # the lane's last pasckf - narx
+            ("arb_t0", -1, (), np.int64),
+            ("arb_cls", -1, (), np.int64),  # NARX class of the lane's last row
+            ("arb_since", 0, (), np.int64),  # ... and since when (ns)
+            ("last_t", np.iinfo(np.int64).min, (), np.int64),
+        )
+
+    def _reset(self, i: int) -> None:
+        """Slot i back to the state a new slot has (a freed slot given to another vehicle)."""
+        from roadstream.kernels.narx_batched import narx_batch_init
+        from roadstream.kernels.sckf_batched import batch_init
+
+        nb = narx_batch_init(self.model, 1)
+        for f in ("acc", "y", "n"):
+            getattr(self.narx, f)[i] = getattr(nb, f)[0]
+        s0 = batch_init(self.kp.sckf, 1)
+        for f in _SCKF_FIELDS:
+            getattr(self.sckf, f)[i] = getattr(s0, f)[0]
+        for d in (self.d_narx, self.d_pasckf):
+            d.reset(i)
+        s = self.__dict__
+        for name, fill, _, _ in self._lane_specs():
+            s[name][i] = fill
+
+    def _compact(self) -> None:
+        """Move the live slots to the front and shrink the state to the next power of two (frees memory)."""
+        from roadstream.kernels.narx_batched import NarxBatchState
+        from roadstream.kernels.sckf_batched import SckfBatchState
+
+        live = sorted(self.slot_of.values())
+        idx = np.array(live, np.int64)
+        self.narx = NarxBatchState(*(getattr(self.narx, f)[idx] for f in ("acc", "y", "n")))
+        self.sckf = SckfBatchState(**{f: getattr(self.sckf, f)[idx] for f in _SCKF_FIELDS})
+        for d in (self.d_narx, self.d_pasckf):
+            d.take(idx)
+        s = self.__dict__
+        for name, *_ in self._lane_specs():
+            s[name] = s[name][idx]
+        names = [self.vehicles[i] for i in live]
+        self.vehicles = list(names)
+        self.slot_of = {v: k for k, v in enumerate(names)}  # type: ignore[misc]
+        self._free = []
+        self.cap = len(live)
+        cap = self._cap0
+        while cap < 2 * len(live):
+            cap *= 2
+        self._alloc(cap)
+
+    def remove(self, vehicles: Sequence[str]) -> int:
+        """Forget vehicles (their stream ended or they were evicted): their slots are freed for others, and
+        the state shrinks when at most a quarter of it is in use. Returns how many were removed."""
+        import heapq
+
+        n = 0
+        for v in vehicles:
+            i = self.slot_of.pop(v, None)
+            if i is None:
+                continue
+            self.vehicles[i] = None  # type: ignore[call-overload]
+            self._reset(i)  # fresh for whichever vehicle gets it next
+            heapq.heappush(self._free, i)
+            n += 1
+        while self.vehicles and self.vehicles[-1] is None:  # trailing free slots: back to the high-water mark
+            self.vehicles.pop()
+        self._free = [i for i in self._free if i < len(self.vehicles)]
+        heapq.heapify(self._free)
+        if self.cap > self._cap0 and 4 * len(self.slot_of) <= self.cap:
+            self._compact()
+        return n
+
+    @property
+    def live(self) -> int:
+        """Vehicles holding a slot."""
+        return len(self.slot_of)
+
+    def state_nbytes(self) -> int:
+        """Bytes of per-slot state (all slots, used or not)."""
+        arrays = [getattr(self.narx, f) for f in ("acc", "y", "n")] + [getattr(self.sckf, f) for f in _SCKF_FIELDS]
+        for d in (self.d_narx, self.d_pasckf):
+            arrays += [d.h, *d.held.values()]
+        arrays += [self.__dict__[name] for name, *_ in self._lane_specs()]
+        return int(sum(a.nbytes for a in arrays))
+
     def slot(self, vehicle_id: str) -> int:
-        """The vehicle's slot; a new vehicle gets the next one (capacity doubles when full)."""
+        """The vehicle's slot; a new vehicle gets the lowest free one, else the next (capacity doubles when full)."""
         i = self.slot_of.get(vehicle_id)
         if i is None:
-            i = len(self.vehicles)
-            if i >= self.cap:
-                self._alloc(2 * self.cap)
+            if self._free:
+                import heapq
+
+                i = heapq.heappop(self._free)
+                self.vehicles[i] = vehicle_id
+            else:
+                i = len(self.vehicles)
+                if i >= self.cap:
+                    self._alloc(2 * self.cap)
+                self.vehicles.append(vehicle_id)
             self.slot_of[vehicle_id] = i
-            self.vehicles.append(vehicle_id)
             self.rc_phase[i] = class_phase(vehicle_id, self.rcp.update_every) if self.params.stagger_class_fits else 0
         return i
 
@@ -786,6 +879,25 @@ def _plan(lay: Any, port: str) -> _Plan | None:
     return _Plan(pl, lay.size, ok, pl.t_off, cols)
 
 
+_PRESSURE_IDLE_S = 10.0  # while every slot is taken, a vehicle this long without a frame makes room
+_DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicate; further below: another stream
+
+
+class _Stream:
+    """A vehicle's input stream as fleet-ingest follows it."""
+
+    __slots__ = ("next", "stream", "seen", "ending", "cand", "cand_stream", "cand_next")
+
+    def __init__(self, seq: int, stream: str, now: float) -> None:
+        self.next = seq  # the seq expected next
+        self.stream = stream  # its stream id ("" when the sender gives none)
+        self.seen = now  # the clock at its last fitting frame
+        self.ending = False  # ends this tick (end frame, idle, replaced)
+        self.cand: list[tuple[str, bytes]] | None = None  # consecutive frames that do not fit: a new stream?
+        self.cand_stream = ""
+        self.cand_next = 0
+
+
 class FleetIngestService:
     """Subscribes to every vehicle's link frames, estimates all vehicles per tick, publishes the estimates.
 
@@ -807,13 +919,22 @@ class FleetIngestService:
 
     def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1, params: FleetParams | None = None,
                  port: str = "estimate", out_name: str = "fleet", handler: str = "fifo",
-                 fifo_capacity: int = 1 << 17, publish: str = "session") -> None:
+                 fifo_capacity: int = 1 << 17, publish: str = "session", *, max_vehicles: int = 5000,
+                 idle_timeout_s: float = 300.0, max_seq_jump: int = 1000, resync_frames: int = 3,
+                 max_frame_rows: int = 1000, max_tick_rows: int = 2000, clock: Any = time.monotonic) -> None:
         from roadstream.io.frame_fast import EstimateEncoder, FrameDecoder
 
         if handler not in ("fifo", "callback"):
             raise ValueError(f"fleet-ingest: handler {handler!r} unknown; known: fifo, callback")
         if publish not in ("session", "publisher"):
             raise ValueError(f"fleet-ingest: publish {publish!r} unknown; known: session, publisher")
+        for name, v, lo in (("max_vehicles", max_vehicles, 1), ("max_seq_jump", max_seq_jump, 1),
+                            ("resync_frames", resync_frames, 1), ("max_frame_rows", max_frame_rows, 1),
+                            ("max_tick_rows", max_tick_rows, 1)):
+            if not isinstance(v, int) or v < lo:
+                raise ValueError(f"fleet-ingest: {name} must be an integer >= {lo}, got {v!r}")
+        if not idle_timeout_s > 0:
+            raise ValueError(f"fleet-ingest: idle_timeout_s must be > 0, got {idle_timeout_s!r}")
         self.publish = publish
         self._declared: list[Any] = []
         self.session = session
@@ -823,10 +944,26 @@ class FleetIngestService:
         self.out_name = out_name
         self.handler = handler
         self.fifo_capacity = int(fifo_capacity)
+        self.max_vehicles = max_vehicles
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.max_seq_jump = max_seq_jump
+        self.resync_frames = resync_frames
+        self.max_frame_rows = max_frame_rows
+        self.max_tick_rows = max_tick_rows
+        self.clock = clock
         self.estimator = FleetEstimator(params)
         self.key = f"roadstream/@v1/vehicle/*/link/{link}"
         self.stats = {"frames": 0, "samples_in": 0, "samples_out": 0, "frames_out": 0, "errors": 0, "lost": 0,
-                      "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0}
+                      "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0,
+                      # rejections (each also counted in "errors" where it is logged):
+                      "bad_frames": 0,  # frames that do not decode (FrameError): that frame only
+                      "refused": 0,  # frames of a new vehicle while max_vehicles streams are open, or a bad id
+                      "evicted": 0,  # vehicles ended after idle_timeout_s without a frame (slot freed)
+                      "seq_rejected": 0,  # frames outside the stream's seq window or of another stream id
+                      "eos_ignored": 0,  # end frames of another stream / outside the window / of no stream
+                      "new_streams": 0,  # a vehicle's stream replaced after resync_frames consistent frames
+                      "oversize": 0,  # frames over max_frame_rows rows, or over max_tick_rows in one tick
+                      "vehicles": 0}  # streams open now
         self.timers = {"receive": 0.0, "decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0,
                        "collect": 0.0}
         self.tick_durations: deque[float] = deque(maxlen=100_000)
@@ -834,11 +971,16 @@ class FleetIngestService:
         self._lock = threading.Lock()
         self._tick_lock = threading.Lock()
         self._queue: deque[tuple[str, bytes]] = deque()  # (vehicle, payload) in arrival order
+        self._carry: list[tuple[str, bytes]] = []  # frames of a vehicle whose stream ends this tick: the next's
         self._vid_of: dict[str, str] = {}
         self._decoder = FrameDecoder()
         self._plans: dict[int, tuple[Any, _Plan | None]] = {}
         self._encoder = EstimateEncoder(ESTIMATE_COLUMNS, "estimate")
-        self._next_seq: dict[str, int] = {}
+        self._streams: dict[str, _Stream] = {}
+        self._end_reason: dict[str, str] = {}
+        self._next_idle_check = -math.inf
+        self._log_budget = 20  # error lines logged per tick; the rest only counted (a flood must not log)
+        self._suppressed = 0
         self._out_seq: dict[str, int] = {}
         self._pubs: dict[str, Any] = {}
         self._stop = threading.Event()
@@ -850,15 +992,21 @@ class FleetIngestService:
         with self._lock:
             self.stats["errors"] += 1
             self.errors.append(msg)
-        log.error("fleet-ingest: %s", msg)
+            self._log_budget -= 1
+            quiet = self._log_budget < 0
+            if quiet:
+                self._suppressed += 1
+        if not quiet:
+            log.error("fleet-ingest: %s", msg)
 
     def _vid(self, key: str) -> str:
         vid = self._vid_of.get(key)
         if vid is None:
             parts = key.split("/")
             vid = parts[3] if len(parts) > 3 else "?"
-            if len(self._vid_of) < 1_000_000:
-                self._vid_of[key] = vid
+            if len(self._vid_of) >= 4 * self.max_vehicles:  # bounded: fake ids must not grow it
+                self._vid_of.clear()
+            self._vid_of[key] = vid
         return vid
 
     def _on_sample(self, sample: Any) -> None:
@@ -891,36 +1039,116 @@ class FleetIngestService:
             out.append(pop())
         return out
 
-    def _sort(self, raw: list[tuple[str, bytes]]) -> tuple[dict[str, list], list[str]]:
-        """Decode the frames' headers, check sequence numbers: {vehicle: [(plan, payload), ...]}, ended."""
+    def _idle(self, now: float) -> list[str]:
+        """Vehicles without a frame for idle_timeout_s (for min(idle_timeout_s, 10 s) while all max_vehicles
+        slots are taken: room for new vehicles): they are ended this tick (slots freed after it)."""
+        full = len(self._streams) >= self.max_vehicles
+        if now < self._next_idle_check and not full:
+            return []
+        self._next_idle_check = now + max(self.tick_s, min(1.0, self.idle_timeout_s / 4))
+        limit = now - (min(self.idle_timeout_s, _PRESSURE_IDLE_S) if full else self.idle_timeout_s)
+        out = [v for v, s in self._streams.items() if s.seen < limit and not s.ending]
+        for v in out:
+            self._streams[v].ending = True
+            self._end_reason[v] = "idle_timeout"
+        if out:
+            self.stats["evicted"] += len(out)
+            log.warning("fleet-ingest: %d vehicle(s) idle for %g s ended: %s", len(out), self.idle_timeout_s,
+                        ", ".join(repr(v) for v in out[:5]) + (" ..." if len(out) > 5 else ""))
+        return out
+
+    def _sort(self, raw: list[tuple[str, bytes]], ending: Sequence[str] = ()
+              ) -> tuple[dict[str, list], list[str]]:
+        """Decode the frames' headers, check stream ids and sequence numbers: {vehicle: [(plan, payload), ...]},
+        ended (``ending``: vehicles ended anyway, e.g. idle).
+
+        A vehicle's stream is its first frame's stream id and seq. A frame fits it when it has the same
+        stream id and a seq from 64 below the next expected (a duplicate, dropped) to ``max_seq_jump``
+        above it (frames were lost). A frame that does not fit is rejected (``seq_rejected``), and an end
+        frame that does not fit is ignored (``eos_ignored``): one forged or garbled frame neither ends
+        nor silences a vehicle. ``resync_frames`` consecutive non-fitting frames of one stream id and
+        consecutive seqs are a new stream (a restarted sender): the old one ends this tick and those
+        frames start the new one next tick (``new_streams``).
+        """
         from roadstream.io.zenoh_codec import FrameError
 
-        layout, plans, port = self._decoder.layout, self._plans, self.port
-        nxt_seq, st = self._next_seq, self.stats
-        per: dict[str, list] = {}
-        ended: dict[str, None] = {}
-        frames = samples = 0
+        read, plans, port = self._decoder.read, self._plans, self.port
+        streams, st = self._streams, self.stats
+        now = self.clock()
+        window, max_v, max_rows, max_tick = self.max_seq_jump, self.max_vehicles, self.max_frame_rows, \
+            self.max_tick_rows
+        per: dict[str, list] = {v: [] for v in ending}
+        ended: dict[str, None] = dict.fromkeys(ending)
+        rows_of: dict[str, int] = {}
+        frames = samples = refused = 0
         for vid, payload in raw:
             try:
-                seq, lay, data = layout(payload)
+                seq, sid, lay, data = read(payload)
             except FrameError as exc:
+                st["bad_frames"] += 1
                 self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
                 continue
-            nxt = nxt_seq.get(vid, 0)
-            if seq != nxt:
+            except Exception as exc:  # noqa: BLE001 - whatever the bytes, only this frame is lost
+                st["bad_frames"] += 1
+                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {type(exc).__name__}: {exc}")
+                continue
+            s = streams.get(vid)
+            if s is None:
+                if lay.eos:  # nothing to end
+                    st["eos_ignored"] += 1
+                    continue
+                if len(streams) >= max_v or len(vid) > 128:
+                    refused += 1
+                    continue
+                s = streams[vid] = _Stream(seq, sid, now)
+            elif s.ending:  # its stream ends this tick: the frame belongs to the next one
+                self._carry.append((vid, payload))
+                continue
+            nxt = s.next
+            if sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + window:
+                s.seen = now
+                s.cand = None
                 if seq < nxt:
                     st["duplicates"] += 1
                     continue
-                st["lost"] += seq - nxt
-                log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
-                            seq - nxt, nxt, seq)
-            nxt_seq[vid] = seq + 1
+                if seq > nxt:
+                    st["lost"] += seq - nxt
+                    log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
+                                seq - nxt, nxt, seq)
+                s.next = seq + 1
+            else:
+                if lay.eos:
+                    st["eos_ignored"] += 1
+                    self._error(f"vehicle {vid!r}: end frame ignored: stream {sid!r} seq {seq} does not fit its "
+                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
+                    continue
+                st["seq_rejected"] += 1
+                c = s.cand
+                if c is not None and sid == s.cand_stream and seq == s.cand_next:
+                    c.append((vid, payload))
+                else:
+                    c = s.cand = [(vid, payload)]
+                    s.cand_stream = sid
+                    self._error(f"vehicle {vid!r}: frame rejected: stream {sid!r} seq {seq} does not fit its "
+                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
+                s.cand_next = seq + 1
+                if len(c) >= self.resync_frames:  # a new stream: end the old one now, start it next tick
+                    st["new_streams"] += 1
+                    log.warning("fleet-ingest: vehicle %r: new stream %r from seq %d (was %r at %d)", vid, sid,
+                                seq + 1 - len(c), s.stream, nxt)
+                    s.ending, s.cand = True, None
+                    self._end_reason[vid] = "new_stream"
+                    ended[vid] = None
+                    per.setdefault(vid, [])
+                    self._carry.extend(c)
+                continue
             frames += 1
             fr = per.get(vid)
             if fr is None:
                 fr = per[vid] = []
             if lay.eos:
                 ended[vid] = None
+                s.ending = True
                 continue
             hit = plans.get(id(lay))
             if hit is None or hit[0] is not lay:
@@ -929,8 +1157,20 @@ class FleetIngestService:
                 hit = plans[id(lay)] = (lay, _plan(lay, port))
             pl = hit[1]
             if pl is not None and pl.port.rows:
+                r = pl.port.rows
+                tot = rows_of.get(vid, 0) + r
+                if r > max_rows or tot > max_tick:
+                    st["oversize"] += 1
+                    self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
+                                f"{max_tick} a vehicle a tick)")
+                    continue
+                rows_of[vid] = tot
                 fr.append((pl, data))
-                samples += pl.port.rows
+                samples += r
+        if refused:
+            st["refused"] += refused
+            self._error(f"{refused} frame(s) of new vehicles refused: {len(streams)} streams open "
+                        f"(max_vehicles {max_v}) or a vehicle id over 128 characters")
         st["frames"] += frames
         st["samples_in"] += samples
         # the old order of the ended list: first arrival in the tick
@@ -1010,9 +1250,12 @@ class FleetIngestService:
 
     def _tick(self) -> FleetOutput:
         t0 = time.thread_time()
+        self._log_budget, self._suppressed = 20, 0
         raw = self._drain()
+        if self._carry:  # frames of streams that started while the old one ended, last tick
+            raw[:0], self._carry = self._carry, []
         t1 = time.thread_time()
-        per, ended = self._sort(raw)
+        per, ended = self._sort(raw, self._idle(self.clock()))
         self.stats["max_backlog"] = max(self.stats["max_backlog"], sum(len(f) for f in per.values()))
         t2 = time.thread_time()
         vehicles, cnt, tab = self._collect(per)
@@ -1031,6 +1274,16 @@ class FleetIngestService:
         self.tick_durations.append(t5 - t0)
         self.stats["ticks"] += 1
         self.stats["ended"] += len(ended)
+        if ended:  # their slots and per-vehicle state are freed (a later frame starts a new stream)
+            self.estimator.remove(ended)
+            for v in ended:
+                self._streams.pop(v, None)
+                self._out_seq.pop(v, None)
+                self._pubs.pop(v, None)
+                self._end_reason.pop(v, None)
+        self.stats["vehicles"] = len(self._streams)
+        if self._suppressed:
+            log.error("fleet-ingest: %d more error(s) this tick, not logged (counted in stats)", self._suppressed)
         return out
 
     def _publisher(self, vid: str) -> Any:
@@ -1085,7 +1338,7 @@ class FleetIngestService:
             self.stats["samples_out"] += n * len(vids)
         for vid in ended:
             seq = osq.get(vid, 0)
-            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason="end_of_stream"))
+            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason=self._end_reason.get(vid, "end_of_stream")))
             osq[vid] = seq + 1
 
     def _loop(self) -> None:
@@ -1155,7 +1408,7 @@ class FleetIngestService:
     def report(self) -> dict[str, Any]:
         d = np.array(self.tick_durations) if self.tick_durations else np.zeros(1)
         return {"stats": dict(self.stats), "timers": {**self.timers, **self.estimator.timers},
-                "vehicles": len(self.estimator.vehicles), "fits": self.estimator.fits,
+                "vehicles": self.estimator.live, "fits": self.estimator.fits,
                 "tick_p50_s": float(np.percentile(d, 50)), "tick_p99_s": float(np.percentile(d, 99)),
                 "tick_max_s": float(d.max())}
 
@@ -1171,7 +1424,12 @@ def _concat_any(batches: list[Batch]) -> Batch:
 
 # ---- CLI -----------------------------------------------------------------------------------------
 def cmd_fleet_ingest(args: argparse.Namespace) -> int:
-    """``roadstream fleet-ingest --listen ENDPOINT [--connect ...] [--link main] [--tick-ms 100]``."""
+    """``roadstream fleet-ingest --listen ENDPOINT [--connect ...] [--link main] [--tick-ms 100]``.
+
+    Runs until ``--duration`` is over, Ctrl-C or SIGTERM (a clean stop: the final tick, the stats
+    printed and written, exit 0)."""
+    import signal
+
     from roadstream.core.graph import ZenohSettings
     from roadstream.io.zenoh_session import open_session
 
@@ -1181,23 +1439,35 @@ def cmd_fleet_ingest(args: argparse.Namespace) -> int:
 
         vehicle = VehicleParams.from_yaml(args.vehicle_params)
     params = FleetParams(sigma_acc=args.sigma_acc, vehicle=vehicle)
-    session = open_session(ZenohSettings(mode="peer", listen=tuple(args.listen or ()),
-                                         connect=tuple(args.connect or ())))
-    svc = FleetIngestService(session, link=args.link, tick_s=args.tick_ms / 1000.0, params=params).start()
-    print(f"fleet-ingest: listening on {svc.key} (tick {args.tick_ms:g} ms)", file=sys.stderr, flush=True)
-    t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
+    stop = threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        while time.monotonic() < t_end:
-            time.sleep(min(0.2, max(0.0, t_end - time.monotonic())))
-    except KeyboardInterrupt:
-        pass
+        session = open_session(ZenohSettings(mode="peer", listen=tuple(args.listen or ()),
+                                             connect=tuple(args.connect or ())))
+        limits = {k: getattr(args, k) for k in ("max_vehicles", "idle_timeout_s", "max_seq_jump")
+                  if getattr(args, k, None) is not None}
+        svc = FleetIngestService(session, link=args.link, tick_s=args.tick_ms / 1000.0, params=params,
+                                 **limits).start()
+        print(f"fleet-ingest: listening on {svc.key} (tick {args.tick_ms:g} ms)", file=sys.stderr, flush=True)
+        t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
+        try:
+            while not stop.is_set() and time.monotonic() < t_end:
+                stop.wait(min(0.2, max(0.0, t_end - time.monotonic())))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            svc.stop()
+            rep = svc.report()
+            if args.stats_json:
+                Path(args.stats_json).write_text(json.dumps(rep, indent=1))
+            print(json.dumps(rep["stats"]), file=sys.stderr, flush=True)
+            session.close()
     finally:
-        svc.stop()
-        rep = svc.report()
-        if args.stats_json:
-            Path(args.stats_json).write_text(json.dumps(rep, indent=1))
-        print(json.dumps(rep["stats"]), file=sys.stderr)
-        session.close()
+        for sig, prev in previous.items():
+            signal.signal(sig, prev)
     return 1 if svc.stats["errors"] and args.strict else 0
 
 
@@ -1212,6 +1482,12 @@ def add_ingest_command(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--tick-ms", type=float, default=100.0, help="how often the vehicles are estimated (ms)")
     s.add_argument("--sigma-acc", type=float, default=0.001, help="accelerometer noise sigma (m/s^2)")
     s.add_argument("--vehicle-params", default=None, help="vehicle parameter file (YAML); default: Table 2")
+    s.add_argument("--max-vehicles", dest="max_vehicles", type=int, default=5000,
+                   help="most vehicles estimated at once; frames of further new vehicles are refused (counted)")
+    s.add_argument("--idle-timeout", dest="idle_timeout_s", type=float, default=300.0, metavar="S",
+                   help="a vehicle without a frame for this long is ended and its slot freed (s)")
+    s.add_argument("--max-seq-jump", dest="max_seq_jump", type=int, default=1000, metavar="N",
+                   help="a frame more than N ahead of the expected seq is rejected (counted), not followed")
     s.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     s.add_argument("--stats-json", default=None, help="write the counters and timers here at exit")
     s.add_argument("--strict", action="store_true", help="exit 1 when any frame was rejected")

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import re
 import struct
 from collections.abc import Mapping, Sequence
@@ -37,14 +38,17 @@ from typing import Any
 import numpy as np
 
 from ..core.batch import Batch
-from .zenoh_codec import FRAME_MAGIC, Frame, FrameError, decode_frame  # noqa: F401 - FrameError: what it raises
+from .zenoh_codec import FRAME_MAGIC, Frame, FrameError, decode_frame, header_fields, port_fields  # noqa: F401
 
 __all__ = ["EstimateEncoder", "FrameDecoder", "FrameLayout", "PortLayout"]
 
 _ALIGN = 8
 _PREFIX = b'{"seq":'
 _P0 = 8 + len(_PREFIX)  # where seq's digits start in the frame
-_INT = re.compile(rb"-?(?:0|[1-9][0-9]*)")
+_INT = re.compile(rb"-?(?:0|[1-9][0-9]{0,18})")  # up to 19 digits: int() stays cheap; the range is checked
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+_STREAM_KEY = b',"stream":"'
+_STREAM = re.compile(rb"[A-Za-z0-9_.:-]{1,64}")
 
 
 def _pad(n: int) -> int:
@@ -67,8 +71,7 @@ class PortLayout:
         t = np.frombuffer(data, np.dtype("<i8"), self.rows, self.t_off).astype(np.int64)
         cols = {}
         for name, dt, shape, off in self.columns:
-            cnt = int(np.prod(shape, dtype=np.int64))
-            cols[name] = np.frombuffer(data, dt, cnt if dt.itemsize else 0, off).reshape(shape)
+            cols[name] = np.frombuffer(data, dt, math.prod(shape), off).reshape(shape)
         return Batch(t, cols, copy.deepcopy(self.meta) if self.meta else {})
 
 
@@ -88,30 +91,31 @@ class FrameLayout:
                 p = q
         return p
 
-    def frame(self, seq: int, data: bytes) -> Frame:
-        return Frame(seq, self.eos, self.reason, {p.port: p.batch(data) for p in self.ports})
+    def frame(self, seq: int, data: bytes, stream: str = "") -> Frame:
+        return Frame(seq, self.eos, self.reason, {p.port: p.batch(data) for p in self.ports}, stream)
 
 
 def _layout_of(header: dict[str, Any], end: int, size: int) -> FrameLayout:
     """The layout decode_frame walks for ``header`` (known to decode) in a frame of ``size`` bytes."""
+    _, eos, reason, _, hports = header_fields(header)
     off = end + _pad(end)
     ports = []
-    for p in header.get("ports", []):
-        rows = int(p["rows"])
+    for p in hports:
+        port, rows, columns, meta = port_fields(p)
         t_off = off
         off += rows * 8 + _pad(rows * 8)
         cols = []
         names: dict[str, None] = {}
-        for name, dt, dims in p["columns"]:
-            dtype = np.dtype(dt)
-            shape = (rows, *map(int, dims))
-            nbytes = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
-            cols.append((str(name), dtype, shape, off))
-            names[str(name)] = None
+        for name, dtype, dims in columns:
+            shape = (rows, *dims)
+            nbytes = dtype.itemsize * math.prod(shape)
+            cols.append((name, dtype, shape, off))
+            names[name] = None
             off += nbytes + _pad(nbytes)
-        ports.append(PortLayout(str(p["port"]), rows, t_off, tuple(cols), p.get("meta") or {}, tuple(names)))
-    assert off == size, (off, size)
-    return FrameLayout(size, bool(header.get("eos", False)), str(header.get("reason", "")), tuple(ports))
+        ports.append(PortLayout(port, rows, t_off, tuple(cols), meta, tuple(names)))
+    if off != size:  # cannot happen for a frame decode_frame accepted
+        raise FrameError(f"link frame layout ends at byte {off}, the frame has {size}")
+    return FrameLayout(size, eos, reason, tuple(ports))
 
 
 class FrameDecoder:
@@ -125,6 +129,15 @@ class FrameDecoder:
 
     def layout(self, data: bytes | bytearray | memoryview) -> tuple[int, FrameLayout, bytes]:
         """``(seq, layout, data as bytes)``; raises :class:`FrameError` exactly as decode_frame does."""
+        seq, _, lay, data = self.read(data)
+        return seq, lay, data
+
+    def read(self, data: bytes | bytearray | memoryview) -> tuple[int, str, FrameLayout, bytes]:
+        """``(seq, stream id, layout, data as bytes)``; raises :class:`FrameError` (only) as decode_frame does.
+
+        The layout is shared by every frame whose header differs only in ``seq`` and ``stream``
+        (written first, in encode_frame's order), so many senders of one layout cost one entry.
+        """
         if type(data) is not bytes:
             data = bytes(data)
         n = len(data)
@@ -132,20 +145,28 @@ class FrameDecoder:
             end = 8 + int.from_bytes(data[4:8], "little")
             j = data.find(b",", _P0, end) if end <= n else -1
             if j > 0:
-                lay = self._cache.get((data[j:end], n))
+                k, stream = j, ""
+                if data.startswith(_STREAM_KEY, j):
+                    s0 = j + len(_STREAM_KEY)
+                    k = data.find(b'"', s0, end) + 1
+                    sid = data[s0:k - 1] if k > 0 else b""
+                    stream = sid.decode("ascii") if _STREAM.fullmatch(sid) else None  # type: ignore[assignment]
+                lay = self._cache.get((data[k:end], n)) if stream is not None and k > 0 else None
                 if lay is not None:
                     digits = data[_P0:j]
                     if _INT.fullmatch(digits):
-                        self.hits += 1
-                        return int(digits), lay, data
+                        seq = int(digits)
+                        if _INT64_MIN <= seq <= _INT64_MAX:
+                            self.hits += 1
+                            return seq, stream, lay, data
         return self._miss(data)
 
     def decode(self, data: bytes | bytearray | memoryview) -> Frame:
         """The :class:`Frame` decode_frame(data) gives (same batches, same errors)."""
-        seq, lay, data = self.layout(data)
-        return lay.frame(seq, data)
+        seq, stream, lay, data = self.read(data)
+        return lay.frame(seq, data, stream)
 
-    def _miss(self, data: bytes) -> tuple[int, FrameLayout, bytes]:
+    def _miss(self, data: bytes) -> tuple[int, str, FrameLayout, bytes]:
         self.misses += 1
         frame = decode_frame(data)  # the reference: raises FrameError on anything wrong
         n = len(data)
@@ -155,17 +176,28 @@ class FrameDecoder:
         if data.startswith(_PREFIX, 8):
             j = data.find(b",", _P0, end)
             if j > 0 and _INT.fullmatch(data[_P0:j]):
-                rest = data[j:end]
-                # cache only if the rest never overrides seq (a repeated key): then seq = the digits
-                try:
-                    same = all(json.loads(_PREFIX + v + rest).get("seq") == int(v) for v in (b"0", b"1"))
-                except ValueError:
-                    same = False
+                k, sid = j, b""
+                if data.startswith(_STREAM_KEY, j):
+                    s0 = j + len(_STREAM_KEY)
+                    k = data.find(b'"', s0, end) + 1
+                    sid = data[s0:k - 1] if k > 0 else b""
+                rest = data[k:end] if k > 0 else b""
+                # cache only if seq and stream are where the fast path reads them and the rest never
+                # overrides them (a repeated key): then they are the digits and the id read there
+                same = k > 0 and (sid == b"" or _STREAM.fullmatch(sid) is not None)
+                if same:
+                    try:
+                        for v, w in ((b"0", b"a"), (b"1", b"b")):
+                            h = json.loads(_PREFIX + v + (_STREAM_KEY + w + b'"' if sid else b"") + rest)
+                            same = same and h.get("seq") == int(v) and h.get("stream", "") == (w.decode() if sid
+                                                                                              else "")
+                    except (ValueError, RecursionError):
+                        same = False
                 if same:
                     if len(self._cache) >= self.max_layouts:
                         self._cache.clear()
                     self._cache[(rest, n)] = lay
-        return frame.seq, lay, data
+        return frame.seq, frame.stream, lay, data
 
 
 class EstimateEncoder:
