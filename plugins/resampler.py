@@ -28,6 +28,11 @@ class ResamplerParams:
                                                         "fix is held; for low-latency live graphs)", "min": 0.0})
     speed_timeout_s: float = field(default=1.0, metadata={"unit": "s", "doc": "stop waiting for speed when it lags "
                                                           "by more than this (the last speed is held)", "min": 0.0})
+    max_gap_s: float = field(default=10.0, metadata={"unit": "s", "doc": "a suspension gap longer than this "
+                                                     "restarts the grid after it (its grid points are never built: "
+                                                     "a gap of days would be 1e8 points); flagged as a gap "
+                                                     "(gap = 1, issues long_gaps), the distance integrates the "
+                                                     "speed samples across it", "min": 0.01})
 
 
 @dataclass(frozen=True)
@@ -184,19 +189,67 @@ class Resampler(Stage):
         ts, sc = susp
         if self.next_k is None:
             self.next_k = int(np.ceil(ts[0] / self.period_ns))
+        k_end = self._k_end(ts, final)
+        if k_end is None:
+            return {}
+        # gaps beyond max_gap_s: the grid stops at the sample before one and restarts at the one after
+        long_gaps = np.flatnonzero(np.diff(ts) > self.params.max_gap_s * NS)
+        pieces: list[Batch] = []
+        restart = False
+        for j in long_gaps.tolist():
+            a, b = int(ts[j]), int(ts[j + 1])
+            k_resume = int(np.ceil(b / self.period_ns))
+            if k_resume <= self.next_k:
+                continue  # already past this gap
+            if k_resume > k_end:  # nothing after the gap can be emitted yet: stop before it, restart later
+                k_end = min(k_end, int(np.floor(a / self.period_ns)))
+                break
+            k_stop = min(k_end, int(np.floor(a / self.period_ns)))
+            if k_stop >= self.next_k:
+                pieces.append(self._emit_range(ts, sc, k_stop, restart))
+                restart = False
+            if self.cut_ns is not None:  # the distance across the gap, from the speed samples in it
+                self.distance += self._speed_integral(self.cut_ns, int(round(k_resume * self.period_ns)))
+                self.prev_speed = None
+            self.next_k = k_resume
+            restart = True
+            self.issues["long_gaps"] = self.issues.get("long_gaps", 0) + 1
+        if k_end >= self.next_k:
+            pieces.append(self._emit_range(ts, sc, k_end, restart))
+        pieces = [p for p in pieces if len(p)]
+        if not pieces:
+            return {}
+        return {"out": pieces[0] if len(pieces) == 1 else Batch.concat(pieces)}
+
+    def _speed_integral(self, t0: int, t1: int) -> float:
+        """The integral of the speed (linear between its samples, held outside, non-finite = 0), m, over [t0, t1]."""
+        pend = self.pending.get("speed")
+        if pend is None or pend[0].size == 0 or t1 <= t0:
+            return 0.0
+        t, v = pend[0], pend[1]["speed"]
+        inner = t[(t > t0) & (t < t1)]
+        tt = np.concatenate([[t0], inner, [t1]]).astype(np.float64)
+        vv = np.interp(tt, t, v)
+        vv = np.where(np.isfinite(vv), vv, 0.0)
+        return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * np.diff(tt)) / NS)
+
+    def _k_end(self, ts: np.ndarray, final: bool) -> int | None:
+        """The last grid index that can be emitted now (every channel has data at or past it), or None."""
         horizon = int(ts[-1])
         if not final:
             for port, timeout in (("speed", self.params.speed_timeout_s), ("gps", self.params.gps_timeout_s)):
                 last = self._last(port)
                 if last is None:
                     if port == "speed" and ts[-1] - ts[0] <= timeout * NS:
-                        return {}  # wait for the first speed sample
+                        return None  # wait for the first speed sample
                     continue
                 if ts[-1] - last <= timeout * NS:
                     horizon = min(horizon, last)
         k_end = int(np.floor(horizon / self.period_ns))
-        if k_end < self.next_k:
-            return {}
+        return None if k_end < self.next_k else k_end
+
+    def _emit_range(self, ts: np.ndarray, sc: Mapping[str, np.ndarray], k_end: int, restart: bool) -> Batch:
+        """Grid points next_k..k_end (``restart``: the first one follows a long gap: flagged, no distance step)."""
         grid = np.round(np.arange(self.next_k, k_end + 1) * self.period_ns).astype(np.int64)
         out = {c: np.interp(grid, ts, sc[c]) if c in sc else np.full(grid.size, np.nan) for c in SUSP}
         # gaps: grid points between two suspension samples further apart than gap_s are not filled
@@ -210,6 +263,9 @@ class Resampler(Stage):
             starts = np.flatnonzero(~inside[1:] & inside[:-1]) + 1
             gap[starts] = 1.0
             self.issues["gaps"] += int(starts.size)
+            if restart and not inside[0]:
+                gap[0] = 1.0
+                self.issues["gaps"] += 1
         spd = self._interp("speed", grid, "speed")
         spd = np.where(np.isfinite(spd), spd, 0.0)
         lat = self._interp("gps", grid, "latitude")
@@ -225,7 +281,7 @@ class Resampler(Stage):
         keep = ~inside
         cols = {c: out[c][keep] for c in SUSP}
         cols.update(speed=spd[keep], distance=dist[keep], latitude=lat[keep], longitude=lon[keep], gap=gap[keep])
-        return {"out": Batch(grid[keep], cols)}
+        return Batch(grid[keep], cols)
 
     def _consume(self, port: str, cut: int) -> None:
         """Drop samples no longer needed: keep the newest one at or before ``cut`` to interpolate from."""

@@ -5,6 +5,11 @@ and metadata: ``doc`` (required by the conformance suite), ``unit``, and optiona
 ``min`` / ``max`` (inclusive) and ``choices``. Fields typed ``Path`` are resolved against the
 graph file's folder.
 
+Every number in a param (a float, or one inside a list, tuple or mapping) must be finite: NaN
+passes every ``min``/``max`` comparison and inf turns lengths and rates into nonsense, so both are
+refused for all stages here, before any bound. A field whose metadata says ``"finite": False``
+takes them (say why in its ``doc``).
+
 >>> from dataclasses import dataclass, field
 >>> @dataclass(frozen=True)
 ... class GainParams:
@@ -15,11 +20,17 @@ graph file's folder.
 Traceback (most recent call last):
 ...
 roadstream.core.errors.ParamError: stage 'g': unknown param 'gian' = 2; known: ['gain']
+>>> build_params(GainParams, {"gain": float("nan")}, stage_id="g")
+Traceback (most recent call last):
+...
+roadstream.core.errors.ParamError: stage 'g': param 'gain' = nan is not a finite number (NaN and inf are refused)
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import types
 import typing
 from pathlib import Path
@@ -108,6 +119,34 @@ def _coerce(tp: Any, value: Any, where: str, base_dir: Path | None) -> Any:
     return value
 
 
+def _non_finite(value: Any, path: str = "") -> tuple[str, Any] | None:
+    """(path, value) of the first NaN or infinite number in ``value`` (nested lists, tuples, mappings)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral):
+        return None if math.isfinite(float(value)) else (path, value)
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            found = _non_finite(v, f"{path}[{i}]")
+            if found is not None:
+                return found
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            found = _non_finite(v, f"{path}[{k!r}]")
+            if found is not None:
+                return found
+    return None
+
+
+def _check_finite(f: dataclasses.Field, value: Any, where: str) -> None:
+    if f.metadata.get("finite", True) is False:
+        return
+    found = _non_finite(value)
+    if found is not None:
+        path, v = found
+        raise ParamError(f"{where}{path} = {v!r} is not a finite number (NaN and inf are refused)")
+
+
 def _check_bounds(f: dataclasses.Field, value: Any, where: str) -> None:
     md = f.metadata
     if value is None:
@@ -149,6 +188,7 @@ def build_params(params_cls: type, raw: Mapping[str, Any] | None, stage_id: str 
             value = f.default_factory()
         else:
             raise ParamError(f"stage {stage_id!r}: param {name!r} is required (no default)")
+        _check_finite(f, value, where)
         _check_bounds(f, value, where)
         values[name] = value
     try:
