@@ -203,7 +203,8 @@ class GraphWatcher:
         self.runtime = runtime
         self.settle_s = settle_s
         self.path = Path(path).resolve()
-        self.load = load or (lambda: load_graph(self.path))
+        trusted = runtime.plan.spec.plugin_policy  # reload with the trust the run started with
+        self.load = load or (lambda: replace(load_graph(self.path), plugin_policy=trusted))
         self.interval_s = interval_s
         self.report = report or log.info
         self.results: list[SwapResult] = []

@@ -280,3 +280,34 @@ def test_request_and_reply_size_and_rate_limits_are_counted(tmp_path, running):
         assert ctl.handle({"status": True})["control"]["refused_rate"] == len(limited)
     finally:
         ctl.stop()
+
+
+def test_run_takes_tls_and_acl_options_and_serves_control_only_over_them(tmp_path, pki):
+    """`roadstream run G --tls-ca --tls-cert --tls-key --acl` with zenoh.control: the operator is served."""
+    from roadstream.cli import main
+    from roadstream.io.zenoh_session import free_loopback_port, open_session, vehicle_acl
+
+    acl = write_acl(tmp_path / "acl.json5", vehicle_acl("car1", operators=["operator"]))
+    ep = f"tls/127.0.0.1:{free_loopback_port()}"
+    g = endless(tmp_path)
+    g["zenoh"] = {"mode": "peer", "listen": [ep], "control": True, "status_period_s": 0}
+    path = tmp_path / "g.yaml"
+    path.write_text(yaml.safe_dump(g))
+    argv = ["run", str(path), "--duration", "6", "--tls-ca", str(pki.ca), "--tls-cert", str(pki.cert("car1")),
+            "--tls-key", str(pki.key("car1")), "--acl", str(acl)]
+    assert main(argv[:4]) == 2  # control on, no TLS/ACL options: refused before anything opens
+    codes: list[int] = []
+    thread = threading.Thread(target=lambda: codes.append(main(argv)), daemon=True)
+    thread.start()
+    op = open_session(pki.settings("operator", connect=(ep,)))
+    try:
+        key = control_key("car1")
+        assert wait_until(lambda: query_json(op, key, {"status": True}, timeout=1) is not None, 15)
+        reply = query_json(op, key, {"stage": "mid", "params": {"alpha": 0.5}})
+        assert reply is not None and reply["ok"], reply
+        reply = query_json(op, key, {"graph": yaml.safe_dump(g)})
+        assert reply is not None and "whole-graph replacement over control is off" in reply["message"]
+    finally:
+        op.close()
+        thread.join(30)  # 6 s of stream time, realtime
+    assert codes == [0]

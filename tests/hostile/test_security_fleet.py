@@ -4,8 +4,8 @@ per-vehicle rate and size limits are counted; plaintext off loopback is refused.
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -20,8 +20,11 @@ zenoh = pytest.importorskip("zenoh")
 from roadstream.core.graph import ZenohSettings  # noqa: E402
 from roadstream.io.zenoh_session import fleet_acl, free_loopback_port, open_session  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "fleet"))
-from fleet_helpers import segment  # noqa: E402
+_spec = importlib.util.spec_from_file_location("security_fleet_helpers",
+                                               Path(__file__).resolve().parents[1] / "fleet" / "fleet_helpers.py")
+_helpers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_helpers)
+segment = _helpers.segment
 
 REPO = Path(__file__).resolve().parents[2]
 SEG = "roadstream/@v1/vehicle/{}/segments"
