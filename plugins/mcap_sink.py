@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.io.contract import TOPIC_SCHEMAS, encode, encode_packed
@@ -17,14 +19,38 @@ class McapSinkParams:
     chunk_kib: int = field(default=1024, metadata={"unit": "KiB", "doc": "MCAP chunk size", "min": 1})
 
 
+def valid_fixes(batch: Batch) -> tuple[Batch, int]:
+    """The GPS rows foxglove.LocationFix can hold, and how many were left out: latitude and longitude
+    are required numbers (a fix without them is omitted, not written as null); a missing altitude (also
+    required) is written as 0.0, as for a source without altitude (position_covariance_type 0, unknown)."""
+    if len(batch) == 0 or "latitude" not in batch.data or "longitude" not in batch.data:
+        return batch, 0
+    ok = np.isfinite(batch.data["latitude"]) & np.isfinite(batch.data["longitude"])
+    alt = batch.data.get("altitude")
+    fix_alt = alt is not None and not np.isfinite(alt).all()
+    if ok.all() and not fix_alt:
+        return batch, 0
+    data = {c: np.asarray(v)[ok] for c, v in batch.data.items()}
+    if fix_alt:
+        data["altitude"] = np.where(np.isfinite(data["altitude"]), data["altitude"], 0.0)
+    return Batch(batch.t_ns[ok], data), int((~ok).sum())
+
+
 class McapSink(Stage):
     """Writes every connected stream to one MCAP file, topics per the v1 contract.
 
     Input ports (connect any): ``estimate`` (-> /estimate/road, /estimate/narx, /estimate/pasckf ...),
     ``segments`` (-> /segments), ``suspension``, ``speed``, ``gps``, ``truth`` (-> /vehicle/..., /truth/road).
-    Messages keep their sample time as ``log_time``. The file is finished on ``close()`` (also on
-    SIGINT/SIGTERM through the runtime's shutdown), so it stays valid. Its state is the count of
-    messages written; swapping the sink itself finishes the old file and starts the new ``path``.
+    Messages keep their sample time as ``log_time``. GPS fixes without latitude/longitude are left out
+    (counted in ``gps_omitted``): foxglove.LocationFix requires them. The file is finished at the end of
+    the stream (``flush``), or on ``close()`` (also on SIGINT/SIGTERM through the runtime's shutdown), so it
+    stays valid. Its state is the count of messages written; swapping the sink itself finishes the old file
+    and starts the new ``path``.
+
+    A write that fails (disk full, file size limit, I/O error) raises
+    :class:`~roadstream.io.mcap_io.OutputError` naming the file: in ``process`` it stops the graph; when
+    the file is finished at the end of the stream it ends the run with the error (exit 1), so a run whose
+    output is incomplete never reports success.
     """
 
     Params = McapSinkParams
@@ -36,6 +62,7 @@ class McapSink(Stage):
     def _init(self, state: Any) -> None:
         self.writer: Any = None
         self.messages = 0 if state is None else int(state)
+        self.gps_omitted = 0
 
     def _open(self) -> None:
         if self.writer is None:
@@ -50,6 +77,13 @@ class McapSink(Stage):
     def _process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         assert self.writer is not None
         for port, batch in inputs.items():
+            if port == "gps":
+                batch, omitted = valid_fixes(batch)
+                if omitted:
+                    if not self.gps_omitted:
+                        self.log.warning("stage %r: GPS fixes without latitude/longitude are left out of %s "
+                                         "(foxglove.LocationFix requires them)", self.stage_id, self.params.path)
+                    self.gps_omitted += omitted
             # column by column (a replay's big batches); row by row for a live tick's few rows, where the
             # columnar path's fixed cost (~30 array calls) is more than the rows' own
             packed = encode_packed(port, batch) if len(batch) >= 64 else None
@@ -58,6 +92,17 @@ class McapSink(Stage):
             else:
                 self.messages += self.writer.write_many(encode(port, batch), TOPIC_SCHEMAS)
         return {}
+
+    def flush(self) -> dict[str, Batch]:
+        """End of stream: finish the file here, so that a failure to finish it ends the run with an error.
+
+        (The runtime counts a stage's failed flush or close as a non-fatal error, so the
+        :class:`~roadstream.io.mcap_io.OutputError` is raised as it is, not as a StageError: it stops the
+        run, the other stages are still closed, and the command exits 1 naming the file.)"""
+        out = super().flush()
+        if self.writer is not None and not self.writer.closed:
+            self.writer.close()
+        return out
 
     def _snapshot(self) -> int:
         return self.messages

@@ -9,6 +9,7 @@ The file's metadata record ``roadstream.simulation`` holds the scenario, seed an
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -72,10 +73,16 @@ def write_drive_to(w: McapJsonWriter, drive: "Drive", *, truth: bool = True, def
     g = drive.gps
     for t, la, lo, al in zip(drive.gps_t_ns.tolist(), g["latitude"].tolist(), g["longitude"].tolist(),
                              g["altitude"].tolist()):
+        # foxglove.LocationFix requires numbers: a fix without a position is left out; without an altitude
+        # it is written with altitude 0 and covariance type 0 (unknown), as the sink writes one
+        if not (math.isfinite(la) and math.isfinite(lo)):
+            continue
+        known = math.isfinite(al)
         events.append((t, 3, "/vehicle/gps", TOPICS["/vehicle/gps"], json.dumps({
             "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": "gps",
-            "latitude": la, "longitude": lo, "altitude": al,
-            "position_covariance": cov, "position_covariance_type": 2}).encode()))
+            "latitude": la, "longitude": lo, "altitude": al if known else 0.0,
+            "position_covariance": cov if known else [0.0] * 9, "position_covariance_type": 2 if known else 0},
+            allow_nan=False).encode()))
     events.sort(key=lambda e: (e[0], e[1]))
     for t, _k, topic, schema, data in events:
         w.write_encoded(topic, schema, t, data)

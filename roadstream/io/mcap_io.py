@@ -16,6 +16,7 @@ exact float64 values.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import struct
@@ -25,10 +26,18 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from ..core.errors import RoadstreamError
 from .mcap_fast import MAGIC, MESSAGE_HEADER, Packed, pack_records
 from .schemas import schema_bytes
 
-__all__ = ["McapJsonWriter", "read_columns", "iter_json_messages", "topics_of"]
+__all__ = ["McapJsonWriter", "OutputError", "read_columns", "iter_json_messages", "topics_of"]
+
+_T_MAX = (1 << 63) - 1
+
+
+class OutputError(RoadstreamError):
+    """An output file could not be written (disk full, file size limit, I/O error, a time MCAP cannot hold):
+    the file is incomplete. Raised by every call after the failure too, never swallowed."""
 
 
 class McapJsonWriter:
@@ -40,6 +49,10 @@ class McapJsonWriter:
     their first message, leading it, and repeated in the summary; statistics, chunk and metadata
     indexes, summary offsets, chunk, data and summary CRCs); tests/io/test_mcap_fast.py reads it
     back with the library.
+
+    Write errors (``OSError``: disk full, ``RLIMIT_FSIZE``, ...), in a write, a flush or the close, raise
+    :class:`OutputError` naming the file and what failed; the writer is then failed: the file is closed
+    as it is (incomplete) and every later call raises the same error.
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, library: str = "roadstream",
@@ -73,10 +86,35 @@ class McapJsonWriter:
         self._n_chunks = 0
         self.messages_written = 0
         self._closed = False
-        self._emit(MAGIC)
-        self._emit_record(Header(profile="", library=library))
+        self._failed: OutputError | None = None
+        with self._guard("writing the header"):
+            self._emit(MAGIC)
+            self._emit_record(Header(profile="", library=library))
         for name, data in (metadata or {}).items():
             self.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    @contextlib.contextmanager
+    def _guard(self, what: str) -> Iterator[None]:
+        """Turn an OSError into :class:`OutputError` (and fail the writer); refuse to go on after a failure."""
+        if self._failed is not None:
+            raise self._failed
+        try:
+            yield
+        except OSError as exc:
+            self._fail(f"{what}: {type(exc).__name__}: {exc}", exc)
+
+    def _fail(self, what: str, exc: BaseException | None = None) -> None:
+        self._failed = OutputError(f"MCAP output {str(self.path)!r}: {what}; the file is incomplete "
+                                   f"({self.messages_written} messages had been accepted)")
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._fh.close()
+        raise self._failed from exc
+
+    @property
+    def failed(self) -> OutputError | None:
+        """The error that failed the writer, if any."""
+        return self._failed
 
     # -- low level ------------------------------------------------------------------------
     def _emit(self, data: bytes) -> None:
@@ -96,8 +134,9 @@ class McapJsonWriter:
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         from mcap.records import Metadata, MetadataIndex
 
-        offset = self._pos
-        length = self._emit_record(Metadata(name=name, metadata=dict(data)))
+        with self._guard(f"writing metadata {name!r}"):
+            offset = self._pos
+            length = self._emit_record(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
     def channel(self, topic: str, schema_name: str) -> int:
@@ -130,6 +169,10 @@ class McapJsonWriter:
 
     def write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
         """(topic, log_time_ns, JSON bytes) in order, each topic's schema name from ``schemas``; returns the count."""
+        with self._guard("writing a chunk"):
+            return self._write_many(messages, schemas)
+
+    def _write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
         total = 0
         ids: dict[str, int] = {}
         seq = self._seq
@@ -160,9 +203,15 @@ class McapJsonWriter:
 
     def write_packed(self, packed: Packed, schemas: Mapping[str, str]) -> int:
         """Messages encoded column by column (:func:`roadstream.io.contract.encode_packed`), in their order."""
+        with self._guard("writing a chunk"):
+            return self._write_packed(packed, schemas)
+
+    def _write_packed(self, packed: Packed, schemas: Mapping[str, str]) -> int:
         n = len(packed)
         if n == 0:
             return 0
+        if int(packed.t_ns.min()) < 0:
+            self._bad_time(int(packed.t_ns.min()))
         ids = np.array([self.channel(t, schemas[t]) for t in packed.topics], np.int64)
         cid = ids[packed.topic]
         seq = np.empty(n, np.int64)
@@ -193,10 +242,18 @@ class McapJsonWriter:
         lens = np.fromiter(map(len, self._data), np.int64, count=len(self._data))
         off = np.zeros(lens.size, np.int64)
         np.cumsum(lens[:-1], out=off[1:])
+        try:
+            times = np.asarray(self._times, np.int64)
+        except OverflowError:
+            self._bad_time(max(self._times))
+        if int(times.min()) < 0:  # one check per chunk, not per message
+            self._bad_time(int(times.min()))
         self._segments.append((np.asarray(self._cids, np.int64), np.asarray(self._seqs, np.int64),
-                               np.asarray(self._times, np.int64), np.frombuffer(b"".join(self._data), np.uint8),
-                               off, lens))
+                               times, np.frombuffer(b"".join(self._data), np.uint8), off, lens))
         self._cids, self._times, self._seqs, self._data = [], [], [], []
+
+    def _bad_time(self, t: int) -> None:
+        self._fail(f"log_time {t} ns is outside 0..{_T_MAX} ns (MCAP's u64, int64 here): refusing to write it")
 
     def write_columns(self, topic: str, schema_name: str, t_ns: np.ndarray,
                       columns: Mapping[str, np.ndarray | list], constants: Mapping[str, Any] | None = None) -> None:
@@ -264,16 +321,30 @@ class McapJsonWriter:
 
     def flush(self) -> None:
         """Finish the chunk in progress and flush the file (readers of a finished file see it on close)."""
-        self._finish_chunk()
-        self._fh.flush()
+        with self._guard("flushing"):
+            self._finish_chunk()
+            self._fh.flush()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def close(self) -> None:
+        """Write the last chunk and the summary and close the file; raises :class:`OutputError` if any of it
+        fails (also a failure of the final flush of the OS file). Safe to call twice."""
         if self._closed:
             return
-        self._closed = True
         try:
-            self._finish()
-        finally:
+            with self._guard("finishing the file (last chunk, summary, footer)"):
+                self._finish()
+                self._fh.flush()
+        except BaseException:
+            self._closed = True
+            with contextlib.suppress(OSError):
+                self._fh.close()
+            raise
+        self._closed = True
+        with self._guard("closing the file"):
             self._fh.close()
 
     def _finish(self) -> None:
