@@ -138,6 +138,9 @@ def make_config(settings: ZenohSettings) -> Any:
             if key != "enable_mtls" and not Path(str(value)).expanduser().is_file():
                 raise ConfigError(f"zenoh.tls.{key} = {str(value)!r}: file does not exist")
             conf.insert_json5(_TLS_KEYS[key], json.dumps(value))
+        plain = [ep for ep in (*settings.listen, *settings.connect) if _endpoint_host(ep)[0] not in _SECURE_PROTOCOLS]
+        if settings.tls and plain:
+            raise ConfigError(f"TLS settings given, but endpoints {plain} are not tls/ (e.g. tls/127.0.0.1:7447)")
         if settings.tls and json.loads(conf.get_json("transport/link/protocols")) is None:
             conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # TLS set up: no plaintext links
         if settings.acl_file:

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from core_helpers import chain, free_port, plan_of, write_graph
-from roadstream.core.graph import ZenohSettings
 from roadstream.core.hotswap import ControlServer, control_key
 from roadstream.core.runtime import Runtime
 
