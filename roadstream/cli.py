@@ -217,7 +217,8 @@ def _add_security_to_fleet_commands(sub: argparse._SubParsersAction) -> None:
         s = sub.choices.get(name)
         if s is None:
             continue
-        add_security_arguments(s)
+        if not any("--tls-ca" in a.option_strings for a in s._actions):  # the command may add them itself
+            add_security_arguments(s)
         s.set_defaults(func=_secured(name, s.get_default("func")))
 
 
