@@ -43,11 +43,48 @@ Fusion per map segment (symbols)
 The passes are kept raw (as the vehicle reported them, :class:`RawPass`): a new calibration
 re-fuses them all (:meth:`Aggregator.rebuild`), so calibrating never loses a pass.
 
+One vehicle cannot dominate a map segment (robust fusion)
+--------------------------------------------------------
+
+The sums above are not taken over the passes directly but per vehicle, then across vehicles:
+
+* a vehicle's passes over a segment within one ``vehicle_window_s`` (by the pass time ``t_ns``,
+  default one day) count as ONE pass: their sums divided by their number (same mean, the weight
+  of one pass, one class vote); a pass older than the vehicle's current window joins the current
+  window (so an out-of-order replay is not a new window); a vehicle's windows add up, but to at
+  most ``vehicle_max_windows`` pass-equivalents (its sums scaled down beyond), and its class vote
+  is the mean over its windows (one vote per vehicle);
+* across vehicles, with ``min_vehicles_trim`` (3) or more: a vehicle whose mean IRI is further than
+  ``outlier_k`` x max(1.4826 MAD, ``outlier_floor_rel`` x median, ``sigma_floor``) from the median
+  of the vehicles' means is left out of the segment's values (``MapCell.trimmed`` counts them;
+  its passes stay stored and count in ``passes``). Consistent vehicles are never trimmed, so with
+  one pass per vehicle the values are the inverse-variance rules above exactly.
+
+So 300 passes of one vehicle id weigh as one pass (or ``vehicle_max_windows``), and a vehicle that
+disagrees grossly with the others is outvoted. Many forged vehicle ids are the ACL's business
+(mutual TLS, certificate common name = vehicle id); the caps below bound what they can do.
+
+What is accepted (every rejection counted by code in ``Aggregator.rejected_by``)
+------------------------------------------------------------------------------
+
 Passes flagged ``low_speed``, ``gap`` or ``short`` (``valid: false``) or without IRI or
-position are counted as rejected, never fused. A pass is identified by the vehicle and a
-digest of its message (:func:`pass_digest`): a pass seen twice (a redelivery, a replayed
-recording of a drive that was already ingested live) is fused once; ``t_ns`` (the
-segment's log time, or the arrival time on Zenoh, whose messages carry none) only dates it.
+position are counted as rejected, never fused. So is every pass whose fields are out of
+:class:`PassLimits`: a message that is not an object, a field of the wrong type (``malformed``),
+IRI outside [0, ``max_iri``] m/km (``iri_range``), ``iri_sigma``, ``confidence`` (in [0, 1]),
+``gq_n0``, ``samples``, ``start_distance``/``end_distance`` out of range, a latitude outside
+[-90, 90] or a longitude outside [-180, 180] (``position_range``), a segment shorter than
+``min_length_m`` or longer than ``max_length_m`` (``length``), a vehicle id that is not a string
+of 1-``max_vehicle_id`` characters (``vehicle``), a time that is not int ns in [0, 2^63)
+(``time``), and a new map segment beyond ``max_new_cells_per_vehicle`` per vehicle or
+``max_new_cells_total`` in all per ``new_cell_window_s`` (``new_cells_vehicle``,
+``new_cells_total``; the window runs on ``now_ns``, the arrival clock the store passes, else on
+``t_ns``). The reason names the stage, the field and the value. :func:`decode_segment` turns a
+payload into a message, raising only :class:`SegmentError`.
+
+A pass is identified by the vehicle and a digest of its message (:func:`pass_digest`): a pass
+seen twice (a redelivery, a replayed recording of a drive that was already ingested live) is
+fused once; ``t_ns`` (the segment's log time, or the arrival time on Zenoh, whose messages carry
+none) dates it and picks its vehicle window.
 
 >>> agg = Aggregator()
 >>> seg = {"start": {"latitude": 48.0, "longitude": 11.0}, "end": {"latitude": 48.0009, "longitude": 11.0},
@@ -65,8 +102,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from statistics import median
 from typing import Any, NamedTuple
 
 from .calibration import VehicleCalibration
@@ -77,7 +116,11 @@ __all__ = [
     "FusionParams",
     "IngestResult",
     "MapCell",
+    "PassLimits",
     "RawPass",
+    "SegmentError",
+    "VehicleContrib",
+    "decode_segment",
     "geohash",
     "haversine_m",
     "heading_deg",
@@ -169,9 +212,62 @@ class FusionParams:
     max_confidence: float = 0.99
     default_confidence: float = 0.5
     geohash_precision: int = 9
+    # robust fusion: one vehicle cannot dominate a map segment (module docstring)
+    vehicle_window_s: float = 86_400.0  # a vehicle's passes within one window count as one pass
+    vehicle_max_windows: int = 10  # ... and its windows as at most this many passes
+    outlier_k: float = 4.0  # a vehicle further from the median of the vehicles than k x the robust scale
+    outlier_floor_rel: float = 0.1  # ... (at least this share of the median) is left out
+    min_vehicles_trim: int = 3  # ... when the segment has at least this many vehicles
 
     def to_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class PassLimits:
+    """What a segment message may hold to be fused, and how fast new map segments may appear."""
+
+    max_iri: float = 50.0  # m/km (the roughest unpaved roads are about 20)
+    max_iri_sigma: float = 50.0  # m/km
+    min_length_m: float = 1.0  # start -> end
+    max_length_m: float = 2_000.0
+    max_distance_m: float = 1e8  # |start_distance|, |end_distance|
+    max_samples: int = 100_000_000
+    max_gq_n0: float = 1.0  # m^3 (class H is 0.004 and up)
+    max_vehicle_id: int = 128  # characters
+    max_new_cells_per_vehicle: int = 5_000  # per window (~ 500 km of new road an hour)
+    max_new_cells_total: int = 50_000  # per window, all vehicles together
+    new_cell_window_s: float = 3_600.0
+    max_message_bytes: int = 1 << 20  # decode_segment
+
+
+class SegmentError(ValueError):
+    """A segment payload cannot be read (not JSON, nested too deep, too large, not an object)."""
+
+
+def decode_segment(payload: bytes | bytearray | memoryview | str, max_bytes: int = PassLimits.max_message_bytes
+                   ) -> dict[str, Any]:
+    """A segment message (a JSON object) from its payload; raises :class:`SegmentError` (only).
+
+    >>> decode_segment(b'{"iri": 2.0}')
+    {'iri': 2.0}
+    >>> decode_segment(b"[" * 100_000)
+    Traceback (most recent call last):
+    ...
+    roadstream.fleet.aggregator.SegmentError: segment message is not JSON: RecursionError: ...
+    """
+    try:
+        n = len(payload)
+        if n > max_bytes:
+            raise SegmentError(f"segment message of {n} bytes is over the limit of {max_bytes}")
+        msg = json.loads(bytes(payload) if not isinstance(payload, (bytes, str)) else payload)
+    except SegmentError:
+        raise
+    except (ValueError, TypeError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise SegmentError(f"segment message is not JSON: {type(exc).__name__}: {str(exc)[:120]}") from None
+    if not isinstance(msg, dict):
+        raise SegmentError(f"segment message is a JSON {type(msg).__name__}, expected an object")
+    return msg
 
 
 @dataclass
@@ -195,6 +291,8 @@ class MapCell:
     first_ns: int = 0
     last_ns: int = 0
     vehicles: set[str] = field(default_factory=set)
+    trimmed: int = 0  # vehicles left out of the values (outliers)
+    contribs: dict[str, VehicleContrib] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def mid_lat(self) -> float:
@@ -261,15 +359,74 @@ class MapCell:
         }
 
 
+# a vehicle's sums over a map segment: [sw, swx, swxx, sc, sclg, votes A..H]
+_NS = 5 + len(CLASS_LETTERS)
+
+
+class VehicleContrib:
+    """One vehicle's passes over one map segment: the sums of its current window (``cur``, ``n`` passes,
+    window index ``win``) and of its earlier windows, each divided by its pass count (``hist``, ``m``
+    windows). Layout of both: sw, swx, swxx, sc, sclg, then the 8 class votes."""
+
+    __slots__ = ("win", "n", "m", "passes", "cur", "hist", "first_ns", "last_ns")
+
+    def __init__(self, win: int = 0, n: int = 0, m: int = 0, passes: int = 0, cur: list[float] | None = None,
+                 hist: list[float] | None = None, first_ns: int = 0, last_ns: int = 0) -> None:
+        self.win, self.n, self.m, self.passes = win, n, m, passes
+        self.cur = cur if cur is not None else [0.0] * _NS
+        self.hist = hist if hist is not None else [0.0] * _NS
+        self.first_ns, self.last_ns = first_ns, last_ns
+
+    def add(self, win: int, sums: list[float], t_ns: int) -> None:
+        if self.n == 0:
+            self.win, self.first_ns, self.last_ns = win, t_ns, t_ns
+        elif win > self.win:  # a new window: the current one is closed as one pass-equivalent
+            inv = 1.0 / self.n
+            self.hist = [h + c * inv for h, c in zip(self.hist, self.cur)]
+            self.m += 1
+            self.cur, self.n, self.win = [0.0] * _NS, 0, win
+        self.cur = [c + x for c, x in zip(self.cur, sums)]
+        self.n += 1
+        self.passes += 1
+        self.first_ns = min(self.first_ns, t_ns)
+        self.last_ns = max(self.last_ns, t_ns)
+
+    def effective(self, max_windows: int) -> tuple[list[float], list[float]]:
+        """(sw, swx, swxx, sc, sclg) scaled to at most ``max_windows`` pass-equivalents, and the mean vote."""
+        inv = 1.0 / self.n if self.n else 0.0
+        k = self.m + (1 if self.n else 0)
+        tot = [h + c * inv for h, c in zip(self.hist, self.cur)]
+        scale = min(1.0, max_windows / k) if k else 0.0
+        return [v * scale for v in tot[:5]], [v / k for v in tot[5:]] if k else [0.0] * len(CLASS_LETTERS)
+
+    def to_row(self) -> tuple[Any, ...]:
+        return (self.win, self.n, self.m, self.passes, json.dumps(self.cur), json.dumps(self.hist), self.first_ns,
+                self.last_ns)
+
+    @classmethod
+    def from_row(cls, row: Iterable[Any]) -> VehicleContrib:
+        win, n, m, passes, cur, hist, first_ns, last_ns = row
+        return cls(int(win), int(n), int(m), int(passes), [float(v) for v in json.loads(cur)],
+                   [float(v) for v in json.loads(hist)], int(first_ns), int(last_ns))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, VehicleContrib) and self.to_row() == other.to_row()
+
+    def __repr__(self) -> str:
+        return f"VehicleContrib(win={self.win}, n={self.n}, m={self.m}, passes={self.passes})"
+
+
 @dataclass(frozen=True)
 class IngestResult:
-    """What one segment message did: ``status`` is fused, duplicate or rejected (``reason`` says why)."""
+    """What one segment message did: ``status`` is fused, duplicate or rejected (``reason`` says why, naming
+    the stage, the field and the value; ``code`` is the counter it went to in ``Aggregator.rejected_by``)."""
 
     status: str
     key: str | None = None
     created: bool = False
     reason: str = ""
     pass_row: tuple[Any, ...] | None = None  # (*RawPass, weight, factor): a row of the store's passes table
+    code: str = ""
 
 
 class RawPass(NamedTuple):
@@ -288,11 +445,66 @@ class RawPass(NamedTuple):
 
 
 def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class _Reject(Exception):
+    def __init__(self, code: str, reason: str) -> None:
+        super().__init__(reason)
+        self.code, self.reason = code, reason
+
+
+def _show(v: Any) -> str:
+    try:
+        r = repr(v)
+    except Exception:  # noqa: BLE001 - a repr that fails (or recurses) is shown by its type
+        r = f"<{type(v).__name__}>"
+    return r if len(r) <= 80 else r[:77] + "..."
+
+
+def _number(msg: Mapping[str, Any], name: str, lo: float, hi: float, code: str, unit: str = "",
+            required: bool = False) -> float | None:
+    """A numeric field in [lo, hi] (None when absent/null and not required); else _Reject naming it."""
+    v = msg.get(name)
+    if v is None:
+        if required:
+            raise _Reject(code, f"aggregator: field {name!r} is missing")
+        return None
+    if not isinstance(v, numbers.Real) or isinstance(v, bool):
+        raise _Reject("malformed", f"aggregator: field {name!r} = {_show(v)} is not a number")
+    f = float(v)
+    if not lo <= f <= hi:  # NaN fails too
+        raise _Reject(code, f"aggregator: field {name!r} = {_show(v)} is outside [{lo:g}, {hi:g}]{unit}")
+    return f
+
+
+def _position(msg: Mapping[str, Any], end: str) -> tuple[float, float]:
+    p = msg.get(end)
+    if p is None:
+        raise _Reject("no_position", "no position")
+    if not isinstance(p, Mapping):
+        raise _Reject("malformed", f"aggregator: field {end!r} = {_show(p)} is not an object")
+    out = []
+    for name, lim in (("latitude", 90.0), ("longitude", 180.0)):
+        v = p.get(name)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            raise _Reject("no_position", "no position")
+        if not isinstance(v, numbers.Real) or isinstance(v, bool):
+            raise _Reject("malformed", f"aggregator: field '{end}.{name}' = {_show(v)} is not a number")
+        if not -lim <= v <= lim:
+            raise _Reject("position_range", f"aggregator: field '{end}.{name}' = {_show(v)} is outside "
+                                            f"[{-lim:g}, {lim:g}]")
+        out.append(float(v))
+    return out[0], out[1]
 
 
 def _num_or_none(v: Any) -> float | None:
     return float(v) if _finite(v) else None
+
+
+def _show_flags(flags: Any) -> str:
+    text = "flagged " + ",".join(flags or ["invalid"])
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def _classify(gd_n0: float) -> str:
@@ -305,17 +517,31 @@ class Aggregator:
     """In-memory fused map: ``ingest(vehicle, log_time_ns, segment_message)``; ``cells`` by key.
 
     Pure and deterministic (no clock, no I/O): :class:`roadstream.fleet.store.MapStore`
-    persists it, :mod:`roadstream.fleet.service` feeds it from Zenoh.
+    persists it, :mod:`roadstream.fleet.service` feeds it from Zenoh. ``ingest`` never raises
+    for a message: a bad one is rejected, counted in ``counts["rejected"]`` and by code in
+    ``rejected_by``.
     """
 
-    def __init__(self, params: FusionParams | None = None) -> None:
+    def __init__(self, params: FusionParams | None = None, limits: PassLimits | None = None) -> None:
         self.params = params or FusionParams()
+        self.limits = limits or PassLimits()
         self.cells: dict[str, MapCell] = {}
         self._grid: dict[tuple[int, int], list[str]] = {}
         self._seen: set[tuple[str, str]] = set()
         self.counts = {"fused": 0, "duplicate": 0, "rejected": 0, "created": 0}
+        self.rejected_by: dict[str, int] = {}
+        self.outliers = 0  # vehicles left out of their map segments' values now (sum of MapCell.trimmed)
         self.calibration: dict[str, VehicleCalibration] = {}  # vehicle -> its IRI factor and spread
         self._dlat = self.params.match_radius_m / (EARTH_RADIUS_M * math.pi / 180.0)
+        self._new_by_vehicle: dict[str, list[int]] = {}  # vehicle -> [window, new cells in it]
+        self._new_total = [0, 0]
+
+    def clear_map(self) -> None:
+        """Forget the map (segments, pass ids); counters of rejections and the new-cell windows stay."""
+        self.cells.clear()
+        self._grid.clear()
+        self._seen.clear()
+        self.outliers = 0
 
     # ---- spatial hash -------------------------------------------------------------------
     def _row_col(self, lat: float, lon: float, row: int | None = None) -> tuple[int, int]:
@@ -345,9 +571,12 @@ class Aggregator:
         return best
 
     def add_cell(self, cell: MapCell) -> None:
-        """Insert a (restored) map segment."""
+        """Insert a (restored) map segment (or replace the one with its key: same geometry)."""
+        old = self.cells.get(cell.key)
         self.cells[cell.key] = cell
-        self._index(cell)
+        if old is None:
+            self._index(cell)
+        self.outliers += cell.trimmed - (old.trimmed if old is not None else 0)
 
     def mark_seen(self, vehicle: str, digest: str) -> None:
         self._seen.add((vehicle, digest))
@@ -365,27 +594,87 @@ class Aggregator:
         c = min(max(c, p.min_confidence), p.max_confidence)
         return math.log(c * (len(CLASS_LETTERS) - 1) / (1.0 - c))
 
-    def ingest(self, vehicle: str, t_ns: int, msg: Mapping[str, Any]) -> IngestResult:
-        """Fuse one ``roadstream.Segment`` message of ``vehicle`` published at ``t_ns``."""
-        start: Mapping[str, Any] = msg.get("start") or {}
-        end: Mapping[str, Any] = msg.get("end") or {}
-        lat0: Any = start.get("latitude")
-        lon0: Any = start.get("longitude")
-        lat1: Any = end.get("latitude")
-        lon1: Any = end.get("longitude")
-        iri: Any = msg.get("iri")
-        reason = ""
-        if msg.get("valid") is False or msg.get("flags"):
-            reason = "flagged " + ",".join(msg.get("flags") or ["invalid"])
-        elif not _finite(iri) or iri < 0:
-            reason = "no iri"
-        elif not all(_finite(v) for v in (lat0, lon0, lat1, lon1)):
-            reason = "no position"
-        if reason:
-            self.counts["rejected"] += 1
-            return IngestResult("rejected", reason=reason)
-        sd = float(msg.get("start_distance") or 0.0)
-        pid = (vehicle, pass_digest(msg))
+    def _reject(self, code: str, reason: str) -> IngestResult:
+        self.counts["rejected"] += 1
+        self.rejected_by[code] = self.rejected_by.get(code, 0) + 1
+        return IngestResult("rejected", reason=reason, code=code)
+
+    def check(self, vehicle: Any, t_ns: Any, msg: Any) -> tuple[float, float, float, float, float, float]:
+        """Validate one pass; (lat0, lon0, lat1, lon1, iri, start_distance) or _Reject(code, reason)."""
+        lim = self.limits
+        if not isinstance(msg, Mapping):
+            raise _Reject("malformed", f"aggregator: segment message is a {type(msg).__name__}, expected an object")
+        if not isinstance(vehicle, str) or not 0 < len(vehicle) <= lim.max_vehicle_id:
+            raise _Reject("vehicle", f"aggregator: vehicle id {_show(vehicle)} is not a string of 1-"
+                                     f"{lim.max_vehicle_id} characters")
+        if type(t_ns) is not int or not 0 <= t_ns < 1 << 63:
+            raise _Reject("time", f"aggregator: time {_show(t_ns)} is not int ns in [0, 2^63)")
+        valid, flags = msg.get("valid"), msg.get("flags")
+        if valid is not None and not isinstance(valid, bool):
+            raise _Reject("malformed", f"aggregator: field 'valid' = {_show(valid)} is not a boolean")
+        if flags is not None and (not isinstance(flags, list) or not all(isinstance(f, str) for f in flags)):
+            raise _Reject("malformed", f"aggregator: field 'flags' = {_show(flags)} is not a list of strings")
+        if valid is False or flags:
+            raise _Reject("flagged", _show_flags(flags))
+        iri = msg.get("iri")
+        if iri is None or (isinstance(iri, float) and math.isnan(iri)):
+            raise _Reject("no_iri", "no iri")
+        iri = _number(msg, "iri", 0.0, lim.max_iri, "iri_range", " m/km")
+        lat0, lon0 = _position(msg, "start")
+        lat1, lon1 = _position(msg, "end")
+        length = haversine_m(lat0, lon0, lat1, lon1)
+        if not lim.min_length_m <= length <= lim.max_length_m:
+            raise _Reject("length", f"aggregator: segment length (start -> end) = {length:.4g} m is outside "
+                                    f"[{lim.min_length_m:g}, {lim.max_length_m:g}] m")
+        _number(msg, "iri_sigma", 0.0, lim.max_iri_sigma, "iri_sigma", " m/km")
+        _number(msg, "confidence", 0.0, 1.0, "confidence")
+        _number(msg, "gq_n0", 0.0, lim.max_gq_n0, "gq_n0", " m^3")
+        sd = _number(msg, "start_distance", -lim.max_distance_m, lim.max_distance_m, "distance", " m")
+        _number(msg, "end_distance", -lim.max_distance_m, lim.max_distance_m, "distance", " m")
+        n = msg.get("samples")
+        if n is not None and (not isinstance(n, numbers.Integral) or isinstance(n, bool)
+                              or not 0 <= n <= lim.max_samples):
+            raise _Reject("samples", f"aggregator: field 'samples' = {_show(n)} is not an integer in "
+                                     f"[0, {lim.max_samples}]")
+        cls = msg.get("road_class")
+        if cls is not None and not isinstance(cls, str):
+            raise _Reject("malformed", f"aggregator: field 'road_class' = {_show(cls)} is not a string")
+        return lat0, lon0, lat1, lon1, float(iri), float(sd or 0.0)  # type: ignore[arg-type]
+
+    def _new_cell_allowed(self, vehicle: str, clock_ns: int) -> str:
+        """'' if the vehicle may create a map segment now, else the rejection code (counts it when allowed)."""
+        lim = self.limits
+        win = clock_ns // max(1, int(lim.new_cell_window_s * 1e9))
+        tot = self._new_total
+        if tot[0] != win:
+            tot[0], tot[1] = win, 0
+        mine = self._new_by_vehicle.get(vehicle)
+        if mine is None or mine[0] != win:
+            if len(self._new_by_vehicle) >= 100_000:  # keep only the current window's (fake ids must not grow it)
+                self._new_by_vehicle = {v: w for v, w in self._new_by_vehicle.items() if w[0] == win}
+            mine = self._new_by_vehicle[vehicle] = [win, 0]
+        if mine[1] >= lim.max_new_cells_per_vehicle:
+            return "new_cells_vehicle"
+        if tot[1] >= lim.max_new_cells_total:
+            return "new_cells_total"
+        mine[1] += 1
+        tot[1] += 1
+        return ""
+
+    def ingest(self, vehicle: str, t_ns: int, msg: Mapping[str, Any], now_ns: int | None = None) -> IngestResult:
+        """Fuse one ``roadstream.Segment`` message of ``vehicle`` published at ``t_ns``.
+
+        ``now_ns``: the arrival clock, for the new-cell rate windows (default ``t_ns``). Never raises for a
+        bad message: it is rejected (``status`` rejected, ``reason`` and ``code`` say why) and counted.
+        """
+        try:
+            lat0, lon0, lat1, lon1, iri, sd = self.check(vehicle, t_ns, msg)
+            pid = (vehicle, pass_digest(msg))
+        except _Reject as r:
+            return self._reject(r.code, r.reason)
+        except (TypeError, ValueError, RecursionError, OverflowError) as exc:  # e.g. a digest of odd content
+            return self._reject("malformed", f"aggregator: segment message cannot be read: {type(exc).__name__}: "
+                                             f"{str(exc)[:100]}")
         if pid in self._seen:
             self.counts["duplicate"] += 1
             return IngestResult("duplicate")
@@ -394,6 +683,13 @@ class Aggregator:
         cell = self.match(mid_lat, mid_lon, heading)
         created = cell is None
         if cell is None:
+            code = self._new_cell_allowed(vehicle, t_ns if now_ns is None else int(now_ns))
+            if code:
+                lim = self.limits
+                n = lim.max_new_cells_per_vehicle if code == "new_cells_vehicle" else lim.max_new_cells_total
+                return self._reject(code, f"aggregator: vehicle {_show(vehicle)}: new map segment refused: "
+                                          f"{n} new segments in {lim.new_cell_window_s:g} s "
+                                          f"({'this vehicle' if code == 'new_cells_vehicle' else 'all vehicles'})")
             key = f"{geohash(mid_lat, mid_lon, self.params.geohash_precision)}-{int(round(heading)) % 360:03d}"
             cell = MapCell(key, float(lat0), float(lon0), float(lat1), float(lon1), heading,
                            haversine_m(lat0, lon0, lat1, lon1), first_ns=int(t_ns), last_ns=int(t_ns))
@@ -402,15 +698,16 @@ class Aggregator:
         self._seen.add(pid)
         letter = msg.get("road_class")
         letter = letter if isinstance(letter, str) and len(letter) == 1 and letter in CLASS_LETTERS else "?"
-        raw = RawPass(vehicle, pid[1], int(t_ns), round(sd, 3), cell.key, float(iri),
+        raw = RawPass(vehicle, pid[1], int(t_ns), round(sd, 3), cell.key, iri,
                       _num_or_none(msg.get("iri_sigma")), letter, _num_or_none(msg.get("confidence")),
                       _num_or_none(msg.get("gq_n0")))
-        w, factor = self._fuse(cell, raw)
+        w, factor = self._add(cell, raw)
+        self._refuse(cell)
         self.counts["fused"] += 1
         return IngestResult("fused", cell.key, created, pass_row=(*raw, w, factor))
 
-    def _fuse(self, cell: MapCell, raw: RawPass) -> tuple[float, float]:
-        """Add one pass to its map segment's sums, calibrated; returns (weight, factor applied)."""
+    def _add(self, cell: MapCell, raw: RawPass) -> tuple[float, float]:
+        """Add one pass to its vehicle's sums over the map segment, calibrated; returns (weight, factor applied)."""
         p = self.params
         cal = self.calibration.get(raw.vehicle)
         s = cal.factor if cal is not None else 1.0
@@ -419,26 +716,57 @@ class Aggregator:
         if cal is not None and math.isfinite(cal.spread) and sigma is not None:  # its error against the survey
             sigma = math.hypot(sigma, cal.spread * x)
         w = self.weight(x, sigma)
-        cell.passes += 1
-        cell.sw += w
-        cell.swx += w * x
-        cell.swxx += w * x * x
+        sums = [0.0] * _NS
+        sums[0], sums[1], sums[2] = w, w * x, w * x * x
         gq = raw.gq_n0 * s * s if raw.gq_n0 is not None and raw.gq_n0 > 0 else None
         letter = raw.road_class
         if s != 1.0 and gq is not None:  # the class follows the calibrated amplitude
             letter = _classify(gq)
         k = CLASS_LETTERS.find(letter) if letter != "?" else -1
         if k >= 0:
-            cell.votes[k] += self.vote(raw.confidence)
+            sums[5 + k] = self.vote(raw.confidence)
         if gq is not None:
             c = min(max(raw.confidence if raw.confidence is not None else p.default_confidence,
                         p.min_confidence), p.max_confidence)
-            cell.sc += c
-            cell.sclg += c * math.log(gq)
-        cell.first_ns = min(cell.first_ns, raw.t_ns) if cell.passes > 1 else raw.t_ns
-        cell.last_ns = max(cell.last_ns, raw.t_ns)
+            sums[3], sums[4] = c, c * math.log(gq)
+        vc = cell.contribs.get(raw.vehicle)
+        if vc is None:
+            vc = cell.contribs[raw.vehicle] = VehicleContrib()
+        win = raw.t_ns // max(1, int(p.vehicle_window_s * 1e9))
+        vc.add(win, sums, raw.t_ns)
         cell.vehicles.add(raw.vehicle)
         return w, s
+
+    def _refuse(self, cell: MapCell) -> None:
+        """The map segment's values from its vehicles' sums: per-vehicle caps, outlier vehicles left out."""
+        p = self.params
+        eff = [(v, *cell.contribs[v].effective(p.vehicle_max_windows)) for v in sorted(cell.contribs)]
+        eff = [e for e in eff if e[1][0] > 0]
+        keep = eff
+        if len(eff) >= p.min_vehicles_trim:
+            means = [e[1][1] / e[1][0] for e in eff]
+            med = median(means)
+            mad = median(abs(m - med) for m in means)
+            scale = max(1.4826 * mad, p.outlier_floor_rel * abs(med), p.sigma_floor)
+            keep = [e for e, m in zip(eff, means) if abs(m - med) <= p.outlier_k * scale]
+        sw = swx = swxx = sc = sclg = 0.0
+        votes = [0.0] * len(CLASS_LETTERS)
+        for _, sums, vv in keep:
+            sw += sums[0]
+            swx += sums[1]
+            swxx += sums[2]
+            sc += sums[3]
+            sclg += sums[4]
+            votes = [a + b for a, b in zip(votes, vv)]
+        cell.sw, cell.swx, cell.swxx, cell.sc, cell.sclg, cell.votes = sw, swx, swxx, sc, sclg, votes
+        cs = cell.contribs.values()
+        cell.passes = sum(c.passes for c in cs)
+        if cell.passes:
+            cell.first_ns = min(c.first_ns for c in cs if c.passes)
+            cell.last_ns = max(c.last_ns for c in cs if c.passes)
+        trimmed = len(eff) - len(keep)
+        self.outliers += trimmed - cell.trimmed
+        cell.trimmed = trimmed
 
     def rebuild(self, passes: Iterable[RawPass]) -> list[tuple[float, float]]:
         """Recompute every map segment's sums from its raw passes with the current calibration.
@@ -450,10 +778,24 @@ class Aggregator:
             cell.passes, cell.sw, cell.swx, cell.swxx, cell.sc, cell.sclg = 0, 0.0, 0.0, 0.0, 0.0, 0.0
             cell.votes = [0.0] * len(CLASS_LETTERS)
             cell.vehicles = set()
-        return [self._fuse(self.cells[raw.key], raw) for raw in passes]
+            cell.contribs = {}
+        out = [self._add(self.cells[raw.key], raw) for raw in passes]
+        for cell in self.cells.values():
+            self._refuse(cell)
+        return out
 
-    def ingest_many(self, items: Iterable[tuple[str, int, Mapping[str, Any]]]) -> list[IngestResult]:
-        return [self.ingest(v, t, m) for v, t, m in items]
+    def ingest_many(self, items: Iterable[Any], now_ns: int | None = None) -> list[IngestResult]:
+        """``ingest`` each ``(vehicle, t_ns, message)``; an item of another shape is rejected (malformed)."""
+        out = []
+        for item in items:
+            try:
+                v, t, m = item
+            except (TypeError, ValueError):
+                out.append(self._reject("malformed", f"aggregator: item {_show(item)} is not (vehicle, t_ns, "
+                                                     "message)"))
+                continue
+            out.append(self.ingest(v, t, m, now_ns))
+        return out
 
     # ---- queries ------------------------------------------------------------------------
     def in_bbox(self, min_lon: float, min_lat: float, max_lon: float, max_lat: float) -> list[MapCell]:
@@ -470,4 +812,6 @@ class Aggregator:
         return [self.cells[k] for k in sorted(self.cells)]
 
     def stats(self) -> dict[str, Any]:
-        return {"cells": len(self.cells), **self.counts}
+        """Counts: cells, fused, duplicate, rejected, created, rejected_by (code -> count), outliers."""
+        return {"cells": len(self.cells), **self.counts, "rejected_by": dict(sorted(self.rejected_by.items())),
+                "outliers": self.outliers}

@@ -1,12 +1,16 @@
 """SQLite persistence of the fused map: a restart loses nothing and serves the same map.
 
-Tables (schema version 2; a version-1 file is migrated in place when opened):
+Tables (schema version 3; version-1 and -2 files are migrated in place when opened):
 
 * ``meta(name, value)``: ``schema_version``, ``fusion`` (the FusionParams as JSON; a store
-  opened with other fusion params refuses to load, since its sums were made with these);
-* ``cells``: one row per map segment: key, geometry, heading, length and the running
-  fusion sums of :class:`~roadstream.fleet.aggregator.MapCell` (the fused values derive
-  from them exactly, so the reloaded map is bit-identical);
+  opened with other fusion params refuses to load, since its sums were made with these),
+  ``generation`` (+1 at every write transaction) and ``calibration_gen`` (+1 at every
+  recalibration);
+* ``cells``: one row per map segment: key, geometry, heading, length and the fusion sums of
+  :class:`~roadstream.fleet.aggregator.MapCell` (the fused values derive from them exactly, so
+  the reloaded map is bit-identical), the number of outlier vehicles left out, ``gen``;
+* ``contrib``: one row per (map segment, vehicle): that vehicle's sums
+  (:class:`~roadstream.fleet.aggregator.VehicleContrib`), what the next pass is fused with;
 * ``passes``: one row per fused pass, primary key ``(vehicle, digest)`` (the digest of
   its message, so a pass ingested twice is fused once, also across restarts), with its
   time, start distance, key, and its IRI, iri_sigma, class, confidence and Gd(n0) as the
@@ -16,8 +20,22 @@ Tables (schema version 2; a version-1 file is migrated in place when opened):
   factor, sigma, passes, method, spread, when;
 * ``reference``: segments of known IRI (a survey) that anchor the calibration.
 
+One writer per store: a writing ``MapStore`` holds an exclusive lock on ``<db>.lock`` (flock;
+released by the OS if the process dies) and a second one, in this process or another, gets a
+:class:`ConfigError` naming the holder's pid (``lock_timeout_s`` waits for it, e.g. a restart
+while the old process finishes). ``MapStore(path, readonly=True)`` reads beside the writer
+(``refresh()`` catches up). Even so, every write is one ``BEGIN IMMEDIATE`` transaction that
+first catches up with whatever another connection committed (``generation``), then does its
+read-modify-write: two writers that bypass the lock lose no update.
+
 Every :meth:`MapStore.ingest` call is one transaction (WAL journal, ``synchronous=NORMAL``:
-a crashed process loses nothing committed; a power cut may lose the last transaction).
+a crashed process loses nothing committed; a power cut may lose the last transaction). The
+map in memory changes with the database only: a bad pass is rejected on its own (counted,
+the rest of the batch goes in), and if the transaction fails (disk full, I/O error) the map in
+memory is reloaded from the database, so what the store serves and what a restart serves are
+the same, and a redelivery of the failed batch is fused then, not taken for a duplicate. A
+pass whose ``ingest`` returned ``fused`` is committed (acknowledged): a restart keeps it, and
+a redelivery of it is a duplicate.
 
 >>> import tempfile, os
 >>> path = os.path.join(tempfile.mkdtemp(), "map.sqlite")
@@ -34,44 +52,68 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sqlite3
 import threading
-from collections.abc import Iterable, Mapping
+import time
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from roadstream.core.errors import ConfigError
 
-from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell, RawPass
+from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell, PassLimits, RawPass, \
+    VehicleContrib
 from .calibration import VehicleCalibration, fit_calibration
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: no writer lock (the transactions still lose nothing)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = ["SCHEMA_VERSION", "MapStore"]
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _CELL_COLS = ("key", "start_lat", "start_lon", "end_lat", "end_lon", "heading", "length_m", "passes", "sw", "swx",
-              "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles")
+              "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles", "trimmed")
 
 # the order of RawPass's fields, then weight and factor (IngestResult.pass_row)
 _PASS_COLS = ("vehicle", "digest", "t_ns", "start_distance", "key", "iri", "iri_sigma", "road_class", "confidence",
               "gq_n0", "weight", "factor")
+
+_CONTRIB_COLS = ("win", "n", "m", "passes", "cur", "hist", "first_ns", "last_ns")  # VehicleContrib.to_row()
 
 _DDL = """
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS cells (
     key TEXT PRIMARY KEY, start_lat REAL, start_lon REAL, end_lat REAL, end_lon REAL, heading REAL,
     length_m REAL, passes INTEGER, sw REAL, swx REAL, swxx REAL, votes TEXT, sc REAL, sclg REAL,
-    first_ns INTEGER, last_ns INTEGER, vehicles TEXT, mid_lat REAL, mid_lon REAL);
+    first_ns INTEGER, last_ns INTEGER, vehicles TEXT, mid_lat REAL, mid_lon REAL, trimmed INTEGER DEFAULT 0,
+    gen INTEGER DEFAULT 0);
 CREATE INDEX IF NOT EXISTS cells_mid ON cells (mid_lat, mid_lon);
 CREATE TABLE IF NOT EXISTS passes (
     vehicle TEXT, digest TEXT, t_ns INTEGER, start_distance REAL, key TEXT, iri REAL, weight REAL,
-    road_class TEXT, confidence REAL, iri_sigma REAL, gq_n0 REAL, factor REAL DEFAULT 1.0,
+    road_class TEXT, confidence REAL, iri_sigma REAL, gq_n0 REAL, factor REAL DEFAULT 1.0, gen INTEGER DEFAULT 0,
     PRIMARY KEY (vehicle, digest));
 CREATE INDEX IF NOT EXISTS passes_key ON passes (key);
+CREATE TABLE IF NOT EXISTS contrib (
+    key TEXT, vehicle TEXT, win INTEGER, n INTEGER, m INTEGER, passes INTEGER, cur TEXT, hist TEXT,
+    first_ns INTEGER, last_ns INTEGER, gen INTEGER DEFAULT 0, PRIMARY KEY (key, vehicle));
 CREATE TABLE IF NOT EXISTS calibration (
     vehicle TEXT PRIMARY KEY, factor REAL, sigma REAL, passes INTEGER, method TEXT, spread REAL, updated_ns INTEGER);
 CREATE TABLE IF NOT EXISTS reference (key TEXT PRIMARY KEY, iri REAL, source TEXT);
 """
+
+_DDL_GEN = """
+CREATE INDEX IF NOT EXISTS cells_gen ON cells (gen);
+CREATE INDEX IF NOT EXISTS passes_gen ON passes (gen);
+CREATE INDEX IF NOT EXISTS contrib_gen ON contrib (gen);
+"""
+
+
+def _lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
 
 
 class MapStore:
@@ -79,95 +121,306 @@ class MapStore:
 
     ``MapStore(path)`` creates or reopens the file and reloads every map segment and the
     ids of the passes already fused. Close it (or use ``with``); ``close()`` is safe twice.
+    ``limits`` (:class:`PassLimits`) bound what a pass may hold; ``clock`` (int ns) is the
+    arrival clock of the new-segment rate windows.
     """
 
-    def __init__(self, path: str | Path, params: FusionParams | None = None) -> None:
+    def __init__(self, path: str | Path, params: FusionParams | None = None, *, readonly: bool = False,
+                 limits: PassLimits | None = None, clock: Callable[[], int] = time.time_ns,
+                 lock_timeout_s: float = 0.0) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.readonly = bool(readonly)
+        self.clock = clock
         self._lock = threading.RLock()
-        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.executescript(_DDL)
-        self._closed = False
-        stored = dict(self._db.execute("SELECT name, value FROM meta").fetchall())
-        if stored:
-            if int(stored.get("schema_version", 0)) == 1:
-                self._migrate_from_1()
-            elif int(stored.get("schema_version", 0)) != SCHEMA_VERSION:
-                raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}, "
-                                  f"this roadstream reads {SCHEMA_VERSION}")
-            saved = FusionParams(**json.loads(stored["fusion"]))
-            if params is not None and params != saved:
-                raise ConfigError(f"map store {str(self.path)!r} was built with fusion params {saved.to_dict()}, "
-                                  f"not {params.to_dict()}; use another file or the same params")
-            params = saved
+        self._closed = True
+        self._lockfile: Any = None
+        if self.readonly:
+            if not self.path.exists():
+                raise ConfigError(f"map store {str(self.path)!r}: no such file (read-only)")
         else:
-            params = params or FusionParams()
-            with self._db:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._acquire(lock_timeout_s)
+        try:
+            self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None, timeout=10.0)
+            self._closed = False
+            params = self._open_schema(params)
+            self.aggregator = Aggregator(params, limits)
+            self._gen = self._cal_gen = -1
+            with self._lock:
                 self._db.execute("BEGIN")
-                self._db.executemany("INSERT INTO meta VALUES (?, ?)",
-                                     [("schema_version", str(SCHEMA_VERSION)),
-                                      ("fusion", json.dumps(params.to_dict(), sort_keys=True))])
-        self.aggregator = Aggregator(params)
-        self._load()
+                try:
+                    self._load()
+                finally:
+                    self._db.execute("COMMIT")
+        except BaseException:
+            self.close()
+            raise
 
-    def _load(self) -> None:
-        agg = self.aggregator
-        for row in self._db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells ORDER BY key"):
-            d = dict(zip(_CELL_COLS, row))
-            d["votes"] = [float(v) for v in json.loads(d["votes"])]
-            d["vehicles"] = set(json.loads(d["vehicles"]))
-            agg.add_cell(MapCell(**d))
-        n = 0
-        for vehicle, digest in self._db.execute("SELECT vehicle, digest FROM passes"):
-            agg.mark_seen(vehicle, digest)
-            n += 1
-        agg.counts["fused"] = n
-        agg.counts["created"] = len(agg.cells)
-        agg.calibration = self.calibration()
+    # ---- the writer lock and the schema ---------------------------------------------------
+    def _acquire(self, timeout_s: float) -> None:
+        if fcntl is None:
+            return
+        lp = _lock_path(self.path)
+        f = open(lp, "a+")  # noqa: SIM115 - held open while the store is
+        t_end = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                if time.monotonic() >= t_end:
+                    f.seek(0)
+                    holder = f.read().strip()[:40] or "?"
+                    f.close()
+                    raise ConfigError(
+                        f"map store {str(self.path)!r} is open for writing by another aggregator or fleet-calibrate "
+                        f"(pid {holder}, lock {str(lp)!r}); one writer per store: stop it first, or open the store "
+                        "read-only") from None
+                time.sleep(0.05)
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._lockfile = f
+
+    def _columns(self, table: str) -> set[str]:
+        return {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}
+
+    def _open_schema(self, params: FusionParams | None) -> FusionParams:
+        db = self._db
+        if self.readonly:
+            db.execute("PRAGMA query_only=ON")
+            stored = dict(db.execute("SELECT name, value FROM meta").fetchall()) if "name" in self._columns(
+                "meta") else {}
+            if int(stored.get("schema_version", 0)) != SCHEMA_VERSION:
+                raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}; "
+                                  f"read-only needs {SCHEMA_VERSION} (open it for writing once to migrate)")
+            return self._params(stored, params)
+        db.execute("PRAGMA journal_mode=WAL")
+        db.execute("PRAGMA synchronous=NORMAL")
+        db.executescript(_DDL)
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            stored = dict(db.execute("SELECT name, value FROM meta").fetchall())
+            if stored:
+                version = int(stored.get("schema_version", 0))
+                if version not in (1, 2, SCHEMA_VERSION):
+                    raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}, "
+                                      f"this roadstream reads {SCHEMA_VERSION}")
+                params = self._params(stored, params)
+                if version == 1:
+                    self._migrate_from_1()
+                if version < 3:
+                    self._migrate_to_3(params)
+            else:
+                params = params or FusionParams()
+                db.executemany("INSERT INTO meta VALUES (?, ?)",
+                               [("schema_version", str(SCHEMA_VERSION)),
+                                ("fusion", json.dumps(params.to_dict(), sort_keys=True)),
+                                ("generation", "0"), ("calibration_gen", "0")])
+            db.execute("COMMIT")
+        except BaseException:
+            try:
+                db.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
+            raise
+        db.executescript(_DDL_GEN)
+        return params
+
+    def _params(self, stored: Mapping[str, str], params: FusionParams | None) -> FusionParams:
+        saved = FusionParams(**{k: v for k, v in json.loads(stored["fusion"]).items()
+                                if k in FusionParams.__dataclass_fields__})
+        if params is not None and params != saved:
+            raise ConfigError(f"map store {str(self.path)!r} was built with fusion params {saved.to_dict()}, "
+                              f"not {params.to_dict()}; use another file or the same params")
+        return saved
 
     def _migrate_from_1(self) -> None:
         """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0, factor."""
-        self._db.execute("BEGIN")
-        try:
-            for col, typ in (("iri_sigma", "REAL"), ("gq_n0", "REAL"), ("factor", "REAL DEFAULT 1.0")):
+        have = self._columns("passes")
+        for col, typ in (("iri_sigma", "REAL"), ("gq_n0", "REAL"), ("factor", "REAL DEFAULT 1.0")):
+            if col not in have:
                 self._db.execute(f"ALTER TABLE passes ADD COLUMN {col} {typ}")
-            rows = self._db.execute("SELECT vehicle, digest, weight FROM passes").fetchall()
-            self._db.executemany("UPDATE passes SET iri_sigma = ?, factor = 1.0 WHERE vehicle = ? AND digest = ?",
-                                 [(1.0 / w ** 0.5 if w and w > 0 else None, v, d) for v, d, w in rows])
-            self._db.execute("UPDATE meta SET value = ? WHERE name = 'schema_version'", (str(SCHEMA_VERSION),))
-            self._db.execute("COMMIT")
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
+        rows = self._db.execute("SELECT vehicle, digest, weight FROM passes").fetchall()
+        self._db.executemany("UPDATE passes SET iri_sigma = ?, factor = 1.0 WHERE vehicle = ? AND digest = ?",
+                             [(1.0 / w ** 0.5 if w and w > 0 else None, v, d) for v, d, w in rows])
 
-    @staticmethod
-    def _cell_row(c: MapCell) -> tuple[Any, ...]:
-        return (c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw, c.swx,
-                c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns, json.dumps(sorted(c.vehicles)),
-                c.mid_lat, c.mid_lon)
+    def _migrate_to_3(self, params: FusionParams) -> None:
+        """Schema 2 -> 3: the generation columns, the outlier count, and every vehicle's sums per map segment
+        (from the raw passes; the segments' stored values stay until their next pass)."""
+        db = self._db
+        for table, cols in (("cells", (("trimmed", "INTEGER DEFAULT 0"), ("gen", "INTEGER DEFAULT 0"))),
+                            ("passes", (("gen", "INTEGER DEFAULT 0"),))):
+            have = self._columns(table)
+            for col, typ in cols:
+                if col not in have:
+                    db.execute(f"ALTER TABLE {table} ADD COLUMN {col} {typ}")
+        agg = Aggregator(params)
+        agg.calibration = self._calibration()
+        for row in db.execute(f"SELECT {', '.join(_CELL_COLS[:7])} FROM cells"):
+            agg.add_cell(MapCell(*row))
+        raw = [RawPass(*r) for r in db.execute(f"SELECT {', '.join(RawPass._fields)} FROM passes "
+                                               "ORDER BY t_ns, vehicle, digest")]
+        for p in raw:
+            if p.key in agg.cells:
+                agg._add(agg.cells[p.key], p)
+        db.execute("DELETE FROM contrib")
+        db.executemany(f"INSERT INTO contrib (key, vehicle, {', '.join(_CONTRIB_COLS)}, gen) "
+                       f"VALUES ({', '.join('?' * (len(_CONTRIB_COLS) + 3))})",
+                       [(k, v, *vc.to_row(), 0) for k, c in agg.cells.items() for v, vc in c.contribs.items()])
+        db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                       [("schema_version", str(SCHEMA_VERSION)),
+                        ("fusion", json.dumps(params.to_dict(), sort_keys=True)),
+                        ("generation", "0"), ("calibration_gen", "0")])
 
-    def ingest(self, items: Iterable[tuple[str, int, Mapping[str, Any]]]) -> list[IngestResult]:
-        """Fuse ``(vehicle, log_time_ns, segment message)`` items and commit them in one transaction."""
+    # ---- loading and catching up ------------------------------------------------------------
+    def _meta_gens(self) -> tuple[int, int]:
+        m = dict(self._db.execute("SELECT name, value FROM meta WHERE name IN ('generation', 'calibration_gen')"))
+        return int(m.get("generation", 0)), int(m.get("calibration_gen", 0))
+
+    def _load(self) -> None:
+        """The whole map from the database (inside a transaction)."""
+        agg = self.aggregator
+        agg.clear_map()
+        self._gen, self._cal_gen = self._meta_gens()
+        self._load_rows(None)
+        agg.counts["fused"] = len(agg._seen)
+        agg.counts["created"] = len(agg.cells)
+        agg.calibration = self._calibration()
+
+    def _load_rows(self, since: int | None) -> None:
+        """Cells, vehicle sums and pass ids written after generation ``since`` (None: all)."""
+        agg = self.aggregator
+        where, args = ("", ()) if since is None else (" WHERE gen > ?", (since,))
+        for row in self._db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells{where} ORDER BY key", args):
+            d = dict(zip(_CELL_COLS, row))
+            d["votes"] = [float(v) for v in json.loads(d["votes"])]
+            d["vehicles"] = set(json.loads(d["vehicles"]))
+            d["trimmed"] = int(d["trimmed"] or 0)
+            old = agg.cells.get(d["key"])
+            cell = MapCell(**d)
+            if old is not None:
+                cell.contribs = old.contribs
+            agg.add_cell(cell)
+        for key, vehicle, *rest in self._db.execute(
+                f"SELECT key, vehicle, {', '.join(_CONTRIB_COLS)} FROM contrib{where}", args):
+            cell = agg.cells.get(key)
+            if cell is not None:
+                cell.contribs[vehicle] = VehicleContrib.from_row(rest)
+        n0 = len(agg._seen)
+        for vehicle, digest in self._db.execute(f"SELECT vehicle, digest FROM passes{where}", args):
+            agg.mark_seen(vehicle, digest)
+        if since is not None:
+            agg.counts["fused"] += len(agg._seen) - n0
+
+    def _sync(self) -> None:
+        """Catch up with what other connections committed (inside a transaction)."""
+        gen, cal = self._meta_gens()
+        if gen == self._gen:
+            return
+        if cal != self._cal_gen:
+            self._load()
+            return
+        n0 = len(self.aggregator.cells)
+        self._load_rows(self._gen)
+        self.aggregator.counts["created"] += len(self.aggregator.cells) - n0
+        self._gen = gen
+
+    def refresh(self) -> None:
+        """Catch up with what the writer committed (a read-only store's way to see new passes)."""
         with self._lock:
-            results = self.aggregator.ingest_many(items)
-            touched = {r.key for r in results if r.status == "fused" and r.key is not None}
-            if not touched:
-                return results
-            rows = [self._cell_row(self.aggregator.cells[k]) for k in sorted(touched)]
-            passes = [r.pass_row for r in results if r.pass_row is not None]
             self._db.execute("BEGIN")
             try:
-                self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon) "
-                                     f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 2))})", rows)
-                self._db.executemany(f"INSERT OR IGNORE INTO passes ({', '.join(_PASS_COLS)}) "
-                                     f"VALUES ({', '.join('?' * len(_PASS_COLS))})", passes)
+                self._sync()
+            finally:
                 self._db.execute("COMMIT")
+
+    def _write(self, fn: Callable[[int], Any]) -> Any:
+        """Run ``fn(gen)`` (``gen``: the generation its rows get) in one BEGIN IMMEDIATE transaction, after
+        catching up; on any failure the map in memory is reloaded from the database and the error raised."""
+        if self.readonly:
+            raise ConfigError(f"map store {str(self.path)!r} is open read-only")
+        with self._lock:
+            db = self._db
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                self._sync()
+                gen = self._gen + 1
+                result, wrote, recal = fn(gen)
+                if wrote:
+                    db.execute("UPDATE meta SET value = ? WHERE name = 'generation'", (str(gen),))
+                    if recal:
+                        db.execute("INSERT OR REPLACE INTO meta VALUES ('calibration_gen', ?)",
+                                   (str(self._cal_gen + 1),))
+                db.execute("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                try:
+                    db.execute("ROLLBACK")
+                except sqlite3.Error:
+                    pass
+                self._reload_after_failure()
                 raise
-            return results
+            if wrote:
+                self._gen = gen
+                if recal:
+                    self._cal_gen += 1
+            return result
+
+    def _reload_after_failure(self) -> None:
+        try:
+            self._db.execute("BEGIN")
+            try:
+                self._load()
+            finally:
+                self._db.execute("COMMIT")
+        except sqlite3.Error:  # the database is unreadable now: serve nothing rather than what it lacks
+            self.aggregator.clear_map()
+            self._gen = self._cal_gen = -1
+
+    @staticmethod
+    def _cell_row(c: MapCell, gen: int) -> tuple[Any, ...]:
+        return (c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw, c.swx,
+                c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns, json.dumps(sorted(c.vehicles)),
+                c.trimmed, c.mid_lat, c.mid_lon, gen)
+
+    def _put_cells(self, cells: Iterable[MapCell], gen: int) -> None:
+        self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon, gen) "
+                             f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 3))})",
+                             [self._cell_row(c, gen) for c in cells])
+
+    def _put_contribs(self, pairs: Iterable[tuple[str, str]], gen: int) -> None:
+        cells = self.aggregator.cells
+        self._db.executemany(f"INSERT OR REPLACE INTO contrib (key, vehicle, {', '.join(_CONTRIB_COLS)}, gen) "
+                             f"VALUES ({', '.join('?' * (len(_CONTRIB_COLS) + 3))})",
+                             [(k, v, *cells[k].contribs[v].to_row(), gen) for k, v in pairs])
+
+    # ---- ingest ---------------------------------------------------------------------------
+    def ingest(self, items: Iterable[tuple[str, int, Mapping[str, Any]]], now_ns: int | None = None
+               ) -> list[IngestResult]:
+        """Fuse ``(vehicle, log_time_ns, segment message)`` items and commit them in one transaction.
+
+        A bad item is rejected on its own (its result says why) and the others go in. If the transaction
+        fails, the error is raised and the map in memory is the database's (none of the batch is in).
+        ``now_ns``: the arrival time (default ``clock()``) for the new-segment rate windows.
+        """
+        items = list(items)
+        now = self.clock() if now_ns is None else now_ns
+
+        def fn(gen: int) -> tuple[list[IngestResult], bool, bool]:
+            agg = self.aggregator
+            results = agg.ingest_many(items, now_ns=now)
+            fused = [r for r in results if r.status == "fused" and r.key is not None and r.pass_row is not None]
+            if not fused:
+                return results, False, False
+            self._put_cells([agg.cells[k] for k in sorted({r.key for r in fused})], gen)  # type: ignore[misc]
+            self._put_contribs(sorted({(r.key, r.pass_row[0]) for r in fused}), gen)  # type: ignore[index,misc]
+            self._db.executemany(f"INSERT OR IGNORE INTO passes ({', '.join(_PASS_COLS)}, gen) "
+                                 f"VALUES ({', '.join('?' * (len(_PASS_COLS) + 1))})",
+                                 [(*r.pass_row, gen) for r in fused])  # type: ignore[misc]
+            return results, True, False
+
+        return self._write(fn)
 
     def cells(self) -> list[MapCell]:
         with self._lock:
@@ -209,27 +462,33 @@ class MapStore:
 
     def set_reference(self, items: Iterable[tuple[str, float, str]], replace: bool = True) -> int:
         """Store ``(key, iri, source)`` reference segments (all replaced unless ``replace=False``)."""
-        rows = []
-        for key, iri, source in items:
-            if key not in self.aggregator.cells:
-                raise ConfigError(f"map store: reference segment {key!r} is not a segment of this map")
-            if not (isinstance(iri, (int, float)) and iri > 0 and iri < float("inf")):
-                raise ConfigError(f"map store: reference segment {key!r}: iri must be a positive number, got {iri!r}")
-            rows.append((key, float(iri), str(source)))
-        with self._lock:
-            self._db.execute("BEGIN")
+        items = list(items)
+
+        def fn(gen: int) -> tuple[int, bool, bool]:
+            rows = []
+            for key, iri, source in items:
+                if key not in self.aggregator.cells:
+                    raise ConfigError(f"map store: reference segment {key!r} is not a segment of this map")
+                if not (isinstance(iri, (int, float)) and iri > 0 and iri < float("inf")):
+                    raise ConfigError(f"map store: reference segment {key!r}: iri must be a positive number, "
+                                      f"got {iri!r}")
+                rows.append((key, float(iri), str(source)))
             if replace:
                 self._db.execute("DELETE FROM reference")
             self._db.executemany("INSERT OR REPLACE INTO reference VALUES (?, ?, ?)", rows)
-            self._db.execute("COMMIT")
-        return len(rows)
+            return len(rows), False, False
+
+        return self._write(fn)
+
+    def _calibration(self) -> dict[str, VehicleCalibration]:
+        rows = self._db.execute("SELECT vehicle, factor, sigma, passes, method, spread FROM calibration "
+                                "ORDER BY vehicle").fetchall()
+        return {r[0]: VehicleCalibration(r[0], r[1], _nan(r[2]), r[3], r[4], _nan(r[5])) for r in rows}
 
     def calibration(self) -> dict[str, VehicleCalibration]:
         """The stored per-vehicle factors (vehicles without one are absent: factor 1)."""
         with self._lock:
-            rows = self._db.execute("SELECT vehicle, factor, sigma, passes, method, spread FROM calibration "
-                                    "ORDER BY vehicle").fetchall()
-        return {r[0]: VehicleCalibration(r[0], r[1], _nan(r[2]), r[3], r[4], _nan(r[5])) for r in rows}
+            return self._calibration()
 
     def calibrate(self, *, min_passes: int = 3, relative: bool = False) -> dict[str, VehicleCalibration]:
         """Fit every vehicle's factor from the passes and the reference, store it and re-fuse the map."""
@@ -237,41 +496,37 @@ class MapStore:
             raw = self.raw_passes()
             cal = fit_calibration(((p.vehicle, p.key, p.iri) for p in raw), self.reference(),
                                   min_passes=min_passes, relative=relative)
-            self.set_calibration(cal.values(), _raw=raw)
+            self.set_calibration(cal.values())
             return cal
 
     def set_calibration(self, cals: Iterable[VehicleCalibration], *, updated_ns: int = 0,
                         _raw: list[RawPass] | None = None) -> None:
         """Replace the per-vehicle factors and re-fuse every pass with them, in one transaction.
 
-        A vehicle absent from ``cals`` (or with method ``none``) gets factor 1.
+        A vehicle absent from ``cals`` (or with method ``none``) gets factor 1. (``_raw`` is ignored:
+        the passes are read inside the transaction.)
         """
         cals = [c for c in cals if c.method != "none"]
-        with self._lock:
-            raw = _raw if _raw is not None else self.raw_passes()
+
+        def fn(gen: int) -> tuple[None, bool, bool]:
             agg = self.aggregator
-            old_cal, old_cells = dict(agg.calibration), {k: _copy_cell(c) for k, c in agg.cells.items()}
+            raw = [RawPass(*r) for r in self._db.execute(f"SELECT {', '.join(RawPass._fields)} FROM passes "
+                                                         "ORDER BY t_ns, vehicle, digest")]
             agg.calibration = {c.vehicle: c for c in cals}
-            try:
-                applied = agg.rebuild(raw)
-                self._db.execute("BEGIN")
-                try:
-                    self._db.execute("DELETE FROM calibration")
-                    self._db.executemany("INSERT INTO calibration VALUES (?, ?, ?, ?, ?, ?, ?)",
-                                         [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
-                                           int(updated_ns)) for c in cals])
-                    self._db.executemany("UPDATE passes SET weight = ?, factor = ? WHERE vehicle = ? AND digest = ?",
-                                         [(w, f, p.vehicle, p.digest) for p, (w, f) in zip(raw, applied)])
-                    self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon) "
-                                         f"VALUES ({', '.join('?' * (len(_CELL_COLS) + 2))})",
-                                         [self._cell_row(c) for c in agg.sorted_cells()])
-                    self._db.execute("COMMIT")
-                except BaseException:
-                    self._db.execute("ROLLBACK")
-                    raise
-            except BaseException:
-                agg.calibration, agg.cells = old_cal, old_cells
-                raise
+            applied = agg.rebuild(raw)
+            db = self._db
+            db.execute("DELETE FROM calibration")
+            db.executemany("INSERT INTO calibration VALUES (?, ?, ?, ?, ?, ?, ?)",
+                           [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
+                             int(updated_ns)) for c in cals])
+            db.executemany("UPDATE passes SET weight = ?, factor = ?, gen = ? WHERE vehicle = ? AND digest = ?",
+                           [(w, f, gen, p.vehicle, p.digest) for p, (w, f) in zip(raw, applied)])
+            self._put_cells(agg.sorted_cells(), gen)
+            db.execute("DELETE FROM contrib")
+            self._put_contribs([(k, v) for k, c in agg.cells.items() for v in c.contribs], gen)
+            return None, True, True
+
+        self._write(fn)
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
@@ -281,10 +536,16 @@ class MapStore:
 
     def close(self) -> None:
         with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            self._db.close()
+            if not self._closed:
+                self._closed = True
+                self._db.close()
+            if self._lockfile is not None:
+                try:
+                    if fcntl is not None:
+                        fcntl.flock(self._lockfile.fileno(), fcntl.LOCK_UN)
+                finally:
+                    self._lockfile.close()
+                    self._lockfile = None
 
     def __enter__(self) -> MapStore:
         return self
@@ -299,9 +560,3 @@ def _nan(v: Any) -> float:
 
 def _null(v: float) -> float | None:
     return None if math.isnan(v) else v
-
-
-def _copy_cell(c: MapCell) -> MapCell:
-    import copy
-
-    return copy.deepcopy(c)

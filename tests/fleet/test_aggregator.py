@@ -50,7 +50,8 @@ def test_duplicates_invalid_and_unpositioned_segments_are_not_fused():
     assert agg.ingest("a", 6, dict(s, iri=None)).reason == "no iri"
     bad = dict(s, start={"latitude": None, "longitude": None})
     assert agg.ingest("a", 7, bad).reason == "no position"
-    assert agg.stats() == {"cells": 1, "fused": 1, "duplicate": 1, "rejected": 3, "created": 1}
+    assert agg.stats() == {"cells": 1, "fused": 1, "duplicate": 1, "rejected": 3, "created": 1, "outliers": 0,
+                           "rejected_by": {"flagged": 1, "no_iri": 1, "no_position": 1}}
 
 
 def test_matching_by_radius_and_heading_gives_stable_keys():

@@ -100,3 +100,31 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.t
+
+
+# ---- an aggregator process killed while it ingests ---------------------------------------------
+def batch_of(b: int, n: int = 20) -> list[tuple[str, int, dict]]:
+    """Batch b of a deterministic stream of passes (every message distinct) over ten map segments."""
+    return [(f"car{(b + i) % 7}", b * 1000 + i,
+             segment(48.0 + (i % 10) * 0.0009, 11.0, iri=2.0 + 0.001 * b + 0.1 * (i % 3),
+                     start_distance=100.0 * (b * n + i)))
+            for i in range(n)]
+
+
+def ingest_forever(db: str) -> None:
+    """What the killed process runs: batch after batch, printing 'ack <b>' once batch b is committed."""
+    from roadstream.fleet.store import MapStore
+
+    st = MapStore(db)
+    b = 0
+    while True:
+        st.ingest(batch_of(b))
+        print(f"ack {b}", flush=True)
+        b += 1
+
+
+if __name__ == "__main__":  # python fleet_helpers.py ingest DB
+    import sys
+
+    if sys.argv[1:2] == ["ingest"]:
+        ingest_forever(sys.argv[2])
