@@ -444,8 +444,18 @@ class RawPass(NamedTuple):
     gq_n0: float | None
 
 
+def _is_num(v: Any) -> bool:
+    """int or float (numpy's too), not bool; the plain types first (isinstance on an ABC is slow)."""
+    t = type(v)
+    return t is float or t is int or (t is not bool and isinstance(v, numbers.Real))
+
+
+def _is_map(v: Any) -> bool:
+    return type(v) is dict or isinstance(v, Mapping)
+
+
 def _finite(v: Any) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+    return _is_num(v) and math.isfinite(v)
 
 
 class _Reject(Exception):
@@ -470,7 +480,7 @@ def _number(msg: Mapping[str, Any], name: str, lo: float, hi: float, code: str, 
         if required:
             raise _Reject(code, f"aggregator: field {name!r} is missing")
         return None
-    if not isinstance(v, numbers.Real) or isinstance(v, bool):
+    if not _is_num(v):
         raise _Reject("malformed", f"aggregator: field {name!r} = {_show(v)} is not a number")
     f = float(v)
     if not lo <= f <= hi:  # NaN fails too
@@ -482,14 +492,14 @@ def _position(msg: Mapping[str, Any], end: str) -> tuple[float, float]:
     p = msg.get(end)
     if p is None:
         raise _Reject("no_position", "no position")
-    if not isinstance(p, Mapping):
+    if not _is_map(p):
         raise _Reject("malformed", f"aggregator: field {end!r} = {_show(p)} is not an object")
     out = []
     for name, lim in (("latitude", 90.0), ("longitude", 180.0)):
         v = p.get(name)
         if v is None or (isinstance(v, float) and math.isnan(v)):
             raise _Reject("no_position", "no position")
-        if not isinstance(v, numbers.Real) or isinstance(v, bool):
+        if not _is_num(v):
             raise _Reject("malformed", f"aggregator: field '{end}.{name}' = {_show(v)} is not a number")
         if not -lim <= v <= lim:
             raise _Reject("position_range", f"aggregator: field '{end}.{name}' = {_show(v)} is outside "
@@ -602,7 +612,7 @@ class Aggregator:
     def check(self, vehicle: Any, t_ns: Any, msg: Any) -> tuple[float, float, float, float, float, float]:
         """Validate one pass; (lat0, lon0, lat1, lon1, iri, start_distance) or _Reject(code, reason)."""
         lim = self.limits
-        if not isinstance(msg, Mapping):
+        if not _is_map(msg):
             raise _Reject("malformed", f"aggregator: segment message is a {type(msg).__name__}, expected an object")
         if not isinstance(vehicle, str) or not 0 < len(vehicle) <= lim.max_vehicle_id:
             raise _Reject("vehicle", f"aggregator: vehicle id {_show(vehicle)} is not a string of 1-"
@@ -632,7 +642,7 @@ class Aggregator:
         sd = _number(msg, "start_distance", -lim.max_distance_m, lim.max_distance_m, "distance", " m")
         _number(msg, "end_distance", -lim.max_distance_m, lim.max_distance_m, "distance", " m")
         n = msg.get("samples")
-        if n is not None and (not isinstance(n, numbers.Integral) or isinstance(n, bool)
+        if n is not None and ((type(n) is not int and (isinstance(n, bool) or not isinstance(n, numbers.Integral)))
                               or not 0 <= n <= lim.max_samples):
             raise _Reject("samples", f"aggregator: field 'samples' = {_show(n)} is not an integer in "
                                      f"[0, {lim.max_samples}]")

@@ -23,8 +23,9 @@ For a pass of vehicle ``v`` over map segment ``c`` with raw IRI ``x_vc``::
    segments (known IRI ``I_c``, e.g. a profilometer survey, :meth:`MapStore.set_reference`)
    gets ``b_v = median(log I_c - log x_vc)``;
 2. **transfer**: then, round by round, the calibrated vehicles' passes give each other
-   segment its log IRI ``l_c = mean(log x + b)``; every vehicle still without a factor and
-   with ``min_passes`` or more passes on such segments gets ``b_v = median(l_c - log x_vc)``
+   segment its log IRI ``l_c`` = the median over vehicles of each one's ``mean(log x + b)``; every
+   vehicle still without a factor and with ``min_passes`` or more passes on such segments gets
+   ``b_v = median(l_c - log x_vc)``
    (a car that never drove the reference is calibrated through the cars that did);
 3. **relative** (opt-in, ``relative=True``): the vehicles still without a factor, per
    group connected by shared segments, are put on one common scale by alternating medians
@@ -37,6 +38,13 @@ For a pass of vehicle ``v`` over map segment ``c`` with raw IRI ``x_vc``::
 plus, for a transfer, the mean sigma of the vehicles it came through, in quadrature.
 ``spread`` is the robust spread of the vehicle's per-pass log ratios (1.4826 * MAD): its
 repeatability once calibrated.
+
+Robustness: a segment's level in the transfer and relative steps is the median over *vehicles*
+of each vehicle's mean (one vehicle's many passes weigh as one vehicle, one vehicle far off
+does not move it), and a fitted factor
+outside [1/``max_factor``, ``max_factor``] (default 5: no real car is that far off) is refused:
+the vehicle keeps factor 1 (method ``none``). :func:`snap_reference` reports a feature whose
+coordinates are not numbers in range as a problem, like any other bad feature.
 
 >>> passes = [("car1", "k1", 2.0), ("car1", "k2", 4.0), ("car1", "k3", 8.0),
 ...           ("car2", "k2", 3.6), ("car2", "k4", 9.0), ("car2", "k5", 1.8), ("car2", "k3", 7.2)]
@@ -90,7 +98,7 @@ def _robust(values: list[float]) -> tuple[float, float, float]:
 
 
 def fit_calibration(passes: Iterable[tuple[str, str, float]], reference: Mapping[str, float] | None = None, *,
-                    min_passes: int = 3, relative: bool = False, iterations: int = 50
+                    min_passes: int = 3, relative: bool = False, iterations: int = 50, max_factor: float = 5.0
                     ) -> dict[str, VehicleCalibration]:
     """Fit one IRI factor per vehicle from ``(vehicle, segment key, raw IRI)`` passes (see the module doc).
 
@@ -99,12 +107,15 @@ def fit_calibration(passes: Iterable[tuple[str, str, float]], reference: Mapping
     """
     if min_passes < 1:
         raise ValueError(f"fit_calibration: min_passes must be >= 1, got {min_passes}")
+    if not max_factor > 1:
+        raise ValueError(f"fit_calibration: max_factor must be > 1, got {max_factor}")
+    lim = math.log(max_factor)
     ref = {k: math.log(v) for k, v in (reference or {}).items()
            if isinstance(v, (int, float)) and math.isfinite(v) and v > 0}
     by_vehicle: dict[str, dict[str, list[float]]] = {}
     for vehicle, key, iri in passes:
         by_vehicle.setdefault(vehicle, {})
-        if isinstance(iri, (int, float)) and math.isfinite(iri) and iri > 0:
+        if isinstance(iri, (int, float)) and not isinstance(iri, bool) and math.isfinite(iri) and iri > 0:
             by_vehicle[vehicle].setdefault(key, []).append(math.log(iri))
     out: dict[str, VehicleCalibration] = {}
     b: dict[str, float] = {}
@@ -115,6 +126,8 @@ def fit_calibration(passes: Iterable[tuple[str, str, float]], reference: Mapping
         if len(ratios) < min_passes:
             return False
         m, se, spread = _robust(ratios)
+        if abs(m) > lim:  # an absurd factor (a broken sensor, forged passes): refused
+            return False
         se = math.hypot(se, extra_sigma)
         b[vehicle], sig[vehicle] = m, se
         out[vehicle] = VehicleCalibration(vehicle, math.exp(m), se, len(ratios), method, spread)
@@ -133,7 +146,7 @@ def fit_calibration(passes: Iterable[tuple[str, str, float]], reference: Mapping
     # 3. relative, per connected group of the vehicles left
     if relative:
         for group in _groups({v: by_vehicle[v] for v in by_vehicle if v not in b}):
-            _fit_relative(group, by_vehicle, min_passes, iterations, out)
+            _fit_relative(group, by_vehicle, min_passes, iterations, out, lim)
     # 4. the rest
     for v in by_vehicle:
         out.setdefault(v, VehicleCalibration(v))
@@ -142,12 +155,14 @@ def fit_calibration(passes: Iterable[tuple[str, str, float]], reference: Mapping
 
 def _levels(by_vehicle: Mapping[str, Mapping[str, list[float]]], b: Mapping[str, float],
             fixed: Mapping[str, float] | None = None, only: Iterable[str] | None = None) -> dict[str, float]:
-    """Per segment, the mean calibrated log IRI over the vehicles in ``b`` (``fixed`` segments keep theirs)."""
+    """Per segment, the median over the vehicles in ``b`` of each one's mean calibrated log IRI (one vehicle's
+    many passes weigh as one vehicle, and one vehicle far off does not move it; ``fixed`` segments keep
+    theirs)."""
     acc: dict[str, list[float]] = {}
     for v in (only if only is not None else b):
         for k, lxs in by_vehicle[v].items():
-            acc.setdefault(k, []).extend(lx + b[v] for lx in lxs)
-    levels = {k: sum(vals) / len(vals) for k, vals in acc.items()}
+            acc.setdefault(k, []).append(sum(lxs) / len(lxs) + b[v])
+    levels = {k: median(vals) for k, vals in acc.items()}
     levels.update(fixed or {})
     return levels
 
@@ -176,7 +191,7 @@ def _groups(by_vehicle: Mapping[str, Mapping[str, list[float]]]) -> list[list[st
 
 
 def _fit_relative(group: list[str], by_vehicle: Mapping[str, Mapping[str, list[float]]], min_passes: int,
-                  iterations: int, out: dict[str, VehicleCalibration]) -> None:
+                  iterations: int, out: dict[str, VehicleCalibration], lim: float = math.inf) -> None:
     b = {v: 0.0 for v in group}
     for _ in range(iterations):
         levels = _levels(by_vehicle, b, only=group)
@@ -198,6 +213,8 @@ def _fit_relative(group: list[str], by_vehicle: Mapping[str, Mapping[str, list[f
         if len(ratios) < min_passes:
             continue
         _, se, spread = _robust(ratios)
+        if abs(b[v]) > lim:
+            continue
         out[v] = VehicleCalibration(v, math.exp(b[v]), se, len(ratios), "relative", spread)
 
 
@@ -214,17 +231,28 @@ def snap_reference(aggregator: Any, features: Iterable[Mapping[str, Any]], sourc
     matched: list[tuple[str, float, str]] = []
     problems: list[str] = []
     for i, f in enumerate(features):
+        name = f"reference feature {i}"
+        if not isinstance(f, Mapping) or not isinstance(f.get("geometry") or {}, Mapping) or not isinstance(
+                f.get("properties") or {}, Mapping):
+            problems.append(f"{name}: not a GeoJSON Feature object")
+            continue
         geom = f.get("geometry") or {}
         coords = geom.get("coordinates") or []
         iri = (f.get("properties") or {}).get("iri")
-        name = f"reference feature {i}"
-        if geom.get("type") != "LineString" or len(coords) < 2:
+        if geom.get("type") != "LineString" or not isinstance(coords, list) or len(coords) < 2:
             problems.append(f"{name}: geometry must be a LineString of 2 or more points, got {geom.get('type')!r}")
             continue
-        if not (isinstance(iri, (int, float)) and math.isfinite(iri) and iri > 0):
-            problems.append(f"{name}: property iri must be a positive number (m/km), got {iri!r}")
+        if not (isinstance(iri, (int, float)) and not isinstance(iri, bool) and math.isfinite(iri) and 0 < iri <= 50):
+            problems.append(f"{name}: property iri must be a positive number up to 50 (m/km), got {str(iri)[:40]}")
             continue
-        (lon0, lat0), (lon1, lat1) = coords[0][:2], coords[-1][:2]
+        ends = (coords[0], coords[-1])
+        if not all(isinstance(c, (list, tuple)) and len(c) >= 2 and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in c[:2])
+                and abs(c[0]) <= 180 and abs(c[1]) <= 90 for c in ends):
+            problems.append(f"{name}: coordinates must be [longitude, latitude] numbers in range, got "
+                            f"{str(ends[0])[:40]} ... {str(ends[1])[:40]}")
+            continue
+        (lon0, lat0), (lon1, lat1) = ends[0][:2], ends[1][:2]
         cell = aggregator.match(0.5 * (lat0 + lat1), 0.5 * (lon0 + lon1), heading_deg(lat0, lon0, lat1, lon1))
         if cell is None:
             problems.append(f"{name}: no map segment within {aggregator.params.match_radius_m:g} m and "

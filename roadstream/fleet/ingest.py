@@ -886,7 +886,7 @@ _DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicat
 class _Stream:
     """A vehicle's input stream as fleet-ingest follows it."""
 
-    __slots__ = ("next", "stream", "seen", "ending", "cand", "cand_stream", "cand_next")
+    __slots__ = ("next", "stream", "seen", "ending", "cand", "cand_stream", "cand_next", "tick", "rows")
 
     def __init__(self, seq: int, stream: str, now: float) -> None:
         self.next = seq  # the seq expected next
@@ -896,6 +896,8 @@ class _Stream:
         self.cand: list[tuple[str, bytes]] | None = None  # consecutive frames that do not fit: a new stream?
         self.cand_stream = ""
         self.cand_next = 0
+        self.tick = -1  # the tick the rows below were counted in
+        self.rows = 0  # rows taken this tick (max_tick_rows)
 
 
 class FleetIngestService:
@@ -1079,7 +1081,7 @@ class FleetIngestService:
             self.max_tick_rows
         per: dict[str, list] = {v: [] for v in ending}
         ended: dict[str, None] = dict.fromkeys(ending)
-        rows_of: dict[str, int] = {}
+        tick = self.stats["ticks"]
         frames = samples = refused = 0
         for vid, payload in raw:
             try:
@@ -1105,7 +1107,12 @@ class FleetIngestService:
                 self._carry.append((vid, payload))
                 continue
             nxt = s.next
-            if sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + window:
+            if seq == nxt and sid == s.stream:  # the usual case
+                s.next = seq + 1
+                s.seen = now
+                if s.cand is not None:
+                    s.cand = None
+            elif sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + window:
                 s.seen = now
                 s.cand = None
                 if seq < nxt:
@@ -1158,13 +1165,14 @@ class FleetIngestService:
             pl = hit[1]
             if pl is not None and pl.port.rows:
                 r = pl.port.rows
-                tot = rows_of.get(vid, 0) + r
-                if r > max_rows or tot > max_tick:
+                if s.tick != tick:
+                    s.tick, s.rows = tick, 0
+                if r > max_rows or s.rows + r > max_tick:
                     st["oversize"] += 1
                     self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
                                 f"{max_tick} a vehicle a tick)")
                     continue
-                rows_of[vid] = tot
+                s.rows += r
                 fr.append((pl, data))
                 samples += r
         if refused:
