@@ -42,7 +42,8 @@ def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
     (unless ``extra`` names one)."""
     p = stage.params
     kwargs: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
-                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s, **extra)
+                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
+    kwargs.update(extra)
     if "vehicle" not in extra and stage.context.vehicle_params_path is not None:
         kwargs["vehicle"] = stage.context.vehicle_params()
     return SckfParams(**kwargs)
@@ -87,41 +88,104 @@ class SensorFilterParams:
 
 @dataclass(frozen=True)
 class IdentifyParams:
-    """The vehicle-identification fields of the pasckf and smoother stages."""
+    """The vehicle-identification fields of the pasckf, narx and smoother stages."""
 
-    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "identify the car's suspension and tyre "
-                                                      "ratios (ks/ms, cs/ms, kt/mu: roadstream/kernels/vehicle_id.py) "
-                                                      "from the first identify_s of accelerations and go on with the "
-                                                      "identified car where the fit is good (else the vehicle file): "
-                                                      "pasckf switches at that sample, smoother smooths the whole "
-                                                      "record with it (its output starts this much later). 0: the "
-                                                      "vehicle file as is (the sckf baseline never identifies). P4, a car 20 % heavier than its file: "
-                                                      "smoother in-band R^2 0.957 -> 0.995", "min": 0.0, "max": 3600.0})
+    identify_s: float = field(default=30.0, metadata={"unit": "s", "doc": "identify the car's whole force law "
+                                                      "(ks_l, ks_n, cs_l, cs_a, cs_n per unit ms), kt/mu, ms/mu and "
+                                                      "the sensors' noise (roadstream/kernels/vehicle_id.py) from "
+                                                      "the first identify_s of accelerations, and go on with the "
+                                                      "identified car where the fit is good (else the vehicle "
+                                                      "file): pasckf and narx switch at that sample, smoother "
+                                                      "smooths the whole record with it (its output starts this "
+                                                      "much later). 0: the vehicle file as is (the sckf baseline "
+                                                      "never identifies)", "min": 0.0, "max": 3600.0})
+    identify_every_s: float = field(default=60.0, metadata={"unit": "s", "doc": "then re-identify every this often "
+                                                            "on the last identify_window_s (a load change); the car "
+                                                            "changes only when ks/ms, cs/ms or kt/mu moved "
+                                                            "significantly (hysteresis). 0: once only",
+                                                            "min": 0.0, "max": 86400.0})
+    identify_window_s: float = field(default=60.0, metadata={"unit": "s", "doc": "the re-identification window",
+                                                             "min": 10.0, "max": 3600.0})
     identify_antialias_hz: float | None = field(default=40.0, metadata={
         "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
                              "fit (the emulator's 40 Hz); null: not corrected"})
+    sigma_acc_auto: bool = field(default=True, metadata={"doc": "after identification, R uses the sensor noise "
+                                                         "the identification measured (the sprung channel's "
+                                                         "residual, bounded to 0.001-0.2 m/s^2) instead of "
+                                                         "sigma_acc"})
+
+
+SIGMA_AUTO_RANGE = (1e-3, 0.2)
+
+
+def online_id_params(stage: Stage) -> Any:
+    """The stage's OnlineIdParams (roadstream/kernels/online_id.py)."""
+    from roadstream.kernels.online_id import OnlineIdParams
+
+    p = stage.params
+    return OnlineIdParams(first_s=p.identify_s, window_s=max(p.identify_window_s, p.identify_s),
+                          every_s=p.identify_every_s, antialias_hz=p.identify_antialias_hz,
+                          noise_sigma=None if p.sigma_acc_auto else p.sigma_acc)
+
+
+def report_identification(stage: Stage, sample: int, res: Any, accepted: bool) -> None:
+    """Log one identification run of the online kernel."""
+    where = f"stage {stage.stage_id!r}: vehicle identification at sample {sample}"
+    if res is None:
+        stage.log.warning("%s: no usable stretch of data (gaps) or the fit failed: the car in use stays", where)
+    elif accepted:
+        c = res.coefficients
+        stage.log.info("%s: car in use now ks_l/ms %.2f, cs_l/ms %.3f, cs_a/ms %.3f, kt/mu %.0f, ms/mu %.2f, "
+                       "damper %s, sensor sigma %.4f (kept from the file: %s)", where, c["ks_l/ms"], c["cs_l/ms"],
+                       c["cs_a/ms"], c["kt/mu"], c["ms/mu"], res.damper_model, res.sensors["sigma_sprung"],
+                       ", ".join(res.gated) or "nothing")
+    elif not res.ok:
+        stage.log.warning("%s: unreliable (%s): the car in use stays", where, "; ".join(res.notes))
+    else:
+        stage.log.debug("%s: no significant change: the car in use stays", where)
 
 
 def identify_vehicle(stage: Stage, acc_sprung: np.ndarray, acc_unsprung: np.ndarray, nominal: Any) -> Any:
     """The stage's VehicleIdResult for these accelerations (None when they cannot be used); logged either way."""
+    from roadstream.kernels.online_id import usable_stretch
     from roadstream.kernels.vehicle_id import VehicleIdError, identify
 
     p = stage.params
+    acc = usable_stretch(np.stack([np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float)], 1), 5)
     try:
-        res = identify(np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float), 100.0, nominal,
-                       noise_sigma=p.sigma_acc, antialias_hz=p.identify_antialias_hz)
+        res = identify(acc[:, 0], acc[:, 1], 100.0, nominal, noise_sigma=None if p.sigma_acc_auto else p.sigma_acc,
+                       antialias_hz=p.identify_antialias_hz)
     except VehicleIdError as exc:
         stage.log.warning("stage %r: vehicle identification not possible on %.1f s (%s): the vehicle file stays",
                           stage.stage_id, len(acc_sprung) / 100.0, exc)
         return None
-    if res.ok:
-        stage.log.info("stage %r: vehicle identified on %.0f s: %s (kept from the file: %s)", stage.stage_id,
-                       res.duration_s, ", ".join(f"{k} x{v:.3f}" for k, v in res.scales.items() if k != "mu"),
-                       ", ".join(res.gated) or "nothing")
-    else:
-        stage.log.warning("stage %r: vehicle identification unreliable (%s): the vehicle file stays",
-                          stage.stage_id, "; ".join(res.notes))
+    report_identification(stage, len(acc_sprung), res, res.ok)
     return res
+
+
+def identified_sigma(stage: Stage, res: Any) -> float | None:
+    """The sensor sigma R should use after ``res`` (None: the stage's sigma_acc)."""
+    if not stage.params.sigma_acc_auto or res is None:
+        return None
+    s = float(res.sensors.get("sigma_sprung", float("nan")))
+    return float(np.clip(s, *SIGMA_AUTO_RANGE)) if np.isfinite(s) else None
+
+
+# the identified car, on every row (NaN before the first identification); id_event = 1 where it changed
+ID_COLUMNS = ("id_event", "id_ks_l_ms", "id_ks_n_ms", "id_cs_l_ms", "id_cs_a_ms", "id_cs_n_ms", "id_kt_mu",
+              "id_ms_mu", "id_sigma_acc", "id_bias_sprung", "id_bias_unsprung", "id_r2", "id_curve")
+
+
+def id_columns(res: Any, n: int, event_at: int | None) -> dict[str, np.ndarray]:
+    vals = [np.nan] * (len(ID_COLUMNS) - 1) if res is None else [
+        res.coefficients["ks_l/ms"], res.coefficients["ks_n/ms"], res.coefficients["cs_l/ms"],
+        res.coefficients["cs_a/ms"], res.coefficients["cs_n/ms"], res.coefficients["kt/mu"],
+        res.coefficients["ms/mu"], res.sensors["sigma_sprung"], res.sensors["bias_sprung"],
+        res.sensors["bias_unsprung"], res.suspension_r2, float(res.damper_model == "curve")]
+    ev = np.zeros(n)
+    if event_at is not None and n:
+        ev[event_at] = 1.0
+    return {"id_event": ev, **{k: np.full(n, v) for k, v in zip(ID_COLUMNS[1:], vals, strict=True)}}
 
 
 @dataclass(frozen=True)
@@ -151,9 +215,7 @@ class FilterStageState:
     hp_zi: np.ndarray | None
     held: Batch | None
     el: ElevationState | None = None  # the 'integrated' elevation's state (roadstream.kernels.elevation)
-    id_acc: np.ndarray | None = None  # pasckf: the accelerations kept for the identification (n, 2)
-    identified: Any = None  # pasckf: the VehicleIdResult once identification ran
-    identify_done: bool = True
+    online: Any = None  # pasckf: the online identification's OnlineIdState (roadstream.kernels.online_id)
 
 
 class Pasckf(Stage):
@@ -194,63 +256,83 @@ class Pasckf(Stage):
 
     def _new_names(self) -> tuple[str, ...]:
         base = (f"{self.prefix}_elevation", f"{self.prefix}_sigma", f"{self.prefix}_sigma_acc")
-        return base + (("eta", "converged", "gamma", "stroke_rate") if self.adaptive else ())
+        return base + (("eta", "converged", "gamma", "stroke_rate") + ID_COLUMNS if self.adaptive else ())
 
     def _init(self, state: FilterStageState | None) -> None:
+        from roadstream.kernels.online_id import online_id_init
+
         p = self.params
+        self.nominal = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
         self.kp = PasckfParams(sckf=sckf_params(self, lag=p.lag))
         self.delay = p.measurement_delay + p.lag
-        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
         self.sos = input_highpass(p)
-        self.N_id = int(round(p.identify_s * 100)) if self.adaptive else 0
+        self.identifying = self.adaptive and p.identify_s > 0
+        self.id_params = online_id_params(self) if self.identifying else None
         if state is None:
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
             self.el = elevation_init(p.elevation_hp_hz)
-            self.id_acc, self.identified, self.identify_done = None, None, self.N_id == 0
+            self.online = online_id_init(self.id_params) if self.identifying else None
         else:
             self.sckf, self.hp_zi, self.held = state.sckf, state.hp_zi, state.held
-            self.el = getattr(state, "el", None) or elevation_init(p.elevation_hp_hz)
-            self.id_acc, self.identified = getattr(state, "id_acc", None), getattr(state, "identified", None)
-            self.identify_done = bool(getattr(state, "identify_done", True)) or self.N_id == 0
-            if self.identified is not None and self.identified.ok:
-                self.kp = PasckfParams(sckf=sckf_params(self, lag=p.lag, vehicle=self.identified.vehicle))
+            self.el = state.el or elevation_init(p.elevation_hp_hz)
+            self.online = state.online if self.identifying else None
+            if self.identifying and self.online is None:
+                self.online = online_id_init(self.id_params)
+            if self.online is not None and self.online.current is not None:
+                self._use(self.online.current)
+        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
 
     def _snapshot(self) -> FilterStageState:
         return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el,
-                                None if self.id_acc is None else self.id_acc.copy(), self.identified,
-                                self.identify_done)
+                                self.online)
 
-    def _identify(self) -> None:
-        """The car from the first identify_s of accelerations; the filter goes on, from its state, with it."""
-        acc, self.id_acc, self.identify_done = self.id_acc, None, True
-        assert acc is not None
-        self.identified = identify_vehicle(self, acc[:, 0], acc[:, 1], self.kp.sckf.vehicle)
-        if self.identified is not None and self.identified.ok:
-            self.kp = PasckfParams(sckf=sckf_params(self, lag=self.params.lag, vehicle=self.identified.vehicle))
+    @property
+    def identified(self) -> Any:
+        """The VehicleIdResult of the car in use (None: the vehicle file)."""
+        return None if self.online is None else self.online.current
+
+    def _use(self, res: Any) -> None:
+        """Filter on, from the filter's state, with the identified car (and its sensor noise)."""
+        extra: dict[str, Any] = {"vehicle": res.vehicle}
+        sigma = identified_sigma(self, res)
+        if sigma is not None:
+            extra["sigma_acc"] = (sigma, sigma)
+        self.kp = PasckfParams(sckf=sckf_params(self, lag=self.params.lag, **extra))
+        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
+
+    def _process_batch(self, batch: Batch) -> Batch | None:
+        if len(batch) == 0:
+            return None
+        if not self.identifying:
+            return self._filter(batch, None)
+        from roadstream.kernels.online_id import online_id_step
+
+        nominal = self.nominal if self.nominal is not None else self.kp.sckf.vehicle
+        self.online, events = online_id_step(self.id_params, self.online, batch["acc_sprung"], batch["acc_unsprung"],
+                                             nominal)
+        # the car changes at exactly the counted sample of each accepted run (chunking does not matter)
+        parts, pos = [], 0
+        for off, res, accepted in events:
+            report_identification(self, self.online.n - len(batch) + off, res, accepted)
+            if not accepted:
+                continue
+            if off > pos:
+                parts.append(self._filter(batch.slice(pos, off), None))
+                pos = off
+            self._use(res)
+            if off < len(batch):
+                parts.append(self._filter(batch.slice(pos, pos + 1), 0))
+                pos += 1
+        if pos < len(batch):
+            parts.append(self._filter(batch.slice(pos, len(batch)), None))
+        parts = [b for b in parts if b is not None]
+        return Batch.concat(parts) if parts else None
 
     def _inputs(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
         return z
 
-    def _process_batch(self, batch: Batch) -> Batch | None:
-        if len(batch) == 0:
-            return None
-        if self.identify_done:
-            return self._filter(batch)
-        # collect the accelerations; the car changes at exactly sample N_id (counted, so chunking does not matter)
-        have = 0 if self.id_acc is None else len(self.id_acc)
-        k = min(len(batch), self.N_id - have)
-        acc = np.stack([batch["acc_sprung"][:k], batch["acc_unsprung"][:k]], axis=1)
-        self.id_acc = acc if self.id_acc is None else np.concatenate([self.id_acc, acc])
-        if len(self.id_acc) < self.N_id:
-            return self._filter(batch)
-        first = self._filter(batch.slice(0, k))
-        self._identify()
-        rest = self._filter(batch.slice(k, len(batch))) if k < len(batch) else None
-        parts = [b for b in (first, rest) if b is not None]
-        return Batch.concat(parts) if parts else None
-
-    def _filter(self, batch: Batch) -> Batch | None:
+    def _filter(self, batch: Batch, event_at: int | None) -> Batch | None:
         if len(batch) == 0:
             return None
         z = self._inputs(batch)
@@ -271,7 +353,7 @@ class Pasckf(Stage):
                f"{self.prefix}_sigma_acc": np.full(len(batch), self.sigma_acc_rms)}
         if self.adaptive:
             new.update(eta=out.eta, converged=out.converged.astype(float), gamma=out.gamma,
-                       stroke_rate=s.x[:, 1] - s.x[:, 3])
+                       stroke_rate=s.x[:, 1] - s.x[:, 3], **id_columns(self.identified, len(batch), event_at))
         self.held, res = delay_merge(self.held, batch, new, self.delay)
         return res if len(res) else None
 

@@ -13,7 +13,8 @@ from roadstream.kernels.sckf import SckfState, sckf_init
 from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth
 
-from .pasckf import (IdentifyParams, SensorFilterParams, filter_example_input, highpass_inputs, identify_vehicle,
+from .pasckf import (IdentifyParams, SensorFilterParams, filter_example_input, highpass_inputs, identified_sigma,
+                     identify_vehicle,
                      input_highpass, sckf_params)
 
 NEW = ("smoother_elevation", "smoother_sigma")
@@ -104,7 +105,7 @@ class Smoother(Stage):
             self.held, self.identified = getattr(state, "held", None), getattr(state, "identified", None)
             self.identify_done = bool(getattr(state, "identify_done", True))
             if self.identified is not None and self.identified.ok:
-                self.kp = sckf_params(self, vehicle=self.identified.vehicle)
+                self.kp = self._params_for(self.identified)
 
     def _snapshot(self) -> SmootherStageState:
         return SmootherStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.tail,
@@ -115,8 +116,12 @@ class Smoother(Stage):
         self.identify_done = True
         self.identified = identify_vehicle(self, rows["acc_sprung"], rows["acc_unsprung"], self.kp.vehicle)
         if self.identified is not None and self.identified.ok:
-            self.kp = sckf_params(self, vehicle=self.identified.vehicle)
+            self.kp = self._params_for(self.identified)
             self.sckf = sckf_init(self.kp)
+
+    def _params_for(self, res: Any) -> Any:
+        sigma = identified_sigma(self, res)
+        return sckf_params(self, vehicle=res.vehicle, **({} if sigma is None else {"sigma_acc": (sigma, sigma)}))
 
     def _z(self, batch: Batch) -> np.ndarray:
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)

@@ -29,7 +29,7 @@ def chain(n: int = 1000, batch: int = 10, *, middle: dict[str, Any] | None = Non
 
 
 def plan_of(data: dict[str, Any], base_dir: Path | None = None) -> GraphPlan:
-    return compile_graph(parse_graph(data, base_dir or REPO))
+    return compile_graph(parse_graph(data, base_dir or REPO, allow_local_plugins=True))
 
 
 def write_graph(path: Path, data: dict[str, Any] | str) -> Path:

@@ -117,7 +117,7 @@ def test_signal_drains_flushes_and_closes_files(tmp_path, sig):
          "inputs": {"in": "src.out"}}]}
     path = write_graph(tmp_path / "g.yaml", g)
     code = ("import sys; from roadstream.core.commands import cmd_run; "
-            f"sys.exit(cmd_run({str(path)!r}, status=False))")
+            f"sys.exit(cmd_run({str(path)!r}, status=False, allow_local_plugins=True))")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(REPO)})
     out = tmp_path / "out.json"

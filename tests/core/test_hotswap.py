@@ -12,7 +12,7 @@ import yaml
 
 from core_helpers import chain, plan_of, write_graph
 from roadstream.core.graph import compile_graph, load_graph, parse_graph
-from roadstream.core.hotswap import ControlServer, GraphWatcher, SwapResult
+from roadstream.core.hotswap import ControlPolicy, ControlServer, GraphWatcher, SwapResult
 from roadstream.core.runtime import Runtime
 from roadstream.core.clock import RealtimeClock
 
@@ -231,7 +231,7 @@ def test_watcher_reloads_a_changed_local_plugin_file_resuming_state(tmp_path):
     g = endless(0.1)
     g["stages"][1]["plugin"] = "my_iir.py:MyIir"
     path = write_graph(tmp_path / "g.yaml", g)
-    rt = Runtime(compile_graph(load_graph(path)))
+    rt = Runtime(compile_graph(load_graph(path, allow_local_plugins=True)))
     watcher = GraphWatcher(rt, path, interval_s=0.02, report=lambda m: None)
     run = Running(rt)
     try:
@@ -253,7 +253,7 @@ def test_watcher_reloads_a_changed_local_plugin_file_resuming_state(tmp_path):
 def test_control_requests_without_zenoh():
     g = endless(0.1)
     rt = Runtime(plan_of(g))
-    ctl = ControlServer(rt, session=None)
+    ctl = ControlServer(rt, session=None, policy=ControlPolicy(allow_graph=True))
     run = Running(rt)
     try:
         run.wait_samples(100)

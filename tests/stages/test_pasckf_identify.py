@@ -48,13 +48,16 @@ def _iri_error(d, est: np.ndarray, start_m: float) -> float:
 
 def test_identified_car_repairs_the_iri_after_identify_s(p4, tmp_path):
     b = _batch(p4)
-    st = _stage(p4, tmp_path, identify_s=20.0)
+    st = _stage(p4, tmp_path, identify_s=30.0)  # P4's first 20 s are classes A and B: strokes too small
     on = _run(st, b)["pasckf_elevation"]
     off = _run(_stage(p4, tmp_path, identify_s=0.0), b)["pasckf_elevation"]
     assert st.identified is not None and st.identified.ok
-    assert st.kp.sckf.vehicle.ms == pytest.approx(480.0, rel=0.02)
-    np.testing.assert_array_equal(on[:1999], off[:1999])  # the file's car until the switch (one sample of delay)
-    start = float(p4.truth["distance"][3000])  # 10 s after the switch
+    v, t = st.kp.sckf.vehicle, p4.truth_vehicle  # only ratios are identifiable (and all the filter needs)
+    assert v.ks_l / v.ms == pytest.approx(t.ks_l / t.ms, rel=0.02)
+    assert v.cs_l / v.ms == pytest.approx(t.cs_l / t.ms, rel=0.02)
+    assert v.cs_a / v.ms == pytest.approx(t.cs_a / t.ms, rel=0.05)
+    np.testing.assert_array_equal(on[:2999], off[:2999])  # the file's car until the switch (one sample of delay)
+    start = float(p4.truth["distance"][4000])  # 10 s after the switch
     e_on, e_off = _iri_error(p4, on, start), _iri_error(p4, off, start)
     assert e_on < 0.06 and e_off > 2 * e_on, (e_on, e_off)
 
@@ -76,8 +79,8 @@ def test_nominal_car_and_the_sckf_baseline_are_left_alone(tmp_path):
     st = _stage(d, tmp_path, identify_s=20.0)
     _run(st, _batch(d))
     assert st.identified is not None and st.identified.ok
-    for k, v in st.identified.scales.items():
-        assert v == pytest.approx(1.0, abs=0.015), (k, v)
+    for k in ("ks/ms", "cs/ms"):
+        assert st.identified.ratios[k] == pytest.approx(1.0, abs=0.015), k
     sc = _stage(d, tmp_path, Sckf, identify_s=20.0, class_source="fixed")
     _run(sc, _batch(d))
     assert sc.identified is None  # the paper's constant-everything baseline
