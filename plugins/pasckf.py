@@ -125,7 +125,7 @@ def online_id_params(stage: Stage) -> Any:
     p = stage.params
     return OnlineIdParams(first_s=p.identify_s, window_s=max(p.identify_window_s, p.identify_s),
                           every_s=p.identify_every_s, antialias_hz=p.identify_antialias_hz,
-                          noise_sigma=None if p.sigma_acc_auto else p.sigma_acc)
+                          noise_sigma=None if p.sigma_acc_auto else getattr(p, "sigma_acc", None))
 
 
 def report_identification(stage: Stage, sample: int, res: Any, accepted: bool) -> None:

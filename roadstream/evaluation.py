@@ -43,7 +43,8 @@ def _run(stage: Any, b: Batch) -> Batch:
 
 
 def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
-                   smoother_params: Mapping[str, Any] | None = None) -> EstimatorRun:
+                   smoother_params: Mapping[str, Any] | None = None,
+                   narx_params: Mapping[str, Any] | None = None) -> EstimatorRun:
     from plugins.arbiter import Arbiter
     from plugins.narx import Narx
     from plugins.pasckf import Pasckf, Sckf
@@ -74,7 +75,7 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
     # the twin protocol has no anti-alias filter: no measurement delay to pair (EVALUATION.md section 2)
     delay = 0 if drive.scenario.twin else 1
     need_narx = {"narx", "pasckf", "narx_pasckf", "fusion", "smoother"} & set(which)
-    nb = _run(Narx(context=ctx), b) if need_narx else None
+    nb = _run(Narx(dict(narx_params or {}), context=vctx), b) if need_narx else None
     if "narx" in which and nb is not None:
         est["narx"] = nb["narx_elevation"]
     if "sckf" in which:

@@ -62,7 +62,7 @@ __all__ = [
 
 INPUT_CLIP = 100.0  # m/s^2; beyond any suspension accelerometer's range
 N_ACC_DELAYS = 3  # delays 0:2 on each acceleration
-DEFAULT_MODEL = "narx_v2.json"  # multi-speed training; narx_v1.json: the paper's 30 km/h only
+DEFAULT_MODEL = "narx_v3.json"  # population training through car_inputs; narx_v1.json: the paper's 30 km/h only
 
 
 class NarxError(ValueError):
