@@ -368,7 +368,7 @@ class VehicleContrib:
     window index ``win``) and of its earlier windows, each divided by its pass count (``hist``, ``m``
     windows). Layout of both: sw, swx, swxx, sc, sclg, then the 8 class votes."""
 
-    __slots__ = ("win", "n", "m", "passes", "cur", "hist", "first_ns", "last_ns")
+    __slots__ = ("cur", "first_ns", "hist", "last_ns", "m", "n", "passes", "win")
 
     def __init__(self, win: int = 0, n: int = 0, m: int = 0, passes: int = 0, cur: list[float] | None = None,
                  hist: list[float] | None = None, first_ns: int = 0, last_ns: int = 0) -> None:

@@ -64,6 +64,19 @@ tables with a cached header (byte for byte encode_frame's) and sent with ``sessi
 Errors (a frame that does not decode, a missing port or column, a wrong shape or dtype,
 time going backwards) are logged and kept in ``FleetIngestService.errors`` naming the
 vehicle, the field and the value; that frame is dropped and the other vehicles go on.
+
+**Hostile input** (every rejection counted in ``FleetIngestService.stats``): whatever a frame's
+bytes, decoding fails with a FrameError for that frame only (``bad_frames``); at most
+``max_vehicles`` streams are open, a new vehicle beyond them is refused (``refused``), a
+vehicle without a frame for ``idle_timeout_s`` (10 s while all slots are taken) is ended and
+its slot freed (``evicted``; the state shrinks when at most a quarter is used), a vehicle whose
+stream ended gives its slot back too; a frame must fit the vehicle's stream: the same stream id
+(the optional ``stream`` of the link frame header) and a seq from 64 below to ``max_seq_jump``
+above the next expected, else it is rejected (``seq_rejected``) or, an end frame, ignored
+(``eos_ignored``); ``resync_frames`` consecutive frames of one other stream are a restarted
+sender (``new_streams``: the old stream ends, the new one starts from a fresh state); frames over
+``max_frame_rows``, or a vehicle's rows over ``max_tick_rows`` in a tick, are dropped
+(``oversize``). ``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -886,7 +899,7 @@ _DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicat
 class _Stream:
     """A vehicle's input stream as fleet-ingest follows it."""
 
-    __slots__ = ("next", "stream", "seen", "ending", "cand", "cand_stream", "cand_next", "tick", "rows")
+    __slots__ = ("cand", "cand_next", "cand_stream", "ending", "next", "rows", "seen", "stream", "tick")
 
     def __init__(self, seq: int, stream: str, now: float) -> None:
         self.next = seq  # the seq expected next

@@ -62,8 +62,16 @@ from typing import Any
 
 from roadstream.core.errors import ConfigError
 
-from .aggregator import CLASS_LETTERS, Aggregator, FusionParams, IngestResult, MapCell, PassLimits, RawPass, \
-    VehicleContrib
+from .aggregator import (
+    CLASS_LETTERS,
+    Aggregator,
+    FusionParams,
+    IngestResult,
+    MapCell,
+    PassLimits,
+    RawPass,
+    VehicleContrib,
+)
 from .calibration import VehicleCalibration, fit_calibration
 
 try:

@@ -5,8 +5,10 @@
 ``seq``: ``encode_frame`` writes ``{"seq":<int>,`` first, then the rest (ports, rows, columns,
 meta), which is the same while the layout is. :class:`FrameDecoder` caches the *layout*
 (every array's offset, dtype and shape, the flags and meta) keyed by the header bytes after
-``seq`` and the frame length, so a known frame costs a dict lookup and a few ``np.frombuffer``
-views. Frames it has not seen, or that are not in ``encode_frame``'s canonical form, go through
+``seq`` (and the ``stream`` id right after it, when there is one: every sender's frames share
+one layout) and the frame length, so a known frame costs a dict lookup and a few
+``np.frombuffer`` views (:meth:`FrameDecoder.read` gives seq, stream id and layout). Frames it
+has not seen, or that are not in ``encode_frame``'s canonical form, go through
 ``decode_frame`` itself, so the result, including the :class:`FrameError` of a bad frame, is
 exactly ``decode_frame``'s (tests/fleet/test_ingest.py checks both).
 
@@ -38,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from ..core.batch import Batch
-from .zenoh_codec import FRAME_MAGIC, Frame, FrameError, decode_frame, header_fields, port_fields  # noqa: F401
+from .zenoh_codec import FRAME_MAGIC, Frame, FrameError, decode_frame, header_fields, port_fields
 
 __all__ = ["EstimateEncoder", "FrameDecoder", "FrameLayout", "PortLayout"]
 

@@ -63,8 +63,8 @@ from ..core.batch import Batch
 
 __all__ = [
     "FRAME_MAGIC",
-    "MAX_HEADER_BYTES",
     "FRAME_SCHEMA",
+    "MAX_HEADER_BYTES",
     "RAW_KINDS",
     "RAW_SCHEMAS",
     "Frame",

@@ -22,9 +22,9 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.ingest import FleetIngestService  # noqa: E402
-from roadstream.io.frame_fast import FrameDecoder  # noqa: E402
-from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame  # noqa: E402
+from roadstream.fleet.ingest import FleetIngestService
+from roadstream.io.frame_fast import FrameDecoder
+from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame
 
 
 def raw_frame(header: bytes, body: bytes = b"") -> bytes:

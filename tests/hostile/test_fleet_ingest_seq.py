@@ -19,8 +19,8 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.ingest import FleetIngestService  # noqa: E402
-from roadstream.io.zenoh_codec import decode_frame, encode_frame  # noqa: E402
+from roadstream.fleet.ingest import FleetIngestService
+from roadstream.io.zenoh_codec import decode_frame, encode_frame
 
 
 def service() -> tuple[FleetIngestService, object]:

@@ -21,8 +21,8 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.ingest import FleetEstimator, FleetIngestService, FleetOutput, FleetParams  # noqa: E402
-from roadstream.io.zenoh_codec import decode_frame, encode_frame  # noqa: E402
+from roadstream.fleet.ingest import FleetEstimator, FleetIngestService, FleetOutput, FleetParams
+from roadstream.io.zenoh_codec import decode_frame, encode_frame
 
 
 def test_fake_ids_are_refused_beyond_the_cap_and_idle_ones_are_evicted_and_freed():

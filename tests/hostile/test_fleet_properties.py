@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 
 def _helpers():
@@ -37,11 +37,11 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.core.batch import Batch  # noqa: E402
-from roadstream.fleet.aggregator import Aggregator, IngestResult, SegmentError, decode_segment  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
-from roadstream.io.frame_fast import FrameDecoder  # noqa: E402
-from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame  # noqa: E402
+from roadstream.core.batch import Batch
+from roadstream.fleet.aggregator import Aggregator, IngestResult, SegmentError, decode_segment
+from roadstream.fleet.store import MapStore
+from roadstream.io.frame_fast import FrameDecoder
+from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame
 
 FAST = settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.too_slow,
                                                                         HealthCheck.function_scoped_fixture])

@@ -21,8 +21,8 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.aggregator import Aggregator  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
+from roadstream.fleet.aggregator import Aggregator
+from roadstream.fleet.store import MapStore
 
 S = H.segment
 BAD = {  # name: (vehicle, t_ns, message, code, text in the reason)

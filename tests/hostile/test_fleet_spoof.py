@@ -20,8 +20,8 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.aggregator import Aggregator, PassLimits  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
+from roadstream.fleet.aggregator import Aggregator, PassLimits
+from roadstream.fleet.store import MapStore
 
 DAY = 86_400 * 10**9
 

@@ -22,8 +22,8 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.fleet.aggregator import Aggregator  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
+from roadstream.fleet.aggregator import Aggregator
+from roadstream.fleet.store import MapStore
 
 
 def good_items(n: int = 200, t0: int = 0) -> list:

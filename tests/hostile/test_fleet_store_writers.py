@@ -22,9 +22,9 @@ def _helpers():
 
 H = _helpers()
 
-from roadstream.core.errors import ConfigError  # noqa: E402
-from roadstream.fleet.aggregator import Aggregator  # noqa: E402
-from roadstream.fleet.store import MapStore  # noqa: E402
+from roadstream.core.errors import ConfigError
+from roadstream.fleet.aggregator import Aggregator
+from roadstream.fleet.store import MapStore
 
 
 def test_a_second_writer_is_refused_with_a_clear_error(tmp_path):
@@ -36,7 +36,8 @@ def test_a_second_writer_is_refused_with_a_clear_error(tmp_path):
             MapStore(db)
         code = ("import sys; from roadstream.fleet.store import MapStore\n"
                 "try:\n    MapStore(sys.argv[1])\nexcept Exception as e:\n    print(type(e).__name__, e); sys.exit(3)")
-        p = subprocess.run([sys.executable, "-c", code, str(db)], capture_output=True, text=True, timeout=120,
+        p = subprocess.run([sys.executable, "-c", code, str(db)], check=False, capture_output=True, text=True,
+                           timeout=120,
                            cwd=Path(__file__).resolve().parents[2])
         assert p.returncode == 3 and "ConfigError" in p.stdout and "open for writing" in p.stdout, p
         with MapStore(db, readonly=True) as ro:  # a reader is fine beside the writer
