@@ -19,7 +19,7 @@ stages:
     inputs: {in: align.out}
   - id: pasckf
     plugin: pasckf
-    params: {sigma_acc: 0.001}
+    params: {}   # R: sigma_acc 0.03 a priori, then the sensor noise identified from the data (sigma_acc_auto)
     inputs: {in: narx.out}
   - id: arbiter
     plugin: arbiter

@@ -28,7 +28,7 @@ stages:
     inputs: {in: grid.out}
   - id: pasckf
     plugin: pasckf
-    params: {sigma_acc: 0.001}
+    params: {}   # R: sigma_acc 0.03 a priori, then the sensor noise identified from the data (sigma_acc_auto)
     inputs: {in: narx.out}
   - id: estimate
     plugin: arbiter

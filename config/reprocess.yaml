@@ -20,7 +20,7 @@ stages:
     inputs: {in: align.out}
   - id: pasckf
     plugin: pasckf
-    params: {sigma_acc: 0.001}
+    params: {}   # R: sigma_acc 0.03 a priori, then the sensor noise identified from the data (sigma_acc_auto)
     inputs: {in: narx.out}
   - id: arbiter
     plugin: arbiter
@@ -28,7 +28,7 @@ stages:
     inputs: {in: pasckf.out}
   - id: smooth
     plugin: smoother
-    params: {sigma_acc: 0.001, lag_s: 20.0}   # Q per sample from the NARX's class (narx_gq)
+    params: {lag_s: 20.0}   # Q per sample from the NARX's class (narx_gq)
     inputs: {in: arbiter.out}
   - id: segments
     plugin: segments

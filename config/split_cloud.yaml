@@ -29,7 +29,7 @@ stages:
     inputs: {in: link.estimate}
   - id: pasckf
     plugin: pasckf
-    params: {sigma_acc: 0.001}   # the P2 scenario's sensors (paper noise)
+    params: {}   # R: sigma_acc 0.03 a priori, then the sensor noise identified from the data (sigma_acc_auto)
     inputs: {in: narx.out}
   - id: arbiter
     plugin: arbiter

@@ -2,13 +2,16 @@
 
 Estimators (all causal unless stated):
 
-* ``sckf``         — the constant-Q SCKF (class C Q), the paper's baseline
-* ``pasckf``       — the PASCKF, Q scaled by the NARX's sliding-window class (Eq. 26-27)
-* ``narx``         — the closed-loop NARX (road high-passed at 0.05 Hz in time)
+* ``sckf``         — the constant-Q SCKF (class C Q), the paper's baseline (the vehicle file, no identification)
+* ``narx``         — the paper's closed-loop NARX network (narx_v1: the nominal car at 30 km/h; road
+  high-passed at 0.05 Hz in time), no identification
 * ``bp``           — the paper's BP network (static MLP on the same acceleration inputs)
-* ``narx_pasckf``  — the hybrid, the paper's arbiter (Sect. 4.2)
-* ``fusion``       — the hybrid, our inverse-variance fusion mode
-* ``smoother``     — square-root cubature RTS smoother (offline, non-causal; ours)
+* ``narx_pasckf``  — the paper's method: that NARX, a PASCKF whose Q it scales (Eq. 26-27), the paper's
+  arbiter (Sect. 4.2); the vehicle file, no identification
+* ``inverse``      — the shipped NARX stage's road (its defaults: Eq. 5 inverted with the car identified online)
+* ``pasckf``       — the shipped PASCKF stage (Q from that stage's class, the car identified online)
+* ``fusion``       — the shipped chain: both blended by our fusion mode (the graphs' default)
+* ``smoother``     — square-root cubature RTS smoother (offline, non-causal; ours) on the shipped chain
 
 All run through the same stage shells as the live graph (plugins/), on the sensor streams
 of :func:`roadstream.scenarios.simulate`, so these figures are the system's, not a
@@ -28,7 +31,8 @@ from .scenarios import Drive
 
 __all__ = ["ESTIMATORS", "run_estimators", "score", "EstimatorRun"]
 
-ESTIMATORS = ("sckf", "pasckf", "narx", "bp", "narx_pasckf", "fusion", "smoother")
+ESTIMATORS = ("sckf", "narx", "bp", "narx_pasckf", "inverse", "pasckf", "fusion", "smoother")
+PAPER_NARX = {"estimator": "narx", "model": None, "identify_s": 0.0}  # model: narx_v1.json (set below)
 
 
 @dataclass(frozen=True)
@@ -74,21 +78,32 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
     vctx = vehicle_ctx()
     # the twin protocol has no anti-alias filter: no measurement delay to pair (EVALUATION.md section 2)
     delay = 0 if drive.scenario.twin else 1
-    need_narx = {"narx", "pasckf", "narx_pasckf", "fusion", "smoother"} & set(which)
-    nb = _run(Narx(dict(narx_params or {}), context=vctx), b) if need_narx else None
-    if "narx" in which and nb is not None:
-        est["narx"] = nb["narx_elevation"]
+    need_stage = {"inverse", "pasckf", "fusion", "smoother"} & set(which)
+    nb = _run(Narx(dict(narx_params or {}), context=vctx), b) if need_stage else None
+    if "inverse" in which and nb is not None:
+        est["inverse"] = nb["narx_elevation"]
+    if {"narx", "narx_pasckf"} & set(which):  # the paper's chain: its network, the file's car
+        from importlib import resources
+
+        v1 = resources.files("roadstream") / "models" / "narx_v1.json"
+        paper = _run(Narx({**PAPER_NARX, "model": str(v1)}, context=vctx), b)
+        est["narx"] = paper["narx_elevation"]
+        if "narx_pasckf" in which:
+            pp = _run(Pasckf({"sigma_acc": sigma, "measurement_delay": delay, "identify_s": 0.0,
+                              "sigma_acc_auto": False}, context=vctx), paper)
+            ab = _run(Arbiter({"mode": "paper"}, context=ctx), pp)
+            est["narx_pasckf"] = ab["elevation"]
+            share["narx_pasckf"] = float(np.nanmean(ab["weight"]))
     if "sckf" in which:
         est["sckf"] = _run(Sckf({"sigma_acc": sigma, "class_source": "fixed", "measurement_delay": delay},
                                   context=vctx), b)["sckf_elevation"]
-    if {"pasckf", "narx_pasckf", "fusion"} & set(which) and nb is not None:
+    if {"pasckf", "fusion"} & set(which) and nb is not None:
         pb = _run(Pasckf({"sigma_acc": sigma, "measurement_delay": delay}, context=vctx), nb)
         est["pasckf"] = pb["pasckf_elevation"]
-        for name, mode in (("narx_pasckf", "paper"), ("fusion", "fusion")):
-            if name in which:
-                ab = _run(Arbiter({"mode": mode}, context=ctx), pb)
-                est[name] = ab["elevation"]
-                share[name] = float(np.nanmean(ab["weight"]))
+        if "fusion" in which:
+            ab = _run(Arbiter({"mode": "fusion"}, context=ctx), pb)
+            est["fusion"] = ab["elevation"]
+            share["fusion"] = float(np.nanmean(ab["weight"]))
     if "bp" in which:
         from .kernels.bp import bp_init_state, bp_run, load_bp_model
 

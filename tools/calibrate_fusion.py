@@ -4,9 +4,10 @@
     .venv/bin/python tools/calibrate_fusion.py        # writes roadstream/models/fusion_v2.json
 
 For each ISO class A-E, each sensor noise (0.001 and 0.03 m/s^2) and each speed (20, 36, 50,
-70 km/h), 60 s drives of that class (truth simulation, realistic protocol, seeds 900-903:
-never used by tools/reproduce_paper.py) run through the same NARX and PASCKF stages as the
-graph. The arbiter interpolates the weight linearly in speed and takes the noise row nearest
+70 km/h), 80 s drives of that class by population cars (tools/population/cars.py, training
+seeds 30000+: disjoint from every evaluation seed; each cell its own cars) run through the
+same NARX and PASCKF stages as the graph, told the nominal vehicle file and identifying the
+car online after 30 s; the errors count from 35 s on (the identified car's steady state). The arbiter interpolates the weight linearly in speed and takes the noise row nearest
 (in log) to the PASCKF's sensor noise (its ``pasckf_sigma_acc`` column). The PASCKF estimate is high-passed like
 the NARX target (the arbiter does the same). In the M2 band (0.5-30 m) it measures, per class:
 the residual std of each estimate (sigma_n, sigma_p), their correlation rho, and the weight of
@@ -32,24 +33,32 @@ sys.path.insert(0, str(REPO))
 from roadstream.analysis.metrics import bandpass_distance  # noqa: E402
 from roadstream.analysis.psd import resample_to_distance  # noqa: E402
 from roadstream.evaluation import run_estimators  # noqa: E402
+from roadstream.physics.vehicle import VehicleParams  # noqa: E402
 from roadstream.scenarios import custom_scenario, simulate  # noqa: E402
+from tools.population.cars import TRAINING_SEEDS, car_params  # noqa: E402
 
-SEEDS = (900, 901, 902, 903)
+SEEDS = (0, 1, 2)  # per cell: population car seed = SEED_BASE + 100 * cell + s
+SEED_BASE = 30000
+FROM_S = 35.0
 NOISES = (0.001, 0.03)
 SPEEDS_KMH = (20.0, 36.0, 50.0, 70.0)
-ROUTE_S = 60.0  # each calibration drive lasts 60 s (as the P scenarios), whatever its speed
+ROUTE_S = 80.0  # each calibration drive lasts 80 s, whatever its speed
 
 
-def _errors(c: str, speed: float, noise: float, sos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _errors(c: str, speed: float, noise: float, sos: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
     """In-band errors of the NARX and of the high-passed PASCKF over the calibration drives of one cell."""
     en, ep = [], []
     sos_b = butter(2, 0.1, btype="highpass", fs=100.0, output="sos")
-    for seed in SEEDS:
-        d = simulate(custom_scenario(f"{c}:{ROUTE_S * speed / 3.6:.0f}", speed, noise), seed=seed)
-        r = run_estimators(d, which=("narx", "pasckf"))
-        n, p = r.estimates["narx"], r.estimates["pasckf"]
+    for s in SEEDS:
+        seed = SEED_BASE + 100 * cell + s
+        assert seed in TRAINING_SEEDS
+        car = VehicleParams(**car_params(seed))
+        d = simulate(custom_scenario(f"{c}:{ROUTE_S * speed / 3.6 + 20:.0f}", speed, noise), seed=seed,
+                     duration_s=ROUTE_S, truth_vehicle=car)
+        r = run_estimators(d, which=("inverse", "pasckf"))  # the shipped NARX stage's road and the PASCKF
+        n, p = r.estimates["inverse"], r.estimates["pasckf"]
         ok = np.isfinite(n) & np.isfinite(p)
-        ok[:500] = False  # the arbiter's 5 s warm-up
+        ok[:int(FROM_S * 100)] = False  # before the identified car (and the arbiter's 5 s warm-up)
         # what the arbiter stage blends (plugins/arbiter.py): narx + HP_0.1Hz(pasckf - narx) from the
         # end of the warm-up, the high-pass started in the steady state of the difference there
         diff = np.where(np.isfinite(p), p, 0.0) - n
@@ -79,12 +88,14 @@ def main() -> int:
     t0 = time.perf_counter()
     sos = butter(2, 0.05, btype="highpass", fs=100.0, output="sos")
     out: dict[str, dict[str, list[list[float]]]] = {}
+    n_cell = 0
     for c in "ABCDE":
         cell: dict[str, list[list[float]]] = {}
         for noise in NOISES:
             rows: dict[str, list[float]] = {}
             for speed in SPEEDS_KMH:
-                r = _weight(*_errors(c, speed, noise, sos))
+                r = _weight(*_errors(c, speed, noise, sos, n_cell))
+                n_cell += 1
                 for k, v in r.items():
                     rows.setdefault(k, []).append(v)
                 print(f"{c} {noise:g} m/s^2 {speed:g} km/h: sigma_n {1000 * r['sigma_narx_m']:.2f} mm, sigma_p "

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         row = []
         for mode in MODES:
             params = {"estimator": mode, **({"model": args.model} if args.model else {})}
-            est = run_estimators(d, ("narx",), narx_params=params).estimates["narx"]
+            est = run_estimators(d, ("inverse",), narx_params=params).estimates["inverse"]
             r2 = score(d, est)["M2"]["r2"]
             cols[mode].append(r2)
             row.append(f"{r2:.3f}")

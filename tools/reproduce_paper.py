@@ -33,8 +33,9 @@ PAPER = {  # Tables 4-6 of the paper (simulation, 36 km/h): RMSE (m), MAE (m), R
     ("P2", "sckf"): (0.0041, 0.0053, 0.8935),
     ("P2", "narx_pasckf"): (0.0028, 0.0031, 0.9743),
 }
-NAMES = {"sckf": "SCKF (constant Q)", "pasckf": "PASCKF", "narx": "NARX", "bp": "BP net",
-         "narx_pasckf": "NARX-PASCKF (paper arbiter)", "fusion": "NARX-PASCKF (fusion, ours)",
+NAMES = {"sckf": "SCKF (constant Q)", "narx": "NARX (paper net, narx_v1)", "bp": "BP net",
+         "narx_pasckf": "NARX-PASCKF (the paper's chain and arbiter)", "inverse": "Eq. 5 inverse (identified car, ours)",
+         "pasckf": "PASCKF (identified car)", "fusion": "fusion of inverse and PASCKF (the shipped default)",
          "smoother": "SR cubature RTS smoother (offline, ours)"}
 
 
@@ -151,7 +152,7 @@ def _targets(results: dict) -> list[str]:
             return results[sc]["estimators"][est]["M2"]["r2"]
         except KeyError:
             return None
-    for est, goal in (("narx_pasckf", 0.97), ("fusion", 0.97), ("smoother", 0.99)):
+    for est, goal in (("narx_pasckf", 0.97), ("inverse", 0.97), ("fusion", 0.97), ("smoother", 0.99)):
         vals = []
         for sc in ("P1", "P2", "P3-20", "P3-30", "P3-50", "P3-70", "P4", "P5"):
             if sc in results:
@@ -305,16 +306,16 @@ def main(argv: list[str] | None = None) -> int:
 README_ROWS = (("P1", "P1 C road, paper noise"), ("P2", "P2 A-B-D-C-E"), ("P3-20", "P3-20 (realistic noise)"),
                ("P3-30", "P3-30"), ("P3-50", "P3-50"), ("P3-70", "P3-70"), ("P4", "P4 joint road, model mismatch"),
                ("P5", "P5 measured profile"), ("P6-P1", "P6-P1 twin"), ("P6-P2", "P6-P2 twin"))
-README_COLS = ("sckf", "pasckf", "narx", "narx_pasckf", "fusion", "smoother")
+README_COLS = ("sckf", "narx", "narx_pasckf", "inverse", "pasckf", "fusion", "smoother")
 README_START, README_END = "<!-- results-table: tools/reproduce_paper.py --readme -->", "<!-- /results-table -->"
 
 
 def readme_table(results: dict) -> str:
     """The README's summary table, from results (docs/results.json): in-band R^2 per estimator, and
     the fused estimate's worst class, M3 and M4."""
-    lines = ["| scenario | SCKF | PASCKF | NARX | NARX-PASCKF, paper arbiter | NARX-PASCKF, fusion (default) | "
+    lines = ["| scenario | SCKF | NARX (paper) | NARX-PASCKF (paper) | Eq. 5 inverse | PASCKF | fusion (default) | "
              "smoother (offline) | fusion, worst class | class (M3) | IRI error (M4) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, label in README_ROWS:
         if key not in results:
             continue

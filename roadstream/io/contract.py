@@ -9,7 +9,8 @@ Port kind -> topics:
   ``gps`` -> ``/vehicle/gps``; ``truth`` -> ``/truth/road``
 * ``estimate`` (the chain's enriched 100 Hz stream) -> ``/estimate/road`` (arbitrated) and,
   when the columns are present, ``/estimate/narx``, ``/estimate/pasckf``, ``/estimate/sckf``,
-  ``/estimate/smoother``
+  ``/estimate/smoother``; and ``/vehicle/identified`` at each row whose ``id_event`` is set (the
+  identified car taken into use: the pasckf stage's ``id_*`` columns)
 * ``segments`` -> ``/segments``
 
 Zenoh key of a topic: ``roadstream/@v1/vehicle/<id>/<topic without the leading slash>``.
@@ -42,7 +43,14 @@ TOPIC_SCHEMAS = {
     "/estimate/sckf": "roadstream.EstimatorOutput",
     "/estimate/smoother": "roadstream.EstimatorOutput",
     "/segments": "roadstream.Segment",
+    "/vehicle/identified": "roadstream.VehicleIdentified",
 }
+
+# the pasckf stage's id_* columns -> /vehicle/identified fields (plugins/pasckf.py ID_COLUMNS)
+ID_FIELDS = (("ks_l_ms", "id_ks_l_ms"), ("ks_n_ms", "id_ks_n_ms"), ("cs_l_ms", "id_cs_l_ms"), ("cs_a_ms", "id_cs_a_ms"),
+             ("cs_n_ms", "id_cs_n_ms"), ("kt_mu", "id_kt_mu"), ("ms_mu", "id_ms_mu"))
+ID_SENSOR_FIELDS = (("sigma_acc", "id_sigma_acc"), ("bias_sprung", "id_bias_sprung"),
+                    ("bias_unsprung", "id_bias_unsprung"))
 
 
 def zenoh_key(vehicle_id: str, topic: str) -> str:
@@ -104,6 +112,7 @@ def _encode_estimate(b: Batch, t: list[int]) -> Iterator[tuple[str, int, bytes]]
     pe, ps, eta, conv, gam = (_col(b, c) for c in ("pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma"))
     se, ss = _col(b, "sckf_elevation"), _col(b, "sckf_sigma")
     me, ms = _col(b, "smoother_elevation"), _col(b, "smoother_sigma")
+    ev = _col(b, "id_event")
     for i in range(n):
         ti = t[i]
         if el is not None:
@@ -134,6 +143,17 @@ def _encode_estimate(b: Batch, t: list[int]) -> Iterator[tuple[str, int, bytes]]
         if me is not None:
             yield "/estimate/smoother", ti, _dumps({"elevation": _num(me[i]), "sigma": _num(ms[i]) if ms else None,
                                                     "distance": dist[i]})
+        if ev is not None and ev[i] > 0:
+            yield "/vehicle/identified", ti, _dumps(_identified(b, i, dist[i]))
+
+
+def _identified(b: Batch, i: int, distance: float) -> dict[str, Any]:
+    d = b.data
+    return {"distance": distance,
+            "coefficients": {k: _num(float(d[c][i])) for k, c in ID_FIELDS if c in d},
+            "sensors": {k: _num(float(d[c][i])) for k, c in ID_SENSOR_FIELDS if c in d},
+            "suspension_r2": _num(float(d["id_r2"][i])) if "id_r2" in d else None,
+            "damper": "curve" if "id_curve" in d and d["id_curve"][i] > 0.5 else "parametric"}
 
 
 SEGMENT_FLAGS = ("low_speed", "gap", "short")
@@ -183,6 +203,8 @@ def encode_packed(kind: str, batch: Batch) -> Packed | None:
     n = len(batch)
     d = batch.data
     if kind == "estimate":
+        if "id_event" in d and np.any(d["id_event"] > 0):  # a sparse /vehicle/identified row: row by row
+            return None
         return _packed_estimate(batch)
     if kind == "truth":
         fields = [float_field(d["elevation"]), float_field(d["distance"]), _letters(d["class_index"]),
