@@ -59,6 +59,6 @@ def test_size_and_node_limits(tmp_path):
 
 def test_every_shipped_graph_still_loads():
     for path in sorted((REPO / "config").glob("*.yaml")):
-        if path.name == "vehicle.yaml":
+        if path.name.startswith("vehicle"):  # vehicle files, not graphs
             continue
         load_graph(path)
