@@ -74,9 +74,10 @@ stream ended gives its slot back too; a frame must fit the vehicle's stream: the
 (the optional ``stream`` of the link frame header) and a seq from 64 below to ``max_seq_jump``
 above the next expected, else it is rejected (``seq_rejected``) or, an end frame, ignored
 (``eos_ignored``); ``resync_frames`` consecutive frames of one other stream are a restarted
-sender (``new_streams``: the old stream ends, the new one starts from a fresh state); frames over
-``max_frame_rows``, or a vehicle's rows over ``max_tick_rows`` in a tick, are dropped
-(``oversize``). ``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
+sender (``new_streams``: the old stream ends, the new one starts from a fresh state); a frame over
+``max_frame_rows`` rows is dropped (``oversize``), and a vehicle's frames beyond ``max_tick_rows``
+rows in a tick wait for the next ticks (the tick's tables are rows x vehicles: one fast sender
+must not blow them up), up to 8 x ``max_tick_rows`` waiting (beyond: dropped, ``oversize``). ``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -936,7 +937,7 @@ class FleetIngestService:
                  port: str = "estimate", out_name: str = "fleet", handler: str = "fifo",
                  fifo_capacity: int = 1 << 17, publish: str = "session", *, max_vehicles: int = 5000,
                  idle_timeout_s: float = 300.0, max_seq_jump: int = 1000, resync_frames: int = 3,
-                 max_frame_rows: int = 1000, max_tick_rows: int = 2000, clock: Any = time.monotonic) -> None:
+                 max_frame_rows: int = 2000, max_tick_rows: int = 2000, clock: Any = time.monotonic) -> None:
         from roadstream.io.frame_fast import EstimateEncoder, FrameDecoder
 
         if handler not in ("fifo", "callback"):
@@ -950,6 +951,9 @@ class FleetIngestService:
                 raise ValueError(f"fleet-ingest: {name} must be an integer >= {lo}, got {v!r}")
         if not idle_timeout_s > 0:
             raise ValueError(f"fleet-ingest: idle_timeout_s must be > 0, got {idle_timeout_s!r}")
+        if max_frame_rows > max_tick_rows:
+            raise ValueError(f"fleet-ingest: max_frame_rows {max_frame_rows} must not exceed max_tick_rows "
+                             f"{max_tick_rows} (a frame must fit a tick)")
         self.publish = publish
         self._declared: list[Any] = []
         self.session = session
@@ -977,7 +981,7 @@ class FleetIngestService:
                       "seq_rejected": 0,  # frames outside the stream's seq window or of another stream id
                       "eos_ignored": 0,  # end frames of another stream / outside the window / of no stream
                       "new_streams": 0,  # a vehicle's stream replaced after resync_frames consistent frames
-                      "oversize": 0,  # frames over max_frame_rows rows, or over max_tick_rows in one tick
+                      "oversize": 0,  # frames over max_frame_rows rows, or over 8 x max_tick_rows waiting
                       "vehicles": 0}  # streams open now
         self.timers = {"receive": 0.0, "decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0,
                        "collect": 0.0}
@@ -987,6 +991,7 @@ class FleetIngestService:
         self._tick_lock = threading.Lock()
         self._queue: deque[tuple[str, bytes]] = deque()  # (vehicle, payload) in arrival order
         self._carry: list[tuple[str, bytes]] = []  # frames of a vehicle whose stream ends this tick: the next's
+        self._later: dict[str, list[Any]] = {}  # accepted frames over max_tick_rows: the next tick's (None: end)
         self._vid_of: dict[str, str] = {}
         self._decoder = FrameDecoder()
         self._plans: dict[int, tuple[Any, _Plan | None]] = {}
@@ -1054,6 +1059,16 @@ class FleetIngestService:
             out.append(pop())
         return out
 
+    def _defer(self, vid: str, item: tuple[Any, bytes], rows: int) -> bool:
+        """Keep a frame of a vehicle over max_tick_rows this tick for the next (False: too many waiting)."""
+        q = self._later.setdefault(vid, [])
+        if sum(it[0].port.rows for it in q if it is not None) + rows > 8 * self.max_tick_rows:
+            if not q:
+                del self._later[vid]
+            return False
+        q.append(item)
+        return True
+
     def _idle(self, now: float) -> list[str]:
         """Vehicles without a frame for idle_timeout_s (for min(idle_timeout_s, 10 s) while all max_vehicles
         slots are taken: room for new vehicles): they are ended this tick (slots freed after it)."""
@@ -1096,6 +1111,26 @@ class FleetIngestService:
         ended: dict[str, None] = dict.fromkeys(ending)
         tick = self.stats["ticks"]
         frames = samples = refused = 0
+        later, self._later = self._later, {}
+        for vid, items in later.items():  # frames deferred last tick (over max_tick_rows) go first, in order
+            s = streams.get(vid)
+            if s is None or s.ending:
+                continue
+            fr = per.setdefault(vid, [])
+            s.tick, s.rows = tick, 0
+            for k, it in enumerate(items):
+                if it is None:  # its end frame
+                    ended[vid] = None
+                    s.ending = True
+                    break
+                r = it[0].port.rows
+                if s.rows + r > max_tick:
+                    self._later[vid] = items[k:]
+                    break
+                s.rows += r
+                fr.append(it)
+                samples += r
+        later = self._later
         for vid, payload in raw:
             try:
                 seq, sid, lay, data = read(payload)
@@ -1167,6 +1202,9 @@ class FleetIngestService:
             if fr is None:
                 fr = per[vid] = []
             if lay.eos:
+                if vid in later:  # after its deferred frames
+                    later[vid].append(None)
+                    continue
                 ended[vid] = None
                 s.ending = True
                 continue
@@ -1180,10 +1218,12 @@ class FleetIngestService:
                 r = pl.port.rows
                 if s.tick != tick:
                     s.tick, s.rows = tick, 0
-                if r > max_rows or s.rows + r > max_tick:
+                if r > max_rows or vid in later or s.rows + r > max_tick:
+                    if r <= max_rows and self._defer(vid, (pl, data), r):
+                        continue
                     st["oversize"] += 1
                     self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
-                                f"{max_tick} a vehicle a tick)")
+                                f"{max_tick} a vehicle a tick and {8 * max_tick} waiting)")
                     continue
                 s.rows += r
                 fr.append((pl, data))
@@ -1299,6 +1339,7 @@ class FleetIngestService:
             self.estimator.remove(ended)
             for v in ended:
                 self._streams.pop(v, None)
+                self._later.pop(v, None)
                 self._out_seq.pop(v, None)
                 self._pubs.pop(v, None)
                 self._end_reason.pop(v, None)

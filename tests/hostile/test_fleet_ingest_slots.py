@@ -102,3 +102,23 @@ def test_compaction_keeps_the_survivors_exact():
     got = FleetOutput.join(parts)["v8"]
     for c in ("elevation", "pasckf_elevation", "narx_elevation", "sigma", "road_class"):
         np.testing.assert_array_equal(got[c], alone["v8"][c], err_msg=c)
+
+
+def test_a_fast_sender_waits_for_later_ticks_and_a_huge_frame_is_dropped():
+    """One vehicle's rows per tick are bounded (the tick's tables are rows x vehicles): the rest waits, in order,
+    its end frame after it; a frame over max_frame_rows is dropped and counted."""
+    sess = H.FakeSession()
+    svc = FleetIngestService(sess, link="main", tick_s=0.05, max_frame_rows=500, max_tick_rows=1000)
+    b = H.grid(5000)
+    for i in range(10):
+        svc.on_frame("fast", encode_frame(i, {"estimate": b.slice(500 * i, 500 * i + 500)}))
+    svc.on_frame("fast", encode_frame(10, {}, eos=True))
+    svc.on_frame("slow", encode_frame(0, {"estimate": H.grid(10)}))
+    svc.on_frame("slow", encode_frame(1, {"estimate": H.grid(600, t0_ns=10**10)}))  # over max_frame_rows
+    out = svc.tick()
+    assert max(out.t_ns.shape[0], 0) <= 1000 and svc.stats["oversize"] == 1
+    for _ in range(6):
+        svc.tick()
+    assert svc.stats["ended"] == 1 and sess.rows("fast") == 5000 and svc.stats["lost"] == 0
+    fs = sess.estimates()["fast"]
+    assert fs[-1].eos and [f.seq for f in fs] == list(range(len(fs)))
