@@ -209,7 +209,7 @@ class Resampler(Stage):
                 pieces.append(self._emit_range(ts, sc, k_stop, restart))
                 restart = False
             if self.cut_ns is not None:  # the distance across the gap, from the speed samples in it
-                self.distance += self._speed_integral(self.cut_ns, int(round(k_resume * self.period_ns)))
+                self.distance += self._speed_integral(self.cut_ns, round(k_resume * self.period_ns))
                 self.prev_speed = None
             self.next_k = k_resume
             restart = True

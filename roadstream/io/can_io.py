@@ -350,7 +350,7 @@ class _LineTap:
 
     def _asc_date(self, line: str) -> None:
         head = line.lstrip().lower()
-        if not (head.startswith("date") or head.startswith("begin")):
+        if not head.startswith(("date", "begin")):
             return
         got = asc_start_ns(line)
         if got is None:

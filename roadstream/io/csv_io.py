@@ -43,8 +43,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..core.batch import Batch
-from .inputs import (CHANNELS, FIELDS, T_MAX_NS, T_MIN_NS, CheckConfig, InputError, IssueKind, SensorReader, to_float,
-                     unit_factor)
+from .inputs import (
+    CHANNELS,
+    FIELDS,
+    T_MAX_NS,
+    T_MIN_NS,
+    CheckConfig,
+    InputError,
+    IssueKind,
+    SensorReader,
+    to_float,
+    unit_factor,
+)
 
 if TYPE_CHECKING:
     from ..scenarios import Drive

@@ -160,8 +160,15 @@ def pack_messages(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.nda
     return pack_records(channel_id, sequence, log_time, np.frombuffer(b"".join(payloads), np.uint8), offs, lens)
 
 
+# byte classes for the payload check: 1 quote, 2 backslash, 3 opening bracket, 4 closing bracket
+_JSON_CLASS = np.zeros(256, np.uint8)
+_JSON_CLASS[0x22], _JSON_CLASS[0x5C] = 1, 2
+_JSON_CLASS[[0x7B, 0x5B]] = 3
+_JSON_CLASS[[0x7D, 0x5D]] = 4
+
+
 @nb.njit(cache=True, nogil=True)
-def _join(buf, start, length, out):  # pragma: no cover - compiled
+def _join(buf, start, length, out, cls):  # pragma: no cover - compiled
     # "[p0,p1,...]"; False unless every payload is self-contained: outside any string at its end,
     # its brackets never closing more than it opened and all closed at its end (see json_rows)
     pos = 1
@@ -171,30 +178,32 @@ def _join(buf, start, length, out):  # pragma: no cover - compiled
             out[pos] = 0x2C  # ,
             pos += 1
         s = start[i]
+        n = length[i]
+        out[pos:pos + n] = buf[s:s + n]
+        pos += n
         depth = 0
         in_str = False
-        esc = False
-        for k in range(length[i]):
-            c = buf[s + k]
-            out[pos + k] = c
-            if in_str:
-                if esc:
-                    esc = False
-                elif c == 0x5C:  # backslash
-                    esc = True
-                elif c == 0x22:  # "
-                    in_str = False
-            elif c == 0x22:
-                in_str = True
-            elif c == 0x7B or c == 0x5B:  # { [
-                depth += 1
-            elif c == 0x7D or c == 0x5D:  # } ]
-                depth -= 1
-                if depth < 0:
-                    return False
+        k = s
+        e = s + n
+        while k < e:
+            c = cls[buf[k]]
+            if c != 0:
+                if in_str:
+                    if c == 2:  # an escape: skip the next byte
+                        k += 1
+                    elif c == 1:
+                        in_str = False
+                elif c == 1:
+                    in_str = True
+                elif c == 3:
+                    depth += 1
+                elif c == 4:
+                    depth -= 1
+                    if depth < 0:
+                        return False
+            k += 1
         if in_str or depth != 0:
             return False
-        pos += length[i]
     out[pos] = 0x5D  # ]
     return True
 
@@ -214,7 +223,7 @@ def json_rows(raw: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[An
     if n == 0:
         return []
     out = np.empty(int(length.sum()) + n + 1, np.uint8)
-    if not _join(raw, np.asarray(start, np.int64), np.asarray(length, np.int64), out):
+    if not _join(raw, np.asarray(start, np.int64), np.asarray(length, np.int64), out, _JSON_CLASS):
         return None
     try:
         rows = loads(out.tobytes())

@@ -22,7 +22,7 @@ import math
 import struct
 import zlib
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping, NoReturn
 
 import numpy as np
 
@@ -103,7 +103,7 @@ class McapJsonWriter:
         except OSError as exc:
             self._fail(f"{what}: {type(exc).__name__}: {exc}", exc)
 
-    def _fail(self, what: str, exc: BaseException | None = None) -> None:
+    def _fail(self, what: str, exc: BaseException | None = None) -> NoReturn:
         self._failed = OutputError(f"MCAP output {str(self.path)!r}: {what}; the file is incomplete "
                                    f"({self.messages_written} messages had been accepted)")
         self._closed = True
@@ -169,8 +169,12 @@ class McapJsonWriter:
 
     def write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
         """(topic, log_time_ns, JSON bytes) in order, each topic's schema name from ``schemas``; returns the count."""
-        with self._guard("writing a chunk"):
+        if self._failed is not None:  # (inline, not _guard: this is the live path, once per tick)
+            raise self._failed
+        try:
             return self._write_many(messages, schemas)
+        except OSError as exc:
+            self._fail(f"writing a chunk: {type(exc).__name__}: {exc}", exc)
 
     def _write_many(self, messages: Iterable[tuple[str, int, bytes]], schemas: Mapping[str, str]) -> int:
         total = 0
@@ -203,8 +207,12 @@ class McapJsonWriter:
 
     def write_packed(self, packed: Packed, schemas: Mapping[str, str]) -> int:
         """Messages encoded column by column (:func:`roadstream.io.contract.encode_packed`), in their order."""
-        with self._guard("writing a chunk"):
+        if self._failed is not None:
+            raise self._failed
+        try:
             return self._write_packed(packed, schemas)
+        except OSError as exc:
+            self._fail(f"writing a chunk: {type(exc).__name__}: {exc}", exc)
 
     def _write_packed(self, packed: Packed, schemas: Mapping[str, str]) -> int:
         n = len(packed)
@@ -252,7 +260,7 @@ class McapJsonWriter:
                                times, np.frombuffer(b"".join(self._data), np.uint8), off, lens))
         self._cids, self._times, self._seqs, self._data = [], [], [], []
 
-    def _bad_time(self, t: int) -> None:
+    def _bad_time(self, t: int) -> NoReturn:
         self._fail(f"log_time {t} ns is outside 0..{_T_MAX} ns (MCAP's u64, int64 here): refusing to write it")
 
     def write_columns(self, topic: str, schema_name: str, t_ns: np.ndarray,

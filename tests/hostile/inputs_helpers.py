@@ -13,8 +13,9 @@ import struct
 import subprocess
 import sys
 import zlib
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Self
 
 MAGIC = b"\x89MCAP0\r\n"
 REPO = Path(__file__).resolve().parents[2]
@@ -101,12 +102,12 @@ def speed_chunk(n: int, t0: int = 0, **kw: object) -> bytes:
 
 def run_py(code: str, timeout: float = 180, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """``code`` in a fresh interpreter of this venv (a crash there is not a crash of pytest)."""
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+    return subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=timeout,
                           cwd=str(REPO), env={**os.environ, **(env or {})})
 
 
 def run_cli(args: Sequence[str], timeout: float = 300, preexec: object = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "roadstream", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "roadstream", *args], check=False, capture_output=True, text=True,
                           timeout=timeout, cwd=str(REPO), preexec_fn=preexec)  # type: ignore[arg-type]
 
 
@@ -118,18 +119,18 @@ def _vm_size() -> int:
     return 0
 
 
-class memory_cap:  # noqa: N801 - a context manager, used like a function
+class memory_cap:
     """Cap this process's address space at its current size + ``extra`` bytes while inside (RLIMIT_AS,
     soft limit only: restored on exit), so a runaway allocation is a MemoryError, not a machine out of RAM."""
 
     def __init__(self, extra: int = 1 << 30) -> None:
         self.extra = extra
 
-    def __enter__(self) -> "memory_cap":
+    def __enter__(self) -> Self:
         import resource
 
         self._old = resource.getrlimit(resource.RLIMIT_AS)
-        soft, hard = self._old
+        _soft, hard = self._old
         cap = _vm_size() + self.extra
         if hard != resource.RLIM_INFINITY:
             cap = min(cap, hard)

@@ -17,7 +17,7 @@ def drive() -> Drive:
     return simulate(get_scenario("P2"), seed=1, duration_s=5.0)
 
 
-def _text(s, kind: IssueKind) -> str:  # noqa: ANN001
+def _text(s, kind: IssueKind) -> str:
     return " | ".join(i.message for i in s.issues if i.kind is kind)
 
 
@@ -47,7 +47,7 @@ def test_asc_keeps_its_absolute_start_time(tmp_path: Path) -> None:
     assert "Begin Triggerblock" in text
     s = CanLogReader(path).read()
     assert s.counts == {}, s.summary()
-    t0 = asc_start_ns([ln for ln in text.split("\n") if ln.startswith("Begin Triggerblock")][0])[1]
+    t0 = asc_start_ns(next(ln for ln in text.split("\n") if ln.startswith("Begin Triggerblock")))[1]
     assert abs(t0 - int(start * 1e9)) < 1_000_000  # the date holds milliseconds
     # the times are the triggerblock's date plus the relative times, exactly (no float epoch)
     assert np.array_equal(s.suspension.t_ns - t0, drive().t_ns)

@@ -29,7 +29,7 @@ def drive() -> Drive:
     return simulate(get_scenario("P2"), seed=1, duration_s=3.0)
 
 
-def _text(s, kind: IssueKind) -> str:  # noqa: ANN001
+def _text(s, kind: IssueKind) -> str:
     return " | ".join(i.message for i in s.issues if i.kind is kind)
 
 

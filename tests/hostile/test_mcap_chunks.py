@@ -26,7 +26,7 @@ def _zstd_bomb(total: int) -> bytes:
     return frame * (total // part)
 
 
-def _corrupt(s) -> str:  # noqa: ANN001
+def _corrupt(s) -> str:
     return " | ".join(i.message for i in s.issues if i.kind is IssueKind.CORRUPT)
 
 

@@ -12,26 +12,44 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from inputs_helpers import (chunk, mcap_file, message, record, run_py, speed_chunk, speed_defs, speed_payload,
-                                speed_records)
+    from inputs_helpers import (
+        chunk,
+        mcap_file,
+        message,
+        record,
+        run_py,
+        speed_chunk,
+        speed_defs,
+        speed_payload,
+        speed_records,
+    )
 except ImportError:  # tests/hostile as a package
-    from .inputs_helpers import (chunk, mcap_file, message, record, run_py, speed_chunk, speed_defs,  # type: ignore
-                                 speed_payload, speed_records)
+    from .inputs_helpers import (  # type: ignore
+        chunk,
+        mcap_file,
+        message,
+        record,
+        run_py,
+        speed_chunk,
+        speed_defs,
+        speed_payload,
+        speed_records,
+    )
 
 from roadstream.io.inputs import IssueKind
 from roadstream.io.mcap_fast import json_rows, scan_records
 from roadstream.io.mcap_source import McapSource
 
 
-def _kinds(s) -> dict[str, int]:  # noqa: ANN001
+def _kinds(s) -> dict[str, int]:
     return {k.value: n for k, n in s.counts.items()}
 
 
-def _only_missing_topics(s) -> bool:  # noqa: ANN001 - a speed-only file lacks the other two topics
+def _only_missing_topics(s) -> bool:
     return set(s.counts) <= {IssueKind.MISSING_TOPIC}
 
 
-def _messages(s, kind: IssueKind) -> str:  # noqa: ANN001
+def _messages(s, kind: IssueKind) -> str:
     return " | ".join(i.message for i in s.issues if i.kind is kind)
 
 

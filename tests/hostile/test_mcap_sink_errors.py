@@ -90,7 +90,7 @@ def test_sink_end_of_stream_failure_is_not_a_stage_error(tmp_path: Path) -> None
     sink.close()
 
 
-def _replay(src: Path, out: Path, limit: int | None) -> "object":
+def _replay(src: Path, out: Path, limit: int | None) -> object:
     def cap() -> None:
         if limit is not None:
             resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
