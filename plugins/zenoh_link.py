@@ -10,6 +10,7 @@ congestion control, so the receiver gets the very batches, in order, and notices
 from __future__ import annotations
 
 import queue
+import secrets
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -73,17 +74,23 @@ class ZenohLinkOut(Stage):
     conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh_split.py"
 
 
-    def _init(self, state: int | None) -> None:
+    def _init(self, state: tuple[int, str] | int | None) -> None:
         # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
         self.monotonic: Callable[[], float] = time.monotonic
-        self.seq = 0 if state is None else int(state)
+        # the stream id (epoch) goes on every frame, so a receiver tells this stream's end frame and
+        # sequence numbers from another sender's (fleet-ingest ignores and counts frames of another
+        # stream); it survives a hot swap with the sequence number (the snapshot)
+        if isinstance(state, tuple):
+            self.seq, self.stream = int(state[0]), str(state[1])
+        else:
+            self.seq, self.stream = (0 if state is None else int(state)), secrets.token_hex(8)
         self.frames_sent = 0
         self._pub: Any = None
         self._eos_sent = False
         self.key = link_key(self.params.vehicle_id or self.context.vehicle_id, self.params.name)
 
-    def _snapshot(self) -> int:
-        return self.seq
+    def _snapshot(self) -> tuple[int, str]:
+        return (self.seq, self.stream)
 
     def _open(self) -> None:
         import zenoh
@@ -112,14 +119,14 @@ class ZenohLinkOut(Stage):
     def _process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         batches = {p: b for p, b in inputs.items() if len(b)}
         if batches:
-            self._pub.put(encode_frame(self.seq, batches))
+            self._pub.put(encode_frame(self.seq, batches, stream=self.stream))
             self.seq += 1
             self.frames_sent += 1
         return {}
 
     def _flush(self) -> dict[str, Batch]:
         if not self._eos_sent and self._pub is not None:
-            self._pub.put(encode_frame(self.seq, {}, eos=True, reason="end_of_stream"))
+            self._pub.put(encode_frame(self.seq, {}, eos=True, reason="end_of_stream", stream=self.stream))
             self._eos_sent = True
             if self.params.linger_s > 0 and not self._wait_matching(False, self.params.linger_s):
                 self.log.warning("stage %r: the receiver of %s did not confirm the end frame within %g s",

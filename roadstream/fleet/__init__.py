@@ -58,14 +58,14 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         from .service import map_geojson, parse_bbox
         from .store import MapStore
 
-        with MapStore(args.db) as store:
+        with MapStore(args.db, readonly=True) as store:  # beside a running service (it holds the writer lock)
             bbox = parse_bbox(args.bbox) if args.bbox else None
             write_geojson(args.export_geojson, map_geojson(store, bbox))
             print(f"roadstream fleet: {store.stats()['cells']} map segments -> {args.export_geojson}")
         if args.png:
             from .mapplot import plot_map
 
-            with MapStore(args.db) as store:
+            with MapStore(args.db, readonly=True) as store:
                 plot_map([c.to_message() for c in store.cells()], args.png)
         return 0
     return run_service(args.db, listen=tuple(args.listen), connect=tuple(args.connect), mode=args.mode,

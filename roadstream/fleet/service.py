@@ -227,13 +227,12 @@ class FleetService:
     def _ingest(self, batch: list[tuple[str, int, bytes]]) -> None:
         items = []
         bad = 0
+        from .aggregator import SegmentError, decode_segment
+
         for vehicle, t_ns, payload in batch:
-            try:
-                msg = json.loads(payload)
-                if not isinstance(msg, dict):
-                    raise ValueError("not a JSON object")
-                items.append((vehicle, t_ns, msg))
-            except ValueError as exc:
+            try:  # bounded size and nesting: a hostile payload is one counted rejection, never a dead worker
+                items.append((vehicle, t_ns, decode_segment(payload)))
+            except SegmentError as exc:
                 bad += 1
                 log.warning("fleet: vehicle %r: unreadable segment message: %s", vehicle, exc)
         try:

@@ -48,8 +48,10 @@ def reference(seed: int, chunk: int = 1000) -> Batch:
     from roadstream.fleet.ingest import class_phase
 
     # the vehicle's class fits at its fleet-ingest phase; fleet-ingest does not identify the car (identify_s 0)
-    narx = Narx({"class_phase": class_phase(f"car{seed}", 100)})
-    pasckf, arb = Pasckf({"sigma_acc": 0.001, "identify_s": 0.0}), Arbiter({"mode": "fusion"})
+    # and runs the network (estimator narx), not the stage's default Eq. 5 inverse: the stages configured so
+    narx = Narx({"class_phase": class_phase(f"car{seed}", 100), "estimator": "narx", "identify_s": 0.0})
+    pasckf = Pasckf({"sigma_acc": 0.001, "identify_s": 0.0, "sigma_acc_auto": False})
+    arb = Arbiter({"mode": "fusion"})
     for s in (narx, pasckf, arb):
         s.open()
     out: list[Batch] = []
