@@ -242,11 +242,15 @@ class CsvSource(SensorReader):
                                     "row skipped", where=f"line {line}")
                     continue
                 line = reader.line_num
+                if lines.too_long:  # an overlong line (left out, as an empty line) in this row: skip the row
+                    long_lines = [k for k in lines.too_long if k <= line]
+                    if long_lines:
+                        sizes = [lines.too_long.pop(k) for k in long_lines]
+                        self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{long_lines[0]}: line of "
+                                        f"{sizes[0]} characters, more than {MAX_LINE_CHARS}: row skipped",
+                                        where=f"line {long_lines[0]}")
+                        continue
                 if not cells or (len(cells) == 1 and not cells[0].strip()):
-                    if line in lines.too_long:
-                        self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: line of "
-                                        f"{lines.too_long.pop(line)} characters, more than {MAX_LINE_CHARS}: "
-                                        "row skipped", where=f"line {line}")
                     continue
                 if len(cells) != n_cols:
                     self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: {len(cells)} fields, the header "

@@ -81,6 +81,14 @@ def test_csv_line_over_128_kib_is_an_issue_of_its_row(tmp_path: Path) -> None:
     assert s.count(IssueKind.MALFORMED_RECORD) == 3, text
     assert "long.csv:6: line of" in text and "long.csv:8: line of 3000001 characters" in text
     assert "long.csv:12: unreadable row (field larger than field limit" in text
+    # an overlong line inside a quoted field: the row is skipped, not read with the line left out
+    lines2 = _csv_lines(path)
+    lines2.insert(5, '40000000,"0.1\n' + "9" * 200_000 + '\n",0.2,,,,,')
+    path.write_text("\n".join(lines2))
+    s2 = read_recording(path)
+    assert len(s2.suspension) == drive().t_ns.size and s2.count(IssueKind.DUPLICATE_TIME) == 0
+    assert s2.count(IssueKind.MALFORMED_RECORD) == 1 and "long.csv:7: line of 200001 characters" in _text(
+        s2, IssueKind.MALFORMED_RECORD)
 
 
 # -- CAN -------------------------------------------------------------------------------------------------
