@@ -156,8 +156,14 @@ class CsvMapping:
                 extra = set(spec) - {"column", "unit", "scale", "offset"}
                 if extra:
                     raise InputError(f"CSV mapping: {name!r}: unknown keys {sorted(extra)}")
-                cols[name] = CsvColumn(str(spec["column"]), spec.get("unit"), float(spec.get("scale", 1.0)),
-                                       float(spec.get("offset", 0.0)))
+                try:
+                    cols[name] = CsvColumn(str(spec["column"]), spec.get("unit"), float(spec.get("scale", 1.0)),
+                                           float(spec.get("offset", 0.0)))
+                except (TypeError, ValueError) as exc:
+                    raise InputError(f"CSV mapping: {name!r}: {exc}") from None
+                if not (math.isfinite(cols[name].scale) and math.isfinite(cols[name].offset)):
+                    raise InputError(f"CSV mapping: {name!r}: scale {cols[name].scale!r} / offset "
+                                     f"{cols[name].offset!r}: both must be finite numbers")
             else:
                 raise InputError(f"CSV mapping: {name!r} = {spec!r}; expected a column name or {{'column': ...}}")
             explicit.add(name)
@@ -296,7 +302,13 @@ class CsvSource(SensorReader):
                      where=where)
         if col.scale != 1.0 or col.offset != 0.0:
             x = x * col.scale + col.offset
-        return x * factor if factor != 1.0 else x
+        if factor != 1.0:
+            x = x * factor
+        if not math.isfinite(x) and math.isfinite(raw):  # a finite value the conversion overflows
+            self.issues.add(IssueKind.NON_FINITE, f"{self.path}:{line}: column {col.column!r} value {s[:40]!r} "
+                            "converted is beyond float64", channel=channel, t_ns=t, where=where)
+            return math.nan
+        return x
 
     def _take(self, rows: dict[str, tuple[list[int], list[list[float]]]],
               per_channel: Mapping[str, list[tuple[Any, ...]]]) -> dict[str, Batch]:

@@ -192,6 +192,9 @@ class McapMapping:
                                            float(spec.get("offset", 0.0)))
             except (TypeError, ValueError) as exc:
                 raise InputError(f"MCAP mapping: {name!r}: {exc}") from None
+            if not (math.isfinite(fields[name].scale) and math.isfinite(fields[name].offset)):
+                raise InputError(f"MCAP mapping: {name!r}: scale {fields[name].scale!r} / offset "
+                                 f"{fields[name].offset!r}: both must be finite numbers")
         return cls(fields, int(d.get("max_age_ns", 1_000_000_000)))
 
     @property
@@ -537,7 +540,10 @@ class McapSource(SensorReader):
                         return None  # a null, a string, a missing required field: checked path
                     col = np.full(len(rows), np.nan)
                 elif src.scale != 1.0 or src.offset != 0.0:
-                    col = col * src.scale + src.offset
+                    with np.errstate(over="ignore", invalid="ignore"):
+                        col = col * src.scale + src.offset
+                    if not np.isfinite(col).all():
+                        return None  # a finite value the conversion overflows: the checked path counts it
                 out_cols.setdefault(ch, (idx, {}))[1][name] = col
             mapped[idx] = True
             seen.add(topic)
@@ -666,7 +672,12 @@ class McapSource(SensorReader):
                     values[name] = math.nan
                     continue
                 x = to_float(raw, self.issues, what, t_ns=m.log_time, channel=channel)
-                values[name] = src.convert(x)
+                y = src.convert(x)
+                if math.isfinite(x) and not math.isfinite(y):
+                    self.issues.add(IssueKind.NON_FINITE, f"{what}: {x!r} x {src.scale!r} + {src.offset!r} is beyond "
+                                    "float64", t_ns=m.log_time, channel=channel)
+                    y = math.nan
+                values[name] = y
             joiner.push(int(m.log_time), ch.topic, values)
             n += 1
             if n % self.chunk_size == 0:

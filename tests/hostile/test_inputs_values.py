@@ -20,7 +20,7 @@ except ImportError:  # tests/hostile as a package
 from roadstream.io.can_io import CanLogReader, write_can_log
 from roadstream.io.csv_io import write_csv
 from roadstream.io.inputs import IssueKind, read_recording
-from roadstream.io.mcap_source import McapSource
+from roadstream.io.mcap_source import McapMapping, McapSource
 from roadstream.scenarios import Drive, get_scenario, simulate
 
 
@@ -141,3 +141,28 @@ def test_json_message_with_a_huge_integer_through_the_replay(tmp_path: Path) -> 
     r = run_cli(["replay", str(path), "--out", str(out)])
     assert r.returncode == 0, r.stderr[-3000:]
     assert read_columns(out, "/estimate/road")["t_ns"].size > 1000
+
+
+# -- conversions ---------------------------------------------------------------------------------------------
+
+def test_a_conversion_that_overflows_is_non_finite_and_counted(tmp_path: Path) -> None:
+    import pytest
+
+    from roadstream.io.inputs import InputError
+
+    path = tmp_path / "g.csv"
+    path.write_text("time,az,aw\n0.00,1e308,0.1\n0.01,0.2,0.1\n")
+    m = {"time": {"column": "time", "unit": "s"}, "acc_sprung": {"column": "az", "unit": "g"}, "acc_unsprung": "aw"}
+    s = read_recording(path, mapping=m)
+    assert np.isnan(s.suspension["acc_sprung"][0]) and s.suspension["acc_sprung"][1] == 0.2 * 9.80665
+    assert s.count(IssueKind.NON_FINITE) == 1 and "beyond float64" in _text(s, IssueKind.NON_FINITE)
+    recs = speed_defs() + message(1, 0, b'{"speed": 1e308}') + message(1, 20_000_000, b'{"speed": 2.0}', seq=1)
+    mp = mcap_file(tmp_path / "s.mcap", [chunk(recs, t0=0, t1=20_000_000)])
+    s2 = McapSource(mp, mapping=McapMapping.from_dict(
+        {"speed": {"topic": "/vehicle/speed", "field": "speed", "scale": 10.0}})).read()
+    assert np.isnan(s2.speed["speed"][0]) and s2.speed["speed"][1] == 20.0 and s2.count(IssueKind.NON_FINITE) == 1
+    with pytest.raises(InputError, match="must be finite"):
+        read_recording(path, mapping={**m, "acc_unsprung": {"column": "aw", "scale": float("nan")}})
+    with pytest.raises(InputError, match="must be finite"):
+        McapSource(mp, mapping=McapMapping.from_dict(
+            {"speed": {"topic": "/vehicle/speed", "field": "speed", "offset": float("inf")}}))
