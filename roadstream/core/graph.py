@@ -140,6 +140,7 @@ class StageSpec:
     plugin: str
     params: Mapping[str, Any] = field(default_factory=dict)
     inputs: tuple[InputSpec, ...] = ()
+    on_error: str | None = None  # stop | skip | restart; None: the graph's on_stage_error
 
 
 @dataclass(frozen=True)
@@ -268,7 +269,8 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
             st, _, sp = src["from"].partition(".")
             inputs.append(InputSpec(port, st, sp, int(src.get("queue_size", DEFAULT_QUEUE_SIZE)),
                                     src.get("policy", "block")))
-        stages.append(StageSpec(raw["id"], raw["plugin"], dict(raw.get("params") or {}), tuple(inputs)))
+        stages.append(StageSpec(raw["id"], raw["plugin"], dict(raw.get("params") or {}), tuple(inputs),
+                                raw.get("on_error")))
 
     vehicle = data.get("vehicle") or {}
     vparams = vehicle.get("params")
@@ -509,7 +511,8 @@ def draw_graph(plan: GraphPlan) -> str:
     for sid in plan.order:
         p = plan.stages[sid]
         lines.append("")
-        lines.append(f"[{sid}] {p.spec.plugin} ({p.role}, {p.cls.__name__})")
+        lines.append(f"[{sid}] {p.spec.plugin} ({p.role}, {p.cls.__name__})"
+                     + (f"  on_error {p.spec.on_error}" if p.spec.on_error else ""))
         for inp in p.spec.inputs:
             t = p.in_ports.get(inp.port, p.in_ports.get(VARIADIC, "any"))
             lines.append(f"   {inp.port:<10} <- {inp.stage}.{inp.src_port}  [{t}] queue {inp.queue_size} {inp.policy}")

@@ -11,6 +11,13 @@ One *tick*:
 2. each other stage, in topological order, takes at most one batch from every input queue
    that has one and processes them in one call; the outputs go to the consumers' queues.
 
+A stage that raises is handled by its ``on_error`` policy (or the graph's ``on_stage_error``):
+``stop`` ends the run naming the stage; ``skip`` drops the batch it failed on (its samples
+counted in ``lost`` and ``skipped_batches``) and goes on; ``restart`` re-creates the stage from
+its params (fresh state), drops the batch and goes on, at most ``max_restarts`` times. The
+graph-level ``on_stage_error: restart`` rebuilds from the stage's last snapshot instead. Every
+failure is logged with the stage id and counted in :meth:`Runtime.status`.
+
 Every edge is a bounded queue (``queue_size`` batches). ``block``: a stage (source or
 not) is not run while one of its ``block`` output queues is full -- nothing is lost, the
 upstream waits. ``drop_oldest``: the oldest batch is dropped and counted.
@@ -61,6 +68,14 @@ CATCHUP_LIMIT = 64
 
 MAX_IDLE_WAIT_S = 0.005
 """Longest sleep between ticks, so swaps and stops are served promptly."""
+
+MAX_ERRORS_KEPT = 200
+"""Most entries the run keeps in ``errors`` (every failure is still counted per stage; a fatal one is always kept)."""
+
+MAX_SOURCE_SKIPS = 100
+"""A source with ``on_error: skip`` whose poll fails this many times in a row stops the graph (it makes no progress)."""
+
+ON_ERROR = ("stop", "skip", "restart")
 
 
 def make_clock(spec: GraphSpec) -> Clock:
@@ -134,11 +149,14 @@ class RunSummary:
     ok: bool = True
 
     def format(self) -> str:
+        lost = sum(int(c.get("lost", 0)) for c in self.stages.values())
         lines = [f"run ended ({self.reason}) after {self.stream_s:.2f} s of stream in {self.wall_s:.2f} s wall; "
-                 f"drops {self.drops}; errors {len(self.errors)}; swaps {len(self.swaps)}"]
+                 f"drops {self.drops}; errors {len(self.errors)}; swaps {len(self.swaps)}"
+                 + (f"; lost {lost} samples" if lost else "")]
         for sid, c in self.stages.items():
+            extra = "".join(f"  {k} {c[k]}" for k in ("lost", "skipped_batches", "restarts") if c.get(k))
             lines.append(f"  {sid:<16} in {c['samples_in']:>9}  out {c['samples_out']:>9}  drops {c['drops']:>6}  "
-                         f"{c['ns_per_sample'] / 1000:8.2f} us/sample  errors {c['errors']}")
+                         f"{c['ns_per_sample'] / 1000:8.2f} us/sample  errors {c['errors']}{extra}")
         for e in self.errors:
             lines.append(f"  error: {e['message']} ({e['action']})")
         return "\n".join(lines)
@@ -171,7 +189,11 @@ class Runtime:
         self.in_edges: dict[str, list[Edge]] = {}
         self.restarts: dict[str, int] = {}
         self.lost: dict[str, int] = {}
+        self.skipped: dict[str, int] = {}
+        self.failures: dict[str, int] = {}
+        self._source_fails: dict[str, int] = {}
         self.errors: list[dict[str, str]] = []
+        self.errors_total = 0
         self.swaps: list[dict[str, Any]] = []
         self._pending: dict[str, dict[str, Batch]] = {}
         self._done_sources: set[str] = set()
@@ -313,28 +335,60 @@ class Runtime:
                 fut.set_exception(exc)
 
     # ---- failures ----------------------------------------------------------------------
+    def policy(self, sid: str) -> str:
+        """The failure policy of stage ``sid``: ``stop``, ``skip``, ``restart`` (fresh, from its params) or
+        ``snapshot`` (the graph-level ``on_stage_error: restart``: from its last snapshot)."""
+        p = self.plan.stages.get(sid)
+        own = p.spec.on_error if p is not None else None
+        if own:
+            return own
+        return "snapshot" if self.plan.spec.on_stage_error == "restart" else "stop"
+
+    def _record(self, sid: str, exc: StageError | str, action: str, fatal: bool = False) -> None:
+        self.errors_total += 1
+        if fatal or len(self.errors) < MAX_ERRORS_KEPT:
+            self.errors.append({"stage": sid, "message": str(exc), "action": action})
+
     def _fail(self, sid: str, exc: StageError, n_lost: int) -> None:
         self.lost[sid] = self.lost.get(sid, 0) + n_lost
+        self.failures[sid] = self.failures.get(sid, 0) + 1
         spec = self.plan.spec
-        if spec.on_stage_error == "restart" and self.restarts.get(sid, 0) < spec.max_restarts:
+        policy = self.policy(sid)
+        is_source = not self.in_edges.get(sid)
+        if policy == "skip":
+            if is_source:
+                self._source_fails[sid] = self._source_fails.get(sid, 0) + 1
+                if self._source_fails[sid] >= MAX_SOURCE_SKIPS:
+                    exc = StageError(f"{exc} ({MAX_SOURCE_SKIPS} failed polls in a row)", sid)
+                    self._record(sid, exc, "stopped the graph", True)
+                    self._kill(sid, exc)
+                    return
+            self.skipped[sid] = self.skipped.get(sid, 0) + 1
+            self._record(sid, exc, f"skipped the batch, {n_lost} samples lost")
+            log.warning("%s; on_error skip: batch dropped (%d samples lost, %d batches skipped so far)",
+                        exc, n_lost, self.skipped[sid])
+            return
+        if policy in ("restart", "snapshot") and self.restarts.get(sid, 0) < spec.max_restarts:
             old = self.stages[sid]
             with contextlib.suppress(Exception):
                 old.close()
+            snap = self._last_snap.get(sid) if policy == "snapshot" else None
             try:
-                new = self.build_stage(sid, self.plan, self._last_snap.get(sid))
+                new = self.build_stage(sid, self.plan, snap)
             except RoadstreamError as exc2:
-                self.errors.append({"stage": sid, "message": str(exc), "action": "restart failed"})
+                self._record(sid, exc, "restart failed", True)
                 self._kill(sid, StageError(f"{exc}; restart failed: {exc2}", sid))
                 return
             new.counters = old.counters
             self.stages[sid] = new
             self.restarts[sid] = self.restarts.get(sid, 0) + 1
-            self.errors.append({"stage": sid, "message": str(exc),
-                                "action": f"restarted from last snapshot ({self.restarts[sid]}/{spec.max_restarts}), "
-                                          f"{n_lost} samples lost"})
-            log.warning("%s; restarted from its last snapshot", exc)
+            how = "from last snapshot" if policy == "snapshot" else "fresh from its params"
+            self._record(sid, exc, f"restarted {how} ({self.restarts[sid]}/{spec.max_restarts}), "
+                                   f"{n_lost} samples lost")
+            log.warning("%s; restarted %s (%d/%d), %d samples lost", exc, how, self.restarts[sid],
+                        spec.max_restarts, n_lost)
             return
-        self.errors.append({"stage": sid, "message": str(exc), "action": "stopped the graph"})
+        self._record(sid, exc, "stopped the graph", True)
         self._kill(sid, exc)
 
     def _kill(self, sid: str, exc: StageError) -> None:
@@ -380,6 +434,7 @@ class Runtime:
         except StageError as exc:
             self._fail(sid, exc, 0)
             return {}
+        self._source_fails.pop(sid, None)
         if out is None:
             return None
         if self.plan.spec.on_stage_error == "restart":
@@ -500,7 +555,7 @@ class Runtime:
             try:
                 out = self.stages[sid].flush()
             except StageError as exc:
-                self.errors.append({"stage": sid, "message": str(exc), "action": "flush failed"})
+                self._record(sid, exc, "flush failed")
                 log.error("%s", exc)
                 continue
             self._emit(sid, out)
@@ -514,7 +569,7 @@ class Runtime:
             try:
                 st.close()
             except StageError as exc:
-                self.errors.append({"stage": sid, "message": str(exc), "action": "close failed"})
+                self._record(sid, exc, "close failed")
                 log.error("%s", exc)
 
     def _fail_pending_control(self) -> None:
@@ -539,7 +594,9 @@ class Runtime:
             drops_total += drops
             stages[sid] = {"plugin": self.plan.stages[sid].spec.plugin, "role": self.plan.stages[sid].role, **c,
                            "queue_depth": sum(len(e.queue) for e in ins),
-                           "drops": drops, "lost": self.lost.get(sid, 0), "restarts": self.restarts.get(sid, 0)}
+                           "drops": drops, "lost": self.lost.get(sid, 0), "restarts": self.restarts.get(sid, 0),
+                           "failures": self.failures.get(sid, 0), "skipped_batches": self.skipped.get(sid, 0),
+                           "on_error": self.policy(sid) if sid in self.plan.stages else "stop"}
         t_first = self._t_first or 0
         return {
             "vehicle": self.plan.spec.vehicle_id,
@@ -548,7 +605,8 @@ class Runtime:
             "stream_time_s": ((self._t_last or t_first) - t_first) / 1e9,
             "wall_s": time.monotonic() - self._wall0 if self._wall0 else 0.0,
             "drops": drops_total,
-            "errors": len(self.errors),
+            "lost": sum(self.lost.values()),
+            "errors": self.errors_total,
             "swaps": len(self.swaps),
             "stages": stages,
         }
