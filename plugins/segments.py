@@ -124,7 +124,10 @@ class SegmentAnalysis(Stage):
             i_start = int(np.searchsorted(d, self.seg_start, side="left"))
             i_lead = int(np.searchsorted(d, self.seg_start - self.params.lead_in_m, side="left"))
             sl = slice(i_lead, i_end + 1)
-            dt = 0.01 if d.size < 2 else float(np.median(np.diff(b["t_ns"][-200:]))) / 1e9
+            # the sample period from this segment's own samples: the buffer's tail depends on where the
+            # input's batches end (chunked == one pass to the bit)
+            ts = b["t_ns"][i_start:i_end + 1]
+            dt = float(np.median(np.diff(ts))) / 1e9 if ts.size >= 2 else 0.01
             seg_end = end if d[i_end] >= end else float(d[i_end])
             row = analyse_segment(self.spec, self.seg_start, seg_end, d[sl], b["elevation"][sl], b["sigma"][sl],
                                   b["speed"][sl], b["latitude"][sl], b["longitude"][sl], b["stroke_rate"][sl],
