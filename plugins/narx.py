@@ -33,6 +33,10 @@ class NarxParams(IdentifyParams):
                "roadstream/kernels/road_inverse.py; in-band R^2 0.98-0.99 where the net gives 0.62-0.98, "
                "docs/narx.md), 'narx' (the network, the paper's method) or 'guarded' (the network, replaced by the "
                "inverse wherever the two part by more than guard_m over guard_s)", "choices": list(ESTIMATORS)})
+    measurement_delay: int = field(default=1, metadata={"unit": "samples", "doc": "the sensors' anti-alias delay "
+                                                        "(as the pasckf stage's): the inverse at sample k is the "
+                                                        "road at k - measurement_delay; 0 for sensors without one "
+                                                        "(the twin protocol)", "min": 0, "max": 10})
     guard_m: float = field(default=0.01, metadata={"unit": "m", "doc": "'guarded': the rms difference of network "
                                                    "and inverse beyond which the network is not trusted",
                                                    "min": 1e-4, "max": 1.0})
@@ -58,6 +62,7 @@ class NarxStageState:
     inverse: RoadInverseState | None = None
     online: OnlineIdState | None = None
     guard: np.ndarray | None = None  # the last guard window of squared differences
+    inv_hist: np.ndarray | None = None  # the inverse's last (delay_samples - measurement_delay) samples
 
 
 class Narx(Stage):
@@ -104,18 +109,23 @@ class Narx(Stage):
         self.identifying = p.identify_s > 0
         self.id_params = online_id_params(self) if self.identifying else None
         self.n_guard = max(1, int(round(p.guard_s / self.model.dt)))
+        # the inverse answers measurement_delay samples late, the rows are held model.delay_samples:
+        # an inverse sample waits the difference (a sensor with less delay than the model assumes)
+        self.inv_shift = max(0, self.model.delay_samples - p.measurement_delay)
         if state is None:
             self.narx, self.rc, self.held = narx_init_state(self.model), road_class_init_state(self.class_params), None
             self.inverse, self.online, self.guard = road_inverse_init(self.inv_params), None, None
+            self.inv_hist = np.zeros(self.inv_shift)
         else:
             self.narx, self.rc, self.held = state.narx, state.road_class, state.held
             self.inverse = state.inverse or road_inverse_init(self.inv_params)
             self.online, self.guard = state.online, state.guard
+            self.inv_hist = state.inv_hist if state.inv_hist is not None else np.zeros(self.inv_shift)
         if self.identifying and self.online is None:
             self.online = online_id_init(self.id_params)
 
     def _snapshot(self) -> NarxStageState:
-        return NarxStageState(self.narx, self.rc, self.held, self.inverse, self.online, self.guard)
+        return NarxStageState(self.narx, self.rc, self.held, self.inverse, self.online, self.guard, self.inv_hist)
 
     def _car(self) -> tuple[float, float]:
         """(ms/mu, kt/mu) of the car in use: identified, else the vehicle file's, else the model's reference."""
@@ -175,6 +185,9 @@ class Narx(Stage):
             nets.append(y_net)
             invs.append(y_inv)
         y_net, y_inv = np.concatenate(nets), np.concatenate(invs)
+        if self.inv_shift:
+            allv = np.concatenate([self.inv_hist, y_inv])
+            y_inv, self.inv_hist = allv[:len(y_inv)], allv[len(y_inv):]
         est = self.params.estimator
         if est == "inverse":
             y, guard = y_inv, np.ones(len(batch))

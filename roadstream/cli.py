@@ -102,14 +102,24 @@ def cmd_identify(args: argparse.Namespace) -> int:
     start = int(round(args.skip * fs))
     n = len(a) - start if args.seconds is None else int(round(args.seconds * fs))
     a, u = a[start:start + n], u[start:start + n]
+    from .kernels.online_id import usable_stretch
+
+    acc = usable_stretch(np.stack([np.asarray(a, float), np.asarray(u, float)], 1), 5)  # gaps: skip, not fail
     try:
-        res = identify(a, u, fs, nominal, noise_sigma=args.noise_sigma, antialias_hz=args.antialias_hz or None)
+        res = identify(acc[:, 0], acc[:, 1], fs, nominal, noise_sigma=args.noise_sigma,
+                       antialias_hz=args.antialias_hz or None, hold=args.hold)
     except VehicleIdError as exc:
         print(f"identify: {args.recording}: {exc}")
         return EXIT_BAD_INPUT
-    print(f"{args.recording}: {res.duration_s:.0f} s at {fs:.0f} Hz, fit {'ok' if res.ok else 'NOT reliable'}")
-    for k, v in res.ratios.items():
-        print(f"  {k:6s} x {v:.4f} (+- {res.stderr[k]:.4f}){'  kept from the file' if k in res.gated else ''}")
+    print(f"{args.recording}: {res.duration_s:.0f} s at {fs:.0f} Hz, fit {'ok' if res.ok else 'NOT reliable'} "
+          f"(explains {100 * res.suspension_r2:.2f} % of the sprung acceleration, damper {res.damper_model})")
+    print("  the force law per unit mass (Eq. 3-5), +- jackknife standard error:")
+    for k, v in res.coefficients.items():
+        se = res.coef_stderr.get(k, float("nan"))
+        held = "  held at the file's value" if k.split("/")[0] in res.gated or k in res.gated else ""
+        print(f"    {k:8s} {v:12.5g} +- {se:.3g}{held}")
+    print("  relative to the vehicle file: " + ", ".join(f"{k} x {v:.4f}" for k, v in res.ratios.items()))
+    print("  sensors: " + ", ".join(f"{k} {v:.4f} m/s^2" for k, v in res.sensors.items()))
     for note in res.notes:
         print(f"  note: {note}")
     if args.out and res.ok:
@@ -258,7 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vehicle", help="the nominal vehicle YAML (default: the built-in car, config/vehicle.yaml)")
     s.add_argument("--seconds", type=float, default=None, help="use this much of the recording (default: all)")
     s.add_argument("--skip", type=float, default=0.0, help="seconds to skip at the start")
-    s.add_argument("--noise-sigma", type=float, default=0.001, help="accelerometer noise sigma, m/s^2")
+    s.add_argument("--noise-sigma", type=float, default=None, help="accelerometer noise sigma, m/s^2 (default: "
+                   "estimated from the data)")
+    s.add_argument("--hold", choices=["mu", "mu_ks"], default="mu", help="what fixes the scale: the unsprung mass "
+                   "(default; ms/mu from the tyre fit), or the unsprung mass and the spring (the load model)")
     s.add_argument("--antialias-hz", type=float, default=40.0, help="the sensors' anti-alias corner (0: none)")
     s.add_argument("--out", help="write the identified vehicle YAML here")
     s.set_defaults(func=cmd_identify)

@@ -79,7 +79,7 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
     # the twin protocol has no anti-alias filter: no measurement delay to pair (EVALUATION.md section 2)
     delay = 0 if drive.scenario.twin else 1
     need_stage = {"inverse", "pasckf", "fusion", "smoother"} & set(which)
-    nb = _run(Narx(dict(narx_params or {}), context=vctx), b) if need_stage else None
+    nb = _run(Narx({"measurement_delay": delay, **(narx_params or {})}, context=vctx), b) if need_stage else None
     if "inverse" in which and nb is not None:
         est["inverse"] = nb["narx_elevation"]
     if {"narx", "narx_pasckf"} & set(which):  # the paper's chain: its network, the file's car

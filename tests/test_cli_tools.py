@@ -66,12 +66,13 @@ def test_reproduce_paper_quick(tmp_path: Path) -> None:
     for est in (p1, p2):
         assert est["smoother"]["M2"]["r2"] > 0.97  # offline smoother: near-perfect in band
         assert est["narx"]["M2"]["r2"] > 0.9
-        assert est["fusion"]["M2"]["r2"] >= est["narx"]["M2"]["r2"] - 0.01
+        assert est["inverse"]["M2"]["r2"] > 0.95
+        assert est["fusion"]["M2"]["r2"] >= est["inverse"]["M2"]["r2"] - 0.01
         assert est["sckf"]["M2"]["r2"] > 0.6
         assert est["bp"]["M2"]["r2"] < 0.3  # a static net cannot integrate: it must stay poor
         for s in est.values():
             assert s["M1"]["rmse"] >= s["M1"]["mae"]
-    assert "| 4 | P1 | NARX |" in out.read_text()
+    assert "| 4 | P1 | NARX (paper net, narx_v1) |" in out.read_text()
 
 
 def test_identify_writes_the_vehicle_a_recording_implies(tmp_path: Path) -> None:
@@ -81,12 +82,13 @@ def test_identify_writes_the_vehicle_a_recording_implies(tmp_path: Path) -> None
     r = _cli("simulate", "--scenario", "P4", "--seed", "3", "--duration", "40", "--out", str(rec))
     assert r.returncode == 0, r.stderr
     out = tmp_path / "vehicle.yaml"
-    r = _cli("identify", str(rec), "--noise-sigma", "0.03", "--out", str(out))
+    r = _cli("identify", str(rec), "--hold", "mu_ks", "--out", str(out))
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "fit ok" in r.stdout and "ks/ms" in r.stdout
+    assert "fit ok" in r.stdout and "ks_l/ms" in r.stdout and "sigma_sprung" in r.stdout
     v = yaml.safe_load(out.read_text())
     assert v["ms"] == pytest.approx(400.0 * 1.2, rel=0.02)  # P4's car is 20 % heavier than its file
-    assert v["mu"] == 70.0 and v["ks_l"] == 15680.0
+    assert v["mu"] == 70.0 and v["ks_l"] == pytest.approx(15680.0)
+    assert v["cs_a"] / v["ms"] == pytest.approx(1000.0 / 480.0, rel=0.05)  # Eq. 3's asymmetry, identified
     short = tmp_path / "short.mcap"
     assert _cli("simulate", "--scenario", "P1", "--duration", "3", "--out", str(short)).returncode == 0
     r = _cli("identify", str(short))

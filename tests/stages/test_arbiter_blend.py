@@ -41,9 +41,23 @@ def test_increments_blend_chunked_equals_one_pass_and_resumes() -> None:
     assert np.all(np.isfinite(one["elevation"]))
 
 
-def test_increments_blend_moves_nothing_at_a_class_change() -> None:
+def _table_with_weight(tmp_path, w: float):
+    """The packaged fusion table with the PASCKF's weight set to w everywhere (the shipped table gives
+    it ~0 in most cells since the NARX stage's road is the Eq. 5 inverse: this test needs a share)."""
+    import json
+    from importlib import resources
+
+    t = json.loads((resources.files("roadstream") / "models" / "fusion_v2.json").read_text())
+    for cell in t["classes"].values():
+        cell["w_pasckf"] = [[w for _ in row] for row in cell["w_pasckf"]]
+    path = tmp_path / "fusion.json"
+    path.write_text(json.dumps(t))
+    return path
+
+
+def test_increments_blend_moves_nothing_at_a_class_change(tmp_path) -> None:
     b = _input()
-    inc = _run(Arbiter({"mode": "fusion"}), b, [])
+    inc = _run(Arbiter({"mode": "fusion", "fusion_model": _table_with_weight(tmp_path, 0.6)}), b, [])
     i = 2200  # the share drops to 0 here (settle ramp restarts)
     assert inc["weight"][i - 1] > 0.3 and inc["weight"][i] == 0.0
     zn = b["narx_elevation"]
