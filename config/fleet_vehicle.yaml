@@ -36,7 +36,7 @@ stages:
     inputs: {in: pasckf.out}
   - id: segments
     plugin: segments
-    params: {elevation_column: pasckf_elevation}   # IRI from the PASCKF's road: it knows this car's suspension
+    params: {elevation_column: elevation}   # IRI from the fused road (the Eq. 5 inverse with the identified car)
     inputs: {in: estimate.out}
   - id: publish
     plugin: zenoh_sink

@@ -47,7 +47,7 @@ stages:
     plugin: segments
     # IRI and class from the PASCKF's road (in-band gain ~1, and it knows the car: segment IRI error
     # median 0.8 % vs 3.7 % for the fused estimate, docs/RESULTS.md; needs vehicle.yaml to be right)
-    params: {length_m: 100.0, elevation_column: pasckf_elevation}
+    params: {length_m: 100.0, elevation_column: elevation}   # the fused road: segment IRI error <= 2.5 % on P1-P6 (PASCKF: 16 % on P4)
     inputs: {in: arbiter.out}
   - id: record
     plugin: mcap_sink

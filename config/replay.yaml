@@ -25,7 +25,7 @@ stages:
     inputs: {in: pasckf.out}
   - id: segments
     plugin: segments
-    params: {elevation_column: pasckf_elevation}   # IRI from the PASCKF's road (see config/live.yaml)
+    params: {elevation_column: elevation}   # IRI from the fused road (see config/live.yaml)
     inputs: {in: arbiter.out}
   - id: record
     plugin: mcap_sink

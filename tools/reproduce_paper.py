@@ -201,13 +201,17 @@ NOTES = """\
 - **NARX.** With delays 1:2 only the net cannot see the current sample; ours uses 0:2 on the
   accelerations and answers one sample late, which also absorbs the ~10 ms group delay of the sensors'
   40 Hz anti-alias filter. Trained open-loop on raw elevation it scored R^2 -2.25 once the loop was
-  closed (docs/narx.md); ours is trained closed-loop against the road high-passed at 0.05 Hz. It is
-  the best causal estimator here. The paper's protocol (all training drives at 30 km/h, our
-  `narx_v1.json`) generalised poorly to other speeds and to rough E roads; the shipped default
-  `narx_v2.json` is the same net and training with the drives repeated at 20, 36, 50 and 70 km/h, and is
-  better on every scenario (docs/narx.md: P3-20 0.889 -> 0.943, P5 0.846 -> 0.975). Class E stays its
-  weakest case: the wheel accelerations reach 120-135 m/s^2 and the logsig units saturate (on the E segment
-  of P2, other seeds give in-band R^2 0.6-0.8). It was trained on the nominal car only.
+  closed (docs/narx.md); ours is trained closed-loop against the road high-passed at 0.05 Hz. The
+  "NARX (paper)" column is the paper's protocol (all training drives at 30 km/h on the nominal car:
+  `narx_v1.json`), with the paper's chain and arbiter around it and the vehicle file as it is.
+- **The Eq. 5 inverse (the shipped default).** Eq. 5 gives the road exactly from the two accelerations
+  and the car's ms/mu and kt/mu, whatever the spring and damper: zr = zu + (a_u + r a_s)/W^2. Its
+  0.05 Hz high-pass is two biquads (roadstream/kernels/road_inverse.py): the linear core of the NARX's
+  structure with the car's ratios in place of trained weights, identified online. It beats the network
+  on every realistic scenario (P2: 0.979 against 0.954; P3-20: 0.954 against 0.932) and cannot saturate
+  on class E, where the network's logsig units do. On the twin protocol it follows the sensors' missing
+  anti-alias delay (`measurement_delay: 0`). The network stays selectable (`estimator: narx`) and is
+  what the paper's columns run.
 - **The BP baseline** (a static MLP without output feedback) cannot integrate accelerations into a
   displacement; its in-band R^2 stays near 0, far below the paper's 0.76.
 - **The causal filter's amplitude gain.** The posterior zr of the SCKF tracks the in-band road with
@@ -227,31 +231,29 @@ NOTES = """\
   low-frequency wander), and hard switching turns that difference into broadband error; on the
   measured profile P5 (a real road with grade) the switching error is many times the road itself. We
   report the paper mode as published.
-- **Our fusion mode** blends the PASCKF into the NARX as narx + F(w diff(pasckf - narx)), F = HP/(1 -
-  z^-1) with HP the 0.1 Hz high-pass: while w holds this is narx + w HP(pasckf - narx), the PASCKF's
-  in-band content on the NARX's level, and a change of w weights only the increments that follow (a
-  blend of the level, w HP(pasckf - narx), stepped by the mm of out-of-band difference at every class
-  change: P2's class C came out at 0.967, below both inputs; now 0.979). w is the variance-minimising
-  share calibrated per class, speed and sensor noise (tools/calibrate_fusion.py ->
-  roadstream/models/fusion_v2.json: w 0 at 20 km/h, rising with speed to 0.4-0.9 at 50-70 km/h; on C
-  at 36 km/h 0.9 with paper sensors, 0.5 with realistic ones), ramped in over 10 s (one class window)
-  after the warm-up and after every class change (the class, then the PASCKF's Q, lag the road). It is
-  better than either estimator alone where both are good (P1, P3-50, P6-P1) and within 0.002 of the
-  better one elsewhere. The PASCKF's own road gives the best causal segment IRI, so the graphs read IRI
-  from it.
+- **Our fusion mode** blends the PASCKF into the NARX stage's road as narx + F(w diff(pasckf - narx)),
+  F = HP/(1 - z^-1) with HP the 0.1 Hz high-pass: while w holds this is narx + w HP(pasckf - narx), and a
+  change of w weights only the increments that follow. w is the variance-minimising share calibrated
+  per class, speed and sensor noise on population cars (tools/calibrate_fusion.py ->
+  roadstream/models/fusion_v2.json). Against the Eq. 5 inverse the PASCKF earns w = 0 in 23 of 40 cells
+  and more than 0.3 in 4 (A and B at 70 km/h with paper sensors, C at 70 km/h and A at 20 km/h with
+  realistic ones), so the fused road is within 0.001
+  of the inverse on every scenario. The graphs read segment IRI from the fused road (the `segments`
+  stage's `elevation_column`): its M4 is 0.5-2.5 % on P1-P6, the PASCKF's 0.3-16 % (P4's first 30 s
+  run with the vehicle file's car).
 - **Misses of the causal target.** P3-20: at 5.6 m/s the band's 30 m end is 0.19 Hz, where the
-  wheel acceleration of a C road is a few mm/s^2 against 0.03 m/s^2 of sensor noise; the NARX (0.943)
-  and the PASCKF (0.909) both lose the long wavelengths, and the smoother, with all the later data,
-  stays just under 0.99 there. P4's B and D classes: the NARX was trained on the nominal car, and P4's car is 20 % heavier;
-  the PASCKF identifies the car only after its first 30 s (below). P2's class E: the NARX's logsig units
-  saturate on the rough road and the PASCKF's Q is still one class behind.
-- **Vehicle identification** (roadstream/kernels/vehicle_id.py). The accelerations identify the car's
-  ks/ms and cs/ms (from the sprung mass's equation, to ~0.3 % from 30 s, `tools/identify_vehicle.py`)
-  and, through the road's spectral shape, kt/mu (to a few %); ratios not significantly different from the file's are kept, and
-  kt is kept when the free tyre fit contradicts the road prior (the measured profile P5). The smoother
-  stage identifies on its first 30 s and smooths the whole record with the result; the PASCKF stage
-  identifies after its first 30 s and filters on with it. On P4 the smoother goes from 0.957 to 0.995
-  (every class >= 0.991); with the nominal car the identified ratios are the file's.
+  wheel acceleration of a C road is a few mm/s^2 against 0.03 m/s^2 of sensor noise, and the doubly
+  integrated noise of every causal estimate sits there (inverse 0.954). P5 (a real road with grade):
+  0.975. The PASCKF and SCKF lose ~0.03 on the joint roads against the law with -cs_a they were tuned
+  on (P2 0.892 / 0.900, were 0.924 / 0.930): with Eq. 3's +cs_a the compression damping of Table 2's
+  car is 780 N s/m, and the wheel moves more on the rough classes.
+- **Vehicle identification** (roadstream/kernels/vehicle_id.py, docs/identification.md). The
+  accelerations identify the whole force law per unit sprung mass (ks_l, ks_n, cs_l, cs_a, cs_n, with
+  standard errors; a damper curve where Eq. 3's form cannot follow), kt/mu and ms/mu through the road's
+  spectral shape, and the sensors' noise and biases. The pasckf and narx stages identify after 30 s and
+  again every 60 s with hysteresis; the smoother identifies on its first 30 s and smooths the whole
+  record with the result. P4's car, 20 % heavier than its file, is found to 0.2-0.5 % in its suspension
+  ratios.
 - **The offline smoother** is the shipped `smoother` stage with its defaults (a 20 s sliding window of
   the square-root cubature RTS smoother, Q per sample from the NARX class, two bias states, the car
   identified on the first 30 s): >= 0.99 on every case but P3-20 (just under; see above). Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2

@@ -137,7 +137,7 @@ def _segment_params(estimator: str, given: dict[str, Any] | None) -> dict[str, A
     """IRI and class from the PASCKF's road with the real chain (it is told each car's suspension)."""
     if given is not None:
         return given
-    return {"elevation_column": "pasckf_elevation"} if estimator == "chain" else {}
+    return {"elevation_column": "elevation"} if estimator == "chain" else {}
 
 
 def _chain() -> list[dict[str, Any]]:
