@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
-import io
 import json
 
 from roadstream.io.jsoncodec import BACKEND as JSON_BACKEND
@@ -41,7 +40,6 @@ import math
 import os
 import platform
 import re
-import shutil
 import statistics
 import subprocess
 import sys
@@ -50,7 +48,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from roadstream.io.zenoh_session import free_loopback_port as _free_port

@@ -125,7 +125,7 @@ class StageContext:
 _EXAMPLES: dict[type, Any] = {}
 
 
-def _cached_example(cls: type) -> Any:
+def _cached_example(cls: Any) -> Any:
     """``cls.example_input()``, computed once per class and process (some simulate a drive)."""
     if cls not in _EXAMPLES:
         _EXAMPLES[cls] = cls.example_input()

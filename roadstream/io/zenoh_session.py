@@ -32,7 +32,7 @@ import threading
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 from roadstream.core.errors import ConfigError, RoadstreamError
 from roadstream.core.graph import ZenohSettings
@@ -346,7 +346,8 @@ def _check_ids(ids: list[str], what: str) -> None:
                               "certificate common name)")
 
 
-def fleet_acl(vehicles: list[str], aggregator: str = "aggregator", operators: list[str] = ("operator",)) -> dict:
+def fleet_acl(vehicles: list[str], aggregator: str = "aggregator",
+              operators: Sequence[str] = ("operator",)) -> dict:
     """The ``access_control`` section for the fleet's hub: the aggregator (``roadstream fleet``) or a router.
 
     Subjects are certificate common names (mutual TLS): vehicle ``<id>`` may publish only under
@@ -385,7 +386,7 @@ def fleet_acl(vehicles: list[str], aggregator: str = "aggregator", operators: li
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def vehicle_acl(vehicle_id: str, operators: list[str] = ("operator",), aggregator: str = "aggregator") -> dict:
+def vehicle_acl(vehicle_id: str, operators: Sequence[str] = ("operator",), aggregator: str = "aggregator") -> dict:
     """The ``access_control`` section for a vehicle's own session (``roadstream run`` with ``zenoh.control``).
 
     Only ``operators`` (certificate common names) may query ``.../control`` and ``.../state`` and

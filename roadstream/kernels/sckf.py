@@ -114,7 +114,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from scipy.stats import chi2
@@ -403,7 +403,7 @@ def prepare_inputs(
 
 def tria_numpy(A: np.ndarray) -> np.ndarray:
     """Lower-triangular L, positive diagonal, with L L^T = A A^T (QR of A^T)."""
-    R = np.linalg.qr(A.T, mode="r")
+    R: np.ndarray = np.linalg.qr(A.T, mode="r")  # type: ignore[assignment]  # mode "r" returns the array
     L = R.T.copy()
     s = np.where(np.diag(L) < 0, -1.0, 1.0)
     return L * s
@@ -587,7 +587,7 @@ def _finite_ok(x: np.ndarray, S: np.ndarray, p: SckfParams) -> bool:
     return True
 
 
-def _run_python(form: type, state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
+def _run_python(form: Any, state: SckfState, t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float,
                 params: SckfParams, gq: np.ndarray | float | None) -> tuple[SckfState, SckfOutputs]:
     t, zz, vv, gg = prepare_inputs(t_ns, z, speed, params, gq)
     n = t.shape[0]

@@ -539,7 +539,8 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
         r = nominal.ks_l / (th[0] * nominal.mu)
         se_r = float(th_se[0] / th[0])
         if abs(th[0] / th0[0] - 1.0) <= gate_sigma * se_r:
-            r, _ = r0, gated.append("ms/mu")
+            r = r0
+            gated.append("ms/mu")
     elif np.isfinite(se_free[0]) and se_free[0] <= max_r_stderr and 0.2 < r_free / r0 < 5.0:
         r, se_r = r_free, float(se_free[0])
     else:

@@ -30,7 +30,7 @@ give the same road at any speed.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -128,7 +128,8 @@ def parse_route(spec: str | Sequence) -> list[Segment]:
         elif isinstance(seg, dict):
             items.append(Segment(seg["road_class"], float(seg["length_m"])))
         else:
-            cls, length = seg
+            pair: Any = seg  # a (class, length) pair
+            cls, length = pair
             items.append(Segment(cls, float(length)))
     if not items:
         raise RoadError("route: no segments")

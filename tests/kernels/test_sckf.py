@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -74,7 +73,7 @@ def test_numba_equals_numpy(estimate_bias: bool) -> None:
 
 
 def test_sckf_equals_filterpy_ukf(c_road_paper) -> None:
-    filterpy = pytest.importorskip("filterpy")
+    pytest.importorskip("filterpy")
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
     d, n = c_road_paper, 200
