@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 PIP_VERSION := 26.3.1
 STAMP := $(VENV)/.roadstream-installed
 
-.PHONY: demo test lint venv bench reproduce fuzz constraints clean
+.PHONY: demo test lint venv bench reproduce population fuzz soak constraints clean
 
 venv: $(STAMP)
 
@@ -36,6 +36,18 @@ bench: $(STAMP)
 
 reproduce: $(STAMP)
 	$(PY) tools/reproduce_paper.py
+
+# the population evaluation on an independent truth path (docs/POPULATION.md; ~1 h on 2 cores)
+population: $(STAMP)
+	$(PY) tools/evaluate_population.py --cars 50 --workers 2 --out docs/POPULATION.md --json docs/population.json
+
+# a short fuzz run of every decoder (hypothesis-driven, time-bounded)
+fuzz: $(STAMP)
+	$(PY) tools/fuzz.py --seconds 60
+
+# the live graph and a 20-vehicle fleet for 30 minutes in fast mode: memory, queues, counts
+soak: $(STAMP)
+	$(PY) tools/soak.py --minutes 30
 
 # Regenerate constraints.txt from the current environment (after a dependency change).
 constraints: $(STAMP)
