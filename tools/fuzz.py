@@ -299,6 +299,53 @@ def _mcap_mutated(args: tuple[str, list]) -> None:
             pass
 
 
+@functools.lru_cache(maxsize=1)
+def _inner_records() -> list[bytes]:
+    """The uncompressed records of each chunk of the ``mcap`` corpus file."""
+    from roadstream.io.inputs import IssueLog
+    from roadstream.io.mcap_source import McapSource, chunk_records
+
+    path = _write("inner-corpus.mcap", corpus("mcap"))
+    src = McapSource(path)
+    src.issues = IssueLog("fuzz", logger=_quiet())
+    out = []
+    with open(path, "rb") as fh:
+        for b in src._scan(fh, path.stat().st_size):
+            if b.is_chunk:
+                fh.seek(b.offset + 9)
+                out.append(chunk_records(fh.read(b.length)))
+    return out
+
+
+def _chunk_rec(records: bytes, compression: str) -> bytes:
+    import zlib
+
+    if compression == "zstd":
+        import zstandard
+
+        comp = zstandard.compress(records)
+    else:
+        comp = records
+    body = (struct.pack("<QQQI", 0, 1 << 40, len(records), zlib.crc32(records)) + struct.pack("<I", len(compression))
+            + compression.encode() + struct.pack("<Q", len(comp)) + comp)
+    return struct.pack("<BQ", 0x06, len(body)) + body
+
+
+def _mcap_inner(args: tuple[int, str, list, bool]) -> None:
+    """Records inside a chunk mutated, the chunk rebuilt with a valid CRC and size (so the damage reaches the
+    record walk and the decoders, as a 2**63-5 length with a good CRC did)."""
+    k, compression, muts, two = args
+    chunks = _inner_records()
+    i = k % len(chunks)
+    recs = mutate(chunks[i], muts)
+    header = struct.pack("<BQ", 0x01, 8) + struct.pack("<I", 0) + struct.pack("<I", 0)
+    body = _chunk_rec(recs, compression) + (_chunk_rec(chunks[(i + 1) % len(chunks)], compression) if two else b"")
+    if i != 0:  # the schema and channel records are in the first chunk
+        body = _chunk_rec(chunks[0], compression) + body
+    tail = struct.pack("<BQI", 0x0F, 4, 0) + struct.pack("<BQQQI", 0x02, 20, 0, 0, 0)
+    read_file("inner.mcap", b"\x89MCAP0\r\n" + header + body + tail + b"\x89MCAP0\r\n", side_topics=("/truth/road",))
+
+
 def _mcap_records(data: bytes) -> None:
     from roadstream.io.mcap_fast import scan_records
 
@@ -447,6 +494,8 @@ TARGETS: dict[str, Target] = {t.name: t for t in [
            _mcap_random),
     Target("mcap_mutated", "valid MCAP files (roadstream zstd, mcap lz4, unchunked) mutated -> McapSource, "
            "topics_of, iter_json_messages", lambda: st.tuples(_MCAP_KINDS, _muts), _mcap_mutated),
+    Target("mcap_inner", "records inside a chunk mutated, the chunk rebuilt with a valid CRC -> McapSource",
+           lambda: st.tuples(st.integers(0, 100), st.sampled_from(["", "zstd"]), _muts, st.booleans()), _mcap_inner),
     Target("mcap_records", "random bytes -> mcap_fast.scan_records (the compiled record walk)",
            lambda: st.binary(max_size=512) | st.lists(st.sampled_from(_EXTREME_U64), max_size=8).map(
                lambda xs: b"".join(b"\x05" + struct.pack("<Q", x) for x in xs)), _mcap_records),
@@ -500,6 +549,7 @@ def warm_up() -> None:
     mcap_fast.warm_up()
     for kind in ("mcap", "mcap_lz4", "mcap_plain", "log", "asc", "trc", "can_csv", "blf", "csv"):
         corpus(kind)
+    _inner_records()
     _dbc()
     for fn, arg in ((_mcap_mutated, ("mcap", [("dup", 0.5, 8)])), (_csv_mutated, [("dup", 0.5, "")]),
                     (_can_text, ("log", [("dup", 0.5, "")])), (_blf, [("dup", 0.9, 8)])):
@@ -541,7 +591,11 @@ def main(argv: list[str] | None = None) -> int:
                     n += run_target(TARGETS[name], examples=args.batch, example_timeout=args.example_timeout,
                                     rng_seed=s)
                 except Exception as exc:  # noqa: BLE001 - report the finding, exit 1
-                    print(f"FAIL {name} (seed {s}): {type(exc).__name__}: {exc}", file=sys.stderr)
+                    import traceback
+
+                    traceback.print_exc()
+                    print(f"FAIL {name} (seed {s}; rerun: --target {name} --seed {s - 1000 * k}): "
+                          f"{type(exc).__name__}: {exc}", file=sys.stderr)
                     return 1
                 rounds += 1
             total += n

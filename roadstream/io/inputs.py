@@ -331,6 +331,8 @@ class StreamChecker:
         if len(batch) == 0:
             return batch
         batch = self._check_times(channel, batch)
+        if len(batch) == 0:  # every sample was late: nothing left to check
+            return batch
         for col in self._STUCK_COLUMNS:
             if col in batch.data:
                 self._check_stuck(channel, col, batch)

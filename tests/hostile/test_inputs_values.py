@@ -166,3 +166,14 @@ def test_a_conversion_that_overflows_is_non_finite_and_counted(tmp_path: Path) -
     with pytest.raises(InputError, match="must be finite"):
         McapSource(mp, mapping=McapMapping.from_dict(
             {"speed": {"topic": "/vehicle/speed", "field": "speed", "offset": float("inf")}}))
+
+
+def test_a_chunk_of_only_late_samples_is_dropped_not_a_crash(tmp_path: Path) -> None:
+    """Found by tools/fuzz.py (mcap_mutated): a chunk whose every sample is before the previous chunk's
+    left an empty batch that the stuck-sensor check indexed (IndexError: the whole read stopped)."""
+    path = tmp_path / "late.csv"
+    rows = [f"{t * 10_000_000},0.1,0.2" for t in range(10)] + [f"{t * 10_000_000},0.3,0.4" for t in range(5)]
+    rows += [f"{t * 10_000_000},0.5,0.6" for t in range(10, 15)]
+    path.write_text("t_ns,acc_sprung,acc_unsprung\n" + "\n".join(rows) + "\n")
+    s = read_recording(path, chunk_size=5)
+    assert len(s.suspension) == 15 and s.count(IssueKind.OUT_OF_ORDER) == 5, s.summary()
