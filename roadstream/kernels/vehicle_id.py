@@ -496,8 +496,9 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     4th-order Butterworth anti-alias corner, divided out of the tyre fit (None: not corrected).
 
     ``hold``: what fixes the scale (only ratios are identifiable). "mu" (default): the unsprung
-    mass is the file's; ms/mu from the free tyre fit when its jackknife standard error is below
-    ``max_r_stderr`` (relative; else the file's ms/mu, listed in ``gated``). "mu_ks": the unsprung
+    mass is the file's; ms/mu from the free tyre fit when it differs from the file's by more than
+    ``gate_sigma`` jackknife standard errors and that error is below ``max_r_stderr`` (relative; else
+    the file's ms/mu, listed in ``gated``). "mu_ks": the unsprung
     mass and the linear spring are the file's, so ms = ks_l0 / (ks_l/ms) (the "load" model).
     kt/mu within ``gate_sigma`` standard errors of the file's keeps the file's value, and so when
     the free fit contradicts the road prior. ``ok``: the suspension fit explains >= 95 % of the
@@ -541,6 +542,9 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
         if abs(th[0] / th0[0] - 1.0) <= gate_sigma * se_r:
             r = r0
             gated.append("ms/mu")
+    elif np.isfinite(se_free[0]) and abs(r_free / r0 - 1.0) <= gate_sigma * se_free[0]:
+        r, se_r = r0, float(se_free[0])  # not significantly different from the file's: a random ms/mu error of
+        gated.append("ms/mu")           # 4-7 % (the free fit's, measured) is worse than none
     elif np.isfinite(se_free[0]) and se_free[0] <= max_r_stderr and 0.2 < r_free / r0 < 5.0:
         r, se_r = r_free, float(se_free[0])
     else:
