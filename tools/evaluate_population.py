@@ -34,7 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _git(args: list[str], cwd: Path) -> str:
     try:
-        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30).stdout.strip()
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30,
+                              check=False).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
 
@@ -51,10 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=str(REPO / "docs" / "population.json"), help="all numbers, per car and summary")
     p.add_argument("--baseline", default=None, help="a previous --json to show as 'before'")
     p.add_argument("--no-baseline", action="store_true", help="show no 'before'")
-    p.add_argument("--render-only", action="store_true", help="only rewrite --out from --json")
+    p.add_argument("--render-only", action="store_true", help="re-read --json (identification re-parsed, summary re-aggregated) and rewrite it and --out")
     p.add_argument("--keep", default=None, help="keep each drive's recordings and outputs under this directory")
     p.add_argument("--no-identify", action="store_true", help="skip roadstream identify")
     p.add_argument("--roadstream", default=None, help="checkout whose roadstream/plugins/config to run")
+    p.add_argument("--label", default=None, help="a sentence shown under the report's header (kept in the JSON)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -87,11 +89,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from tools.population.cars import check_evaluation_seed
     from tools.population.harness import Options, evaluate_population
-    from tools.population.report import aggregate, render_markdown, render_targets_text, targets_table
+    from tools.population.report import (aggregate, dump_doc, render_markdown, render_targets_text, rescore,
+                                         targets_table)
 
     out_md, out_json = Path(args.out), Path(args.json)
     if args.render_only:
-        doc = json.loads(out_json.read_text())
+        doc = rescore(json.loads(out_json.read_text()))
+        if args.label is not None:
+            doc["meta"]["label"] = args.label
+        out_json.write_text(dump_doc(doc))
         out_md.write_text(render_markdown(doc, _baseline(args)))
         print(render_targets_text(targets_table(doc["summary"])))
         print(f"wrote {out_md}")
@@ -114,23 +120,33 @@ def main(argv: list[str] | None = None) -> int:
 
     rs_path = str(Path(roadstream.__file__).resolve().parents[1])
     t0 = time.perf_counter()
-    results = evaluate_population(seeds, opts, workers=args.workers, progress=not args.no_progress)
+    partial = out_json.with_suffix(".partial.jsonl")  # each car as it finishes, in case the run is cut short
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    with open(partial, "w") as fh:
+        def keep(r: dict) -> None:
+            fh.write(json.dumps(r, default=float) + "\n")
+            fh.flush()
+
+        results = evaluate_population(seeds, opts, workers=args.workers, progress=not args.no_progress,
+                                      on_result=keep)
     wall = time.perf_counter() - t0
     commit_dir = Path(rs_path)
     doc = {"meta": {"command": "tools/evaluate_population.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-                    "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                    "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
                     "commit": _git(["rev-parse", "--short", "HEAD"], commit_dir) or "unknown (exported tree)",
                     "dirty": bool(_git(["status", "--porcelain", "--", "roadstream", "plugins", "config"], commit_dir)),
                     "roadstream_path": rs_path, "seeds": [seeds[0], seeds[-1]], "quick": bool(args.quick),
-                    "workers": max(1, min(2, args.workers)), "wall_s": wall, "options": opts.__dict__},
+                    "workers": max(1, min(2, args.workers)), "wall_s": wall, "options": opts.__dict__,
+                    "label": args.label},
            "summary": aggregate(results), "cars": results}
     if args.roadstream and (Path(args.roadstream) / "COMMIT").is_file():
         doc["meta"]["commit"] = (Path(args.roadstream) / "COMMIT").read_text().strip()
     out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
+    out_json.write_text(dump_doc(doc))
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text(render_markdown(doc, _baseline(args)))
     print(render_targets_text(targets_table(doc["summary"])))
+    partial.unlink(missing_ok=True)
     print(f"{len(results)} cars in {wall / 60:.1f} min; wrote {out_md} and {out_json}")
     return 0
 

@@ -13,14 +13,25 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tools.population.cars import (HELDOUT_BASE, NOMINAL, RANGES, SEED_SETS, SHARED_EVAL_BASE,  # noqa: E402
-                                   car_params, check_evaluation_seed, population)
+from tools.population.cars import (
+    HELDOUT_BASE,
+    NOMINAL,
+    RANGES,
+    SEED_SETS,
+    SHARED_EVAL_BASE,
+    VEHICLE_KEYS,
+    car_params,
+    check_evaluation_seed,
+    population,
+)
 
 
 def test_keys_are_those_of_the_vehicle_file_and_nominal_is_the_file() -> None:
     file = yaml.safe_load((REPO / "config" / "vehicle.yaml").read_text())
-    assert set(car_params(SHARED_EVAL_BASE)) == set(file)
-    assert {k: float(v) for k, v in file.items()} == NOMINAL
+    assert set(car_params(SHARED_EVAL_BASE)) == set(VEHICLE_KEYS) == set(NOMINAL)
+    assert set(VEHICLE_KEYS) <= set(file)  # the file may hold more (measured curves)
+    assert {k: float(file[k]) for k in VEHICLE_KEYS if k != "cs_a"} == {k: v for k, v in NOMINAL.items() if k != "cs_a"}
+    assert abs(float(file["cs_a"])) == NOMINAL["cs_a"]  # Table 2's 1000 N s/m, in either sign convention
 
 
 def test_population_respects_its_ranges_and_fills_them() -> None:

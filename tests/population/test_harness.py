@@ -14,12 +14,12 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tools.population.cars import NOMINAL, truth_ratios  # noqa: E402
-from tools.population.chain import ChainOutput  # noqa: E402
-from tools.population.drives import drive_plan, plan_road  # noqa: E402
-from tools.population.scoring import score_drive  # noqa: E402
-from tools.population.sensors import EPOCH_NS, SensorSpec, antialias, measure, write_mcap  # noqa: E402
-from tools.population.truth import SpeedProfile, simulate  # noqa: E402
+from tools.population.cars import NOMINAL, truth_ratios
+from tools.population.chain import ChainOutput
+from tools.population.drives import drive_plan, plan_road
+from tools.population.scoring import score_drive
+from tools.population.sensors import EPOCH_NS, SensorSpec, antialias, measure, write_mcap
+from tools.population.truth import simulate
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_sensors_sample_the_filtered_truth_at_their_times(drive: tuple) -> None:
     np.testing.assert_allclose(rec.acc_unsprung, np.interp(t, truth.t, lp), atol=1e-9)
     # the causal anti-alias filter delays the signal by ~10 ms (it is not compensated anywhere)
     full = np.interp(t, truth.t, truth.acc_sprung)
-    lags = list(range(0, 4))
+    lags = list(range(4))
     err = [np.sum((rec.acc_sprung[5 + k:] - full[5:full.size - k]) ** 2) for k in lags]
     assert int(np.argmin(err)) == 1
     ts = (rec.speed_t_ns - EPOCH_NS) / 1e9
@@ -99,3 +99,21 @@ def test_two_car_quick_run_writes_a_report_with_finite_numbers(tmp_path: Path) -
     text = md.read_text()
     assert "## Targets" in text and ("PASS" in text or "FAIL" in text)
     assert text.count("| causal fused in-band R^2") >= 7
+
+
+def test_identification_messages_are_read_in_every_known_shape() -> None:
+    from tools.population.chain import parse_identified
+    from tools.population.scoring import score_identification
+
+    car = {"ms": 400.0, "mu": 50.0, "ks_l": 16000.0, "ks_n": 0.0, "cs_l": 1800.0, "cs_n": 0.0, "cs_a": -500.0,
+           "kt": 2.0e5}
+    want = {"ks_l/ms": 40.0, "cs_l/ms": 4.5, "cs_a/ms": -1.25, "kt/mu": 4000.0}
+    for msg in ({"coefficients": {"ks_l_ms": 40.0, "cs_l_ms": 4.5, "cs_a_ms": -1.25, "kt_mu": 4000.0}},
+                {"vehicle": car}, dict(want)):
+        assert parse_identified(msg, NOMINAL) == pytest.approx(want)
+    rel = parse_identified({"ratios": {"ks/ms": 1.1, "cs/ms": 0.9}}, NOMINAL)
+    assert rel["ks_l/ms"] == pytest.approx(1.1 * 15680 / 400) and "cs_a/ms" not in rel
+    s = score_identification(parse_identified({"coefficients": {"ks_l_ms": 44.0, "cs_a_ms": 1.0}}, NOMINAL),
+                             truth_ratios(car), "t")
+    assert s["rel_error"]["ks_l/ms"] == pytest.approx(0.1) and s["cs_a_sign_right"] is False
+    assert score_identification({}, truth_ratios(car), "t")["available"] is False

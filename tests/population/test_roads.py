@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tools.population.roads import CLASS_GD, N0, Part, build_road, harmonic_road, measured_profile  # noqa: E402
+from tools.population.roads import CLASS_GD, N0, Part, build_road, harmonic_road, measured_profile
 
 
 def _welch(z: np.ndarray, dx: float) -> tuple[np.ndarray, np.ndarray]:

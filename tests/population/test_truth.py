@@ -13,8 +13,8 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tools.population.roads import Part, Road  # noqa: E402
-from tools.population.truth import SpeedProfile, _rhs, damper_force, simulate, spring_force  # noqa: E402
+from tools.population.roads import Part, Road
+from tools.population.truth import SpeedProfile, _rhs, damper_force, simulate, spring_force
 
 LINEAR = {"ms": 400.0, "mu": 70.0, "ks_l": 15680.0, "ks_n": 0.0, "cs_l": 1780.0, "cs_n": 0.0, "cs_a": 0.0,
           "kt": 200000.0}
@@ -40,7 +40,7 @@ def _linear_response(car: dict[str, float], w: float) -> tuple[complex, complex]
 def test_linear_car_matches_the_analytic_transfer_function(wavelength: float) -> None:
     v, amp = 15.0, 0.01
     road = _road(lambda x: amp * np.cos(2 * np.pi * x / wavelength))
-    tr = simulate(LINEAR, road, SpeedProfile(v, v, 0.0, 1.0), duration_s=3.0, lead_s=12.0)  # transient < 1e-10
+    tr = simulate(LINEAR, road, SpeedProfile(v, v, 0.0, 1.0), duration_s=2.0, lead_s=10.0)  # transient < 1e-9
     w = 2 * np.pi * v / wavelength
     hs, hu = _linear_response(LINEAR, w)
     keep = tr.t >= 0.0

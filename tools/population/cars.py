@@ -67,7 +67,7 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "kt": (150000.0, 300000.0, "N/m"),
 }
 
-TRAINING_SEEDS = range(0, 100_000)
+TRAINING_SEEDS = range(100_000)
 SHARED_EVAL_BASE = 900_000
 HELDOUT_BASE = 770_000
 SEED_SETS: dict[str, range] = {

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ChainOutput", "ESTIMATOR_TOPICS", "REPO", "parse_identified", "read_outputs", "run_chain"]
+__all__ = ["ESTIMATOR_TOPICS", "REPO", "ChainOutput", "parse_identified", "read_outputs", "run_chain"]
 
 REPO = Path(__file__).resolve().parents[2]
 #: the checkout whose config/ graphs run (tools/evaluate_population.py --roadstream DIR sets it)
@@ -83,12 +83,12 @@ def run_identify(rec: Path, out_yaml: Path) -> dict[str, Any]:
         except SystemExit as exc:  # argparse on an option that does not exist any more
             code = int(exc.code or 1)
     text = buf.getvalue()
-    rel = {m.group(1): float(m.group(2)) for m in re.finditer(r"^\s+(\S+/\S+)\s+x\s+([-+0-9.eE]+)", text, re.M)}
+    rel = {m.group(1): float(m.group(2)) for m in re.finditer(r"^\s+(\S+/\S+)\s+x\s+([-+0-9.eE]+)", text, re.MULTILINE)}
     vehicle = None
     if out_yaml.is_file():
         try:
-            vehicle = {k: float(v) for k, v in (yaml.safe_load(out_yaml.read_text()) or {}).items()}
-        except (ValueError, TypeError, yaml.YAMLError):
+            vehicle = _scalars(yaml.safe_load(out_yaml.read_text()) or {})
+        except (OSError, yaml.YAMLError):
             vehicle = None
     return {"exit": code, "ok": code == 0 and vehicle is not None, "vehicle": vehicle, "ratios_rel": rel,
             "stdout": text[-2000:]}
@@ -98,9 +98,11 @@ def parse_identified(msg: dict[str, Any], nominal: dict[str, float]) -> dict[str
     """SI ratios (ks_l/ms 1/s^2, cs_l/ms and cs_a/ms 1/s, kt/mu 1/s^2) from a /vehicle/identified message.
 
     Accepted, first found wins: a ``vehicle`` (or ``identified``) dict of absolute parameters;
-    top-level keys with the vehicle file's symbols (``ks_l/ms``, ``cs_l/ms``, ``cs_a/ms``, ``kt/mu``),
-    taken as SI ratios; a ``ratios`` dict in roadstream.kernels.vehicle_id's convention (``ks/ms``,
-    ``cs/ms``, ``kt/mu`` relative to the nominal car). What is missing is left out.
+    keys with the vehicle file's symbols (``ks_l/ms``, ``cs_l/ms``, ``cs_a/ms``, ``kt/mu``, or with ``_``
+    for ``/``: ``ks_l_ms``), at the top level or in a ``coefficients`` dict, taken as SI ratios (what
+    roadstream's identification stage writes); a ``ratios`` dict in roadstream.kernels.vehicle_id's
+    older convention (``ks/ms``, ``cs/ms``, ``kt/mu`` relative to the nominal car). What is missing is
+    left out.
     """
     out: dict[str, float] = {}
 
@@ -115,9 +117,12 @@ def parse_identified(msg: dict[str, Any], nominal: dict[str, float]) -> dict[str
             out["cs_a/ms"] = v["cs_a"] / v["ms"]
         if "kt" in v and "mu" in v:
             out["kt/mu"] = v["kt"] / v["mu"]
+    coef = msg.get("coefficients") if isinstance(msg.get("coefficients"), dict) else {}
     for key in ("ks_l/ms", "cs_l/ms", "cs_a/ms", "kt/mu"):
-        if key not in out and num(msg.get(key)):
-            out[key] = float(msg[key])
+        for d in (msg, coef):
+            for k in (key, key.replace("/", "_")):
+                if key not in out and num(d.get(k)):
+                    out[key] = float(d[k])
     rel = msg.get("ratios") if isinstance(msg.get("ratios"), dict) else {}
     base = {"ks/ms": ("ks_l/ms", nominal["ks_l"] / nominal["ms"]), "cs/ms": ("cs_l/ms", nominal["cs_l"] / nominal["ms"]),
             "kt/mu": ("kt/mu", nominal["kt"] / nominal["mu"])}
@@ -151,7 +156,7 @@ def read_outputs(files: dict[str, Path], out: ChainOutput) -> None:
             out.segments[graph] = [(ti, msg) for _tp, ti, msg in iter_json_messages(path, ["/segments"])]
         if "/vehicle/identified" in topics:
             msgs = [msg for _tp, _t, msg in iter_json_messages(path, ["/vehicle/identified"])]
-            if msgs:
+            if msgs and out.identified_topic is None:  # the causal graph's (read first), its last word
                 out.identified_topic = {"graph": graph, "message": msgs[-1], "count": len(msgs)}
 
 
@@ -186,10 +191,15 @@ def run_chain(rec: Path, workdir: Path, identify: bool = True) -> ChainOutput:
     return out
 
 
+def _scalars(d: dict[str, Any]) -> dict[str, float]:
+    """The numeric scalar entries of a vehicle file (curves and other entries left out)."""
+    return {str(k): float(v) for k, v in d.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
 def nominal_vehicle() -> dict[str, float]:
     import yaml
 
-    return {k: float(v) for k, v in yaml.safe_load(NOMINAL_VEHICLE.read_text()).items()}
+    return _scalars(yaml.safe_load(NOMINAL_VEHICLE.read_text()) or {})
 
 
 def dumps(obj: Any) -> str:

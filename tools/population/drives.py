@@ -30,7 +30,7 @@ from .roads import CLASS_GD, Part, Road, build_road
 from .sensors import SensorSpec, draw_sensor_spec
 from .truth import SpeedProfile
 
-__all__ = ["DrivePlan", "KIND_BY_DIGIT", "drive_plan", "plan_road", "rng_for"]
+__all__ = ["KIND_BY_DIGIT", "DrivePlan", "drive_plan", "plan_road", "rng_for"]
 
 KIND_BY_DIGIT = ("joint", "single", "joint", "measured", "joint", "single", "joint", "measured", "joint", "single")
 MEASURED_LENGTH_M = 533.0

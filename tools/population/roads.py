@@ -195,14 +195,14 @@ def build_road(parts: list[Part] | tuple[Part, ...], rng: np.random.Generator, x
     bounds = [float(x0)]
     for p in parts:
         bounds.append(bounds[-1] + float(p.length_m))
-    count = int(math.floor((bounds[-1] - x0) / dx)) + 1
+    count = math.floor((bounds[-1] - x0) / dx) + 1
     x = x0 + dx * np.arange(count)
     z = np.zeros(count)
     half = crossfade_m / 2
     prof_d = prof_z = prof_spline = None
     for i, p in enumerate(parts):
         lo, hi = bounds[i] - (half if i > 0 else 0.0), bounds[i + 1] + (half if i < len(parts) - 1 else 0.0)
-        k0, k1 = max(0, int(math.floor((lo - x0) / dx))), min(count, int(math.ceil((hi - x0) / dx)) + 1)
+        k0, k1 = max(0, math.floor((lo - x0) / dx)), min(count, math.ceil((hi - x0) / dx) + 1)
         xs = x[k0:k1]
         w = np.ones(xs.size)
         if i > 0:

@@ -108,9 +108,9 @@ def truth_segments(truth: Truth, x_end: float, dx: float = 0.05) -> dict[int, tu
     grid = np.arange(0.0, x_end, dx)
     z = truth.road.elevation(grid)
     out: dict[int, tuple[float, str]] = {}
-    n_seg = int(round(100.0 / dx))
+    n_seg = round(100.0 / dx)
     for s in iri_segments(grid, z, 100.0):
-        k = int(round(s.start_m / 100.0))
+        k = round(s.start_m / 100.0)
         i0 = k * n_seg
         out[k] = (float(s.iri_m_per_km), fit_gd_n0(z[i0:i0 + n_seg], dx).road_class)
     return out
@@ -122,7 +122,7 @@ def score_segments(msgs: list[tuple[int, dict[str, Any]]], ref: dict[int, tuple[
         start, end, iri = m.get("start_distance"), m.get("end_distance"), m.get("iri")
         if not (isinstance(start, (int, float)) and isinstance(end, (int, float))) or abs(end - start - 100.0) > 1.0:
             continue
-        k = int(round(start / 100.0))
+        k = round(start / 100.0)
         if abs(start - 100.0 * k) > 1.0 or k not in ref:
             continue
         iri_t, cls_t = ref[k]

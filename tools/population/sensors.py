@@ -107,12 +107,12 @@ def measure(truth: Truth, spec: SensorSpec, rng: np.random.Generator, duration_s
             epoch_ns: int = EPOCH_NS) -> Recording:
     """Sample ``truth`` from t = 0 to ``duration_s`` through the sensors ``spec`` (noise from ``rng``)."""
     fs = truth.rate_hz
-    step = int(round(fs / spec.rate_hz))
+    step = round(fs / spec.rate_hz)
     if abs(fs / spec.rate_hz - step) > 1e-9 or abs(fs / 1000.0 - round(fs / 1000.0)) > 1e-9:
         raise ValueError(f"the truth rate ({fs} Hz) must be a whole multiple of 1 kHz and of the sensor rate")
-    ms = int(round(fs / 1000.0))
-    i0 = int(round(truth.lead_s * fs)) + spec.acc_phase_ms * ms  # index of t = acc_phase
-    n = int(math.floor((duration_s - spec.acc_phase_ms / 1000.0) * spec.rate_hz)) + 1
+    ms = round(fs / 1000.0)
+    i0 = round(truth.lead_s * fs) + spec.acc_phase_ms * ms  # index of t = acc_phase
+    n = math.floor((duration_s - spec.acc_phase_ms / 1000.0) * spec.rate_hz) + 1
     idx = i0 + step * np.arange(n)
     if idx[-1] >= truth.t.size:
         raise ValueError(f"the truth ends at {truth.t[-1]:.3f} s, before the last sample")

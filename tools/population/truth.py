@@ -191,7 +191,7 @@ def simulate(car: dict[str, float], road: Road, speed: SpeedProfile, duration_s:
         raise ValueError(f"the drive covers x = {x_start:.1f}..{x_end:.1f} m, the road only "
                          f"{road.x0:.1f}..{road.x_end:.1f} m")
     zr0 = float(road.elevation(x_start))
-    n = int(round((duration_s + lead_s) * rate_hz)) + 1
+    n = round((duration_s + lead_s) * rate_hz) + 1
     t_eval = -lead_s + np.arange(n) / rate_hz
     sol = solve_ivp(_rhs, (-lead_s, float(t_eval[-1])), np.array([zr0, 0.0, zr0, 0.0]), method=method,
                     t_eval=t_eval, rtol=rtol, atol=np.array([1e-10, 1e-8, 1e-10, 1e-8]), max_step=max_step,
