@@ -594,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
                     import traceback
 
                     traceback.print_exc()
-                    print(f"FAIL {name} (seed {s}; rerun: --target {name} --seed {s - 1000 * k}): "
+                    print(f"FAIL {name} (seed {s}; rerun: --target {name} --seed {s}): "
                           f"{type(exc).__name__}: {exc}", file=sys.stderr)
                     return 1
                 rounds += 1
