@@ -180,3 +180,29 @@ def test_mcap_split_payloads_are_malformed_records(tmp_path: Path) -> None:
     s = McapSource(path).read()
     assert len(s.speed) == 6, s.summary()
     assert s.count(IssueKind.MALFORMED_RECORD) == 2 and "does not decode" in _messages(s, IssueKind.MALFORMED_RECORD)
+
+
+def test_replay_workers_batch_goes_on_past_a_huge_record_length(tmp_path: Path) -> None:
+    """``roadstream replay A B --workers 2 --graph config/replay.yaml``: the file whose reader crashed took the
+    whole batch down (BrokenProcessPool); now it is read up to its damage and the other file is fused."""
+    from roadstream.io.drive_mcap import write_drive
+    from roadstream.scenarios import get_scenario, simulate
+
+    try:
+        from inputs_helpers import REPO, run_cli
+    except ImportError:
+        from .inputs_helpers import REPO, run_cli  # type: ignore
+
+    bad = _huge_length_file(tmp_path / "bad.mcap")
+    good = tmp_path / "good.mcap"
+    write_drive(simulate(get_scenario("P2"), seed=4, duration_s=40.0), good)
+    geo = tmp_path / "map.geojson"
+    # config/replay.yaml with its source as plugin 'mcap_source' (the batch job sets the path of that plugin only)
+    graph = tmp_path / "replay.yaml"
+    graph.write_text((REPO / "config" / "replay.yaml").read_text().replace("plugin: recording", "plugin: mcap_source")
+                     .replace("params: vehicle.yaml", f"params: {REPO / 'config' / 'vehicle.yaml'}"))
+    r = run_cli(["replay", str(bad), str(good), "--workers", "2", "--graph", str(graph), "--geojson", str(geo)],
+                timeout=600)
+    assert "BrokenProcessPool" not in r.stderr, r.stderr[-3000:]
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "2 of 2 files ok" in r.stderr and geo.is_file()
