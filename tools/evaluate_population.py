@@ -81,9 +81,17 @@ def main(argv: list[str] | None = None) -> int:
         if not (rs / "roadstream").is_dir() or not (rs / "config").is_dir():
             print(f"evaluate_population: {rs} has no roadstream/ and config/", file=sys.stderr)
             return 2
+        # only roadstream/ and plugins/ of that checkout go first on the path (through a directory of links),
+        # so this harness (tools/population) is always this tree's, also in the pool's worker processes
+        import tempfile
+
+        shim = Path(tempfile.mkdtemp(prefix="population-rs-"))
+        for name in ("roadstream", "plugins"):
+            if (rs / name).is_dir():
+                (shim / name).symlink_to(rs / name, target_is_directory=True)
         os.environ["POPULATION_ROADSTREAM"] = str(rs)
-        os.environ["PYTHONPATH"] = os.pathsep.join([str(rs), str(REPO), os.environ.get("PYTHONPATH", "")])
-        sys.path[:0] = [str(rs)]
+        os.environ["PYTHONPATH"] = os.pathsep.join([str(shim), str(REPO), os.environ.get("PYTHONPATH", "")])
+        sys.path[:0] = [str(shim)]
     if str(REPO) not in sys.path:
         sys.path.insert(1 if args.roadstream else 0, str(REPO))
 
