@@ -74,8 +74,16 @@ def _baseline(args: argparse.Namespace) -> dict | None:
         return None
 
 
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)  # unwinds through the pool, which then stops its workers
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if argv is None:
+        import signal
+
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
     if args.roadstream:
         rs = Path(args.roadstream).resolve()
         if not (rs / "roadstream").is_dir() or not (rs / "config").is_dir():

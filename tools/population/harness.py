@@ -107,7 +107,8 @@ def evaluate_population(seeds: list[int], options: Options, workers: int = 2,
     else:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        try:
             futs = [pool.submit(_run_one, (s, asdict(options))) for s in seeds]
             for f in as_completed(futs):
                 r = f.result()
@@ -115,5 +116,11 @@ def evaluate_population(seeds: list[int], options: Options, workers: int = 2,
                 if on_result:
                     on_result(r)
                 bar.update(1)
+        except BaseException:  # Ctrl-C, SIGTERM (the CLI turns it into SystemExit): stop the workers too
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     bar.close()
     return sorted(results, key=lambda r: r["seed"])
