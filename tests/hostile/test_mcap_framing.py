@@ -206,3 +206,45 @@ def test_replay_workers_batch_goes_on_past_a_huge_record_length(tmp_path: Path) 
     assert "BrokenProcessPool" not in r.stderr, r.stderr[-3000:]
     assert r.returncode == 0, r.stderr[-3000:]
     assert "2 of 2 files ok" in r.stderr and geo.is_file()
+
+
+def test_replay_of_a_log_time_beyond_int64_writes_a_valid_file(tmp_path: Path) -> None:
+    """Read as negative, such a time made the sink fail at close, and the replay still exited 0."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from roadstream.scenarios import get_scenario, simulate
+
+    try:
+        from inputs_helpers import run_cli
+    except ImportError:
+        from .inputs_helpers import run_cli  # type: ignore
+
+    d = simulate(get_scenario("P2"), seed=1, duration_s=20.0)
+    src = tmp_path / "t.mcap"
+    with open(src, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        su = w.register_channel("/vehicle/suspension", "json", w.register_schema("roadstream.Suspension",
+                                                                                   "jsonschema", b"{}"))
+        sp = w.register_channel("/vehicle/speed", "json", w.register_schema("roadstream.Speed", "jsonschema", b"{}"))
+        a, u = d.suspension["acc_sprung"].tolist(), d.suspension["acc_unsprung"].tolist()
+        for i, t in enumerate(d.t_ns.tolist()):
+            w.add_message(su, log_time=t, publish_time=t, data=json.dumps({"acc_sprung": a[i],
+                                                                         "acc_unsprung": u[i]}).encode())
+        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist()):
+            w.add_message(sp, log_time=t, publish_time=t, data=json.dumps({"speed": v}).encode())
+        tr = w.register_channel("/truth/road", "json", w.register_schema("roadstream.TruthRoad", "jsonschema", b"{}"))
+        for t in d.t_ns.tolist()[::10]:
+            w.add_message(tr, log_time=t, publish_time=t, data=b'{"elevation": 0.0, "distance": 1.0, "road_class": "A"}')
+        for ch in (sp, tr):  # the replay graph records /truth/road: the bad time reached the sink
+            w.add_message(ch, log_time=(1 << 63) + 5, publish_time=0, data=b'{"speed": 10.0, "elevation": 0.0}')
+        w.finish()
+    out = tmp_path / "out.mcap"
+    r = run_cli(["replay", str(src), "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-3000:]
+    with open(out, "rb") as fh:
+        times = [m.log_time for _s, _c, m in make_reader(fh, validate_crcs=True).iter_messages()]
+    assert len(times) > 1000 and max(times) < 1 << 63
