@@ -128,6 +128,25 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return EXIT_OK if res.ok else EXIT_BAD_INPUT
 
 
+def cmd_recover(args: argparse.Namespace) -> int:
+    """``roadstream recover FILE [--out OUT]``: rewrite a cut-off MCAP file (writer killed) with a summary."""
+    import json
+
+    from .io.inputs import InputError
+    from .io.recover import recover
+
+    if not Path(args.file).is_file():
+        print(f"roadstream recover: error: {args.file!r} is not a file", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        rep = recover(args.file, args.out)
+    except InputError as exc:
+        print(f"roadstream recover: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps(rep.as_dict(), indent=2) if args.json else rep.format())
+    return EXIT_OK
+
+
 def _core(name: str) -> Callable[..., int]:
     from .core import commands
 
@@ -256,6 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("profile")
     s.add_argument("--segment", type=_positive(), default=100.0, help="segment length, m")
     s.set_defaults(func=cmd_iri)
+
+    s = sub.add_parser("recover", help="rewrite an MCAP file whose writer died (SIGKILL, power loss) as a complete "
+                                       "file with a summary: every complete chunk kept, the cut-off tail dropped")
+    s.add_argument("file", help="the damaged .mcap file")
+    s.add_argument("--out", help="write the recovered file here (default: rewrite FILE in place, atomically)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=cmd_recover)
 
     s = sub.add_parser("report", help="metrics and plots of an MCAP file's estimates against its truth")
     s.add_argument("mcap")
