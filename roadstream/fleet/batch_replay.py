@@ -6,7 +6,7 @@ A *job* turns one recording into ``(vehicle, log_time_ns, segment message)`` ite
   recorded with ``mcap_sink``); the vehicle id is the ``roadstream.graph`` metadata's
   ``vehicle_id``, else the file name;
 * with ``graph``, it runs that graph file over the recording (fast clock): every stage
-  with plugin ``mcap_source`` gets ``path = the recording``, sinks are dropped and the
+  with plugin ``recording`` (or an alias: ``mcap_source``, ``can_source``, ``csv_source``) gets ``path = the recording``, sinks are dropped and the
   output of the stage with plugin ``segments`` is collected.
 
 Jobs run in a local process pool (``engine="process"``, ``workers`` processes) or on a
@@ -31,6 +31,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+RECORDING_PLUGINS = ("recording", "mcap_source", "can_source", "csv_source")  # as cmd_replay (core/commands.py)
 
 __all__ = ["FileResult", "ReplayReport", "replay_files", "run_job", "segments_from_graph", "segments_from_mcap"]
 
@@ -107,7 +109,7 @@ def segments_from_graph(path: str, graph: str) -> list[Item]:
     if not seg_ids:
         raise ConfigError(f"{graph}: replay graph needs a stage with plugin 'segments'")
     spec = replace(spec, zenoh=None, stages=tuple(
-        replace(s, params={**s.params, "path": str(Path(path).resolve())}) if s.plugin == "mcap_source" else s
+        replace(s, params={**s.params, "path": str(Path(path).resolve())}) if s.plugin in RECORDING_PLUGINS else s
         for s in spec.stages))
     roles = {sid: p.role for sid, p in compile_graph(spec).stages.items()}
     kept = [s for s in spec.stages if roles[s.id] != "sink"]  # the job collects instead of writing

@@ -90,6 +90,10 @@ def encode(kind: str, batch: Batch) -> Iterator[tuple[str, int, bytes]]:
         lat, lon = _col(batch, "latitude"), _col(batch, "longitude")
         alt = _col(batch, "altitude") or [0.0] * len(t)
         for i, ti in enumerate(t):
+            if not (math.isfinite(lat[i]) and math.isfinite(lon[i])):
+                continue  # no fix: foxglove.LocationFix has no null latitude (the message is left out)
+            if not math.isfinite(alt[i]):
+                alt[i] = 0.0
             yield "/vehicle/gps", ti, _dumps({"timestamp": {"sec": ti // 1_000_000_000, "nsec": ti % 1_000_000_000},
                                               "frame_id": "gps", "latitude": lat[i], "longitude": lon[i],
                                               "altitude": alt[i], "position_covariance": [0.0] * 9,
