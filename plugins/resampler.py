@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 from scipy.signal import butter, sosfilt, sosfilt_zi

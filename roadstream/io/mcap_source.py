@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import heapq
 import io
-import json
 import math
 import struct
 import zlib

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from roadstream.core.batch import Batch
-from roadstream.io.contract import TOPIC_SCHEMAS, encode, encode_packed
+from roadstream.io.contract import encode, encode_packed
 from roadstream.io.inputs import IssueKind, SensorStreams
 from roadstream.io.mcap_fast import interleave, json_objects, float_field, scan_records, pack_messages
 from roadstream.io.mcap_io import McapJsonWriter
