@@ -14,7 +14,8 @@ One *tick*:
 A stage that raises is handled by its ``on_error`` policy (or the graph's ``on_stage_error``):
 ``stop`` ends the run naming the stage; ``skip`` drops the batch it failed on (its samples
 counted in ``lost`` and ``skipped_batches``) and goes on; ``restart`` re-creates the stage from
-its params (fresh state), drops the batch and goes on, at most ``max_restarts`` times. The
+its params (fresh state; a source resumes from its last snapshot, so that it does not emit its
+stream again), drops the batch and goes on, at most ``max_restarts`` times. The
 graph-level ``on_stage_error: restart`` rebuilds from the stage's last snapshot instead. Every
 failure is logged with the stage id and counted in :meth:`Runtime.status`.
 
@@ -272,7 +273,8 @@ class Runtime:
             for sid in self.plan.order:
                 self.stages[sid] = self.build_stage(sid, self.plan)
                 self.restarts[sid] = 0
-                if self.plan.spec.on_stage_error == "restart":
+                pol = self.policy(sid)
+                if pol == "snapshot" or (pol == "restart" and not self.plan.stages[sid].in_ports):
                     self._last_snap[sid] = self.stages[sid].snapshot()
         except BaseException:
             self._close_all()
@@ -372,7 +374,8 @@ class Runtime:
             old = self.stages[sid]
             with contextlib.suppress(Exception):
                 old.close()
-            snap = self._last_snap.get(sid) if policy == "snapshot" else None
+            # a source restarts where it was (a fresh one would emit its stream again from the start)
+            snap = self._last_snap.get(sid) if policy == "snapshot" or is_source else None
             try:
                 new = self.build_stage(sid, self.plan, snap)
             except RoadstreamError as exc2:
@@ -382,7 +385,7 @@ class Runtime:
             new.counters = old.counters
             self.stages[sid] = new
             self.restarts[sid] = self.restarts.get(sid, 0) + 1
-            how = "from last snapshot" if policy == "snapshot" else "fresh from its params"
+            how = "from last snapshot" if snap is not None else "fresh from its params"
             self._record(sid, exc, f"restarted {how} ({self.restarts[sid]}/{spec.max_restarts}), "
                                    f"{n_lost} samples lost")
             log.warning("%s; restarted %s (%d/%d), %d samples lost", exc, how, self.restarts[sid],
@@ -437,7 +440,7 @@ class Runtime:
         self._source_fails.pop(sid, None)
         if out is None:
             return None
-        if self.plan.spec.on_stage_error == "restart":
+        if self.policy(sid) in ("snapshot", "restart"):
             self._last_snap[sid] = stage.snapshot()
         return self._cut_duration(sid, out)
 

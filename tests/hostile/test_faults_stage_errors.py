@@ -36,6 +36,25 @@ class FlakySum(Stage):
     def _snapshot(self):
         return self.s
 
+POLLS = []
+
+class FlakySource(Stage):
+    """Counts 0..299 in batches of 10; its fifth poll raises once."""
+    inputs = {}
+    def _init(self, state):
+        self.i = 0 if state is None else state
+    def _poll(self):
+        POLLS.append(1)
+        if len(POLLS) == 5:
+            raise OSError("bus hiccup")
+        if self.i >= 300:
+            return None
+        x = np.arange(self.i, self.i + 10, dtype=float)
+        self.i += 10
+        return Batch((x * 1e7).astype(np.int64), {"x": x})
+    def _snapshot(self):
+        return self.i
+
 class BadSource(Stage):
     """Fails every poll."""
     inputs = {}
@@ -152,6 +171,18 @@ def test_a_source_that_always_fails_with_skip_stops_after_a_bound(tmp_path):
     s = Runtime(plan(g, tmp_path)).run()
     assert not s.ok and s.stages["src"]["failures"] == MAX_SOURCE_SKIPS
     assert f"{MAX_SOURCE_SKIPS} failed polls in a row" in s.errors[-1]["message"]
+
+
+def test_a_restarted_source_resumes_where_it_was(tmp_path):
+    """restart on a source: rebuilt from its last snapshot, not from scratch (that would emit the stream again)."""
+    g = {"version": 1, "clock": "fast", "stages": [
+        {"id": "src", "plugin": plugin(tmp_path, "FlakySource"), "on_error": "restart"},
+        {"id": "sink", "plugin": "testing.collect", "inputs": {"in": "src.out"}}]}
+    rt = Runtime(plan(g, tmp_path))
+    s = rt.run()
+    x = rt.stage("sink").result()["x"]
+    assert s.ok and s.stages["src"]["restarts"] == 1 and "from last snapshot" in s.errors[0]["action"]
+    assert np.array_equal(x, np.arange(300.0))  # nothing twice, nothing missing
 
 
 def test_on_error_is_in_the_schema_and_drawn():
