@@ -89,7 +89,9 @@ def test_the_identified_car_repairs_p4(p4, tmp_path):
         assert np.array_equal(out.t_ns, p4.t_ns)
         r2[label] = score(p4, out["smoother_elevation"])["M2"]["r2"]
     assert st.identified is not None and st.identified.ok
-    assert st.identified.scales["ms"] == pytest.approx(1.2, rel=0.02)
+    # only ratios are identifiable (hold mu keeps the file's ms/mu where the tyre fit cannot tell it apart)
+    assert st.identified.ratios["ks/ms"] == pytest.approx(1 / 1.2, rel=0.02)
+    assert st.identified.ratios["cs/ms"] == pytest.approx(1 / 1.2, rel=0.02)
     assert r2["identified"] > 0.99 > r2["file"] + 0.01
 
 
