@@ -46,7 +46,6 @@ import os
 import logging
 import queue
 import signal
-import sys
 import threading
 import time
 from collections import deque
