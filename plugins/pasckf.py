@@ -216,6 +216,7 @@ class FilterStageState:
     held: Batch | None
     el: ElevationState | None = None  # the 'integrated' elevation's state (roadstream.kernels.elevation)
     online: Any = None  # pasckf: the online identification's OnlineIdState (roadstream.kernels.online_id)
+    event_pending: bool = False  # pasckf: a car taken into use after the last row: the next row flags it
 
 
 class Pasckf(Stage):
@@ -272,27 +273,32 @@ class Pasckf(Stage):
             self.sckf, self.hp_zi, self.held = pasckf_init(self.kp), None, None
             self.el = elevation_init(p.elevation_hp_hz)
             self.online = online_id_init(self.id_params) if self.identifying else None
+            self.event_pending = False
         else:
             self.sckf, self.hp_zi, self.held = state.sckf, state.hp_zi, state.held
             self.el = state.el or elevation_init(p.elevation_hp_hz)
             self.online = state.online if self.identifying else None
+            self.event_pending = bool(state.event_pending)
             if self.identifying and self.online is None:
                 self.online = online_id_init(self.id_params)
             if self.online is not None and self.online.current is not None:
                 self._use(self.online.current)
         self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
+        if self.online is None or self.online.current is None:
+            self.in_use = None
 
     def _snapshot(self) -> FilterStageState:
         return FilterStageState(self.sckf, None if self.hp_zi is None else self.hp_zi.copy(), self.held, self.el,
-                                self.online)
+                                self.online, self.event_pending)
 
     @property
     def identified(self) -> Any:
-        """The VehicleIdResult of the car in use (None: the vehicle file)."""
+        """The VehicleIdResult of the latest car taken into use (None: the vehicle file)."""
         return None if self.online is None else self.online.current
 
     def _use(self, res: Any) -> None:
         """Filter on, from the filter's state, with the identified car (and its sensor noise)."""
+        self.in_use = res  # the car the rows filtered from now on carry in their id_* columns
         extra: dict[str, Any] = {"vehicle": res.vehicle}
         sigma = identified_sigma(self, res)
         if sigma is not None:
@@ -308,10 +314,14 @@ class Pasckf(Stage):
         from roadstream.kernels.online_id import online_id_step
 
         nominal = self.nominal if self.nominal is not None else self.kp.sckf.vehicle
+        pending, self.event_pending = self.event_pending, False
         self.online, events = online_id_step(self.id_params, self.online, batch["acc_sprung"], batch["acc_unsprung"],
                                              nominal)
         # the car changes at exactly the counted sample of each accepted run (chunking does not matter)
         parts, pos = [], 0
+        if pending:  # the car taken into use after the previous batch's last row: this first row flags it
+            parts.append(self._filter(batch.slice(0, 1), 0))
+            pos = 1
         for off, res, accepted in events:
             report_identification(self, self.online.n - len(batch) + off, res, accepted)
             if not accepted:
@@ -323,6 +333,8 @@ class Pasckf(Stage):
             if off < len(batch):
                 parts.append(self._filter(batch.slice(pos, pos + 1), 0))
                 pos += 1
+            else:  # after this batch's last row: the next batch's first row carries the event
+                self.event_pending = True
         if pos < len(batch):
             parts.append(self._filter(batch.slice(pos, len(batch)), None))
         parts = [b for b in parts if b is not None]
@@ -353,7 +365,7 @@ class Pasckf(Stage):
                f"{self.prefix}_sigma_acc": np.full(len(batch), self.sigma_acc_rms)}
         if self.adaptive:
             new.update(eta=out.eta, converged=out.converged.astype(float), gamma=out.gamma,
-                       stroke_rate=s.x[:, 1] - s.x[:, 3], **id_columns(self.identified, len(batch), event_at))
+                       stroke_rate=s.x[:, 1] - s.x[:, 3], **id_columns(self.in_use, len(batch), event_at))
         self.held, res = delay_merge(self.held, batch, new, self.delay)
         return res if len(res) else None
 

@@ -125,7 +125,9 @@ class Resampler(Stage):
             keep[1:] = t[1:] != t[:-1]
             self.issues["duplicates"] += int(np.sum(~keep))
             if self.cut_ns is not None:
-                late = t <= self.cut_ns
+                # a sample at the last emitted grid time itself is not late: it is the next interpolation's
+                # anchor (a GPS fix that arrives just after the suspension sample of its own time)
+                late = t < self.cut_ns
                 self.issues["late"] += int(np.sum(late & keep))
                 keep &= ~late
             if held:
@@ -266,10 +268,10 @@ class Resampler(Stage):
             if restart and not inside[0]:
                 gap[0] = 1.0
                 self.issues["gaps"] += 1
-        spd = self._interp("speed", grid, "speed")
+        spd = self._interp("speed", grid, "speed", self.params.speed_timeout_s)
         spd = np.where(np.isfinite(spd), spd, 0.0)
-        lat = self._interp("gps", grid, "latitude")
-        lon = self._interp("gps", grid, "longitude")
+        lat = self._interp("gps", grid, "latitude", self.params.gps_timeout_s, from_first=False)
+        lon = self._interp("gps", grid, "longitude", self.params.gps_timeout_s, from_first=False)
         step = np.empty(grid.size)
         step[0] = 0.0 if self.prev_speed is None else 0.5 * (self.prev_speed + spd[0]) / self.params.rate_hz
         step[1:] = 0.5 * (spd[1:] + spd[:-1]) / self.params.rate_hz
@@ -292,10 +294,27 @@ class Resampler(Stage):
         j = max(0, int(np.searchsorted(t, cut, side="right")) - 1)
         self.pending[port] = (t[j:], {c: a[j:] for c, a in cols.items()})
 
-    def _interp(self, port: str, grid: np.ndarray, col: str) -> np.ndarray:
+    def _interp(self, port: str, grid: np.ndarray, col: str, timeout_s: float, from_first: bool = True) -> np.ndarray:
+        """The channel at the grid points, the same whatever the batches (given input in time order):
+
+        * linear between two samples at most ``timeout_s`` apart; across a longer gap the earlier sample is
+          held up to and including the later one's time (what is emitted once the wait times out);
+        * the last sample held after it;
+        * before the first sample: that sample held back (``from_first``: speed, whose first sample is
+          waited for), or NaN up to and including its time (GPS, which is not waited for: a grid point at
+          the first fix's own time may be emitted before the fix arrives).
+        """
         pend = self.pending.get(port)
         if pend is None or pend[0].size == 0 or col not in pend[1]:
             return np.full(grid.size, np.nan)
         t, v = pend[0], pend[1][col]
         res = np.interp(grid, t, v)  # holds the end values outside the known range
+        if not from_first and (self.cut_ns is None or t[0] > self.cut_ns):  # t[0] is the first sample
+            res[grid <= t[0]] = np.nan
+        if t.size >= 2:
+            i = np.searchsorted(t, grid, side="left")  # the first sample at or after each grid point
+            ok = (i >= 1) & (i < t.size)
+            ii = np.where(ok, i, 1)
+            hold = ok & ((t[ii] - t[ii - 1]) > timeout_s * NS)
+            res[hold] = v[ii[hold] - 1]
         return res

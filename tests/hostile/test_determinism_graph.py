@@ -105,13 +105,6 @@ def reference(drive, tmp_path_factory):
 
 CHUNKED: dict[int, dict] = {}
 
-RESAMPLER_FIX = pytest.mark.xfail(
-    strict=True, reason="plugins/resampler.py (not this file's owner) emits grid points before the first GPS fix "
-    "has arrived and then drops that fix as late (t <= the last emitted grid time); the proposed fix (docs/"
-    "RELIABILITY.md, 'Determinism'): keep a sample at exactly the last emitted time, NaN position up to the first "
-    "fix, hold the earlier sample across gaps longer than the channel's timeout; remove this mark when it lands")
-
-
 def chunked(drive: Any, tmp: Path, chunk_size: int) -> dict:
     """The replay of the drive written with ``chunk_size`` (once per module)."""
     if chunk_size not in CHUNKED:
@@ -121,7 +114,6 @@ def chunked(drive: Any, tmp: Path, chunk_size: int) -> dict:
     return CHUNKED[chunk_size]
 
 
-@RESAMPLER_FIX
 @pytest.mark.parametrize("chunk_size", [256, 1])
 def test_mcap_chunk_size_does_not_change_the_output(drive, reference, tmp_path_factory, chunk_size):
     got = chunked(drive, tmp_path_factory.mktemp("chunked"), chunk_size)
@@ -202,7 +194,6 @@ def test_one_batch_equals_the_mcap_replay(drive, reference, tmp_path):
     assert first_difference(reference, run_split(drive, [], tmp_path / "one.mcap")) is None
 
 
-@RESAMPLER_FIX
 @settings(max_examples=6, deadline=None, database=None, phases=[Phase.explicit, Phase.generate],  # no shrinking:
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])  # a run is seconds
 @given(st.lists(st.floats(min_value=0.0, max_value=1.0), min_size=1, max_size=40), st.integers(min_value=0, max_value=3))
@@ -217,9 +208,6 @@ def test_random_batches_do_not_change_the_output(drive, reference, tmp_path, whe
     assert first_difference(reference, got) is None
 
 
-@pytest.mark.xfail(strict=True, reason="plugins/pasckf.py: an identification accepted at the last sample of a "
-                   "batch switches the car but flags no row (id_event), so /vehicle/identified is missing when a "
-                   "batch ends there (see docs/RELIABILITY.md); remove this mark when fixed")
 def test_vehicle_identified_does_not_depend_on_batches(drive, reference, tmp_path_factory):
     got = chunked(drive, tmp_path_factory.mktemp("chunked"), 256)
     assert len(reference.get("/vehicle/identified", [])) == 1
