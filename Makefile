@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 PIP_VERSION := 26.3.1
 STAMP := $(VENV)/.roadstream-installed
 
-.PHONY: demo test lint venv bench reproduce population fuzz soak constraints clean
+.PHONY: demo test lint venv bench reproduce population fuzz soak soak-long constraints clean
 
 venv: $(STAMP)
 
@@ -45,8 +45,11 @@ population: $(STAMP)
 fuzz: $(STAMP)
 	$(PY) tools/fuzz.py --seconds 60
 
-# the live graph and a 20-vehicle fleet for 30 minutes in fast mode: memory, queues, counts
+# the live graph and a 20-vehicle fleet in fast mode: memory, queues, counts (docs/RELIABILITY.md)
 soak: $(STAMP)
+	$(PY) tools/soak.py --minutes 1
+
+soak-long: $(STAMP)
 	$(PY) tools/soak.py --minutes 30
 
 # Regenerate constraints.txt from the current environment (after a dependency change).
