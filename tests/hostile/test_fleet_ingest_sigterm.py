@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -14,17 +13,7 @@ from pathlib import Path
 import pytest
 
 
-def _helpers():
-    name = "hostile_fleet_helpers"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("fleet_helpers.py"))
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-H = _helpers()
+from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
 
 pytest.importorskip("zenoh")
 

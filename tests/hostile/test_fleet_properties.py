@@ -10,12 +10,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import struct
-import sys
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,17 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 
-def _helpers():
-    name = "hostile_fleet_helpers"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("fleet_helpers.py"))
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-H = _helpers()
+from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
 
 from roadstream.core.batch import Batch
 from roadstream.fleet.aggregator import Aggregator, IngestResult, SegmentError, decode_segment
