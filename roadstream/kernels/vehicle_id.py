@@ -221,6 +221,39 @@ def _stroke(a_s: np.ndarray, a_u: np.ndarray, fs: float, w_rec: np.ndarray) -> t
     return _fft_filter(dd, w_rec, 2, fs), _fft_filter(dd, w_rec, 1, fs)
 
 
+@dataclass(frozen=True)
+class _FitData:
+    """What both suspension fits start from: the band weights, the rebuilt stroke and rate, the
+    band-passed target, and the edge the FFT's circular wrap spoils."""
+
+    f: np.ndarray
+    w_rec: np.ndarray
+    w_fit: np.ndarray
+    d: np.ndarray
+    v: np.ndarray
+    y: np.ndarray  # the band-passed sprung acceleration, edges cut
+    e: int
+    n: int
+
+    def regress(self, phi: np.ndarray, fs: float) -> np.ndarray:
+        """The columns of ``phi`` through the fit band, edges cut."""
+        x = np.stack([_fft_filter(phi[:, j], self.w_fit, 0, fs) for j in range(phi.shape[1])], 1)
+        return x[self.e:self.n - self.e]
+
+
+def _fit_data(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, band: tuple[float, float],
+              reconstruction_band: tuple[float, float], edge_s: float) -> tuple[np.ndarray, _FitData]:
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    n = a_s.size
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
+    w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
+    d, v = _stroke(a_s, a_u, fs, w_rec)
+    e = min(round(edge_s * fs), n // 4)  # the FFT's circular wrap spoils the ends
+    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)[e:n - e]
+    return a_s, _FitData(f, w_rec, w_fit, d, v, y, e, n)
+
+
 def _lstsq_fixed(x: np.ndarray, y: np.ndarray, theta0: np.ndarray, free: np.ndarray) -> np.ndarray:
     """y = -x theta with the entries where ``free`` is False held at theta0."""
     theta = theta0.copy()
@@ -243,17 +276,10 @@ def suspension_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, 
     (``gate_sigma`` jackknife standard errors) or fitted outside their physical range (ks_n, cs_n < 0,
     a damper force that falls with |v|) are held at the file's value and the rest refitted.
     """
-    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
-    n = a_s.size
-    f = np.fft.rfftfreq(n, 1.0 / fs)
-    w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
-    w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
-    d, v = _stroke(a_s, a_u, fs, w_rec)
-    phi = _regressors(d, v)
-    x = np.stack([_fft_filter(phi[:, j], w_fit, 0, fs) for j in range(phi.shape[1])], 1)
-    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)
-    e = min(round(edge_s * fs), n // 4)  # the FFT's circular wrap spoils the ends
-    x, y = x[e:n - e], y[e:n - e]
+    a_s, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
+    f, n, e, y = fd.f, fd.n, fd.e, fd.y
+    phi = _regressors(fd.d, fd.v)
+    x = fd.regress(phi, fs)
     scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300  # conditioning: columns of unit rms
     xs = x / scale
     theta0 = _nominal_theta(nominal) * scale
@@ -334,12 +360,8 @@ def damper_curve_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float
     (hat functions), fitted as non-decreasing increments outward from F(0) = 0 (bounded least squares)."""
     from scipy.optimize import lsq_linear
 
-    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
-    n = a_s.size
-    f = np.fft.rfftfreq(n, 1.0 / fs)
-    w_rec = _band_weight(f, reconstruction_band[0], min(reconstruction_band[1], 0.4 * fs))
-    w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
-    d, v = _stroke(a_s, a_u, fs, w_rec)
+    _, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
+    d, v, y = fd.d, fd.v, fd.y
     vmax_r, vmax_c = np.quantile(v, 0.998), -np.quantile(v, 0.002)
     pos = [x for x in CURVE_NODES if x < vmax_r] + [max(vmax_r, CURVE_NODES[0])]
     neg = [x for x in CURVE_NODES if x < vmax_c] + [max(vmax_c, CURVE_NODES[0])]
@@ -355,10 +377,7 @@ def damper_curve_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float
         elif j < k0:
             inc[j, j:k0] = -1.0
     phi = np.concatenate([np.stack([d, d**3], 1), hat @ inc], 1)
-    x = np.stack([_fft_filter(phi[:, j], w_fit, 0, fs) for j in range(phi.shape[1])], 1)
-    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)
-    e = min(round(edge_s * fs), n // 4)
-    x, y = x[e:n - e], y[e:n - e]
+    x = fd.regress(phi, fs)
     scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300
     sol = lsq_linear(-x / scale, y, bounds=(0.0, np.inf))
     c = sol.x / scale
