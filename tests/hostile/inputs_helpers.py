@@ -15,7 +15,6 @@ import sys
 import zlib
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Self
 
 MAGIC = b"\x89MCAP0\r\n"
 REPO = Path(__file__).resolve().parents[2]
@@ -111,33 +110,5 @@ def run_cli(args: Sequence[str], timeout: float = 300, preexec: object = None) -
                           timeout=timeout, cwd=str(REPO), preexec_fn=preexec)  # type: ignore[arg-type]
 
 
-def _vm_size() -> int:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmSize:"):
-                return int(line.split()[1]) * 1024
-    return 0
-
-
-class memory_cap:
-    """Cap this process's address space at its current size + ``extra`` bytes while inside (RLIMIT_AS,
-    soft limit only: restored on exit), so a runaway allocation is a MemoryError, not a machine out of RAM."""
-
-    def __init__(self, extra: int = 1 << 30) -> None:
-        self.extra = extra
-
-    def __enter__(self) -> Self:
-        import resource
-
-        self._old = resource.getrlimit(resource.RLIMIT_AS)
-        _soft, hard = self._old
-        cap = _vm_size() + self.extra
-        if hard != resource.RLIM_INFINITY:
-            cap = min(cap, hard)
-        resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        import resource
-
-        resource.setrlimit(resource.RLIMIT_AS, self._old)
+# the address-space cap of the fuzz targets (RLIMIT_AS at the current size + extra bytes, restored after)
+from tools.fuzz import memory_cap  # noqa: E402,F401
