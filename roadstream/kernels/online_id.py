@@ -135,7 +135,9 @@ def _run(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> Veh
     try:
         return identify(acc[:, 0], acc[:, 1], params.fs, nominal, noise_sigma=params.noise_sigma,
                         antialias_hz=params.antialias_hz)
-    except VehicleIdError:
+    except (VehicleIdError, np.linalg.LinAlgError, ValueError, FloatingPointError):
+        # hostile or broken data (e.g. finite values near 1e300 overflow the FFT, the least squares
+        # then fail to converge, or the fit is not a valid car): a skipped window, never a dead stage
         return None
 
 

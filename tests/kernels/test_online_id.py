@@ -80,3 +80,11 @@ def test_usable_stretch() -> None:
     np.testing.assert_allclose(usable_stretch(x, 1)[3], [6.0, 7.0])
     x[5:8] = np.nan
     assert usable_stretch(x, 1).shape[0] == 5  # rows 0-4, the gap 5-7 too long to fill
+
+
+def test_absurd_finite_values_skip_the_window_not_the_stage() -> None:
+    acc, _, _ = load_change()
+    a = acc[:3000].copy()
+    a[::50, 1] = 1e300  # finite, but the FFT overflows
+    st, ev = run(a, [])
+    assert ev[0][1] is None and not ev[0][2] and st.skipped == 1 and st.current is None
