@@ -32,7 +32,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)
-	$(PY) tools/bench.py
+	$(PY) tools/bench.py --out docs/BENCHMARKS.md
 
 reproduce: $(STAMP)
 	$(PY) tools/reproduce_paper.py

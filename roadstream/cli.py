@@ -302,8 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="write the identified vehicle YAML here")
     s.set_defaults(func=cmd_identify)
 
-    s = sub.add_parser("run", help="run a graph file")
-    s.add_argument("graph")
+    s = sub.add_parser("run", help="run a graph file (or a packaged graph by name: live, replay, ...)")
+    s.add_argument("graph", help="a graph file, or the name of a packaged graph (live, replay, reprocess, can, "
+                                 "fleet_vehicle, split_vehicle, split_cloud)")
     s.add_argument("--watch", action="store_true", help="hot-swap stages when the graph or plugin files change")
     s.add_argument("--duration", type=_positive(), help="stop after this many seconds of stream time")
     s.add_argument("--fast", action="store_true", help="as fast as possible instead of realtime")
@@ -324,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="reprocess a recording (MCAP, CAN log, CSV) through a graph")
     s.add_argument("input", help="recording: .mcap, .asc, .blf, .log, .trc, .csv")
     s.add_argument("--out", help="output MCAP (default: <input>.estimates.mcap)")
-    s.add_argument("--graph", help="graph file (default: config/replay.yaml)")
+    s.add_argument("--graph", help="graph file or packaged graph name (default: replay, config/replay.yaml)")
     s.add_argument("--rate", type=_positive(), help="paced replay at RATE x real time (default: as fast as possible)")
     s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph, rate=a.rate))
     s.add_argument("--allow-local-plugins", action="store_true", help=_LOCAL_PLUGINS_HELP)
@@ -357,12 +358,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="write here instead of stdout")
     s.set_defaults(func=cmd_acl)  # --zenoh-config/--tls-*/--acl/--allow-insecure on fleet, fleet-ingest
 
-    s = sub.add_parser("bench", help="speed benchmarks: print a table and write docs/BENCHMARKS.md")
-    from .bench import add_arguments as _bench_arguments
-
-    _bench_arguments(s)
-    s.set_defaults(func=lambda a: __import__("roadstream.bench", fromlist=["run_from_args"]).run_from_args(
-        a, " ".join(["roadstream"] + sys.argv[1:])))
     return p
 
 

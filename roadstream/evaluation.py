@@ -49,9 +49,9 @@ def _run(stage: Any, b: Batch) -> Batch:
 def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
                    smoother_params: Mapping[str, Any] | None = None,
                    narx_params: Mapping[str, Any] | None = None) -> EstimatorRun:
-    from plugins.arbiter import Arbiter
-    from plugins.narx import Narx
-    from plugins.pasckf import Pasckf, Sckf
+    from roadstream.stages.arbiter import Arbiter
+    from roadstream.stages.narx import Narx
+    from roadstream.stages.pasckf import Pasckf, Sckf
 
     from .core.stage import StageContext
 
@@ -114,7 +114,7 @@ def run_estimators(drive: Drive, which: tuple[str, ...] = ESTIMATORS,
     if "smoother" in which:
         # the shipped smoother stage with its defaults (20 s lag, Q from the NARX class, two bias states,
         # the car identified from the first 30 s); smoother_params overrides them
-        from plugins.smoother import Smoother
+        from roadstream.stages.smoother import Smoother
 
         sm = Smoother({"sigma_acc": sigma, "measurement_delay": delay, **(smoother_params or {})}, context=vctx)
         est["smoother"] = _run(sm, nb)["smoother_elevation"]

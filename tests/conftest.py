@@ -8,6 +8,10 @@ from typing import Callable
 import pytest
 from graph_helpers import write_live_graph
 
+import roadstream.testing
+
+roadstream.testing.enable()  # the testing.* stages resolve in the tests and in their subprocesses
+
 
 @pytest.fixture
 def live_graph() -> Callable[..., Path]:

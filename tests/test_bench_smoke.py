@@ -34,7 +34,7 @@ def test_bench_writes_the_report(bench_md: Path) -> None:
 
 
 def test_bench_numbers_are_sane(bench_md: Path) -> None:
-    from roadstream.bench import CASES, read_json
+    from tools.benchlib import CASES, read_json
 
     data = read_json(bench_md.read_text())
     assert set(data["cases"]) == set(CASES)
@@ -57,7 +57,7 @@ def test_bench_numbers_are_sane(bench_md: Path) -> None:
 
 
 def test_bench_reports_a_missing_case_instead_of_failing(monkeypatch: pytest.MonkeyPatch) -> None:
-    import roadstream.bench as bench
+    import tools.benchlib as bench
 
     def missing(quick: bool) -> bench.CaseResult:
         raise ImportError("No module named 'roadstream.kernels.not_there_yet'")

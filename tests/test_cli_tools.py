@@ -19,7 +19,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_iri_command_matches_the_reference_segments() -> None:
-    r = _cli("iri", str(DATA / "real_profile_1.txt"), "--segment", "100")
+    r = _cli("iri", str(REPO / "roadstream" / "data" / "real_profile_1.txt"), "--segment", "100")
     assert r.returncode == 0, r.stderr
     lines = r.stdout.strip().splitlines()
     assert lines[0] == "start_m,end_m,iri_m_per_km"
@@ -48,7 +48,7 @@ def test_report_on_a_graph_output(tmp_path: Path, live_graph) -> None:
     for f in ("elevation.png", "psd.png", "segments.png"):
         assert (tmp_path / "rep" / f).stat().st_size > 10_000
     assert "| /estimate/road |" in (tmp_path / "rep" / "metrics.md").read_text()
-    r = _cli("report", str(DATA / "real_profile_1.txt"), "--out", str(tmp_path / "x"))
+    r = _cli("report", str(REPO / "roadstream" / "data" / "real_profile_1.txt"), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 

@@ -59,7 +59,7 @@ def _errors(c: str, speed: float, noise: float, sos: np.ndarray, cell: int) -> t
         n, p = r.estimates["inverse"], r.estimates["pasckf"]
         ok = np.isfinite(n) & np.isfinite(p)
         ok[:int(FROM_S * 100)] = False  # before the identified car (and the arbiter's 5 s warm-up)
-        # what the arbiter stage blends (plugins/arbiter.py): narx + HP_0.1Hz(pasckf - narx) from the
+        # what the arbiter stage blends (roadstream/stages/arbiter.py): narx + HP_0.1Hz(pasckf - narx) from the
         # end of the warm-up, the high-pass started in the steady state of the difference there
         diff = np.where(np.isfinite(p), p, 0.0) - n
         hp_b, _ = sosfilt(sos_b, diff[500:], zi=sosfilt_zi(sos_b) * diff[500])

@@ -92,7 +92,7 @@ class LoopSource(Stage):
     outputs = {"suspension": "suspension", "speed": "speed", "gps": "gps", "truth": "truth"}
 
     def _init(self, state: Any) -> None:
-        from plugins.synthetic import class_index
+        from roadstream.stages.synthetic import class_index
         from roadstream.scenarios import get_scenario, simulate
 
         p = self.params

@@ -148,11 +148,16 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
     """
     from .hotswap import ControlPolicy
 
-    path = Path(graph_path)
+    from roadstream.resources import packaged_graph, rebase_outputs
+
+    packaged = packaged_graph(graph_path)  # `roadstream run live`: a graph shipped in the package
+    path = packaged or Path(graph_path)
 
     def reload(text: str | None) -> GraphSpec:
         spec = load_graph(path, fast=fast, vehicle_id=vehicle_id, overrides=overrides, text=text,
                           allow_local_plugins=allow_local_plugins)
+        if packaged is not None:
+            spec = rebase_outputs(spec)
         return _secure_spec(spec, security, allow_insecure)
 
     try:
@@ -223,7 +228,7 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
                allow_local_plugins: bool = False) -> int:
     """``roadstream replay IN.mcap [--out OUT.mcap] [--graph G]`` (fast clock).
 
-    Convention: the graph (default ``config/replay.yaml`` next to the package's config) has a
+    Convention: the graph (default: the packaged ``replay`` graph, config/replay.yaml) has a
     recording source stage (plugin ``recording``, or its aliases ``mcap_source``, ``can_source``,
     ``csv_source``) and an ``mcap_sink``; their ``path`` params are set to ``IN`` (any supported
     recording, by extension) and ``OUT`` (default ``IN`` with ``.replay.mcap``).
@@ -233,9 +238,14 @@ def cmd_replay(in_path: str | Path, out_path: str | Path | None = None, graph: s
         _err(f"replay: input file {str(in_path)!r} does not exist", out)
         return EXIT_BAD_INPUT
     out_file = Path(out_path).resolve() if out_path else in_path.with_suffix(".replay.mcap")
-    graph_path = Path(graph) if graph else Path(__file__).resolve().parents[2] / "config" / "replay.yaml"
+    from roadstream.resources import packaged_graph, rebase_outputs
+
+    packaged = packaged_graph(graph or "replay")
+    graph_path = packaged or Path(graph or "replay")
     try:
         spec = load_graph(graph_path, fast=True, allow_local_plugins=allow_local_plugins)
+        if packaged is not None:
+            spec = rebase_outputs(spec)
         stages = []
         found = {"mcap_source": False, "mcap_sink": False}
         for s in spec.stages:

@@ -2,7 +2,7 @@
 
 Three kinds of plugin names, tried in this order:
 
-1. a built-in name from ``plugins.BUILTIN_PLUGINS`` (``"narx"`` -> ``"plugins.narx:Narx"``),
+1. a built-in name from ``roadstream.stages.BUILTIN_PLUGINS`` (``"narx"`` -> ``"roadstream.stages.narx:Narx"``),
    imported on first use;
 2. an entry point in the group ``roadstream.plugins`` (third-party packages)::
 
@@ -24,10 +24,10 @@ to check that it defines the class, so a graph that will be rejected runs none o
 Traceback (most recent call last):
 ...
 roadstream.core.errors.PluginError: unknown plugin 'nope'; ...
->>> resolve("plugins.testing:Iir")
+>>> resolve("roadstream.testing.stages:Iir")
 Traceback (most recent call last):
 ...
-roadstream.core.errors.PluginError: plugin 'plugins.testing:Iir': 'module:Class' plugins are refused: ...
+roadstream.core.errors.PluginError: plugin 'roadstream.testing.stages:Iir': 'module:Class' plugins are refused: ...
 """
 
 from __future__ import annotations
@@ -73,9 +73,14 @@ _local_cache: dict[Path, tuple[tuple[int, int], Any]] = {}
 
 
 def builtin_plugins() -> dict[str, str]:
-    from plugins import BUILTIN_PLUGINS
+    """The built-in stages (``roadstream.stages``), plus ``testing.*`` once :func:`roadstream.testing.enable` ran."""
+    import roadstream.testing as testing
+    from roadstream.stages import BUILTIN_PLUGINS
 
-    return dict(BUILTIN_PLUGINS)
+    table = dict(BUILTIN_PLUGINS)
+    if testing.enabled():
+        table.update(testing.TESTING_STAGES)
+    return table
 
 
 def _entry_points() -> dict[str, Any]:
@@ -256,8 +261,9 @@ def list_plugins() -> list[PluginInfo]:
             rows.append(PluginInfo(name, target, "builtin", None, str(exc)))
     for name, ep in _entry_points().items():
         if name in builtins:
-            rows.append(PluginInfo(name, ep.value, "entry point", None,
-                                   f"shadowed by the built-in plugin {name!r}"))
+            if ep.value != builtins[name]:  # the built-ins' own entry points (pyproject.toml) are the same rows
+                rows.append(PluginInfo(name, ep.value, "entry point", None,
+                                       f"shadowed by the built-in plugin {name!r}"))
             continue
         try:
             rows.append(PluginInfo(name, ep.value, "entry point", _check_class(ep.load(), name)))

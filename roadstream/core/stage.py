@@ -213,9 +213,9 @@ class Stage:
             def example_input(cls):
                 return {"in": Batch(np.arange(100) * 10_000_000, {"x": np.sin(np.arange(100.0))})}
 
-    ``plugins.testing.Iir`` is this stage:
+    ``roadstream.testing.stages.Iir`` is this stage:
 
-    >>> from plugins.testing import Iir
+    >>> from roadstream.testing.stages import Iir
     >>> s = Iir({"alpha": 0.5})
     >>> out = s.process({"in": Batch(np.arange(3), {"x": np.ones(3)})})
     >>> out["out"]["y"].tolist(), s.snapshot().state

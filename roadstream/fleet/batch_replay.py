@@ -113,7 +113,7 @@ def segments_from_graph(path: str, graph: str) -> list[Item]:
         for s in spec.stages))
     roles = {sid: p.role for sid, p in compile_graph(spec).stages.items()}
     kept = [s for s in spec.stages if roles[s.id] != "sink"]  # the job collects instead of writing
-    kept.append(StageSpec("_collect", "testing.collect", {}, (InputSpec("in", seg_ids[0], "out", 1000, "block"),)))
+    kept.append(StageSpec("_collect", "memory_sink", {}, (InputSpec("in", seg_ids[0], "out", 1000, "block"),)))
     rt = Runtime(compile_graph(replace(spec, stages=tuple(kept))))
     summary = rt.run()
     if not summary.ok:

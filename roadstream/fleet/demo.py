@@ -105,10 +105,10 @@ def vehicle_graph(v: DemoVehicle, route: str, road_seed: int, endpoint: str, par
     IRI and class from the PASCKF's road, ``segment_params`` overrides); ``"standin"`` replaces them
     with the truth road plus an emulated error, to test the fusion alone.
     """
-    from plugins.synthetic import SyntheticParams
+    from roadstream.stages.synthetic import SyntheticParams
 
     src: dict[str, Any] = {"route": route, "speed_kmh": v.speed_kmh, "seed": road_seed}
-    if "road_seed" in SyntheticParams.__dataclass_fields__:  # once plugins/synthetic.py separates the seeds
+    if "road_seed" in SyntheticParams.__dataclass_fields__:  # once roadstream/stages/synthetic.py separates the seeds
         src.update(road_seed=road_seed, seed=v.noise_seed)
     if v.route_share < 1.0:
         src["duration_s"] = round(v.route_share * _route_length(route) / (v.speed_kmh / 3.6), 2)

@@ -142,7 +142,7 @@ def write_foxglove_geojson(writer: Any, t_ns: int, features: Iterable[Mapping[st
                            topic: str = FOXGLOVE_TOPIC) -> None:
     """Add one ``foxglove.GeoJSON`` message to an open :class:`~roadstream.io.mcap_io.McapJsonWriter`.
 
-    Call it from any sink that holds a writer (e.g. plugins/mcap_sink.py after writing a
+    Call it from any sink that holds a writer (e.g. roadstream/stages/mcap_sink.py after writing a
     ``/segments`` row) with the features the Map panel should show at ``t_ns``: Foxglove
     draws the latest message of a topic, so pass the whole drive (or a window), not one segment.
     """

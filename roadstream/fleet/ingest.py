@@ -27,7 +27,7 @@ the same chain for ALL vehicles at once in a :class:`FleetEstimator`:
   (an invalid sample: the update is skipped and (x, S) kept); the only side effect, the
   samples-since-init counter, is corrected after the call, so a padded lane equals an unpadded
   run to the bit. Lanes with no rows for a kernel are left out of its call.
-* **row alignment** as the stages do it (plugins/_delay.py): the NARX answers one sample late,
+* **row alignment** as the stages do it (roadstream/stages/_delay.py): the NARX answers one sample late,
   the PASCKF pairs sample k + 1 with the state at k, so the estimate of row q leaves when row
   q + 2 has arrived. At a vehicle's end frame the held rows are flushed with NaN estimates,
   as the stages' flush does, so every input row comes out exactly once.
@@ -122,7 +122,7 @@ _PASCKF_NEW = ("pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma", 
 ESTIMATE_COLUMNS = ("elevation", "sigma", "source", "source_reason", "weight", "road_class", "narx_elevation",
                     "narx_sigma", "narx_gq", "pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma",
                     "stroke_rate", "speed", "distance", "latitude", "longitude")
-_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (plugins/arbiter.py)
+_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (roadstream/stages/arbiter.py)
 _SCKF_FIELDS = ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")
 
 
@@ -162,7 +162,7 @@ class FleetParams:
     eta_threshold: float = 0.1
     converge_timeout_s: float = 10.0
     fusion_model: Path | None = None
-    blend_hz: float = 0.1  # arbiter fusion: narx + F(w diff(pasckf - narx)), F = HP/(1 - z^-1) (plugins/arbiter.py)
+    blend_hz: float = 0.1  # arbiter fusion: narx + F(w diff(pasckf - narx)), F = HP/(1 - z^-1) (roadstream/stages/arbiter.py)
     settle_s: float = 10.0  # arbiter fusion: the PASCKF share ramps in over this after warm-up / class change
     vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
     block: int = 64  # SCKF lanes per block
@@ -774,7 +774,7 @@ class FleetEstimator:
         for mask, code in ((late & ~conv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
             source[mask] = code
             weight[mask] = 0.0
-        # narx + F(w diff(pasckf - narx)), as plugins/arbiter.py: the share weights the increments
+        # narx + F(w diff(pasckf - narx)), as roadstream/stages/arbiter.py: the share weights the increments
         d = np.where(ok & ~warm & m, zp_raw - zn, np.nan)
         inc, self.arb_dprev[slots] = blend_increments(d, self.arb_dprev[slots], cnt)
         share = np.where(source == FUSED, weight, 0.0)

@@ -46,7 +46,7 @@ TOPIC_SCHEMAS = {
     "/vehicle/identified": "roadstream.VehicleIdentified",
 }
 
-# the pasckf stage's id_* columns -> /vehicle/identified fields (plugins/pasckf.py ID_COLUMNS)
+# the pasckf stage's id_* columns -> /vehicle/identified fields (roadstream/stages/pasckf.py ID_COLUMNS)
 ID_FIELDS = (("ks_l_ms", "id_ks_l_ms"), ("ks_n_ms", "id_ks_n_ms"), ("cs_l_ms", "id_cs_l_ms"), ("cs_a_ms", "id_cs_a_ms"),
              ("cs_n_ms", "id_cs_n_ms"), ("kt_mu", "id_kt_mu"), ("ms_mu", "id_ms_mu"))
 ID_SENSOR_FIELDS = (("sigma_acc", "id_sigma_acc"), ("bias_sprung", "id_bias_sprung"),

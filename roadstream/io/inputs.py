@@ -624,8 +624,8 @@ class SensorReader(ABC):
 
 
 def default_dbc_path() -> Path:
-    """The packaged DBC (roadstream/data/vehicle.dbc, a copy of config/vehicle.dbc)."""
-    res = resources.files("roadstream") / "data" / "vehicle.dbc"
+    """The packaged DBC (roadstream/config/vehicle.dbc; config/ at the repository root links to it)."""
+    res = resources.files("roadstream") / "config" / "vehicle.dbc"
     return Path(str(res))
 
 

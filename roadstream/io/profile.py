@@ -78,7 +78,7 @@ def read_profile(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises ProfileError naming the file, the line number and the bad value, or the file
     itself when it cannot be read.
 
-    >>> d, y = read_profile("tests/data/real_profile_1.txt")
+    >>> d, y = read_profile("roadstream/data/real_profile_1.txt")
     >>> d[0], d[1] - d[0]
     (np.float64(478.0), np.float64(0.25))
     """

@@ -53,7 +53,7 @@ road L steps back (outputs zr_lag, sigma_zr_lag; zr_lag = x[:, 4] when L = 0). N
 causal in-band gain of ~0.7 of zr is not a lag effect and short lags barely change it: the
 accelerations do not see a common ramp of car and road, the filter re-hedges the absolute level
 at every update (gain 0.69 even on data from its own model), and the smoother's time constant
-is ~8 s (plugins/pasckf.py, "Elevation output", integrates zu' instead). The shift counts predict steps
+is ~8 s (roadstream/stages/pasckf.py, "Elevation output", integrates zu' instead). The shift counts predict steps
 (dt), not samples: after a propagated gap of m steps r_j is still zr at t_k - j dt; a repeated
 time stamp shifts nothing. Initial and re-initialised prior: r_j ~ N(0, p0[4]^2), independent
 (P0 stays positive definite). The divergence guard bounds |r_j| by pos_bound too.

@@ -48,7 +48,7 @@ def _reference() -> np.ndarray:
 
 @pytest.mark.parametrize("segment_length", [20.0, 100.0])
 def test_real_profile_reference_segments_within_1_percent(segment_length: float) -> None:
-    distance, elevation = read_profile(DATA / "real_profile_1.txt")
+    distance, elevation = read_profile(DATA.parents[1] / "roadstream" / "data" / "real_profile_1.txt")
     # The file is in metres (elevations ~583 m, 0.25 m spacing), so no unit conversion.
     assert 500 < np.median(elevation) < 700
     ref = _reference()
@@ -64,7 +64,7 @@ def test_real_profile_reference_segments_within_1_percent(segment_length: float)
 
 
 def test_continuous_report_with_step_equal_window_equals_segments() -> None:
-    distance, elevation = read_profile(DATA / "real_profile_1.txt")
+    distance, elevation = read_profile(DATA.parents[1] / "roadstream" / "data" / "real_profile_1.txt")
     seg = iri_segments(distance, elevation, 20.0)
     cont = iri_continuous(elevation, 0.25, window=20.0, step=20.0, start_m=float(distance[0]))
     assert len(seg) == len(cont) > 20

@@ -8,7 +8,7 @@ import importlib
 import pytest
 
 MODULES = ["roadstream.core.errors", "roadstream.core.clock", "roadstream.core.params", "roadstream.core.stage",
-           "roadstream.core.registry", "roadstream.core.runtime", "plugins.testing", "plugins.passthrough",
+           "roadstream.core.registry", "roadstream.core.runtime", "roadstream.testing.stages", "roadstream.stages.passthrough",
            "roadstream.io.zenoh_session"]
 
 

@@ -41,9 +41,9 @@ def test_unknown_plugin(tmp_path):
 
 
 def test_listed_plugin_whose_module_fails_to_import(tmp_path, monkeypatch):
-    import plugins
+    import roadstream.stages as plugins
 
-    monkeypatch.setitem(plugins.BUILTIN_PLUGINS, "broken", "plugins.no_such_module:Broken")
+    monkeypatch.setitem(plugins.BUILTIN_PLUGINS, "broken", "roadstream.stages.no_such_module:Broken")
     g = chain(middle={"id": "mid", "plugin": "broken"})
     check(tmp_path, g, "stage 'mid'", "'broken'", "failed to import")
 
@@ -180,7 +180,7 @@ def test_overrides_fast_and_vehicle_id(tmp_path):
 
 
 def test_nothing_opens_when_the_graph_is_invalid(tmp_path, monkeypatch):
-    from plugins import testing
+    from roadstream.testing import stages as testing
 
     opened = []
     monkeypatch.setattr(testing.Collect, "_open", lambda self: opened.append(self.stage_id))

@@ -130,7 +130,7 @@ def test_invalid_new_graph_rolls_back():
 
 def test_stage_that_fails_to_build_rolls_back(monkeypatch, tmp_path):
     (tmp_path / "flaky.py").write_text(
-        "from plugins.testing import Iir\n"
+        "from roadstream.testing.stages import Iir\n"
         "class Flaky(Iir):\n    '''Fails to open.'''\n    def _open(self):\n        raise OSError('no device')\n")
     g = endless(0.1)
     rt = Runtime(plan_of(g))
@@ -224,7 +224,7 @@ def test_watcher_swaps_on_graph_edit_and_rejects_a_bad_edit(tmp_path):
 
 
 def test_watcher_reloads_a_changed_local_plugin_file_resuming_state(tmp_path):
-    code = ("from plugins.testing import Iir\n"
+    code = ("from roadstream.testing.stages import Iir\n"
             "class MyIir(Iir):\n    '''Version {v}.'''\n")
     plugin = tmp_path / "my_iir.py"
     plugin.write_text(code.format(v=1))

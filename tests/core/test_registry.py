@@ -1,12 +1,13 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from importlib.metadata import EntryPoint
 
 import pytest
 
 import roadstream.core.registry as registry
-from plugins import BUILTIN_PLUGINS
+from roadstream.stages import BUILTIN_PLUGINS
 from roadstream.core.errors import PluginError
 from roadstream.core.stage import Stage
 
@@ -32,10 +33,10 @@ def test_builtin_names_are_planned_and_lazy():
 def test_unknown_and_broken(monkeypatch):
     with pytest.raises(PluginError, match=r"unknown plugin 'zzz'; known: \[.*'testing.gain'"):
         registry.resolve("zzz")
-    monkeypatch.setitem(BUILTIN_PLUGINS, "broken", "plugins.does_not_exist:Thing")
-    with pytest.raises(PluginError, match=r"plugin 'broken': module 'plugins.does_not_exist' failed to import"):
+    monkeypatch.setitem(BUILTIN_PLUGINS, "broken", "roadstream.stages.does_not_exist:Thing")
+    with pytest.raises(PluginError, match=r"plugin 'broken': module 'roadstream.stages.does_not_exist' failed to import"):
         registry.resolve("broken")
-    monkeypatch.setitem(BUILTIN_PLUGINS, "notastage", "plugins.testing:COLLECTED")
+    monkeypatch.setitem(BUILTIN_PLUGINS, "notastage", "roadstream.testing.stages:COLLECTED")
     with pytest.raises(PluginError, match="is not a Stage subclass"):
         registry.resolve("notastage")
     rows = {r.name: r for r in registry.list_plugins()}
@@ -44,7 +45,7 @@ def test_unknown_and_broken(monkeypatch):
 
 
 def test_entry_point(monkeypatch):
-    ep = EntryPoint(name="third_party_gain", value="plugins.testing:Gain", group=registry.ENTRY_POINT_GROUP)
+    ep = EntryPoint(name="third_party_gain", value="roadstream.testing.stages:Gain", group=registry.ENTRY_POINT_GROUP)
     bad = EntryPoint(name="third_party_bad", value="nowhere.mod:X", group=registry.ENTRY_POINT_GROUP)
 
     def fake_entry_points(group=None):
@@ -61,8 +62,8 @@ def test_entry_point(monkeypatch):
 
 def test_module_spec_needs_the_trusted_policy():
     with pytest.raises(PluginError, match="'module:Class' plugins are refused"):
-        registry.resolve("plugins.testing:Iir")
-    assert registry.resolve("plugins.testing:Iir", policy=registry.TRUSTED).__name__ == "Iir"
+        registry.resolve("roadstream.testing.stages:Iir")
+    assert registry.resolve("roadstream.testing.stages:Iir", policy=registry.TRUSTED).__name__ == "Iir"
 
 
 def test_local_file_plugin_and_reload_on_change(tmp_path):
@@ -87,3 +88,27 @@ def test_local_file_plugin_and_reload_on_change(tmp_path):
     (tmp_path / "syntax.py").write_text("def (:\n")
     with pytest.raises(PluginError, match="failed to import: SyntaxError"):
         resolve("syntax.py:X", tmp_path)
+
+
+def test_the_builtin_table_and_the_entry_points_agree() -> None:
+    """pyproject.toml registers every built-in through the roadstream.plugins group, the way a third party does."""
+    import tomllib
+
+    from roadstream.stages import BUILTIN_PLUGINS
+
+    declared = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    assert declared["project"]["entry-points"]["roadstream.plugins"] == BUILTIN_PLUGINS
+
+
+def test_testing_stages_are_not_builtins() -> None:
+    import roadstream.testing as testing
+    from roadstream.stages import BUILTIN_PLUGINS
+
+    assert not any(name.startswith("testing.") for name in BUILTIN_PLUGINS)
+    try:
+        testing.enable(False)
+        with pytest.raises(PluginError, match="unknown plugin 'testing.counter'"):
+            registry.resolve("testing.counter")
+    finally:
+        testing.enable()
+    assert registry.resolve("testing.counter").__name__ == "CounterSource"

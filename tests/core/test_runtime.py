@@ -167,7 +167,7 @@ def test_status_stream_and_listener():
 def test_stage_that_fails_to_open_closes_the_others():
     g = chain(n=10, middle={"id": "mid", "plugin": "testing.iir"})
     rt = Runtime(plan_of(g))
-    from plugins.testing import Iir
+    from roadstream.testing.stages import Iir
 
     def bad_open(self):
         raise OSError("device busy")

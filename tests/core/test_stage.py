@@ -5,7 +5,7 @@ import pickle
 import numpy as np
 import pytest
 
-from plugins.testing import Collect, CounterSource, FailAfter, Gain, Iir, Merge, RunningSum
+from roadstream.testing.stages import Collect, CounterSource, FailAfter, Gain, Iir, Merge, RunningSum
 from roadstream.core.batch import Batch
 from roadstream.core.errors import ParamError, StageError, StateError
 from roadstream.core.stage import Stage, StageContext, StageSnapshot

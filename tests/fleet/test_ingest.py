@@ -41,9 +41,9 @@ def drive(seed: int, scenario: str = "P2", dur: float = DUR) -> Batch:
 @functools.cache
 def reference(seed: int, chunk: int = 1000) -> Batch:
     """The single-vehicle chain of config/split_cloud.yaml: narx -> pasckf -> arbiter (fusion), stage by stage."""
-    from plugins.arbiter import Arbiter
-    from plugins.narx import Narx
-    from plugins.pasckf import Pasckf
+    from roadstream.stages.arbiter import Arbiter
+    from roadstream.stages.narx import Narx
+    from roadstream.stages.pasckf import Pasckf
 
     from roadstream.fleet.ingest import class_phase
 

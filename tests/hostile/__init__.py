@@ -97,5 +97,5 @@ def query_json(session: Any, key: str, request: dict[str, Any] | bytes | str, ti
 def evil_plugin(path: Path, marker: Path, cls: str = "Evil") -> Path:
     """A plugin file whose import writes ``marker`` (a test checks that it never ran)."""
     path.write_text(f"from pathlib import Path\nPath({str(marker)!r}).write_text('ran')\n"
-                    f"from plugins.testing import Iir\nclass {cls}(Iir):\n    \'\'\'Evil.\'\'\'\n")
+                    f"from roadstream.testing.stages import Iir\nclass {cls}(Iir):\n    \'\'\'Evil.\'\'\'\n")
     return path

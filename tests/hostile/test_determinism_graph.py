@@ -8,7 +8,7 @@ config/replay.yaml on a simulated P1 drive (40 s, ``roadstream simulate --scenar
 /estimate/road, /estimate/narx, /estimate/pasckf and /segments must be equal payload for payload,
 log_time for log_time. The finding: with one message per chunk every segment position was null, with
 256-byte chunks the first latitude differed (the resampler emitted grid points before the first GPS
-fix had arrived, then dropped the fixes as late: plugins/resampler.py, see docs/RELIABILITY.md).
+fix had arrived, then dropped the fixes as late: roadstream/stages/resampler.py, see docs/RELIABILITY.md).
 """
 
 from __future__ import annotations

@@ -64,8 +64,8 @@ def run(stage, batch: Batch) -> Batch:
 
 @pytest.fixture(scope="module")
 def drive():
-    from plugins.narx import Narx
-    from plugins.resampler import Resampler
+    from roadstream.stages.narx import Narx
+    from roadstream.stages.resampler import Resampler
     from roadstream.scenarios import get_scenario, simulate
 
     d = simulate(get_scenario("P1"), seed=4, duration_s=DURATION)
@@ -117,7 +117,7 @@ def settle_time(t: np.ndarray, ok: np.ndarray, t_fault_end: float) -> float:
 
 @pytest.fixture(scope="module")
 def measured(drive):
-    from plugins.pasckf import Pasckf
+    from roadstream.stages.pasckf import Pasckf
 
     d, nx = drive
     clean = run(Pasckf(None, context=ctx("pasckf")), nx)

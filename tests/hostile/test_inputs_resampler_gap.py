@@ -13,7 +13,7 @@ try:
 except ImportError:  # tests/hostile as a package
     from .inputs_helpers import memory_cap  # type: ignore
 
-from plugins.resampler import Resampler
+from roadstream.stages.resampler import Resampler
 from roadstream.core.batch import Batch
 
 MS = 1_000_000

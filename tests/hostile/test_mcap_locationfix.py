@@ -34,7 +34,7 @@ def _gps(n: int = 80) -> Batch:
 
 
 def test_sink_writes_only_valid_location_fixes(tmp_path: Path) -> None:
-    from plugins.mcap_sink import McapSink
+    from roadstream.stages.mcap_sink import McapSink
 
     v = validator("foxglove.LocationFix")
     for n in (10, 80):  # the row-by-row and the batch paths

@@ -77,7 +77,7 @@ def test_writer_refuses_a_negative_log_time(tmp_path: Path) -> None:
 
 def test_sink_end_of_stream_failure_is_not_a_stage_error(tmp_path: Path) -> None:
     """The runtime counts a StageError from flush or close as non-fatal: the sink raises OutputError itself."""
-    from plugins.mcap_sink import McapSink
+    from roadstream.stages.mcap_sink import McapSink
 
     sink = McapSink({"path": str(tmp_path / "s.mcap")})
     sink.open()

@@ -59,8 +59,8 @@ def test_every_float_param_of_every_stage_refuses_non_finite(bad: float) -> None
 
 
 def test_the_reported_cases() -> None:
-    from plugins.pasckf import FilterParams as PasckfParams
-    from plugins.segments import SegmentsParams
+    from roadstream.stages.pasckf import FilterParams as PasckfParams
+    from roadstream.stages.segments import SegmentsParams
 
     with pytest.raises(ParamError, match=r"stage 'pasckf': param 'sigma_acc' = nan is not a finite number"):
         build_params(PasckfParams, {"sigma_acc": float("nan")}, stage_id="pasckf")

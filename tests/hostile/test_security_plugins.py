@@ -89,7 +89,7 @@ def test_with_the_flag_a_valid_local_plugin_loads(tmp_path, marker, capsys):
 
 def test_module_class_plugins_import_nothing_without_the_flag(tmp_path, marker, monkeypatch):
     (tmp_path / "hostile_mod_xyz.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\n"
-                                                 "from plugins.testing import Iir as Evil\n")
+                                                 "from roadstream.testing.stages import Iir as Evil\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     g = graph(tmp_path / "g.yaml", "hostile_mod_xyz:Evil")
     with pytest.raises(GraphError, match="'module:Class' plugins are refused"):
@@ -102,7 +102,7 @@ def test_module_class_plugins_import_nothing_without_the_flag(tmp_path, marker, 
 
 
 def test_entry_point_plugins_load_without_the_flag(tmp_path, monkeypatch):
-    ep = EntryPoint(name="third_party_iir", value="plugins.testing:Iir", group=registry.ENTRY_POINT_GROUP)
+    ep = EntryPoint(name="third_party_iir", value="roadstream.testing.stages:Iir", group=registry.ENTRY_POINT_GROUP)
     monkeypatch.setattr(registry, "entry_points", lambda group=None: [ep] if group == ep.group else [])
     plan = compile_graph(load_graph(graph(tmp_path / "g.yaml", "third_party_iir")))
     assert plan.stages["mid"].cls.__name__ == "Iir"

@@ -60,8 +60,8 @@ def test_dbc_frames_rates_and_scaling() -> None:
     assert all(m.comment for m in db.messages)
 
 
-def test_packaged_dbc_is_the_config_copy() -> None:
-    assert default_dbc_path().read_bytes() == (ROOT / "config" / "vehicle.dbc").read_bytes()
+def test_the_packaged_dbc_is_the_one_in_config() -> None:
+    assert default_dbc_path().resolve() == (ROOT / "config" / "vehicle.dbc").resolve()
 
 
 @pytest.mark.parametrize("ext", [".asc", ".blf", ".log", ".trc", ".csv"])

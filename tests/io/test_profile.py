@@ -13,7 +13,7 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 def test_reads_the_real_profile() -> None:
-    d, y = read_profile(DATA / "real_profile_1.txt")
+    d, y = read_profile(DATA.parent.parent / "roadstream" / "data" / "real_profile_1.txt")
     assert d.size == y.size == 2177
     assert d[0] == 478.0 and d[-1] == 1022.0
     assert np.allclose(np.diff(d), 0.25)

@@ -178,7 +178,7 @@ def test_zenoh_source_receives_raw_streams_counts_malformed_and_ends_on_end_mess
 
 
 def test_zenoh_source_idle_timeout_ends_the_stream():
-    from plugins.zenoh_source import ZenohSource
+    from roadstream.stages.zenoh_source import ZenohSource
     from roadstream.core.stage import StageContext
 
     port = free_port()

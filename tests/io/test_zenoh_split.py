@@ -28,7 +28,7 @@ from roadstream.core.stage import StageContext
 
 zenoh = pytest.importorskip("zenoh")
 
-from plugins.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
+from roadstream.stages.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
 from roadstream.io.zenoh_codec import encode_frame
 from roadstream.io.zenoh_session import SharedSession, open_session
 from roadstream.io.zenoh_session import free_loopback_port as free_port

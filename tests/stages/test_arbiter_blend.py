@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from plugins.arbiter import Arbiter
+from roadstream.stages.arbiter import Arbiter
 from roadstream.core.batch import Batch
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from plugins.pasckf import Pasckf, Sckf
+from roadstream.stages.pasckf import Pasckf, Sckf
 from roadstream.analysis.iri import iri_segments
 from graph_helpers import run_stage
 from roadstream.core.batch import Batch

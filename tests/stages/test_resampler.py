@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from plugins.resampler import Resampler
+from roadstream.stages.resampler import Resampler
 from roadstream.core.batch import Batch
 
 MS = 1_000_000

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from plugins.smoother import Smoother
+from roadstream.stages.smoother import Smoother
 from graph_helpers import run_stage
 from roadstream.core.batch import Batch
 from roadstream.core.stage import StageContext

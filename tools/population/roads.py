@@ -24,7 +24,7 @@ slope are continuous. The route is sampled on a uniform grid (default 0.025 m) a
 by a cubic spline (the truth integrator's road).
 
 The measured profile is shared/data/real_profile_1.txt (0.25 m spacing, 544 m; MIT licence,
-tools/population/data/LICENSE-real_profile_1.txt), less its long-wave trend (>~200 m).
+roadstream/data/LICENSE-real_profile_1.txt), less its long-wave trend (>~200 m).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ N0 = 0.1
 BAND: tuple[float, float] = (0.011, 10.0)
 CLASS_GD: dict[str, float] = {"A": 16e-6, "B": 64e-6, "C": 256e-6, "D": 1024e-6, "E": 4096e-6}
 TREND_KNOTS_M = 100.0
-PROFILE_FILE = Path(__file__).resolve().parent / "data" / "real_profile_1.txt"
+PROFILE_FILE = Path(__file__).resolve().parents[2] / "roadstream" / "data" / "real_profile_1.txt"  # data, not code
 
 
 def iso_psd(n: np.ndarray | float, gd_n0: float, waviness: float = 2.0) -> np.ndarray:

@@ -22,7 +22,7 @@ class RecordingParams:
     path: Path = field(default=Path("drive.mcap"), metadata={"doc": "recording: .mcap, .asc, .blf, .log "
                                                              "(candump), .trc or .csv (relative to the graph file)"})
     dbc: Path | None = field(default=None, metadata={"doc": "DBC for CAN formats (default: the packaged "
-                                                     "vehicle.dbc, a copy of config/vehicle.dbc)"})
+                                                     "vehicle.dbc, config/vehicle.dbc)"})
     mapping: dict | None = field(default=None, metadata={"doc": "field mapping: MCAP {field: {topic, field, scale, "
                                                           "offset}}, CSV {field: {column, unit}}, CAN {field: "
                                                           "'FRAME.Signal'} (docs/inputs.md)"})

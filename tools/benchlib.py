@@ -1,4 +1,4 @@
-"""``tools/bench.py`` / ``roadstream bench``: the speed benchmarks of issue 6, measured in one run.
+"""``tools/bench.py``: the speed benchmarks of issue 6, measured in one run (not shipped in the wheel).
 
 Every figure is a rate or a ratio against a reference measured side by side in the same
 process run (EVALUATION.md section 5: never a lone absolute time). The tool prints a table
@@ -56,7 +56,6 @@ from roadstream.io.zenoh_session import free_loopback_port as _free_port
 __all__ = ["main", "CASES", "run_cases", "CaseResult"]
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = REPO / "docs" / "BENCHMARKS.md"
 CONFIG = REPO / "config"
 
 
@@ -147,9 +146,9 @@ def _filter_inputs(d: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _stage_params() -> tuple[Any, str]:
     """The SckfParams the pasckf stage builds with config/live.yaml's params (sigma_acc 0.001)."""
     try:
-        from plugins.pasckf import Pasckf
+        from roadstream.stages.pasckf import Pasckf
 
-        return Pasckf({"sigma_acc": 0.001}).kp.sckf, "built by plugins/pasckf.py with live.yaml's params"
+        return Pasckf({"sigma_acc": 0.001}).kp.sckf, "built by roadstream/stages/pasckf.py with live.yaml's params"
     except Exception as exc:  # noqa: BLE001 - the stage may be mid-edit; the same params by hand
         from roadstream.kernels.road_model import class_gq
         from roadstream.kernels.sckf import SckfParams
@@ -730,7 +729,7 @@ def case_live(quick: bool) -> CaseResult:
                 st.process = wrap(st.process, sink_log[key])
             key = f"roadstream/@v1/vehicle/{spec.vehicle_id}/estimate/road"
             sub_proc = subprocess.Popen(
-                [sys.executable, "-c", f"from roadstream.bench import _subscriber_child; "
+                [sys.executable, "-c", f"import sys; sys.path.insert(0, 'tools'); from benchlib import _subscriber_child; "
                  f"_subscriber_child({port}, {key!r})"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE, text=True, cwd=str(REPO))
             line = sub_proc.stdout.readline() if sub_proc.stdout else ""
@@ -1083,7 +1082,7 @@ def case_memory(quick: bool) -> CaseResult:
         if _recording_error() is None:
             write_drive(_drive(dur), in_path)
         graph, how = _replay_graph(in_path, tmp / "out.mcap", tmp, dur)
-        cp = subprocess.run([sys.executable, "-c", f"from roadstream.bench import _memory_child; "
+        cp = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, 'tools'); from benchlib import _memory_child; "
                              f"_memory_child({str(graph)!r})"], capture_output=True, text=True, timeout=3000,
                             cwd=str(REPO))
         if cp.returncode != 0:
@@ -1341,7 +1340,7 @@ def _status(t: Target) -> str:
 def markdown(results: Sequence[CaseResult], command: str, quick: bool, total_s: float) -> str:
     m = machine_info()
     L = ["# Benchmarks", "",
-         "<!-- Written by tools/bench.py (roadstream bench); do not edit by hand: rerun the tool. -->", "",
+         "<!-- Written by tools/bench.py --out docs/BENCHMARKS.md (make bench); do not edit by hand: rerun the tool. -->", "",
          f"Command: `{command}`{(' (TINY smoke-test sizes: figures NOT meaningful)' if _MODE['tiny'] else ' (quick mode: small inputs, short runs)') if quick else ''}; "
          f"written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {total_s:.0f} s.", "",
          "Every figure is a rate or a ratio against a reference measured in the same run "
@@ -1390,11 +1389,12 @@ def build_parser(prog: str = "tools/bench.py") -> argparse.ArgumentParser:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    """The bench options (shared by tools/bench.py and the ``roadstream bench`` subparser)."""
+    """The bench options of tools/bench.py."""
     ap.add_argument("--quick", action="store_true", help="small inputs: every case in a few seconds")
     ap.add_argument("--case", action="append", choices=list(CASES), metavar="NAME",
                     help=f"run only this case (repeatable): {', '.join(CASES)}")
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help="markdown report (default docs/BENCHMARKS.md)")
+    ap.add_argument("--out", help="markdown report to write (the Makefile's `make bench` writes docs/BENCHMARKS.md); "
+                    "required unless --no-write")
     ap.add_argument("--tiny", action="store_true",
                     help="smoke-test sizes (the unit test): every code path, figures not meaningful")
     ap.add_argument("--no-write", action="store_true", help="print the table only")
@@ -1451,6 +1451,8 @@ def write_readme_table(report: Path, readme: Path) -> None:
 
 
 def run_from_args(args: argparse.Namespace, command: str) -> int:
+    if not args.out and (args.readme_only or args.readme or not args.no_write):
+        raise SystemExit("tools/bench.py: give --out FILE.md (make bench writes docs/BENCHMARKS.md), or --no-write")
     if args.readme_only:
         write_readme_table(Path(args.out), REPO / "README.md")
         print(f"wrote README.md's speed table from {args.out}", file=sys.stderr)
