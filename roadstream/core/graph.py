@@ -308,8 +308,30 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
     )
 
 
+_ZENOH_OVERRIDES = ("listen", "connect", "mode")
+
+
+def _override_zenoh(spec: GraphSpec, param: str, value: Any, key: str) -> GraphSpec:
+    """``--set zenoh.listen=[tcp/127.0.0.1:7450]`` (also ``connect``, ``mode``) on a graph with a zenoh section."""
+    if spec.zenoh is None:
+        raise GraphError(f"override {key!r}: the graph has no zenoh section")
+    if param not in _ZENOH_OVERRIDES:
+        raise GraphError(f"override {key!r}: only zenoh.{', zenoh.'.join(_ZENOH_OVERRIDES)} can be set")
+    if param == "mode":
+        if value not in ("peer", "client", "router"):
+            raise GraphError(f"override {key!r}: mode must be peer, client or router, not {value!r}")
+        return replace(spec, zenoh=replace(spec.zenoh, mode=value))
+    values = [value] if isinstance(value, str) else value
+    if not isinstance(values, list) or not all(isinstance(v, str) and v for v in values) or len(values) > 16:
+        raise GraphError(f"override {key!r}: expected an endpoint or a list of at most 16 endpoints, not {value!r}")
+    return replace(spec, zenoh=replace(spec.zenoh, **{param: tuple(values)}))
+
+
 def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str] | None) -> GraphSpec:
-    """Override stage params: ``{"stage.param": value}`` or ``["stage.param=value", ...]`` (YAML values)."""
+    """Override stage params: ``{"stage.param": value}`` or ``["stage.param=value", ...]`` (YAML values).
+
+    ``zenoh.listen``, ``zenoh.connect`` and ``zenoh.mode`` set the graph's Zenoh section instead (a
+    stage called ``zenoh`` keeps its own params)."""
     if not overrides:
         return spec
     items: list[tuple[str, Any]] = []
@@ -327,6 +349,9 @@ def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str
     stages = {s.id: s for s in spec.stages}
     for key, value in items:
         sid, _, param = key.partition(".")
+        if sid == "zenoh" and sid not in stages:
+            spec = _override_zenoh(spec, param, value, key)
+            continue
         if sid not in stages or not param:
             raise GraphError(f"override {key!r}: unknown stage {sid!r}; stages: {sorted(stages)}")
         s = stages[sid]
