@@ -9,7 +9,8 @@ Modules (import from them directly; this package imports nothing eagerly):
 * :mod:`.graph`    -- graph files: schema, validation, drawing
 * :mod:`.clock`    -- ``RealtimeClock`` and ``FastClock``
 * :mod:`.runtime`  -- the scheduler, bounded queues, shutdown, status
-* :mod:`.hotswap`  -- swaps at batch boundaries, the file watcher, the Zenoh control queryable
+* :mod:`.swap`     -- what a hot swap changes (``diff_plans``) and its ``SwapResult``; the runtime applies it
+  (``Runtime.apply_swap``); the watcher and the Zenoh control queryable are :mod:`roadstream.control`
 * :mod:`.commands` -- the CLI's ``cmd_run``, ``cmd_graph``, ``cmd_plugins``, ``cmd_replay``
 * :mod:`.errors`   -- ``RoadstreamError`` and its tree
 """

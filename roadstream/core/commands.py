@@ -57,12 +57,13 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
              control_policy: Any = None) -> int:
     """Run a loaded spec with its Zenoh services, optional file watch, signals; print the summary.
 
-    ``control_policy``: the :class:`~roadstream.core.hotswap.ControlPolicy` of the control queryable
+    ``control_policy``: the :class:`~roadstream.control.server.ControlPolicy` of the control queryable
     (when the graph turns ``zenoh.control`` on; it then needs mTLS and an ACL, docs/SECURITY.md).
     """
     from roadstream.io.zenoh_session import SharedSession, StatusPublisher
 
-    from .hotswap import ControlServer, GraphWatcher
+    from roadstream.control.server import ControlServer
+    from roadstream.control.watcher import GraphWatcher
     from .runtime import Runtime, install_signal_handlers
 
     err = out or sys.stderr
@@ -144,9 +145,9 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
     ``allow_local_plugins``: trust ``file.py:Class`` and ``module:Class`` plugins (``--allow-local-plugins``);
     ``security``: the fields of ``zenoh_session.security_from_args`` (``--tls-*``, ``--acl``, ``--zenoh-config``);
     ``allow_insecure``: allow plaintext endpoints off loopback; ``control_dirs`` / ``control_allow_graph``:
-    the control queryable's :class:`~roadstream.core.hotswap.ControlPolicy`.
+    the control queryable's :class:`~roadstream.control.server.ControlPolicy`.
     """
-    from .hotswap import ControlPolicy
+    from roadstream.control.server import ControlPolicy
 
     from roadstream.resources import packaged_graph, rebase_outputs
 

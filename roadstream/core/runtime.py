@@ -23,7 +23,7 @@ Every edge is a bounded queue (``queue_size`` batches). ``block``: a stage (sour
 not) is not run while one of its ``block`` output queues is full -- nothing is lost, the
 upstream waits. ``drop_oldest``: the oldest batch is dropped and counted.
 
-Between ticks (a batch boundary) the runtime applies hot swaps (:mod:`.hotswap`), checks
+Between ticks (a batch boundary) the runtime applies hot swaps (:mod:`.swap`), checks
 ``stop()`` requests and publishes its status. On stop (end of stream, ``duration_s``,
 SIGINT/SIGTERM, a fatal stage error) sources are no longer polled, the queues drain, every
 stage is flushed in topological order (its flush output drains before the next flush) and
@@ -58,6 +58,7 @@ from .clock import Clock, FastClock, RealtimeClock
 from .errors import RoadstreamError, StageError
 from .graph import GraphPlan, GraphSpec, InputSpec, StagePlan, compile_graph
 from .stage import Stage, StageContext, StageSnapshot
+from .swap import SwapResult, diff_plans
 
 __all__ = ["Edge", "Runtime", "RunSummary", "install_signal_handlers", "make_clock"]
 
@@ -312,15 +313,84 @@ class Runtime:
 
     def request_swap(self, new: GraphSpec | GraphPlan) -> "Future[Any]":
         """Validate ``new`` here, then swap at the next batch boundary; the Future gives a SwapResult."""
-        from .hotswap import SwapResult, swap_at_boundary
-
         try:
             plan = new if isinstance(new, GraphPlan) else compile_graph(new)
         except RoadstreamError as exc:
             fut: Future[Any] = Future()
             fut.set_result(SwapResult.rejected(f"new graph rejected, old graph keeps running: {exc}"))
             return fut
-        return self.call_at_boundary(lambda rt: swap_at_boundary(rt, plan))
+        return self.call_at_boundary(lambda rt: rt.apply_swap(plan))
+
+    def apply_swap(self, new: GraphPlan) -> SwapResult:
+        """Apply ``new`` now (see :mod:`.swap`). Call it between two ticks, in the runtime's thread:
+        :meth:`request_swap` does; a caller elsewhere uses that instead."""
+        t0 = time.perf_counter()
+        try:
+            d = diff_plans(self.plan, new)
+        except RoadstreamError as exc:
+            return SwapResult.rejected(f"swap refused, old graph keeps running: {exc}")
+        if d.empty:
+            return SwapResult(True, "no change")
+
+        built: dict[str, Stage] = {}
+        resumed, fresh, notes = [], [], []
+        sid = None
+        try:
+            for sid in d.changed:
+                old = self.stages[sid]
+                cls, params = new.stages[sid].cls, new.stages[sid].params
+                snap = old.snapshot()
+                if cls.can_resume(snap, params):
+                    built[sid] = self.build_stage(sid, new, snap)
+                    resumed.append(sid)
+                else:
+                    built[sid] = self.build_stage(sid, new, None)
+                    fresh.append(sid)
+                    notes.append(f"stage {sid!r}: state {snap.kind!r} v{snap.version} does not fit "
+                                 f"{cls.__name__} ({cls.state_kind()!r} v{cls.state_version}): built fresh")
+            for sid in d.added:
+                built[sid] = self.build_stage(sid, new, None)
+        except (RoadstreamError, Exception) as exc:
+            for st in built.values():
+                with contextlib.suppress(Exception):
+                    st.close()
+            msg = str(exc) if isinstance(exc, StageError) else f"{type(exc).__name__}: {exc}"
+            return SwapResult.rejected(f"swap failed, old graph keeps running: {msg}", failed_stage=sid)
+
+        # commit: from here on nothing may fail half-way
+        replaced: list[Stage] = []
+        for sid in fresh:
+            with contextlib.suppress(StageError):
+                self._emit(sid, self.stages[sid].flush())
+        for sid in d.removed:
+            with contextlib.suppress(StageError):
+                self._emit(sid, self.stages[sid].flush())
+        for sid, st in built.items():
+            if sid in self.stages:
+                st.counters = self.stages[sid].counters
+                replaced.append(self.stages[sid])
+            self.stages[sid] = st
+            self.restarts.setdefault(sid, 0)
+        for sid in d.removed:
+            replaced.append(self.stages.pop(sid))
+            self._pending.pop(sid, None)
+            self._done_sources.discard(sid)
+        self.plan = new
+        self.wire(new)
+        if new.spec.on_stage_error == "restart":
+            for sid in built:
+                self._last_snap[sid] = self.stages[sid].snapshot()
+        for st in replaced:
+            with contextlib.suppress(Exception):
+                st.close()
+        pause = time.perf_counter() - t0
+        result = SwapResult(
+            True,
+            f"swapped: {len(resumed)} resumed, {len(fresh)} fresh, {len(d.added)} added, {len(d.removed)} removed, "
+            f"{len(d.rewired)} rewired; pause {pause * 1000:.2f} ms",
+            tuple(resumed), tuple(fresh), d.added, d.removed, d.rewired, pause, tuple(notes))
+        self.swaps.append(result.as_dict())
+        return result
 
     def _service_control(self) -> None:
         while True:

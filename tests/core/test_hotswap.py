@@ -12,7 +12,9 @@ import yaml
 
 from core_helpers import chain, plan_of, write_graph
 from roadstream.core.graph import compile_graph, load_graph, parse_graph
-from roadstream.core.hotswap import ControlPolicy, ControlServer, GraphWatcher, SwapResult
+from roadstream.control.server import ControlPolicy, ControlServer
+from roadstream.control.watcher import GraphWatcher
+from roadstream.core.swap import SwapResult
 from roadstream.core.runtime import Runtime
 from roadstream.core.clock import RealtimeClock
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core_helpers import chain, free_port, plan_of, write_graph
-from roadstream.core.hotswap import ControlServer, control_key
+from roadstream.control.server import ControlServer, control_key
 from roadstream.core.runtime import Runtime
 
 zenoh = pytest.importorskip("zenoh")
