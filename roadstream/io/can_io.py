@@ -42,19 +42,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from .inputs import (
-    FIELDS,
-    CheckConfig,
-    InputError,
-    IssueKind,
-    IssueLog,
-    RowJoiner,
-    SensorReader,
-    default_dbc_path,
-    seconds_to_ns,
-    time_in_range,
-    unit_factor,
-)
+from .checks import CheckConfig
+from .fields import FIELDS, InputError, seconds_to_ns, time_in_range, unit_factor
+from .issues import IssueKind, IssueLog
+from .recordings import default_dbc_path
+from .streams import RowJoiner, SensorReader
 
 if TYPE_CHECKING:
     import can

@@ -43,18 +43,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..core.batch import Batch
-from .inputs import (
-    CHANNELS,
-    FIELDS,
-    T_MAX_NS,
-    T_MIN_NS,
-    CheckConfig,
-    InputError,
-    IssueKind,
-    SensorReader,
-    to_float,
-    unit_factor,
-)
+from .checks import CheckConfig
+from .fields import CHANNELS, FIELDS, T_MAX_NS, T_MIN_NS, InputError, unit_factor
+from .issues import IssueKind, to_float
+from .streams import SensorReader
 
 if TYPE_CHECKING:
     from ..scenarios import Drive

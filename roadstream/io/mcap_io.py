@@ -416,7 +416,7 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) ->
         try:
             msg = json.loads(data)
         except (ValueError, RecursionError) as exc:
-            from .inputs import IssueKind
+            from .issues import IssueKind
 
             src.issues.add(IssueKind.MALFORMED_RECORD, f"{path}: {ch.topic} message at log_time {t} does not "
                            f"decode ({exc}): skipped", t_ns=t)
@@ -425,7 +425,7 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) ->
 
 
 def _open_source(path: str | Path) -> Any:
-    from .inputs import InputError
+    from .fields import InputError
     from .mcap_source import McapMapping, McapSource
 
     try:

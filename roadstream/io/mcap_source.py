@@ -46,7 +46,10 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from .jsoncodec import loads_lenient as fast_loads
-from .inputs import CHANNELS, FIELDS, CheckConfig, InputError, IssueKind, RowJoiner, SensorReader, to_float
+from .checks import CheckConfig
+from .fields import CHANNELS, FIELDS, InputError
+from .issues import IssueKind, to_float
+from .streams import RowJoiner, SensorReader
 from .mcap_fast import MAGIC, RecordScan, float_column, json_rows, scan_records
 
 if TYPE_CHECKING:

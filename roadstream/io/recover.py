@@ -105,7 +105,7 @@ def scan(path: str | Path) -> tuple[RecoverReport, list[Any]]:
 
 
 def _check_magic(path: Path) -> None:
-    from .inputs import InputError
+    from .fields import InputError
 
     try:
         with open(path, "rb") as fh:
