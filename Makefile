@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 PIP_VERSION := 26.3.1
 STAMP := $(VENV)/.roadstream-installed
 
-.PHONY: demo test lint venv bench reproduce population fuzz soak soak-long constraints clean
+.PHONY: demo test lint venv web system-deps bench reproduce population fuzz soak soak-long constraints clean
 
 venv: $(STAMP)
 
@@ -24,7 +24,25 @@ demo: $(STAMP)
 	@echo "wrote out/demo.mcap (inputs, truth, estimates, segments; open it in Foxglove) and out/report/ (metrics.md, PNGs);"
 	@echo "published on Zenoh at tcp/127.0.0.1:7447 under roadstream/@v1/vehicle/demo-car/** while it ran"
 
-test: $(STAMP)
+# Debian packages the tests drive (a real browser for the web map, a PostgreSQL server for the
+# shared map store); installed when missing and this user may (root), else those tests skip and say why.
+system-deps:
+	@missing=""; command -v chromium >/dev/null || missing="$$missing chromium"; \
+	  ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || missing="$$missing postgresql"; \
+	  if [ -n "$$missing" ]; then \
+	    if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	      echo "installing$$missing (Debian packages)"; \
+	      (apt-get install -y -q --no-install-recommends $$missing >/dev/null 2>&1 || \
+	       (apt-get update -q >/dev/null && apt-get install -y -q --no-install-recommends $$missing >/dev/null) || \
+	       echo "note: apt-get could not install$$missing: those tests will skip"); \
+	    else echo "note:$$missing not installed (needs root): the browser and PostgreSQL tests will skip"; fi; \
+	  fi
+
+# The web map's Leaflet, from the npm registry (web/package-lock.json) into the package's static folder.
+web: $(STAMP)
+	$(PY) tools/build_web.py
+
+test: $(STAMP) system-deps web
 	$(PY) -m pytest
 
 lint: $(STAMP)

@@ -48,28 +48,68 @@ def _config_errors(fn: Any) -> Any:
     return wrapper
 
 
-@_config_errors
-def cmd_fleet(args: argparse.Namespace) -> int:
-    """``roadstream fleet --db map.sqlite --listen tcp/0.0.0.0:7447 [--geojson map.geojson]``."""
-    from .service import run_service
+def _fleet_exports(args: argparse.Namespace) -> int:
+    """``--export-geojson/--export-gpkg/--export-csv OUT [--bbox W,S,E,N] [--png PNG]``: write, return."""
+    from .service import map_geojson, parse_bbox
+    from .store import MapStore
 
-    if args.export_geojson:
-        from .geojson import write_geojson
-        from .service import map_geojson, parse_bbox
-        from .store import MapStore
+    bbox = parse_bbox(args.bbox) if args.bbox else None
+    with MapStore(args.db, readonly=True) as store:  # beside a running service (it holds the writer lock)
+        n = len(store.in_bbox(*bbox)) if bbox is not None else store.stats()["cells"]
+        if args.export_geojson:
+            from .geojson import write_geojson
 
-        with MapStore(args.db, readonly=True) as store:  # beside a running service (it holds the writer lock)
-            bbox = parse_bbox(args.bbox) if args.bbox else None
             write_geojson(args.export_geojson, map_geojson(store, bbox))
-            print(f"roadstream fleet: {store.stats()['cells']} map segments -> {args.export_geojson}")
+            print(f"roadstream fleet: {n} map segments -> {args.export_geojson}")
+        if args.export_gpkg or args.export_csv:
+            from .export import map_cells, write_csv, write_gpkg
+
+            cells = map_cells(store, bbox)
+            if args.export_gpkg:
+                write_gpkg(args.export_gpkg, cells)
+                print(f"roadstream fleet: {len(cells)} map segments -> {args.export_gpkg} (GeoPackage)")
+            if args.export_csv:
+                write_csv(args.export_csv, cells)
+                print(f"roadstream fleet: {len(cells)} map segments -> {args.export_csv} (CSV)")
         if args.png:
             from .mapplot import plot_map
 
-            with MapStore(args.db, readonly=True) as store:
-                plot_map([c.to_message() for c in store.cells()], args.png)
-        return 0
+            plot_map([c.to_message() for c in (store.in_bbox(*bbox) if bbox is not None else store.cells())],
+                     args.png)
+    return 0
+
+
+@_config_errors
+def cmd_fleet(args: argparse.Namespace) -> int:
+    """``roadstream fleet --db map.sqlite --listen tcp/0.0.0.0:7447 [--http 127.0.0.1:8080] [--geojson F]``;
+    with ``--export-geojson/--export-gpkg/--export-csv OUT``: write the stored map and exit."""
+    from roadstream.core.errors import ConfigError
+
+    from .service import run_service
+
+    if args.export_geojson or args.export_gpkg or args.export_csv:
+        return _fleet_exports(args)
+    if args.bbox or args.png:
+        raise ConfigError("roadstream fleet: --bbox and --png go with --export-geojson, --export-gpkg or "
+                          "--export-csv")
+    web = None
+    if args.http:
+        from .web.api import check_tiles
+        from .web.server import WebLimits, parse_http_address
+
+        parse_http_address(args.http, public=args.http_public)  # refuse a bad address before opening anything
+        try:
+            check_tiles(args.tiles)
+        except ValueError as exc:
+            raise ConfigError(f"roadstream fleet: {exc}") from None
+        web = {"http": args.http, "public": args.http_public, "tiles": args.tiles,
+               "attribution": args.tiles_attribution or "",
+               "limits": WebLimits(max_sse_clients=args.http_max_sse)}
+    elif args.http_public or args.tiles:
+        raise ConfigError("roadstream fleet: --http-public and --tiles go with --http HOST:PORT")
     return run_service(args.db, listen=tuple(args.listen), connect=tuple(args.connect), mode=args.mode,
-                       geojson=args.geojson, export_every_s=args.export_every, multicast=args.multicast)
+                       geojson=args.geojson, export_every_s=args.export_every, multicast=args.multicast,
+                       web=web)
 
 
 @_config_errors
@@ -193,9 +233,25 @@ def add_fleet_commands(sub: Any) -> None:
     s.add_argument("--multicast", action="store_true", help="turn multicast scouting on (off by default)")
     s.add_argument("--geojson", help="keep this GeoJSON file up to date while running")
     s.add_argument("--export-every", type=float, default=5.0, metavar="S", help="GeoJSON rewrite period, s")
+    s.add_argument("--http", metavar="HOST:PORT",
+                   help="also serve the web map (page, /map.geojson, /segment/<key>, /events, /stats) there, "
+                        "e.g. 127.0.0.1:8080 (docs/webmap.md)")
+    s.add_argument("--http-public", action="store_true",
+                   help="allow --http on a non-loopback address (anyone who reaches it reads the map)")
+    s.add_argument("--tiles", metavar="URL_TEMPLATE",
+                   help="base map tiles for the web map, e.g. https://tiles.example.org/{z}/{x}/{y}.png "
+                        "(default none: the segments on a blank background, works offline)")
+    s.add_argument("--tiles-attribution", metavar="TEXT", help="the attribution the tile provider requires")
+    s.add_argument("--http-max-sse", type=int, default=16, metavar="N",
+                   help="at most N browsers on the live /events stream at once (default 16)")
     s.add_argument("--export-geojson", metavar="OUT", help="do not serve: write the stored map to OUT and exit")
-    s.add_argument("--bbox", help="with --export-geojson: min_lon,min_lat,max_lon,max_lat")
-    s.add_argument("--png", help="with --export-geojson: also an offline PNG map")
+    s.add_argument("--export-gpkg", metavar="OUT",
+                   help="do not serve: write the stored map as a GeoPackage (QGIS, ArcGIS, GDAL) and exit")
+    s.add_argument("--export-csv", metavar="OUT",
+                   help="do not serve: write one CSV row per map segment (IRI, sigma, class, passes, dates), "
+                        "exit")
+    s.add_argument("--bbox", help="with --export-*: only segments in min_lon,min_lat,max_lon,max_lat")
+    s.add_argument("--png", help="with --export-*: also an offline PNG map")
     s.set_defaults(func=cmd_fleet)
 
     s = sub.add_parser("fleet-demo", help="K synthetic vehicles build one map over Zenoh; writes DIR/map.geojson")

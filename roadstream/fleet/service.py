@@ -18,7 +18,10 @@
 
   ``bbox`` is in GeoJSON order: min longitude, min latitude, max longitude, max latitude;
 * optionally rewrites a GeoJSON file every ``export_every_s`` seconds when the map changed
-  (and always on ``stop()``).
+  (and always on ``stop()``);
+* tells its listeners (:meth:`FleetService.add_listener`) which map segments each batch
+  changed, after the batch is committed: the web map (:mod:`roadstream.fleet.web`) pushes them
+  to the browsers (``roadstream fleet ... --http 127.0.0.1:8080``, docs/webmap.md).
 
 What it accepts is limited per vehicle (:class:`IngestLimits`, docs/SECURITY.md): a segment
 message larger than ``max_payload_bytes``, from a key whose vehicle id is not a plain id, or
@@ -126,6 +129,22 @@ class FleetService:
         self._dirty = False
         self._last_export = 0.0
         self._stopped = False
+        self._listeners: list[Callable[[list[str]], None]] = []
+
+    def add_listener(self, fn: Callable[[list[str]], None]) -> None:
+        """Call ``fn(keys)`` (in the ingest thread) with the sorted keys of the segments each batch changed.
+
+        Called after the batch's transaction committed, so ``store.cell(key)`` already serves the new values.
+        A listener must be quick (it delays the next batch); one that raises is logged and kept.
+        """
+        self._listeners.append(fn)
+
+    def _notify(self, keys: list[str]) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn(keys)
+            except Exception:  # noqa: BLE001 - a broken listener must not stop the fusion
+                log.exception("fleet: map listener %r failed", fn)
 
     # ---- lifecycle ----------------------------------------------------------------------
     def start(self) -> FleetService:
@@ -235,12 +254,16 @@ class FleetService:
             except SegmentError as exc:
                 bad += 1
                 log.warning("fleet: vehicle %r: unreadable segment message: %s", vehicle, exc)
+        changed: list[str] = []
         try:
             results = self.store.ingest(items)
-            self._dirty = self._dirty or any(r.status == "fused" for r in results)
+            changed = sorted({r.key for r in results if r.status == "fused" and r.key is not None})
+            self._dirty = self._dirty or bool(changed)
         except Exception as exc:  # noqa: BLE001 - the service keeps serving; the batch is reported
             log.error("fleet: ingest of %d messages failed: %s", len(items), exc)
             bad += len(items)
+        if changed:
+            self._notify(changed)  # before wait_for() returns: whoever waits for a pass sees it pushed
         with self._cond:
             self._handled += len(batch)
             self._errors += bad
@@ -328,11 +351,13 @@ def query_map(session: Any, selector: str, timeout: float = 5.0) -> Any:
 def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[str, ...] = (),
                 mode: str = "peer", geojson: str | Path | None = None, export_every_s: float = 5.0,
                 multicast: bool = False, stop: threading.Event | None = None,
-                security: dict[str, Any] | None = None, limits: IngestLimits | None = None) -> int:
+                security: dict[str, Any] | None = None, limits: IngestLimits | None = None,
+                web: dict[str, Any] | None = None) -> int:
     """``roadstream fleet``: run until SIGINT/SIGTERM (or ``stop`` is set). Returns an exit code.
 
     ``security``: ZenohSettings fields from ``zenoh_session.security_from_args`` (mTLS, ACL, config file);
-    ``limits``: the per-vehicle :class:`IngestLimits`.
+    ``limits``: the per-vehicle :class:`IngestLimits`; ``web``: serve the web map too, with these
+    :func:`roadstream.fleet.web.server.serve_map` keyword arguments (``http="127.0.0.1:8080"``, ...).
     """
     import signal
 
@@ -355,14 +380,23 @@ def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     svc = FleetService(store, session, geojson_path=geojson, export_every_s=export_every_s, limits=limits)
+    http_server = None
     try:
+        if web is not None:
+            from .web.server import serve_map
+
+            http_server = serve_map(store, service=svc, **web)  # a bad address: refused before the start
         svc.start()
         s = store.stats()
         print(f"roadstream fleet: {s['cells']} map segments from {s['fused']} passes in {db}; serving "
               f"{MAP_PREFIX}/** (listen {list(listen)}, connect {list(connect)})", flush=True)
+        if http_server is not None:
+            print(f"roadstream fleet: web map on {http_server.url}", flush=True)
         while not stop.wait(1.0):
             pass
     finally:
+        if http_server is not None:
+            http_server.stop()
         svc.stop()
         session.close()
         store.close()
