@@ -37,7 +37,7 @@ def test_iri_command_rejects_a_malformed_profile(tmp_path: Path) -> None:
 
 
 def test_report_on_a_graph_output(tmp_path: Path, live_graph) -> None:
-    from roadstream.core.commands import cmd_run
+    from roadstream.cli.commands import cmd_run
 
     assert cmd_run(live_graph(tmp_path, 25.0, tmp_path / "demo.mcap"), status=False) == 0
     r = _cli("report", str(tmp_path / "demo.mcap"), "--out", str(tmp_path / "rep"))

@@ -8,7 +8,7 @@ Modules: :mod:`.aggregator` (spatial keys + fusion), :mod:`.store` (SQLite),
 :mod:`.ingest` (``roadstream fleet-ingest``: the estimators for many vehicles in one process, batched kernels),
 :mod:`.standin` (the truth plus an emulated error: tests the fusion alone). docs/fleet.md has the details.
 
-CLI wiring (roadstream/cli.py calls these; nothing here imports zenoh or numpy eagerly)::
+CLI wiring (roadstream/cli/ calls these; nothing here imports zenoh or numpy eagerly)::
 
     from .fleet import add_fleet_commands, add_replay_batch_args, cmd_replay_any
     add_fleet_commands(sub)               # adds `fleet`, `fleet-demo` and `fleet-calibrate`
@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import sys
 from typing import Any
+
+from roadstream.cli.exit_codes import EXIT_BAD_INPUT
 
 __all__ = [
     "add_fleet_commands",
@@ -44,7 +46,7 @@ def _config_errors(fn: Any) -> Any:
             return int(fn(args))
         except ConfigError as exc:
             print(f"roadstream {args.command}: error: {exc}", file=sys.stderr)
-            return 2
+            return EXIT_BAD_INPUT
     return wrapper
 
 
@@ -200,7 +202,7 @@ def cmd_replay_any(args: argparse.Namespace) -> int:
     """One input and no batch option: the single-file ``cmd_replay``; otherwise the batch replay."""
     batch = len(args.input) > 1 or args.workers or args.engine != "process" or args.map or args.geojson
     if not batch:
-        from roadstream.core.commands import cmd_replay
+        from roadstream.cli.commands import cmd_replay
 
         return int(cmd_replay(args.input[0], out_path=args.out, graph=args.graph, rate=getattr(args, "rate", None)))
     return cmd_replay_batch(args)

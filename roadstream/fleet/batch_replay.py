@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-RECORDING_PLUGINS = ("recording", "mcap_source", "can_source", "csv_source")  # as cmd_replay (core/commands.py)
+RECORDING_PLUGINS = ("recording", "mcap_source", "can_source", "csv_source")  # as cmd_replay (cli/commands.py)
 
 __all__ = ["FileResult", "ReplayReport", "replay_files", "run_job", "segments_from_graph", "segments_from_mcap"]
 

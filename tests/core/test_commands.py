@@ -13,7 +13,7 @@ import time
 import pytest
 
 from core_helpers import REPO, chain, write_graph
-from roadstream.core.commands import cmd_graph, cmd_plugins, cmd_run
+from roadstream.cli.commands import cmd_graph, cmd_plugins, cmd_run
 
 FILE_SINK = '''
 import json
@@ -116,7 +116,7 @@ def test_signal_drains_flushes_and_closes_files(tmp_path, sig):
         {"id": "sink", "plugin": "json_sink.py:JsonSink", "params": {"path": "out.json"},
          "inputs": {"in": "src.out"}}]}
     path = write_graph(tmp_path / "g.yaml", g)
-    code = ("import sys; from roadstream.core.commands import cmd_run; "
+    code = ("import sys; from roadstream.cli.commands import cmd_run; "
             f"sys.exit(cmd_run({str(path)!r}, status=False, allow_local_plugins=True))")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(REPO)})

@@ -80,7 +80,7 @@ def test_control_queryable_swaps_params_and_status_is_published(pki, tmp_path):
 
 
 def test_cmd_run_with_zenoh_section_opens_and_closes_the_session(tmp_path):
-    from roadstream.core.commands import cmd_run
+    from roadstream.cli.commands import cmd_run
 
     port = free_port()
     g = chain(n=200)
@@ -91,7 +91,7 @@ def test_cmd_run_with_zenoh_section_opens_and_closes_the_session(tmp_path):
 
 
 def test_bad_zenoh_settings_fail_with_one_line(tmp_path):
-    from roadstream.core.commands import cmd_run
+    from roadstream.cli.commands import cmd_run
 
     g = chain(n=10)
     g["zenoh"] = {"mode": "peer", "listen": ["nonsense-endpoint"]}

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 from roadstream.analysis.metrics import m2_inband
-from roadstream.core.commands import cmd_run
+from roadstream.cli.commands import cmd_run
 from roadstream.io.mcap_io import read_columns, topics_of
 
 REPO = Path(__file__).resolve().parents[2]

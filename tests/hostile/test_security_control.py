@@ -88,7 +88,7 @@ def test_control_refuses_to_start_on_a_plaintext_session(tmp_path):
 
 
 def test_run_with_control_on_a_plaintext_graph_exits_2_before_opening_anything(tmp_path):
-    from roadstream.core.commands import cmd_run
+    from roadstream.cli.commands import cmd_run
     from roadstream.io.zenoh_session import free_loopback_port
 
     out = tmp_path / "never.mcap"

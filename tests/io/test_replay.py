@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from roadstream.core.commands import cmd_replay, cmd_run
+from roadstream.cli.commands import cmd_replay, cmd_run
 from roadstream.io.can_io import drive_frames, write_can_log
 from roadstream.io.csv_io import write_csv
 from roadstream.io.drive_mcap import write_drive

@@ -4,7 +4,7 @@
     roadstream replay IN --out reprocess.mcap --graph config/reprocess.yaml
     roadstream identify IN --out identified.yaml
 
-through their Python equivalents (roadstream.core.commands.cmd_replay and roadstream.cli.main:
+through their Python equivalents (roadstream.cli.commands.cmd_replay and roadstream.cli.main:
 the same code the CLI runs, without a new interpreter per call). The graphs use config/vehicle.yaml,
 the nominal car: nothing about the truth car is passed.
 
@@ -58,7 +58,7 @@ class ChainOutput:
 
 
 def _replay(rec: Path, out: Path, graph: Path) -> tuple[int, str]:
-    from roadstream.core.commands import cmd_replay
+    from roadstream.cli.commands import cmd_replay
 
     buf = io.StringIO()
     with contextlib.redirect_stderr(buf):

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
+from .exit_codes import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK
 
 
 class UsageError(ValueError):
@@ -33,8 +33,8 @@ def _positive(kind: type = float) -> Callable[[str], float]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .io.drive_mcap import write_drive
-    from .scenarios import custom_scenario, get_scenario, simulate
+    from ..io.drive_mcap import write_drive
+    from ..scenarios import custom_scenario, get_scenario, simulate
 
     sc = custom_scenario(args.route, args.speed or 36.0) if args.route else get_scenario(args.scenario)
     if args.speed and not args.route:
@@ -48,11 +48,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if fmt == "mcap":
         n = write_drive(drive, args.out, truth=not args.no_truth)
     elif fmt == "csv":
-        from .io.csv_io import write_csv
+        from ..io.csv_io import write_csv
 
         n = write_csv(drive, args.out)
     else:
-        from .io.can_io import write_can_log  # CAN log formats share the DBC
+        from ..io.can_io import write_can_log  # CAN log formats share the DBC
 
         n = write_can_log(drive, args.out, dbc=args.dbc)
     print(f"simulated {sc.name}: {drive.duration_s:.2f} s, {drive.truth['distance'][-1]:.1f} m, seed {args.seed} "
@@ -67,8 +67,8 @@ def _format_from_suffix(path: str) -> str:
 
 
 def cmd_iri(args: argparse.Namespace) -> int:
-    from .analysis.iri import iri_segments
-    from .io.profile import read_profile
+    from ..analysis.iri import iri_segments
+    from ..io.profile import read_profile
 
     distance, elevation = read_profile(args.profile)
     print("start_m,end_m,iri_m_per_km")
@@ -78,7 +78,7 @@ def cmd_iri(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import write_report
+    from ..report import write_report
 
     summary = write_report(args.mcap, args.out)
     print(summary)
@@ -90,9 +90,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
     import numpy as np
     import yaml
 
-    from .io.inputs import read_recording
-    from .kernels.vehicle_id import VehicleIdError, identify
-    from .physics.vehicle import VehicleParams
+    from ..io.inputs import read_recording
+    from ..kernels.vehicle_id import VehicleIdError, identify
+    from ..physics.vehicle import VehicleParams
 
     nominal = VehicleParams.from_yaml(args.vehicle) if args.vehicle else VehicleParams()
     s = read_recording(args.recording).suspension
@@ -102,7 +102,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     start = int(round(args.skip * fs))
     n = len(a) - start if args.seconds is None else int(round(args.seconds * fs))
     a, u = a[start:start + n], u[start:start + n]
-    from .kernels.online_id import usable_stretch
+    from ..kernels.online_id import usable_stretch
 
     acc = usable_stretch(np.stack([np.asarray(a, float), np.asarray(u, float)], 1), 5)  # gaps: skip, not fail
     try:
@@ -132,8 +132,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
     """``roadstream recover FILE [--out OUT]``: rewrite a cut-off MCAP file (writer killed) with a summary."""
     import json
 
-    from .io.inputs import InputError
-    from .io.recover import recover
+    from ..io.inputs import InputError
+    from ..io.recover import recover
 
     if not Path(args.file).is_file():
         print(f"roadstream recover: error: {args.file!r} is not a file", file=sys.stderr)
@@ -148,7 +148,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _core(name: str) -> Callable[..., int]:
-    from .core import commands
+    from . import commands
 
     return getattr(commands, name)
 
@@ -158,7 +158,7 @@ _LOCAL_PLUGINS_HELP = ("trust the graph's local-file ('path/file.py:Class') and 
 
 
 def _config_error_exit(command: str, fn: Callable[[], int]) -> int:
-    from .core.errors import ConfigError
+    from ..core.errors import ConfigError
 
     try:
         return int(fn() or 0)
@@ -168,7 +168,7 @@ def _config_error_exit(command: str, fn: Callable[[], int]) -> int:
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
-    from .io.zenoh_session import security_from_args
+    from ..io.zenoh_session import security_from_args
 
     return _config_error_exit("run", lambda: _core("cmd_run")(
         a.graph, watch=a.watch, duration=a.duration, fast=True if a.fast else None, vehicle_id=a.vehicle_id,
@@ -191,7 +191,7 @@ def _cmd_replay(a: argparse.Namespace, batch_func: Callable[[argparse.Namespace]
 
 def cmd_acl(args: argparse.Namespace) -> int:
     """Print a Zenoh access_control section (JSON5) for the fleet's hub or for one vehicle."""
-    from .io.zenoh_session import acl_json5, fleet_acl, vehicle_acl
+    from ..io.zenoh_session import acl_json5, fleet_acl, vehicle_acl
 
     def go() -> int:
         ops = args.operator or ["operator"]
@@ -219,8 +219,8 @@ def _secured(command: str, func: Callable[[argparse.Namespace], int]) -> Callabl
     """Run a fleet command with the security options applied to every session it opens, and plaintext
     endpoints off loopback refused unless --allow-insecure."""
     def run(a: argparse.Namespace) -> int:
-        from .core.graph import ZenohSettings
-        from .io.zenoh_session import check_network_exposure, security_defaults, security_from_args, with_security
+        from ..core.graph import ZenohSettings
+        from ..io.zenoh_session import check_network_exposure, security_defaults, security_from_args, with_security
 
         def go() -> int:
             security = security_from_args(a)
@@ -240,7 +240,7 @@ def _secured(command: str, func: Callable[[argparse.Namespace], int]) -> Callabl
 
 
 def _add_security_to_fleet_commands(sub: argparse._SubParsersAction) -> None:
-    from .io.zenoh_session import add_security_arguments
+    from ..io.zenoh_session import add_security_arguments
 
     for name in ("fleet", "fleet-ingest"):
         s = sub.choices.get(name)
@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "default: none may change)")
     s.add_argument("--control-allow-graph", action="store_true",
                    help="with zenoh.control: allow whole-graph replacement (default: stage param patches only)")
-    from .io.zenoh_session import add_security_arguments
+    from ..io.zenoh_session import add_security_arguments
 
     add_security_arguments(s)
     s.set_defaults(func=_cmd_run)
@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rate", type=_positive(), help="paced replay at RATE x real time (default: as fast as possible)")
     s.set_defaults(func=lambda a: _core("cmd_replay")(a.input, out_path=a.out, graph=a.graph, rate=a.rate))
     s.add_argument("--allow-local-plugins", action="store_true", help=_LOCAL_PLUGINS_HELP)
-    from .fleet import add_fleet_commands, add_replay_batch_args
+    from ..fleet import add_fleet_commands, add_replay_batch_args
 
     add_replay_batch_args(s)  # several recordings / --workers: batch reprocessing into one map
     batch_func = s.get_default("func")
@@ -379,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"roadstream {args.command}: internal error: {type(exc).__name__}: {exc} "
               f"(set ROADSTREAM_DEBUG=1 for a traceback)", file=sys.stderr)
-        return EXIT_INTERNAL
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

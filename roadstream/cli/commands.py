@@ -17,16 +17,15 @@ from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any, Iterable, Mapping
 
-from .errors import ConfigError, RoadstreamError
-from .graph import GraphSpec, compile_graph, draw_graph, load_graph
-from .params import param_table
-from .registry import list_plugins
+from roadstream.core.errors import ConfigError, RoadstreamError
+from roadstream.core.graph import GraphSpec, compile_graph, draw_graph, load_graph
+from roadstream.core.params import param_table
+from roadstream.core.registry import list_plugins
+
+from .exit_codes import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK
 
 __all__ = ["EXIT_OK", "EXIT_FAILURE", "EXIT_BAD_INPUT", "cmd_run", "cmd_graph", "cmd_plugins", "cmd_replay"]
 
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_BAD_INPUT = 2
 
 log = logging.getLogger("roadstream")
 
@@ -64,7 +63,7 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
 
     from roadstream.control.server import ControlServer
     from roadstream.control.watcher import GraphWatcher
-    from .runtime import Runtime, install_signal_handlers
+    from roadstream.core.runtime import Runtime, install_signal_handlers
 
     err = out or sys.stderr
     try:
@@ -84,7 +83,7 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
     interval = spec.zenoh.status_period_s if spec.zenoh is not None and spec.zenoh.status_period_s > 0 else 1.0
     clock = None
     if rate:
-        from .clock import RealtimeClock
+        from roadstream.core.clock import RealtimeClock
 
         clock = RealtimeClock(speed=rate)  # paced replay: `rate` x real time
     rt = Runtime(plan, clock=clock, status_stream=err if show else None, status_interval_s=interval,
