@@ -173,7 +173,8 @@ def _cmd_run(a: argparse.Namespace) -> int:
     return _config_error_exit("run", lambda: _core("cmd_run")(
         a.graph, watch=a.watch, duration=a.duration, fast=True if a.fast else None, vehicle_id=a.vehicle_id,
         overrides=a.set or None, allow_local_plugins=a.allow_local_plugins, security=security_from_args(a),
-        allow_insecure=a.allow_insecure, control_dirs=a.control_dir, control_allow_graph=a.control_allow_graph))
+        allow_insecure=a.allow_insecure, control_dirs=a.control_dir, control_allow_graph=a.control_allow_graph,
+        foxglove=a.foxglove))
 
 
 def _cmd_replay(a: argparse.Namespace, batch_func: Callable[[argparse.Namespace], int]) -> int:
@@ -308,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--watch", action="store_true", help="hot-swap stages when the graph or plugin files change")
     s.add_argument("--duration", type=_positive(), help="stop after this many seconds of stream time")
     s.add_argument("--fast", action="store_true", help="as fast as possible instead of realtime")
+    s.add_argument("--foxglove", metavar="HOST:PORT", help="also serve the MCAP sink's streams live to Foxglove "
+                   "(WebSocket) on this loopback address, e.g. 127.0.0.1:8765 (docs/foxglove.md)")
     s.add_argument("--vehicle-id")
     s.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                    help="override a stage parameter (value parsed as YAML); repeatable")

@@ -136,7 +136,8 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
             vehicle_id: str | None = None, overrides: Mapping[str, Any] | Iterable[str] | None = None,
             status: bool | None = None, out: IO[str] | None = None, *, allow_local_plugins: bool = False,
             security: Mapping[str, Any] | None = None, allow_insecure: bool = False,
-            control_dirs: Iterable[str | Path] = (), control_allow_graph: bool = False) -> int:
+            control_dirs: Iterable[str | Path] = (), control_allow_graph: bool = False,
+            foxglove: str | None = None) -> int:
     """``roadstream run GRAPH [--watch] [--duration S] [--fast] [--vehicle-id ID] [--set stage.param=value]``.
 
     ``duration`` is in stream seconds (sample time); ``fast`` overrides the graph's clock;
@@ -144,7 +145,8 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
     ``allow_local_plugins``: trust ``file.py:Class`` and ``module:Class`` plugins (``--allow-local-plugins``);
     ``security``: the fields of ``zenoh_session.security_from_args`` (``--tls-*``, ``--acl``, ``--zenoh-config``);
     ``allow_insecure``: allow plaintext endpoints off loopback; ``control_dirs`` / ``control_allow_graph``:
-    the control queryable's :class:`~roadstream.control.server.ControlPolicy`.
+    the control queryable's :class:`~roadstream.control.server.ControlPolicy`; ``foxglove``: also serve the
+    streams live on this ``HOST:PORT`` (a foxglove sink wired like the MCAP sink).
     """
     from roadstream.control.server import ControlPolicy
 
@@ -158,6 +160,10 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
                           allow_local_plugins=allow_local_plugins)
         if packaged is not None:
             spec = rebase_outputs(spec)
+        if foxglove:  # --foxglove HOST:PORT: a foxglove sink beside the MCAP sink (docs/foxglove.md)
+            from roadstream.stages.foxglove_sink import with_foxglove
+
+            spec = with_foxglove(spec, foxglove)
         return _secure_spec(spec, security, allow_insecure)
 
     try:

@@ -36,6 +36,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "geojson_sink": "roadstream.stages.geojson_sink:GeoJsonSink",
     "zenoh_link_out": "roadstream.stages.zenoh_link:ZenohLinkOut",
     "memory_sink": "roadstream.stages.memory_sink:MemorySink",
+    "foxglove": "roadstream.stages.foxglove_sink:FoxgloveSink",
     # wiring
     "passthrough": "roadstream.stages.passthrough:Passthrough",
 }

@@ -6,34 +6,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
-
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.io.contract import TOPIC_SCHEMAS, encode, encode_packed
+from roadstream.io.channels import encoded, valid_fixes
+from roadstream.io.contract import TOPIC_SCHEMAS
+from roadstream.io.mcap_fast import Packed
 
 
 @dataclass(frozen=True)
 class McapSinkParams:
     path: Path = field(default=Path("out/roadstream.mcap"), metadata={"doc": "output MCAP file (relative to the graph file)"})
     chunk_kib: int = field(default=1024, metadata={"unit": "KiB", "doc": "MCAP chunk size", "min": 1})
-
-
-def valid_fixes(batch: Batch) -> tuple[Batch, int]:
-    """The GPS rows foxglove.LocationFix can hold, and how many were left out: latitude and longitude
-    are required numbers (a fix without them is omitted, not written as null); a missing altitude (also
-    required) is written as 0.0, as for a source without altitude (position_covariance_type 0, unknown)."""
-    if len(batch) == 0 or "latitude" not in batch.data or "longitude" not in batch.data:
-        return batch, 0
-    ok = np.isfinite(batch.data["latitude"]) & np.isfinite(batch.data["longitude"])
-    alt = batch.data.get("altitude")
-    fix_alt = alt is not None and not np.isfinite(alt).all()
-    if ok.all() and not fix_alt:
-        return batch, 0
-    data = {c: np.asarray(v)[ok] for c, v in batch.data.items()}
-    if fix_alt:
-        data["altitude"] = np.where(np.isfinite(data["altitude"]), data["altitude"], 0.0)
-    return Batch(batch.t_ns[ok], data), int((~ok).sum())
 
 
 class McapSink(Stage):
@@ -84,13 +67,11 @@ class McapSink(Stage):
                         self.log.warning("stage %r: GPS fixes without latitude/longitude are left out of %s "
                                          "(foxglove.LocationFix requires them)", self.stage_id, self.params.path)
                     self.gps_omitted += omitted
-            # column by column (a replay's big batches); row by row for a live tick's few rows, where the
-            # columnar path's fixed cost (~30 array calls) is more than the rows' own
-            packed = encode_packed(port, batch) if len(batch) >= 64 else None
-            if packed is not None:
-                self.messages += self.writer.write_packed(packed, TOPIC_SCHEMAS)
+            enc = encoded(port, batch)  # column by column from 64 rows (roadstream/io/channels.py)
+            if isinstance(enc, Packed):
+                self.messages += self.writer.write_packed(enc, TOPIC_SCHEMAS)
             else:
-                self.messages += self.writer.write_many(encode(port, batch), TOPIC_SCHEMAS)
+                self.messages += self.writer.write_many(enc, TOPIC_SCHEMAS)
         return {}
 
     def flush(self) -> dict[str, Batch]:
