@@ -45,7 +45,7 @@ def reference(seed: int, chunk: int = 1000) -> Batch:
     from roadstream.stages.narx import Narx
     from roadstream.stages.pasckf import Pasckf
 
-    from roadstream.fleet.ingest import class_phase
+    from roadstream.fleet.ingest.estimator import class_phase
 
     # the vehicle's class fits at its fleet-ingest phase; fleet-ingest does not identify the car (identify_s 0)
     # and runs the network (estimator narx), not the stage's default Eq. 5 inverse: the stages configured so

@@ -1,0 +1,780 @@
+"""The fleet estimator: the NARX -> PASCKF -> arbiter chain over many vehicles at once (lane-batched kernels).
+
+See :mod:`roadstream.fleet.ingest` for the design."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roadstream.core.batch import Batch
+
+log = logging.getLogger("roadstream.fleet.ingest")
+
+
+REQUIRED = ("acc_sprung", "acc_unsprung", "speed")
+OPTIONAL = ("gap", "distance", "latitude", "longitude")
+_IN_COLS = (*REQUIRED, *OPTIONAL)
+_NARX_NEW = ("narx_elevation", "narx_sigma", "narx_class", "narx_gq")
+_PASCKF_NEW = ("pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma", "stroke_rate")
+ESTIMATE_COLUMNS = ("elevation", "sigma", "source", "source_reason", "weight", "road_class", "narx_elevation",
+                    "narx_sigma", "narx_gq", "pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma",
+                    "stroke_rate", "speed", "distance", "latitude", "longitude")
+_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (roadstream/stages/arbiter.py)
+_SCKF_FIELDS = ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")
+
+
+class IngestError(ValueError):
+    """A vehicle's frame cannot be used; the message names the vehicle, the field and the value."""
+
+
+def estimate_key(vehicle_id: str, name: str = "fleet") -> str:
+    """``roadstream/@v1/vehicle/<id>/estimate/<name>``.
+
+    >>> estimate_key("car7")
+    'roadstream/@v1/vehicle/car7/estimate/fleet'
+    """
+    from roadstream.io.contract import zenoh_key
+
+    return zenoh_key(vehicle_id, f"estimate/{name}")
+
+
+@dataclass(frozen=True)
+class FleetParams:
+    """The chain's params, as the stages of config/split_cloud.yaml take them (arbiter: fusion)."""
+
+    sigma_acc: float = 0.001  # pasckf sigma_acc (m/s^2); split_cloud.yaml: 0.001 (paper sensors)
+    road_class: str = "C"  # nominal class of Q (gamma = 1)
+    bias: str = "highpass"  # pasckf: "highpass" (inputs high-passed at highpass_hz), "states" or "none"
+    highpass_hz: float = 0.02
+    measurement_delay: int = 1
+    max_gap_s: float = 1.0
+    elevation: str = "integrated"  # pasckf: "integrated" (zr + HP(int zu' dt - zu)) or "posterior" (zr)
+    elevation_hp_hz: float = 0.05
+    narx_model: Path | None = None
+    class_window_s: float = 10.0
+    class_update_s: float = 1.0
+    initial_class: str = "C"
+    stagger_class_fits: bool = True  # each vehicle's class fits at its own phase (class_phase): no fit bursts
+    warmup_s: float = 5.0
+    eta_threshold: float = 0.1
+    converge_timeout_s: float = 10.0
+    fusion_model: Path | None = None
+    blend_hz: float = 0.1  # arbiter fusion: narx + F(w diff(pasckf - narx)), F = HP/(1 - z^-1) (roadstream/stages/arbiter.py)
+    settle_s: float = 10.0  # arbiter fusion: the PASCKF share ramps in over this after warm-up / class change
+    vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
+    block: int = 64  # SCKF lanes per block
+    max_rows: int = 128  # a longer step is split into sub-steps of this many rows (same result)
+
+    def __post_init__(self) -> None:
+        if self.bias not in ("highpass", "states", "none"):
+            raise ValueError(f"fleet params: bias {self.bias!r} unknown; known: highpass, states, none")
+        if self.elevation not in ("integrated", "posterior"):
+            raise ValueError(f"fleet params: elevation {self.elevation!r} unknown; known: integrated, posterior")
+        if self.max_rows < 1 or self.block < 1:
+            raise ValueError(f"fleet params: max_rows {self.max_rows} and block {self.block} must be >= 1")
+
+
+# ---- ragged tables: (rows, lanes) padded arrays plus a row count per lane --------------------
+def _gather(a: np.ndarray, start: np.ndarray, n_rows: int) -> np.ndarray:
+    """out[i, l] = a[start[l] + i, l] (indices clipped to a's rows)."""
+    if a.shape[0] == 0 or n_rows == 0:
+        return np.zeros((n_rows, a.shape[1]), a.dtype)
+    idx = np.minimum(start[None, :] + np.arange(n_rows)[:, None], a.shape[0] - 1)
+    return np.take_along_axis(a, idx, axis=0)
+
+
+class _Delay:
+    """The stages' delay_merge on ragged tables: hold the last D rows per slot (right-aligned)."""
+
+    def __init__(self, delay: int, cap: int) -> None:
+        self.D = int(delay)
+        self.h = np.zeros(cap, np.int64)
+        self.held: dict[str, np.ndarray] = {}
+
+    def grow(self, cap: int) -> None:
+        self.h = np.concatenate([self.h, np.zeros(cap - self.h.size, np.int64)])
+        for k, v in self.held.items():
+            self.held[k] = np.concatenate([v, np.zeros((self.D, cap - v.shape[1]), v.dtype)], axis=1)
+
+    def take(self, idx: np.ndarray) -> None:
+        self.h = self.h[idx]
+        self.held = {k: v[:, idx] for k, v in self.held.items()}
+
+    def reset(self, i: int) -> None:
+        self.h[i] = 0
+        for v in self.held.values():
+            v[:, i] = 0
+
+    def _store(self, name: str, dtype: np.dtype) -> np.ndarray:
+        if name not in self.held:
+            self.held[name] = np.zeros((self.D, self.h.size), dtype)
+        return self.held[name]
+
+    def merge(self, slots: np.ndarray, cols: Mapping[str, np.ndarray], cnt: np.ndarray,
+              est: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """(output table, counts): row k of est estimates row k - D of the stream."""
+        D = self.D
+        if D == 0:
+            return {**cols, **est}, cnt
+        h = self.h[slots]
+        n_out = np.maximum(h + cnt - D, 0)
+        rows = int(n_out.max()) if n_out.size else 0
+        start = D - h
+        k0 = np.maximum(0, D - h)
+        out: dict[str, np.ndarray] = {}
+        for name, a in cols.items():
+            store = self._store(name, a.dtype)
+            comb = np.concatenate([store[:, slots], a], axis=0)
+            out[name] = _gather(comb, start, rows)
+            store[:, slots] = _gather(comb, cnt, D)
+        for name, a in est.items():
+            out[name] = _gather(a, k0, rows)
+        self.h[slots] = np.minimum(D, h + cnt)
+        return out, n_out
+
+    def flush(self, slots: np.ndarray, nan_cols: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        h = self.h[slots].copy()
+        rows = int(h.max()) if h.size else 0
+        out = {name: _gather(store[:, slots], self.D - h, rows) for name, store in self.held.items()}
+        for name in nan_cols:
+            out[name] = np.full((rows, slots.size), np.nan)
+        self.h[slots] = 0
+        return out, h
+
+
+@dataclass
+class FleetOutput:
+    """One step's estimates: ``cols[name]`` (rows, lanes), lane i = ``vehicles[i]`` with ``counts[i]`` rows."""
+
+    vehicles: list[str]
+    counts: np.ndarray
+    cols: dict[str, np.ndarray]
+    t_ns: np.ndarray
+
+    def batch(self, i: int) -> Batch:
+        n = int(self.counts[i])
+        return Batch(self.t_ns[:n, i].copy(), {k: self.cols[k][:n, i].copy() for k in ESTIMATE_COLUMNS})
+
+    def batches(self) -> dict[str, Batch]:
+        return {v: self.batch(i) for i, v in enumerate(self.vehicles) if self.counts[i] > 0}
+
+    @staticmethod
+    def join(parts: Sequence[FleetOutput]) -> dict[str, Batch]:
+        acc: dict[str, list[Batch]] = {}
+        for p in parts:
+            for v, b in p.batches().items():
+                acc.setdefault(v, []).append(b)
+        return {v: Batch.concat(bs) for v, bs in acc.items()}
+
+
+class FleetEstimator:
+    """NARX -> PASCKF -> arbiter (fusion) for many vehicles, state in slots, one kernel call per step.
+
+    ``step({vehicle_id: Batch})`` takes each vehicle's new grid rows (columns REQUIRED, and
+    OPTIONAL where present) and returns a :class:`FleetOutput` with the rows whose estimate is
+    complete; ``end(vehicle_ids)`` flushes vehicles whose stream ended. Slots are assigned on
+    first sight; ``slot_of`` maps ids to slots. Timings of the step's parts are accumulated in
+    ``timers`` (seconds).
+    """
+
+    def __init__(self, params: FleetParams | None = None, capacity: int = 16) -> None:
+        from scipy.signal import butter
+
+        from roadstream.kernels.narx import load_model
+        from roadstream.kernels.pasckf import PasckfParams
+        from roadstream.kernels.road_class import RoadClassParams
+        from roadstream.kernels.road_model import class_gq
+        from roadstream.kernels.sckf import SckfParams
+
+        p = params or FleetParams()
+        self.params = p
+        self.model = load_model(p.narx_model)
+        self.rcp = RoadClassParams(window_s=p.class_window_s,
+                                   update_every=max(1, int(round(p.class_update_s / 0.01))),
+                                   initial_class=p.initial_class)
+        by_class = self.model.metadata.get("val_residual_std_by_class_m", {}) if isinstance(
+            self.model.metadata, dict) else {}
+        self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in "ABCDEFGH"])
+        kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
+                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
+        if p.vehicle is not None:
+            kw["vehicle"] = p.vehicle
+        self.kp = PasckfParams(sckf=SckfParams(**kw))
+        self.sos_in = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" \
+            else None
+        self.sos_el = butter(2, p.elevation_hp_hz, btype="highpass", fs=100.0, output="sos")
+        from roadstream.kernels.arbiter import FusionTable, increment_blend_sos
+
+        self.sos_arb = increment_blend_sos(p.blend_hz)
+
+        if p.fusion_model is None:
+            from importlib import resources
+
+            text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
+        else:
+            text = Path(p.fusion_model).read_text()
+        self.fusion = FusionTable.from_json(json.loads(text), p.fusion_model or "roadstream/models/fusion_v2.json")
+        self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
+        self.W = self.rcp.window_samples
+        self.R = self.W + p.max_rows  # ring length: a fit's window is never overwritten within a step
+        self.slot_of: dict[str, int] = {}
+        self.vehicles: list[str | None] = []  # by slot; None: a freed slot
+        self._free: list[int] = []  # freed slots below len(vehicles) (a heap)
+        self.cap = 0
+        self._cap0 = max(1, capacity)
+        self.timers = {"narx": 0.0, "road_class": 0.0, "pasckf": 0.0, "arbiter": 0.0, "assemble": 0.0}
+        self.fits = 0
+        self._alloc(max(1, capacity))
+
+    # ---- state ---------------------------------------------------------------------------------
+    def _alloc(self, cap: int) -> None:
+        from roadstream.kernels.narx_batched import narx_batch_init
+        from roadstream.kernels.sckf_batched import SckfBatchState, batch_init
+
+        old = self.cap
+        n = cap - old
+
+        def ext(a: np.ndarray | None, fill: Any, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+            new = np.full((n, *shape), fill, dtype)
+            return new if a is None else np.concatenate([a, new], axis=0)
+
+        g = getattr
+        nb = narx_batch_init(self.model, n)
+        if old == 0:
+            self.narx = nb
+            self.sckf = batch_init(self.kp.sckf, n)
+            self.d_narx = _Delay(self.model.delay_samples, cap)
+            self.d_pasckf = _Delay(self.params.measurement_delay, cap)
+        else:
+            from roadstream.kernels.narx_batched import NarxBatchState
+
+            self.narx = NarxBatchState(*(np.concatenate([g(self.narx, f), g(nb, f)]) for f in ("acc", "y", "n")))
+            s0 = batch_init(self.kp.sckf, n)
+            self.sckf = SckfBatchState(**{f: np.concatenate([g(self.sckf, f), g(s0, f)]) for f in _SCKF_FIELDS})
+            self.d_narx.grow(cap)
+            self.d_pasckf.grow(cap)
+        s = self.__dict__
+        for name, fill, shape, dtype in self._lane_specs():
+            s[name] = ext(s.get(name), fill, shape, dtype)
+        self.cap = cap
+
+    def _lane_specs(self) -> tuple[tuple[str, Any, tuple[int, ...], Any], ...]:
+        """(attribute, initial value, per-lane shape, dtype) of every per-slot array besides narx/sckf/delays."""
+        nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
+        return (
+            ("rc_y", 0.0, (self.R,), float), ("rc_ds", 0.0, (self.R,), float), ("rc_n", 0, (), np.int64),
+            ("rc_cls", -1, (), np.int64), ("rc_phase", 0, (), np.int64), ("rc_gd", math.nan, (), float),
+            ("hp_zi", 0.0, (2, nsec, 2), float),  # (channel, section, 2)
+            ("el_t", 0, (), np.int64), ("el_last", 0.0, (3,), float), ("el_started", False, (), bool),
+            ("el_zi", 0.0, (self.sos_el.shape[0], 2), float), ("arb_zi", 0.0, (self.sos_arb.shape[0], 2), float),
+            ("arb_dprev", math.nan, (), float),  # the lane's last pasckf - narx
+            ("arb_t0", -1, (), np.int64),
+            ("arb_cls", -1, (), np.int64),  # NARX class of the lane's last row
+            ("arb_since", 0, (), np.int64),  # ... and since when (ns)
+            ("last_t", np.iinfo(np.int64).min, (), np.int64),
+        )
+
+    def _reset(self, i: int) -> None:
+        """Slot i back to the state a new slot has (a freed slot given to another vehicle)."""
+        from roadstream.kernels.narx_batched import narx_batch_init
+        from roadstream.kernels.sckf_batched import batch_init
+
+        nb = narx_batch_init(self.model, 1)
+        for f in ("acc", "y", "n"):
+            getattr(self.narx, f)[i] = getattr(nb, f)[0]
+        s0 = batch_init(self.kp.sckf, 1)
+        for f in _SCKF_FIELDS:
+            getattr(self.sckf, f)[i] = getattr(s0, f)[0]
+        for d in (self.d_narx, self.d_pasckf):
+            d.reset(i)
+        s = self.__dict__
+        for name, fill, _, _ in self._lane_specs():
+            s[name][i] = fill
+
+    def _compact(self) -> None:
+        """Move the live slots to the front and shrink the state to the next power of two (frees memory)."""
+        from roadstream.kernels.narx_batched import NarxBatchState
+        from roadstream.kernels.sckf_batched import SckfBatchState
+
+        live = sorted(self.slot_of.values())
+        idx = np.array(live, np.int64)
+        self.narx = NarxBatchState(*(getattr(self.narx, f)[idx] for f in ("acc", "y", "n")))
+        self.sckf = SckfBatchState(**{f: getattr(self.sckf, f)[idx] for f in _SCKF_FIELDS})
+        for d in (self.d_narx, self.d_pasckf):
+            d.take(idx)
+        s = self.__dict__
+        for name, *_ in self._lane_specs():
+            s[name] = s[name][idx]
+        names = [self.vehicles[i] for i in live]
+        self.vehicles = list(names)
+        self.slot_of = {v: k for k, v in enumerate(names)}  # type: ignore[misc]
+        self._free = []
+        self.cap = len(live)
+        cap = self._cap0
+        while cap < 2 * len(live):
+            cap *= 2
+        self._alloc(cap)
+
+    def remove(self, vehicles: Sequence[str]) -> int:
+        """Forget vehicles (their stream ended or they were evicted): their slots are freed for others, and
+        the state shrinks when at most a quarter of it is in use. Returns how many were removed."""
+        import heapq
+
+        n = 0
+        for v in vehicles:
+            i = self.slot_of.pop(v, None)
+            if i is None:
+                continue
+            self.vehicles[i] = None  # type: ignore[call-overload]
+            self._reset(i)  # fresh for whichever vehicle gets it next
+            heapq.heappush(self._free, i)
+            n += 1
+        while self.vehicles and self.vehicles[-1] is None:  # trailing free slots: back to the high-water mark
+            self.vehicles.pop()
+        self._free = [i for i in self._free if i < len(self.vehicles)]
+        heapq.heapify(self._free)
+        if self.cap > self._cap0 and 4 * len(self.slot_of) <= self.cap:
+            self._compact()
+        return n
+
+    @property
+    def live(self) -> int:
+        """Vehicles holding a slot."""
+        return len(self.slot_of)
+
+    def state_nbytes(self) -> int:
+        """Bytes of per-slot state (all slots, used or not)."""
+        arrays = [getattr(self.narx, f) for f in ("acc", "y", "n")] + [getattr(self.sckf, f) for f in _SCKF_FIELDS]
+        for d in (self.d_narx, self.d_pasckf):
+            arrays += [d.h, *d.held.values()]
+        arrays += [self.__dict__[name] for name, *_ in self._lane_specs()]
+        return int(sum(a.nbytes for a in arrays))
+
+    def slot(self, vehicle_id: str) -> int:
+        """The vehicle's slot; a new vehicle gets the lowest free one, else the next (capacity doubles when full)."""
+        i = self.slot_of.get(vehicle_id)
+        if i is None:
+            if self._free:
+                import heapq
+
+                i = heapq.heappop(self._free)
+                self.vehicles[i] = vehicle_id
+            else:
+                i = len(self.vehicles)
+                if i >= self.cap:
+                    self._alloc(2 * self.cap)
+                self.vehicles.append(vehicle_id)
+            self.slot_of[vehicle_id] = i
+            self.rc_phase[i] = class_phase(vehicle_id, self.rcp.update_every) if self.params.stagger_class_fits else 0
+        return i
+
+    # ---- the step ------------------------------------------------------------------------------
+    def check(self, vehicle_id: str, batch: Batch) -> None:
+        """Raise IngestError (naming vehicle, field, value) if the batch cannot be estimated."""
+        for c in REQUIRED:
+            if c not in batch:
+                raise IngestError(f"vehicle {vehicle_id!r}: column {c!r} is missing; columns: {list(batch.columns)}")
+        for c in _IN_COLS:
+            if c in batch:
+                a = batch[c]
+                if a.ndim != 1 or a.dtype.kind not in "fiub":
+                    raise IngestError(f"vehicle {vehicle_id!r}: column {c!r} has shape {a.shape} dtype {a.dtype}, "
+                                      f"expected ({len(batch)},) numbers")
+        t = batch.t_ns
+        if t.size:
+            d = np.diff(t)
+            if d.size and d.min() <= 0:
+                i = int(np.argmin(d))
+                raise IngestError(f"vehicle {vehicle_id!r}: field 't_ns' = {int(t[i + 1])} does not increase "
+                                  f"(after {int(t[i])})")
+            i = self.slot_of.get(vehicle_id)
+            if i is not None and t[0] <= self.last_t[i]:
+                raise IngestError(f"vehicle {vehicle_id!r}: field 't_ns' = {int(t[0])} is not after the last "
+                                  f"sample {int(self.last_t[i])}")
+
+    def step(self, inputs: Mapping[str, Batch], end: Sequence[str] = ()) -> FleetOutput:
+        """Estimate the new rows of every vehicle in ``inputs``; then flush the vehicles in ``end``."""
+        items = [(v, b) for v, b in inputs.items() if len(b)]
+        for v, b in items:
+            self.check(v, b)
+        t0 = time.thread_time()
+        vids = [v for v, _ in items]
+        cnt = np.array([len(b) for _, b in items], np.int64)
+        A, N = len(items), int(cnt.max()) if items else 0
+        tab: dict[str, np.ndarray] = {}
+        if items:
+            ii = np.concatenate([np.arange(c) for c in cnt])
+            ll = np.repeat(np.arange(A), cnt)
+            t = np.zeros((N, A), np.int64)
+            t[ii, ll] = np.concatenate([b.t_ns for _, b in items])
+            tab["t_ns"] = t
+            for c in _IN_COLS:
+                a = np.full((N, A), 0.0 if c == "gap" else np.nan)
+                a[ii, ll] = np.concatenate([np.asarray(b[c], float) if c in b else
+                                            np.full(len(b), 0.0 if c == "gap" else np.nan) for _, b in items])
+                tab[c] = a
+        self.timers["assemble"] += time.thread_time() - t0
+        return self.step_tables(vids, cnt, tab, end=end)
+
+    @staticmethod
+    def empty_tables(rows: int, lanes: int) -> dict[str, np.ndarray]:
+        """Input tables for :meth:`step_tables`: t_ns (rows, lanes) int64 0, the columns float64 NaN (gap 0)."""
+        tab = {"t_ns": np.zeros((rows, lanes), np.int64)}
+        for c in _IN_COLS:
+            tab[c] = np.full((rows, lanes), 0.0 if c == "gap" else np.nan)
+        return tab
+
+    def check_tables(self, vehicles: Sequence[str], cnt: np.ndarray, tab: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Lanes whose times do not increase (within the lane or after the vehicle's last sample): a bool mask."""
+        t = tab["t_ns"]
+        N, A = t.shape
+        bad = np.zeros(A, bool)
+        if N == 0 or A == 0:
+            return bad
+        if N > 1:
+            inside = np.arange(N - 1)[:, None] < (cnt - 1)[None, :]
+            bad |= ((np.diff(t, axis=0) <= 0) & inside).any(axis=0)
+        so = self.slot_of
+        known = np.array([so.get(v, -1) for v in vehicles], np.int64)
+        has = (known >= 0) & (cnt > 0)
+        if has.any():
+            bad[has] |= t[0, has] <= self.last_t[known[has]]
+        return bad
+
+    def step_tables(self, vehicles: Sequence[str], counts: np.ndarray, tables: Mapping[str, np.ndarray],
+                    end: Sequence[str] = ()) -> FleetOutput:
+        """:meth:`step` on ready tables: lane i = ``vehicles[i]`` (distinct) with ``counts[i]`` rows of
+        ``tables`` (``t_ns`` and every input column as :meth:`empty_tables` makes them). Same result."""
+        cnt = np.asarray(counts, np.int64)
+        parts: list[FleetOutput] = []
+        if len(vehicles):
+            bad = self.check_tables(vehicles, cnt, tables)
+            if bad.any():  # the message check() gives
+                i = int(np.flatnonzero(bad)[0])
+                n = int(cnt[i])
+                self.check(vehicles[i], Batch(tables["t_ns"][:n, i], {c: tables[c][:n, i] for c in _IN_COLS}))
+                raise IngestError(f"vehicle {vehicles[i]!r}: field 't_ns' does not increase")
+            slots = np.array([self.slot(v) for v in vehicles], np.int64)
+            # a step longer than max_rows runs as sub-steps (every kernel is chunk-invariant)
+            M = self.params.max_rows
+            off = 0
+            while True:
+                c = np.clip(cnt - off, 0, M)
+                sel = np.flatnonzero(c > 0)
+                if sel.size == 0:
+                    break
+                t0 = time.thread_time()
+                n = int(c[sel].max())
+                if off == 0 and n == tables["t_ns"].shape[0] and sel.size == cnt.size:
+                    sub = dict(tables)
+                else:
+                    sub = {k: v[off:off + n][:, sel] for k, v in tables.items()}
+                self.timers["assemble"] += time.thread_time() - t0
+                parts.append(self._step(slots[sel], c[sel], sub))
+                off += M
+        if end:
+            parts.append(self._flush([self.slot(v) for v in end if v in self.slot_of]))
+        return _concat_outputs(parts)
+
+    def end(self, vehicles: Sequence[str]) -> FleetOutput:
+        """Flush vehicles whose stream ended (their held rows come out with NaN estimates)."""
+        return self.step({}, end=vehicles)
+
+    def _step(self, slots: np.ndarray, cnt: np.ndarray, cols: dict[str, np.ndarray]) -> FleetOutput:
+        t = cols["t_ns"]
+        self.last_t[slots] = t[cnt - 1, np.arange(slots.size)]
+        est = self._narx(slots, cols, cnt)
+        out1, c1 = self.d_narx.merge(slots, cols, cnt, est)
+        return self._after_narx(slots, out1, c1, flush=False)
+
+    def _flush(self, slots_l: list[int]) -> FleetOutput:
+        slots = np.array(slots_l, np.int64)
+        out1, c1 = self.d_narx.flush(slots, _NARX_NEW)
+        return self._after_narx(slots, out1, c1, flush=True)
+
+    def _after_narx(self, slots: np.ndarray, out1: dict[str, np.ndarray], c1: np.ndarray,
+                    flush: bool) -> FleetOutput:
+        est2 = self._pasckf(slots, out1, c1)
+        out2, c2 = self.d_pasckf.merge(slots, out1, c1, est2)
+        res = [self._arbiter(slots, out2, c2)]
+        if flush:
+            out3, c3 = self.d_pasckf.flush(slots, _PASCKF_NEW)
+            res.append(self._arbiter(slots, out3, c3))
+        return _concat_outputs(res)
+
+    # ---- NARX and the road class -----------------------------------------------------------------
+    def _narx(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
+        from roadstream.kernels.narx_batched import narx_run_batched
+
+        t0 = time.thread_time()
+        st, y = narx_run_batched(self.model, self.narx.take(slots), cols["acc_sprung"], cols["acc_unsprung"], cnt,
+                                 cols["gap"])
+        self.narx.acc[slots], self.narx.y[slots], self.narx.n[slots] = st.acc, st.y, st.n
+        t1 = time.thread_time()
+        self.timers["narx"] += t1 - t0
+        ci = self._road_class(slots, y, cols["speed"], cnt)
+        gq = 16e-6 * 4.0 ** ci.astype(float)
+        self.timers["road_class"] += time.thread_time() - t1
+        return {"narx_elevation": y, "narx_sigma": self.sigma_by_class[ci], "narx_class": ci.astype(float),
+                "narx_gq": gq}
+
+    def _road_class(self, slots: np.ndarray, y: np.ndarray, v: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+        """road_class_run for every lane: ring buffer writes vectorised, one Python fit per update instant."""
+        p, R, W, U = self.rcp, self.R, self.W, self.rcp.update_every
+        N, A = y.shape
+        ds = np.where(np.isfinite(v), np.abs(v), 0.0) * p.dt
+        n0 = self.rc_n[slots]
+        rows = np.arange(N)[:, None]
+        m = rows < cnt[None, :]
+        ri, li = np.nonzero(m)
+        pos = (n0[li] + ri) % R
+        self.rc_y[slots[li], pos] = y[ri, li]
+        self.rc_ds[slots[li], pos] = ds[ri, li]
+        cls = np.broadcast_to(self.rc_cls[slots], (N, A)).copy()
+        # update after sample g when (g + 1 + phase) % U == 0 (and g + 1 >= W): row i = g - n0
+        first = (-(n0 + 1 + self.rc_phase[slots])) % U
+        fit_rows, fit_lanes = [], []
+        for k in range(N // U + 2):
+            i = first + k * U
+            ok = (i < cnt) & (n0 + i + 1 >= W)
+            fit_rows.append(i[ok])
+            fit_lanes.append(np.flatnonzero(ok))
+        fr, fl = np.concatenate(fit_rows), np.concatenate(fit_lanes)
+        order = np.lexsort((fr, fl))
+        for i, lane in zip(fr[order].tolist(), fl[order].tolist()):
+            s = int(slots[lane])
+            g = int(n0[lane]) + i
+            idx = np.arange(g + 1 - W, g + 1) % R
+            f = _fit_gd(p, self.rc_y[s, idx], self.rc_ds[s, idx])
+            self.fits += 1
+            if math.isfinite(f) and f > 0:
+                self.rc_gd[s] = f
+                c = math.log(f / 16e-6, 4.0)
+                k_cls = int(self.rc_cls[s])
+                if k_cls < 0 or abs(c - k_cls) > 0.5 + p.hysteresis:
+                    self.rc_cls[s] = int(min(max(round(c), 0), 7))
+                    cls[i:, lane] = self.rc_cls[s]
+        self.rc_n[slots] = n0 + cnt
+        return np.where(cls >= 0, cls, "ABCDEFGH".index(p.initial_class))
+
+    # ---- PASCKF ------------------------------------------------------------------------------------
+    def _pasckf(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
+        from roadstream.kernels.elevation_batched import integrated_elevation_lanes
+        from roadstream.kernels.sckf import FLAG_CONVERGED, FLAG_REINIT, FLAG_UPDATED
+        from roadstream.kernels.sckf_batched import SckfBatchState, sckf_run_batched
+        from roadstream.kernels.sos_batched import sos_run_lanes
+
+        t0 = time.thread_time()
+        N, A = cols["acc_sprung"].shape
+        res = {k: np.full((N, A), np.nan) for k in _PASCKF_NEW}
+        sub = np.flatnonzero(cnt > 0)
+        if sub.size == 0 or N == 0:
+            self.timers["pasckf"] += time.thread_time() - t0
+            return res
+        ss, c = slots[sub], cnt[sub]
+        n = int(c.max())
+        z = np.stack([cols["acc_sprung"][:n, sub], cols["acc_unsprung"][:n, sub]], axis=2)  # (n, A', 2)
+        pad = np.arange(n)[:, None] >= c[None, :]
+        if self.sos_in is not None:
+            bad = ~np.isfinite(z)
+            zi = np.ascontiguousarray(self.hp_zi[ss].transpose(1, 0, 2, 3))  # (2, A', nsec, 2)
+            zf = np.empty_like(z)
+            for ch in range(2):
+                zf[:, :, ch] = sos_run_lanes(self.sos_in, zi[ch], np.where(bad[:, :, ch], 0.0, z[:, :, ch]), c)
+            self.hp_zi[ss] = zi.transpose(1, 0, 2, 3)
+            zf[bad] = np.nan  # the filter still skips what was not measured
+            z = zf
+        nom = self.kp.sckf.gq_nominal
+        gamma = cols["narx_gq"][:n, sub] / nom
+        gamma = np.where(np.isfinite(gamma) & (gamma > 0), gamma, 1.0)
+        gq = gamma * nom
+        last = cols["t_ns"][c - 1, np.arange(sub.size)]
+        t = np.where(pad, last[None, :], cols["t_ns"][:n, sub])
+        zk = np.where(pad[:, :, None], np.nan, z)
+        speed = np.where(pad, np.nan, cols["speed"][:n, sub])
+        st0 = SckfBatchState(*(getattr(self.sckf, f)[ss] for f in (
+            "x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")))
+        st, out = sckf_run_batched(st0, t, zk, speed, self.kp.sckf, gq, block=self.params.block)
+        n_pad = n - c
+        for f in ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_reinit"):
+            getattr(self.sckf, f)[ss] = getattr(st, f)
+        # padding rows counted as samples since (re)init: undo (they cannot re-initialise: no step, no update)
+        self.sckf.n_since_init[ss] = st.n_since_init - n_pad
+        used = (out.flags & FLAG_UPDATED) != 0
+        num = np.sqrt(np.sum((out.z_post - z) ** 2, axis=2))
+        den = np.maximum(np.sqrt(np.sum(z * z, axis=2)), self.kp.eta_floor)
+        with np.errstate(invalid="ignore", over="ignore"):
+            eta = num / den
+        eta = np.where(used & np.isfinite(eta), eta, np.inf)
+        if self.params.elevation == "integrated":
+            el_t, el_last, el_st, el_zi = (self.el_t[ss], self.el_last[ss], self.el_started[ss], self.el_zi[ss])
+            zr = integrated_elevation_lanes(self.sos_el, el_t, el_last, el_st, el_zi, t, out.x,
+                                            (out.flags & FLAG_REINIT) != 0, c)
+            self.el_t[ss], self.el_last[ss], self.el_started[ss], self.el_zi[ss] = el_t, el_last, el_st, el_zi
+        else:
+            zr = out.x[:, :, 4]
+        res["pasckf_elevation"][:n, sub] = zr
+        res["pasckf_sigma"][:n, sub] = out.sigma_zr
+        res["eta"][:n, sub] = eta
+        res["converged"][:n, sub] = ((out.flags & FLAG_CONVERGED) != 0).astype(float)
+        res["gamma"][:n, sub] = gamma
+        res["stroke_rate"][:n, sub] = out.x[:, :, 1] - out.x[:, :, 3]
+        self.timers["pasckf"] += time.thread_time() - t0
+        return res
+
+    # ---- arbiter (fusion) ----------------------------------------------------------------------------
+    def _settled(self, slots: np.ndarray, t: np.ndarray, ci: np.ndarray, cnt: np.ndarray,
+                 warm_end: np.ndarray) -> np.ndarray:
+        """Per (row, lane): the fusion's PASCKF-share ramp (roadstream.kernels.arbiter.settle_ramp)."""
+        from roadstream.kernels.arbiter import settle_ramp
+
+        ramp, self.arb_cls[slots], self.arb_since[slots] = settle_ramp(
+            t, ci, cnt, self.arb_cls[slots], self.arb_since[slots], warm_end, self.params.settle_s)
+        return ramp
+
+    def _arbiter(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> FleetOutput:
+        from roadstream.kernels.arbiter import (
+            FUSED,
+            NARX_INVALID,
+            NARX_UNCONVERGED,
+            NARX_WARMUP,
+            PASCKF,
+            blend_increments,
+        )
+        from roadstream.kernels.sos_batched import sos_run_lanes
+
+        t0 = time.thread_time()
+        N = int(cnt.max()) if cnt.size else 0
+        A = slots.size
+        names = [self.vehicles[s] for s in slots.tolist()]
+        if N == 0:
+            return FleetOutput(names, cnt, {k: np.zeros((0, A)) for k in ESTIMATE_COLUMNS}, np.zeros((0, A), np.int64))
+        c = {k: v[:N] for k, v in cols.items()}
+        m = np.arange(N)[:, None] < cnt[None, :]
+        t = c["t_ns"]
+        t0s = self.arb_t0[slots]
+        t0s = np.where((t0s < 0) & (cnt > 0), t[0], t0s)
+        self.arb_t0[slots] = t0s
+        el = t - t0s[None, :]
+        warm_ns = int(round(self.params.warmup_s * 1e9))
+        warm = el < warm_ns
+        late = el >= int(round(self.params.converge_timeout_s * 1e9))
+        zn_raw = c["narx_elevation"]
+        zn = np.where(np.isfinite(zn_raw), zn_raw, 0.0)
+        # validity as the stage's: both estimates finite (the blend itself is below, once the shares are known)
+        zp_raw = c["pasckf_elevation"]
+        ok = np.isfinite(zp_raw) & np.isfinite(zn_raw)
+        zp = np.where(ok, zp_raw, np.nan)
+        sp, e = c["pasckf_sigma"], c["eta"]
+        conv = c["converged"] > 0.5
+        cls = c["narx_class"]
+        ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
+        valid = np.isfinite(zp) & np.isfinite(e) & np.isfinite(sp)
+        source = np.full((N, A), FUSED, np.int8)
+        w_tab, s_tab = self.fusion.lookup(ci.ravel(), c["speed"].ravel(),
+                                          np.full(ci.size, self.sigma_acc_rms))
+        w_tab, s_tab = w_tab.reshape(ci.shape), s_tab.reshape(ci.shape)
+        weight = np.clip(np.nan_to_num(w_tab * self._settled(slots, t, ci, cnt, t0s + warm_ns), nan=0.0), 0.0, 1.0)
+        for mask, code in ((late & ~conv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
+            source[mask] = code
+            weight[mask] = 0.0
+        # narx + F(w diff(pasckf - narx)), as roadstream/stages/arbiter.py: the share weights the increments
+        d = np.where(ok & ~warm & m, zp_raw - zn, np.nan)
+        inc, self.arb_dprev[slots] = blend_increments(d, self.arb_dprev[slots], cnt)
+        share = np.where(source == FUSED, weight, 0.0)
+        zi = self.arb_zi[slots]
+        est = zn + sos_run_lanes(self.sos_arb, zi, np.ascontiguousarray(share * inc), cnt)
+        self.arb_zi[slots] = zi
+        code = source.astype(int)
+        src = _CONTRACT[code]
+        sn = c["narx_sigma"]
+        sigma = np.where(code == PASCKF, sp, sn)
+        sigma = np.where(code == FUSED, s_tab, sigma)
+        none = ~np.isfinite(zn_raw) & (weight < 1.0)
+        out = {"elevation": np.where(none, np.nan, est), "sigma": sigma, "source": np.where(none, 3.0, src),
+               "source_reason": code.astype(float), "weight": weight, "road_class": cls,
+               "narx_elevation": zn_raw, "narx_sigma": sn, "narx_gq": c["narx_gq"],
+               "pasckf_elevation": c["pasckf_elevation"], "pasckf_sigma": sp, "eta": e,
+               "converged": c["converged"], "gamma": c["gamma"], "stroke_rate": c["stroke_rate"],
+               "speed": c["speed"], "distance": c["distance"], "latitude": c["latitude"],
+               "longitude": c["longitude"]}
+        del m
+        self.timers["arbiter"] += time.thread_time() - t0
+        return FleetOutput(names, cnt, out, t)
+
+
+def _concat_outputs(parts: Sequence[FleetOutput]) -> FleetOutput:
+    """Per vehicle, the rows of all parts in order, as one FleetOutput."""
+    parts = [p for p in parts if p.counts.size and p.counts.max() > 0]
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:
+        return FleetOutput([], np.zeros(0, np.int64), {k: np.zeros((0, 0)) for k in ESTIMATE_COLUMNS},
+                           np.zeros((0, 0), np.int64))
+    names: list[str] = []
+    pos: dict[str, int] = {}
+    for p in parts:
+        for v in p.vehicles:
+            if v not in pos:
+                pos[v] = len(names)
+                names.append(v)
+    tot = np.zeros(len(names), np.int64)
+    for p in parts:
+        for i, v in enumerate(p.vehicles):
+            tot[pos[v]] += p.counts[i]
+    N = int(tot.max())
+    cols = {k: np.full((N, len(names)), np.nan) for k in ESTIMATE_COLUMNS}
+    t = np.zeros((N, len(names)), np.int64)
+    fill = np.zeros(len(names), np.int64)
+    for p in parts:
+        for i, v in enumerate(p.vehicles):
+            j, n = pos[v], int(p.counts[i])
+            if n == 0:
+                continue
+            a = fill[j]
+            t[a:a + n, j] = p.t_ns[:n, i]
+            for k in ESTIMATE_COLUMNS:
+                cols[k][a:a + n, j] = p.cols[k][:n, i]
+            fill[j] += n
+    return FleetOutput(names, tot, cols, t)
+
+
+def class_phase(vehicle_id: str, update_every: int) -> int:
+    """The vehicle's class-fit phase in fleet-ingest (stable across restarts): its fits are spread over the
+    update interval instead of all landing in one tick. The single-vehicle chain equals a vehicle's ingest
+    with ``Narx({"class_phase": class_phase(vehicle_id, update_every)})``."""
+    return zlib.crc32(vehicle_id.encode()) % max(1, int(update_every))
+
+
+def _fit_gd(params: Any, y: np.ndarray, ds: np.ndarray) -> float:
+    """road_class._fit without the confidence statistics: the same Gd(n0), the same arithmetic."""
+    from roadstream.analysis.iso8608 import N0
+    from roadstream.analysis.psd import displacement_psd, resample_to_distance
+
+    dist = np.cumsum(ds)
+    if not np.all(np.isfinite(y)) or dist[-1] - dist[0] < params.min_distance_m:
+        return math.nan
+    try:
+        _, z = resample_to_distance(dist, y, params.dx)
+        psd = displacement_psd(z, params.dx, segment_m=params.segment_m)
+    except ValueError:
+        return math.nan
+    n_lo, n_hi = float(params.band[0]), float(params.band[1])
+    nyq = 0.5 / psd.dx
+    sel = np.flatnonzero((psd.n >= n_lo) & (psd.n <= n_hi) & (psd.n > 0) & (psd.n < nyq * (1 - 1e-9)))
+    if sel.size == 0:
+        return math.nan
+    return float(np.mean(psd.g[sel] * (psd.n[sel] / N0) ** 2.0))
+
+
+# ---- the Zenoh service ---------------------------------------------------------------------------

@@ -1,0 +1,654 @@
+"""``fleet-ingest``'s service: link frames from Zenoh into vehicle slots, the estimator per tick, estimates out.
+
+See :mod:`roadstream.fleet.ingest` for the frame rules and limits."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from roadstream.core.batch import Batch
+
+from .estimator import (
+    _IN_COLS,
+    ESTIMATE_COLUMNS,
+    REQUIRED,
+    FleetEstimator,
+    FleetOutput,
+    FleetParams,
+    IngestError,
+    estimate_key,
+)
+
+log = logging.getLogger("roadstream.fleet.ingest")
+
+
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """How a frame layout's port feeds the input tables (cached per layout)."""
+
+    port: Any  # frame_fast.PortLayout
+    size: int  # frame bytes
+    ok: bool  # every REQUIRED column present, every input column (rows,) numbers: the bulk path applies
+    t_off: int
+    cols: tuple[tuple[str, int, np.dtype], ...]  # (input column, byte offset, dtype)
+
+
+def _column(buf: np.ndarray, off: int, dt: np.dtype, r: int, k: int, m: int) -> np.ndarray:
+    """(k, m * r): the column at byte ``off`` of k vehicles' m frames each (rows ``buf``, one frame per row)."""
+    return buf[:, off:off + r * dt.itemsize].view(dt).reshape(k, m * r)
+
+
+def _plan(lay: Any, port: str) -> _Plan | None:
+    pl = lay.port(port)
+    if pl is None:
+        return None
+    by = {}
+    for name, dt, shape, off in pl.columns:
+        by[name] = (dt, shape, off)  # a repeated name: the last wins, as in the batch's dict
+    ok = all(c in by for c in REQUIRED) and all(
+        by[c][1] == (pl.rows,) and by[c][0].kind in "fiub" and by[c][0].itemsize > 0 for c in _IN_COLS if c in by)
+    cols = tuple((c, by[c][2], by[c][0]) for c in _IN_COLS if c in by)
+    return _Plan(pl, lay.size, ok, pl.t_off, cols)
+
+
+_PRESSURE_IDLE_S = 10.0  # while every slot is taken, a vehicle this long without a frame makes room
+_DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicate; further below: another stream
+
+
+class _Stream:
+    """A vehicle's input stream as fleet-ingest follows it."""
+
+    __slots__ = ("cand", "cand_next", "cand_stream", "ending", "next", "rows", "seen", "stream", "tick")
+
+    def __init__(self, seq: int, stream: str, now: float) -> None:
+        self.next = seq  # the seq expected next
+        self.stream = stream  # its stream id ("" when the sender gives none)
+        self.seen = now  # the clock at its last fitting frame
+        self.ending = False  # ends this tick (end frame, idle, replaced)
+        self.cand: list[tuple[str, bytes]] | None = None  # consecutive frames that do not fit: a new stream?
+        self.cand_stream = ""
+        self.cand_next = 0
+        self.tick = -1  # the tick the rows below were counted in
+        self.rows = 0  # rows taken this tick (max_tick_rows)
+
+
+class FleetIngestService:
+    """Subscribes to every vehicle's link frames, estimates all vehicles per tick, publishes the estimates.
+
+    ``start()`` declares the subscriber and starts the tick thread; ``stop()`` ends both.
+    ``stats`` counts frames, samples, errors, lost frames and ticks; ``timers`` holds the
+    CPU seconds (per-thread CPU time, so waiting for the GIL is not counted) spent receiving
+    (``receive``: taking the samples off Zenoh), decoding (``decode``: header layouts, sequence
+    numbers), building the tick's input tables (``collect``), in each kernel
+    (``estimator.timers``) and encoding + publishing. ``errors`` keeps the last 100 error messages.
+
+    The per-frame path is kept small: ``handler="fifo"`` (default) lets Zenoh queue the samples
+    in a FIFO channel that the tick thread drains (no Python runs in Zenoh's threads);
+    ``handler="callback"`` appends (vehicle, payload) in a Zenoh callback. Either way a frame is
+    decoded in the tick with its cached layout (:class:`roadstream.io.frame_fast.FrameDecoder`),
+    and the frames of one layout go into the input tables in one numpy copy per column; the
+    estimate frames are written from the output tables with a cached header
+    (:class:`roadstream.io.frame_fast.EstimateEncoder`), byte for byte what encode_frame gives.
+    """
+
+    def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1, params: FleetParams | None = None,
+                 port: str = "estimate", out_name: str = "fleet", handler: str = "fifo",
+                 fifo_capacity: int = 1 << 17, publish: str = "session", *, max_vehicles: int = 5000,
+                 idle_timeout_s: float = 300.0, max_seq_jump: int = 1000, resync_frames: int = 3,
+                 max_frame_rows: int = 2000, max_tick_rows: int = 2000, clock: Any = time.monotonic) -> None:
+        from roadstream.io.frame_fast import EstimateEncoder, FrameDecoder
+
+        if handler not in ("fifo", "callback"):
+            raise ValueError(f"fleet-ingest: handler {handler!r} unknown; known: fifo, callback")
+        if publish not in ("session", "publisher"):
+            raise ValueError(f"fleet-ingest: publish {publish!r} unknown; known: session, publisher")
+        for name, v, lo in (("max_vehicles", max_vehicles, 1), ("max_seq_jump", max_seq_jump, 1),
+                            ("resync_frames", resync_frames, 1), ("max_frame_rows", max_frame_rows, 1),
+                            ("max_tick_rows", max_tick_rows, 1)):
+            if not isinstance(v, int) or v < lo:
+                raise ValueError(f"fleet-ingest: {name} must be an integer >= {lo}, got {v!r}")
+        if not idle_timeout_s > 0:
+            raise ValueError(f"fleet-ingest: idle_timeout_s must be > 0, got {idle_timeout_s!r}")
+        if max_frame_rows > max_tick_rows:
+            raise ValueError(f"fleet-ingest: max_frame_rows {max_frame_rows} must not exceed max_tick_rows "
+                             f"{max_tick_rows} (a frame must fit a tick)")
+        self.publish = publish
+        self._declared: list[Any] = []
+        self.session = session
+        self.link = link
+        self.tick_s = float(tick_s)
+        self.port = port
+        self.out_name = out_name
+        self.handler = handler
+        self.fifo_capacity = int(fifo_capacity)
+        self.max_vehicles = max_vehicles
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.max_seq_jump = max_seq_jump
+        self.resync_frames = resync_frames
+        self.max_frame_rows = max_frame_rows
+        self.max_tick_rows = max_tick_rows
+        self.clock = clock
+        self.estimator = FleetEstimator(params)
+        self.key = f"roadstream/@v1/vehicle/*/link/{link}"
+        self.stats = {"frames": 0, "samples_in": 0, "samples_out": 0, "frames_out": 0, "errors": 0, "lost": 0,
+                      "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0,
+                      # rejections (each also counted in "errors" where it is logged):
+                      "bad_frames": 0,  # frames that do not decode (FrameError): that frame only
+                      "refused": 0,  # frames of a new vehicle while max_vehicles streams are open, or a bad id
+                      "evicted": 0,  # vehicles ended after idle_timeout_s without a frame (slot freed)
+                      "seq_rejected": 0,  # frames outside the stream's seq window or of another stream id
+                      "eos_ignored": 0,  # end frames of another stream / outside the window / of no stream
+                      "new_streams": 0,  # a vehicle's stream replaced after resync_frames consistent frames
+                      "oversize": 0,  # frames over max_frame_rows rows, or over 8 x max_tick_rows waiting
+                      "vehicles": 0}  # streams open now
+        self.timers = {"receive": 0.0, "decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0,
+                       "collect": 0.0}
+        self.tick_durations: deque[float] = deque(maxlen=100_000)
+        self.errors: deque[str] = deque(maxlen=100)
+        self._lock = threading.Lock()
+        self._tick_lock = threading.Lock()
+        self._queue: deque[tuple[str, bytes]] = deque()  # (vehicle, payload) in arrival order
+        self._carry: list[tuple[str, bytes]] = []  # frames of a vehicle whose stream ends this tick: the next's
+        self._later: dict[str, list[Any]] = {}  # accepted frames over max_tick_rows: the next tick's (None: end)
+        self._vid_of: dict[str, str] = {}
+        self._decoder = FrameDecoder()
+        self._plans: dict[int, tuple[Any, _Plan | None]] = {}
+        self._encoder = EstimateEncoder(ESTIMATE_COLUMNS, "estimate")
+        self._streams: dict[str, _Stream] = {}
+        self._end_reason: dict[str, str] = {}
+        self._next_idle_check = -math.inf
+        self._log_budget = 20  # error lines logged per tick; the rest only counted (a flood must not log)
+        self._suppressed = 0
+        self._out_seq: dict[str, int] = {}
+        self._pubs: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sub: Any = None
+
+    # ---- input -----------------------------------------------------------------------------------
+    def _error(self, msg: str) -> None:
+        with self._lock:
+            self.stats["errors"] += 1
+            self.errors.append(msg)
+            self._log_budget -= 1
+            quiet = self._log_budget < 0
+            if quiet:
+                self._suppressed += 1
+        if not quiet:
+            log.error("fleet-ingest: %s", msg)
+
+    def _vid(self, key: str) -> str:
+        vid = self._vid_of.get(key)
+        if vid is None:
+            parts = key.split("/")
+            vid = parts[3] if len(parts) > 3 else "?"
+            if len(self._vid_of) >= 4 * self.max_vehicles:  # bounded: fake ids must not grow it
+                self._vid_of.clear()
+            self._vid_of[key] = vid
+        return vid
+
+    def _on_sample(self, sample: Any) -> None:
+        t0 = time.thread_time()
+        try:
+            self._queue.append((self._vid(str(sample.key_expr)), sample.payload.to_bytes()))
+        except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
+            self._error(f"failed on a frame: {exc}")
+        self.timers["receive"] += time.thread_time() - t0
+
+    def on_frame(self, vid: str, payload: bytes) -> None:
+        """Queue one link frame of vehicle ``vid``; the next tick decodes it (the Zenoh callback calls this)."""
+        self._queue.append((vid, payload))
+
+    def _drain(self) -> list[tuple[str, bytes]]:
+        """Everything received so far, in arrival order (the FIFO channel first, then the queue)."""
+        out: list[tuple[str, bytes]] = []
+        sub = self._sub
+        if self.handler == "fifo" and sub is not None:
+            recv, vid = sub.try_recv, self._vid
+            try:
+                while (s := recv()) is not None:
+                    out.append((vid(str(s.key_expr)), s.payload.to_bytes()))
+            except Exception as exc:  # noqa: BLE001 - e.g. the subscriber was undeclared meanwhile
+                if not self._stop.is_set():
+                    self._error(f"failed to receive: {exc}")
+        q = self._queue
+        pop = q.popleft
+        for _ in range(len(q)):
+            out.append(pop())
+        return out
+
+    def _defer(self, vid: str, item: tuple[Any, bytes], rows: int) -> bool:
+        """Keep a frame of a vehicle over max_tick_rows this tick for the next (False: too many waiting)."""
+        q = self._later.setdefault(vid, [])
+        if sum(it[0].port.rows for it in q if it is not None) + rows > 8 * self.max_tick_rows:
+            if not q:
+                del self._later[vid]
+            return False
+        q.append(item)
+        return True
+
+    def _idle(self, now: float) -> list[str]:
+        """Vehicles without a frame for idle_timeout_s (for min(idle_timeout_s, 10 s) while all max_vehicles
+        slots are taken: room for new vehicles): they are ended this tick (slots freed after it)."""
+        full = len(self._streams) >= self.max_vehicles
+        if now < self._next_idle_check and not full:
+            return []
+        self._next_idle_check = now + max(self.tick_s, min(1.0, self.idle_timeout_s / 4))
+        limit = now - (min(self.idle_timeout_s, _PRESSURE_IDLE_S) if full else self.idle_timeout_s)
+        out = [v for v, s in self._streams.items() if s.seen < limit and not s.ending]
+        for v in out:
+            self._streams[v].ending = True
+            self._end_reason[v] = "idle_timeout"
+        if out:
+            self.stats["evicted"] += len(out)
+            log.warning("fleet-ingest: %d vehicle(s) idle for %g s ended: %s", len(out), self.idle_timeout_s,
+                        ", ".join(repr(v) for v in out[:5]) + (" ..." if len(out) > 5 else ""))
+        return out
+
+    def _sort(self, raw: list[tuple[str, bytes]], ending: Sequence[str] = ()
+              ) -> tuple[dict[str, list], list[str]]:
+        """Decode the frames' headers, check stream ids and sequence numbers: {vehicle: [(plan, payload), ...]},
+        ended (``ending``: vehicles ended anyway, e.g. idle).
+
+        A vehicle's stream is its first frame's stream id and seq. A frame fits it when it has the same
+        stream id and a seq from 64 below the next expected (a duplicate, dropped) to ``max_seq_jump``
+        above it (frames were lost). A frame that does not fit is rejected (``seq_rejected``), and an end
+        frame that does not fit is ignored (``eos_ignored``): one forged or garbled frame neither ends
+        nor silences a vehicle. ``resync_frames`` consecutive non-fitting frames of one stream id and
+        consecutive seqs are a new stream (a restarted sender): the old one ends this tick and those
+        frames start the new one next tick (``new_streams``).
+        """
+        from roadstream.io.zenoh_codec import FrameError
+
+        read, plans, port = self._decoder.read, self._plans, self.port
+        streams, st = self._streams, self.stats
+        now = self.clock()
+        window, max_v, max_rows, max_tick = self.max_seq_jump, self.max_vehicles, self.max_frame_rows, \
+            self.max_tick_rows
+        per: dict[str, list] = {v: [] for v in ending}
+        ended: dict[str, None] = dict.fromkeys(ending)
+        tick = self.stats["ticks"]
+        frames = samples = refused = 0
+        later, self._later = self._later, {}
+        for vid, items in later.items():  # frames deferred last tick (over max_tick_rows) go first, in order
+            s = streams.get(vid)
+            if s is None or s.ending:
+                continue
+            fr = per.setdefault(vid, [])
+            s.tick, s.rows = tick, 0
+            for k, it in enumerate(items):
+                if it is None:  # its end frame
+                    ended[vid] = None
+                    s.ending = True
+                    break
+                r = it[0].port.rows
+                if s.rows + r > max_tick:
+                    self._later[vid] = items[k:]
+                    break
+                s.rows += r
+                fr.append(it)
+                samples += r
+        later = self._later
+        for vid, payload in raw:
+            try:
+                seq, sid, lay, data = read(payload)
+            except FrameError as exc:
+                st["bad_frames"] += 1
+                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
+                continue
+            except Exception as exc:  # noqa: BLE001 - whatever the bytes, only this frame is lost
+                st["bad_frames"] += 1
+                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {type(exc).__name__}: {exc}")
+                continue
+            s = streams.get(vid)
+            if s is None:
+                if lay.eos:  # nothing to end
+                    st["eos_ignored"] += 1
+                    continue
+                if len(streams) >= max_v or len(vid) > 128:
+                    refused += 1
+                    continue
+                s = streams[vid] = _Stream(seq, sid, now)
+            elif s.ending:  # its stream ends this tick: the frame belongs to the next one
+                self._carry.append((vid, payload))
+                continue
+            nxt = s.next
+            if seq == nxt and sid == s.stream:  # the usual case
+                s.next = seq + 1
+                s.seen = now
+                if s.cand is not None:
+                    s.cand = None
+            elif sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + window:
+                s.seen = now
+                s.cand = None
+                if seq < nxt:
+                    st["duplicates"] += 1
+                    continue
+                if seq > nxt:
+                    st["lost"] += seq - nxt
+                    log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
+                                seq - nxt, nxt, seq)
+                s.next = seq + 1
+            else:
+                if lay.eos:
+                    st["eos_ignored"] += 1
+                    self._error(f"vehicle {vid!r}: end frame ignored: stream {sid!r} seq {seq} does not fit its "
+                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
+                    continue
+                st["seq_rejected"] += 1
+                c = s.cand
+                if c is not None and sid == s.cand_stream and seq == s.cand_next:
+                    c.append((vid, payload))
+                else:
+                    c = s.cand = [(vid, payload)]
+                    s.cand_stream = sid
+                    self._error(f"vehicle {vid!r}: frame rejected: stream {sid!r} seq {seq} does not fit its "
+                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
+                s.cand_next = seq + 1
+                if len(c) >= self.resync_frames:  # a new stream: end the old one now, start it next tick
+                    st["new_streams"] += 1
+                    log.warning("fleet-ingest: vehicle %r: new stream %r from seq %d (was %r at %d)", vid, sid,
+                                seq + 1 - len(c), s.stream, nxt)
+                    s.ending, s.cand = True, None
+                    self._end_reason[vid] = "new_stream"
+                    ended[vid] = None
+                    per.setdefault(vid, [])
+                    self._carry.extend(c)
+                continue
+            frames += 1
+            fr = per.get(vid)
+            if fr is None:
+                fr = per[vid] = []
+            if lay.eos:
+                if vid in later:  # after its deferred frames
+                    later[vid].append(None)
+                    continue
+                ended[vid] = None
+                s.ending = True
+                continue
+            hit = plans.get(id(lay))
+            if hit is None or hit[0] is not lay:
+                if len(plans) > 8192:
+                    plans.clear()
+                hit = plans[id(lay)] = (lay, _plan(lay, port))
+            pl = hit[1]
+            if pl is not None and pl.port.rows:
+                r = pl.port.rows
+                if s.tick != tick:
+                    s.tick, s.rows = tick, 0
+                if r > max_rows or vid in later or s.rows + r > max_tick:
+                    if r <= max_rows and self._defer(vid, (pl, data), r):
+                        continue
+                    st["oversize"] += 1
+                    self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
+                                f"{max_tick} a vehicle a tick and {8 * max_tick} waiting)")
+                    continue
+                s.rows += r
+                fr.append((pl, data))
+                samples += r
+        if refused:
+            st["refused"] += refused
+            self._error(f"{refused} frame(s) of new vehicles refused: {len(streams)} streams open "
+                        f"(max_vehicles {max_v}) or a vehicle id over 128 characters")
+        st["frames"] += frames
+        st["samples_in"] += samples
+        # the old order of the ended list: first arrival in the tick
+        return per, [v for v in per if v in ended]
+
+    def _collect(self, per: dict[str, list]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+        """The tick's input tables: lanes of vehicles whose frames share a layout are filled in bulk."""
+        est = self.estimator
+        groups: dict[tuple[int, int], tuple[_Plan, list[str], list[bytes]]] = {}
+        blocks: list[tuple[list[str], int, dict[str, np.ndarray]]] = []  # (vehicles, rows, {col: (k, rows)})
+        for vid, fr in per.items():
+            if not fr:
+                continue
+            p0 = fr[0][0]
+            if p0.ok and all(p is p0 for p, _ in fr):
+                g = groups.get((id(p0), len(fr)))
+                if g is None:
+                    g = groups[(id(p0), len(fr))] = (p0, [], [])
+                g[1].append(vid)
+                g[2].extend(d for _, d in fr)
+            else:
+                b = self._slow_batch(vid, fr)
+                if b is not None:
+                    cols = {"t_ns": b.t_ns[None, :]}
+                    for c in _IN_COLS:
+                        if c in b:
+                            cols[c] = np.asarray(b[c], float)[None, :]
+                    blocks.append(([vid], len(b), cols))
+        for (_, m), (pl, vids, datas) in groups.items():
+            k, r = len(vids), pl.port.rows
+            buf = np.frombuffer(b"".join(datas), np.uint8).reshape(k * m, pl.size)
+            t = _column(buf, pl.t_off, np.dtype("<i8"), r, k, m).astype(np.int64)
+            cols = {"t_ns": t}
+            for c, off, dt in pl.cols:
+                cols[c] = _column(buf, off, dt, r, k, m)
+            bad = est.check_tables(vids, np.full(k, m * r, np.int64), {"t_ns": t.T})
+            if bad.any():
+                for i in np.flatnonzero(bad).tolist():
+                    self._slow_batch(vids[i], [(pl, d) for d in datas[i * m:(i + 1) * m]])  # reports it
+                keep = np.flatnonzero(~bad)
+                vids = [vids[i] for i in keep.tolist()]
+                cols = {c: a[keep] for c, a in cols.items()}
+            if vids:
+                blocks.append((vids, m * r, cols))
+        A = sum(len(v) for v, _, _ in blocks)
+        N = max((r for _, r, _ in blocks), default=0)
+        tab = est.empty_tables(N, A)
+        vehicles: list[str] = []
+        cnt = np.zeros(A, np.int64)
+        a0 = 0
+        for vids, r, cols in blocks:
+            k = len(vids)
+            for c, a in cols.items():
+                tab[c][:r, a0:a0 + k] = a.T
+            cnt[a0:a0 + k] = r
+            vehicles.extend(vids)
+            a0 += k
+        return vehicles, cnt, tab
+
+    def _slow_batch(self, vid: str, fr: list) -> Batch | None:
+        """A vehicle's batch of this tick the general way (frames of differing layouts, odd columns); None
+        (reported) when it cannot be estimated."""
+        try:
+            batches = [pl.port.batch(d) for pl, d in fr]
+            b = batches[0] if len(batches) == 1 else _concat_any(batches)
+            self.estimator.check(vid, b)
+        except (IngestError, ValueError) as exc:
+            self._error(f"{exc}; the frame(s) of this tick are dropped")
+            return None
+        return b
+
+    # ---- ticks -----------------------------------------------------------------------------------
+    def tick(self) -> FleetOutput:
+        """Run one tick now: estimate every vehicle with pending samples, publish the estimates."""
+        with self._tick_lock:
+            return self._tick()
+
+    def _tick(self) -> FleetOutput:
+        t0 = time.thread_time()
+        self._log_budget, self._suppressed = 20, 0
+        raw = self._drain()
+        if self._carry:  # frames of streams that started while the old one ended, last tick
+            raw[:0], self._carry = self._carry, []
+        t1 = time.thread_time()
+        per, ended = self._sort(raw, self._idle(self.clock()))
+        self.stats["max_backlog"] = max(self.stats["max_backlog"], sum(len(f) for f in per.values()))
+        t2 = time.thread_time()
+        vehicles, cnt, tab = self._collect(per)
+        t3 = time.thread_time()
+        out = self.estimator.step_tables(vehicles, cnt, tab, end=ended)
+        t4 = time.thread_time()
+        self._publish(out, ended)
+        t5 = time.thread_time()
+        tm = self.timers
+        tm["receive"] += t1 - t0
+        tm["decode"] += t2 - t1
+        tm["collect"] += t3 - t2
+        tm["kernels"] += t4 - t3
+        tm["encode_publish"] += t5 - t4
+        tm["tick"] += t5 - t0
+        self.tick_durations.append(t5 - t0)
+        self.stats["ticks"] += 1
+        self.stats["ended"] += len(ended)
+        if ended:  # their slots and per-vehicle state are freed (a later frame starts a new stream)
+            self.estimator.remove(ended)
+            for v in ended:
+                self._streams.pop(v, None)
+                self._later.pop(v, None)
+                self._out_seq.pop(v, None)
+                self._pubs.pop(v, None)
+                self._end_reason.pop(v, None)
+        self.stats["vehicles"] = len(self._streams)
+        if self._suppressed:
+            log.error("fleet-ingest: %d more error(s) this tick, not logged (counted in stats)", self._suppressed)
+        return out
+
+    def _publisher(self, vid: str) -> Any:
+        """The callable that publishes one estimate frame of ``vid``.
+
+        ``publish="session"`` (default): ``session.put`` on the vehicle's key (a cached KeyExpr).
+        Declaring one Zenoh publisher per vehicle (``publish="publisher"``) costs the session's
+        receive thread ~100 us per *incoming* frame at 1000 vehicles (Zenoh matches every
+        incoming sample against the declared publishers), so the session put is the default.
+        """
+        pub = self._pubs.get(vid)
+        if pub is None:
+            import zenoh
+
+            from roadstream.io.zenoh_codec import FRAME_SCHEMA
+
+            enc = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_SCHEMA)
+            if self.publish == "publisher":
+                p = self.session.declare_publisher(
+                    estimate_key(vid, self.out_name), encoding=enc,
+                    congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                self._declared.append(p)
+                pub = p.put
+            else:
+                put, ke, cc = self.session.put, zenoh.KeyExpr(estimate_key(vid, self.out_name)), \
+                    zenoh.CongestionControl.BLOCK
+
+                def pub(payload: bytes, put: Any = put, ke: Any = ke, enc: Any = enc, cc: Any = cc) -> None:
+                    put(ke, payload, encoding=enc, congestion_control=cc)
+            self._pubs[vid] = pub
+        return pub
+
+    def _publish(self, out: FleetOutput, ended: Sequence[str]) -> None:
+        from roadstream.io.zenoh_codec import encode_frame
+
+        cnt = out.counts
+        lanes = np.flatnonzero(cnt > 0)
+        fast = out.t_ns.dtype == np.int64 and all(out.cols[k].dtype == np.float64 for k in ESTIMATE_COLUMNS)
+        osq = self._out_seq
+        for n in np.unique(cnt[lanes]).tolist():
+            sel = lanes[cnt[lanes] == n]
+            vids = [out.vehicles[i] for i in sel.tolist()]
+            seqs = [osq.get(v, 0) for v in vids]
+            if fast:
+                frames = self._encoder.frames(seqs, sel, n, out.t_ns, out.cols)
+            else:
+                frames = [encode_frame(s, {"estimate": out.batch(i)}) for s, i in zip(seqs, sel.tolist())]
+            for vid, seq, f in zip(vids, seqs, frames):
+                self._publisher(vid)(f)
+                osq[vid] = seq + 1
+            self.stats["frames_out"] += len(vids)
+            self.stats["samples_out"] += n * len(vids)
+        for vid in ended:
+            seq = osq.get(vid, 0)
+            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason=self._end_reason.get(vid, "end_of_stream")))
+            osq[vid] = seq + 1
+
+    def _loop(self) -> None:
+        nxt = time.monotonic() + self.tick_s
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < nxt:
+                self._stop.wait(nxt - now)
+                if self._stop.is_set():
+                    break
+            elif now - nxt > self.tick_s:
+                self.stats["late_ticks"] += 1
+            try:
+                self.tick()
+            except Exception as exc:
+                self._error(f"tick failed: {type(exc).__name__}: {exc}")
+                log.exception("fleet-ingest: tick failed")
+            nxt = max(nxt + self.tick_s, time.monotonic() - self.tick_s)
+
+    def warmup(self) -> None:
+        """Load the compiled kernels (numba cache) before the first tick, on a throwaway estimator."""
+        t = np.arange(12, dtype=np.int64) * 10_000_000
+        b = Batch(t, {"acc_sprung": np.zeros(12), "acc_unsprung": np.zeros(12), "speed": np.full(12, 10.0)})
+        e = FleetEstimator(self.estimator.params, capacity=2)
+        e.step({"a": b, "b": b.slice(0, 5)})
+        e.end(["a", "b"])
+
+    def start(self) -> FleetIngestService:
+        self.warmup()
+        if self.handler == "fifo":
+            import zenoh
+
+            self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(self.fifo_capacity))
+        else:
+            self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+        self._thread = threading.Thread(target=self._loop, name="fleet-ingest-tick", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, final_tick: bool = True) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        if self._sub is not None:
+            try:
+                if self.handler == "fifo":  # keep what the channel holds for the final tick
+                    with self._tick_lock:
+                        self._queue.extend(self._drain())
+                self._sub.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed
+                pass
+            self._sub = None
+        if final_tick:
+            try:
+                self.tick()
+            except Exception as exc:  # noqa: BLE001
+                self._error(f"final tick failed: {exc}")
+        self._pubs.clear()
+        for pub in self._declared:
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._declared.clear()
+
+    def report(self) -> dict[str, Any]:
+        d = np.array(self.tick_durations) if self.tick_durations else np.zeros(1)
+        return {"stats": dict(self.stats), "timers": {**self.timers, **self.estimator.timers},
+                "vehicles": self.estimator.live, "fits": self.estimator.fits,
+                "tick_p50_s": float(np.percentile(d, 50)), "tick_p99_s": float(np.percentile(d, 99)),
+                "tick_max_s": float(d.max())}
+
+
+def _concat_any(batches: list[Batch]) -> Batch:
+    """Concatenate a vehicle's batches of one tick (columns in the first batch's order; all must match)."""
+    names = batches[0].columns
+    for b in batches[1:]:
+        if set(b.columns) != set(names):
+            raise IngestError(f"frames of one tick carry different columns: {list(names)} vs {list(b.columns)}")
+    return Batch.concat([b.select(names) for b in batches])
+
+
+# ---- CLI -----------------------------------------------------------------------------------------
