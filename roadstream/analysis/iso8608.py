@@ -52,7 +52,9 @@ from roadstream.analysis.psd import Psd, displacement_psd
 
 __all__ = [
     "CLASS_LETTERS",
+    "CLASS_LETTERS",
     "DEFAULT_BAND",
+    "GD_A",
     "N0",
     "GdFit",
     "class_bounds",
@@ -65,7 +67,8 @@ __all__ = [
 N0 = 0.1
 DEFAULT_BAND: tuple[float, float] = (0.05, 2.0)
 CLASS_LETTERS = "ABCDEFGH"
-_A_MEAN = 16e-6
+GD_A = 16e-6
+"""Gd(n0) of class A (m^3); class k is GD_A * 4^k (the one copy of the constant: import it)."""
 
 
 def _class_index(letter: str) -> int:
@@ -80,7 +83,7 @@ def class_gd_n0(letter: str) -> float:
     >>> class_gd_n0("C")
     0.000256
     """
-    return _A_MEAN * 4.0 ** _class_index(letter)
+    return GD_A * 4.0 ** _class_index(letter)
 
 
 def class_bounds(letter: str) -> tuple[float, float]:
@@ -90,8 +93,8 @@ def class_bounds(letter: str) -> tuple[float, float]:
     (3.2e-05, 0.000128)
     """
     k = _class_index(letter)
-    lo = 0.0 if k == 0 else _A_MEAN * 4.0**k / 2.0
-    hi = math.inf if k == len(CLASS_LETTERS) - 1 else _A_MEAN * 4.0**k * 2.0
+    lo = 0.0 if k == 0 else GD_A * 4.0**k / 2.0
+    hi = math.inf if k == len(CLASS_LETTERS) - 1 else GD_A * 4.0**k * 2.0
     return lo, hi
 
 

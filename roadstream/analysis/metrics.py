@@ -37,7 +37,7 @@ import numpy as np
 from scipy import signal
 
 from roadstream.analysis.iri import iri_segments
-from roadstream.analysis.iso8608 import DEFAULT_BAND, fit_gd_n0
+from roadstream.analysis.iso8608 import CLASS_LETTERS, DEFAULT_BAND, fit_gd_n0
 from roadstream.analysis.psd import resample_to_distance
 
 __all__ = [
@@ -354,7 +354,7 @@ def m3_class_accuracy(
         raise ValueError(
             f"record of {grid[-1] - grid[0]:.1f} m holds no full {segment_length} m segment for M3"
         )
-    letters = "ABCDEFGH"
+    letters = CLASS_LETTERS
     same = [s.class_truth == s.class_estimate for s in segs]
     near = [abs(letters.index(s.class_truth) - letters.index(s.class_estimate)) <= 1 for s in segs]
     ratios = [s.gd_estimate / s.gd_truth if s.gd_truth > 0 else math.inf for s in segs]

@@ -56,6 +56,8 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter
 
+from roadstream.analysis.iso8608 import CLASS_LETTERS
+
 __all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run",
            "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
@@ -195,8 +197,8 @@ class FusionTable:
             speeds = np.asarray(doc["speeds_kmh"], float) / 3.6
         else:
             raise ValueError(f"arbiter: fusion model {where}: format {fmt!r}; known: roadstream.fusion/1, /2")
-        w = np.stack([grid(c, "w_pasckf") for c in "ABCDEFGH"])
-        s = np.stack([grid(c, "sigma_fused_m") for c in "ABCDEFGH"])
+        w = np.stack([grid(c, "w_pasckf") for c in CLASS_LETTERS])
+        s = np.stack([grid(c, "sigma_fused_m") for c in CLASS_LETTERS])
         if w.shape != (8, noise.size, speeds.size) or s.shape != w.shape:
             raise ValueError(f"arbiter: fusion model {where}: weights of shape {w.shape}, expected "
                              f"(8, {noise.size}, {speeds.size})")

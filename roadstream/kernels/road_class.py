@@ -34,14 +34,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from roadstream.analysis.iso8608 import fit_gd_n0
+from roadstream.analysis.iso8608 import CLASS_LETTERS, GD_A, fit_gd_n0
 from roadstream.analysis.psd import resample_to_distance
 
 __all__ = ["RoadClassParams", "RoadClassState", "RoadClassOutput", "road_class_init_state", "road_class_run",
            "CLASS_LETTERS"]
 
-CLASS_LETTERS = "ABCDEFGH"
-GQ_A = 16e-6
+GQ_A = GD_A
 
 
 def _gq(index: int) -> float:

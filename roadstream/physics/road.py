@@ -34,6 +34,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from roadstream.analysis.iso8608 import CLASS_LETTERS, GD_A
+
 __all__ = [
     "N0", "NC", "ISO_CLASSES", "RoadError", "Segment", "RoadProfile", "class_gd_n0", "classify_gd_n0",
     "generate_route", "parse_route",
@@ -44,7 +46,7 @@ NC = 0.01  # Eq. 1 cut-off spatial frequency, cycles/m
 WAVINESS = 2.0
 
 #: Geometric-mean Gd(n0) per ISO 8608 class, m^3 (Table 1 of the paper for A-E).
-ISO_CLASSES: dict[str, float] = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+ISO_CLASSES: dict[str, float] = {c: GD_A * 4.0**i for i, c in enumerate(CLASS_LETTERS)}
 
 
 class RoadError(ValueError):

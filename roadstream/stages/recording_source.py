@@ -8,12 +8,12 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from roadstream.analysis.iso8608 import CLASS_LETTERS
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.io.inputs import SensorReader, SensorStreams
 from roadstream.io.mcap_fast import nullable_float_column
 
-CLASS_LETTERS = "ABCDEFGH"
 TRUTH_TOPIC = "/truth/road"
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from roadstream.analysis.iso8608 import CLASS_LETTERS, GD_A
 from roadstream.core.batch import Batch
 
 log = logging.getLogger("roadstream.fleet.ingest")
@@ -204,7 +205,7 @@ class FleetEstimator:
                                    initial_class=p.initial_class)
         by_class = self.model.metadata.get("val_residual_std_by_class_m", {}) if isinstance(
             self.model.metadata, dict) else {}
-        self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in "ABCDEFGH"])
+        self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in CLASS_LETTERS])
         kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
                                   estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
         if p.vehicle is not None:
@@ -523,7 +524,7 @@ class FleetEstimator:
         t1 = time.thread_time()
         self.timers["narx"] += t1 - t0
         ci = self._road_class(slots, y, cols["speed"], cnt)
-        gq = 16e-6 * 4.0 ** ci.astype(float)
+        gq = GD_A * 4.0 ** ci.astype(float)
         self.timers["road_class"] += time.thread_time() - t1
         return {"narx_elevation": y, "narx_sigma": self.sigma_by_class[ci], "narx_class": ci.astype(float),
                 "narx_gq": gq}
@@ -559,13 +560,13 @@ class FleetEstimator:
             self.fits += 1
             if math.isfinite(f) and f > 0:
                 self.rc_gd[s] = f
-                c = math.log(f / 16e-6, 4.0)
+                c = math.log(f / GD_A, 4.0)
                 k_cls = int(self.rc_cls[s])
                 if k_cls < 0 or abs(c - k_cls) > 0.5 + p.hysteresis:
                     self.rc_cls[s] = int(min(max(round(c), 0), 7))
                     cls[i:, lane] = self.rc_cls[s]
         self.rc_n[slots] = n0 + cnt
-        return np.where(cls >= 0, cls, "ABCDEFGH".index(p.initial_class))
+        return np.where(cls >= 0, cls, CLASS_LETTERS.index(p.initial_class))
 
     # ---- PASCKF ------------------------------------------------------------------------------------
     def _pasckf(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
