@@ -167,12 +167,13 @@ def cmd_fleet_calibrate(args: argparse.Namespace) -> int:
 @_config_errors
 def cmd_fleet_demo(args: argparse.Namespace) -> int:
     """``roadstream fleet-demo --vehicles K --out DIR``."""
-    from .demo import DEFAULT_REFERENCE_M, DEFAULT_ROAD_SEED, DEFAULT_ROUTE, run_demo
+    from .demo import DEFAULT_REFERENCE_M, DEFAULT_ROAD_SEED, DEFAULT_ROUTE, demo_network_from_args, run_demo
 
     run_demo(args.vehicles, args.out, route=args.route or DEFAULT_ROUTE,
              road_seed=DEFAULT_ROAD_SEED if args.road_seed is None else args.road_seed, seed=args.seed,
              png=not args.no_png, estimator="standin" if args.standin else "chain",
-             reference_m=None if args.no_calibration else DEFAULT_REFERENCE_M)
+             reference_m=None if args.no_calibration else DEFAULT_REFERENCE_M,
+             network=demo_network_from_args(args))
     return 0
 
 
@@ -267,6 +268,9 @@ def add_fleet_commands(sub: Any) -> None:
                    help="replace the estimators by the truth plus an emulated error (tests the fusion alone)")
     s.add_argument("--no-calibration", action="store_true",
                    help="do not calibrate the vehicles on the surveyed stretch (500-800 m)")
+    from .demo import add_network_arguments
+
+    add_network_arguments(s)
     s.set_defaults(func=cmd_fleet_demo)
 
     s = sub.add_parser("fleet-calibrate", help="fit each vehicle's IRI factor (against surveyed reference segments) "

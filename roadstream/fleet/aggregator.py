@@ -16,6 +16,20 @@ The key is ``<geohash-9 of the anchor midpoint>-<heading, 3 digits>``, e.g.
 close with the same heading would have matched, so keys are unique. A key is stable
 across restarts (it is persisted with its geometry) and readable in any GIS.
 
+Segments fixed to a road network
+--------------------------------
+
+A pass whose vehicle map-matched it to a road network (``roadstream/stages/segments.py`` with
+``network``) carries ``way``, ``direction`` (+1/-1), ``chainage_start`` and ``chainage_end``
+(the fixed bin on the way's linear reference, docs/network.md). It is keyed
+``<way>:<+|->:<chainage_start, whole metres>``, e.g. ``ahornstrasse:+:300``: every pass of that
+bin, from any vehicle, joins that map segment, with no spatial matching. Its line is the way's own
+geometry: from the aggregator's ``network`` when it has one (a pass naming a way it does not
+know, or a bin outside the way, is rejected, code ``network``), else the pass's start and end
+(which the vehicle snapped onto the way). Network segments are not in the spatial hash, so
+passes without a network reference keep the anchored behaviour below and never join them.
+A network reference that is partly there or out of range is rejected (``network``).
+
 Why not H3 cells: a hexagon of about the segment's size (H3 resolution 10, 66 m edge,
 ~130 m across) can hold the midpoints of two consecutive 100 m segments, and a finer one
 splits one segment's passes over two cells at every boundary. Anchored segments are one
@@ -103,6 +117,7 @@ import hashlib
 import json
 import math
 import numbers
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from statistics import median
@@ -124,6 +139,8 @@ __all__ = [
     "geohash",
     "haversine_m",
     "heading_deg",
+    "is_network_key",
+    "network_key",
     "parse_segment_key",
     "pass_digest",
 ]
@@ -197,6 +214,21 @@ def parse_segment_key(key: str) -> tuple[str, int]:
     if not sep or not gh or not hd.isdigit() or any(c not in _GH32 for c in gh):
         raise ValueError(f"map key {key!r}: expected '<geohash>-<heading 000-359>'")
     return gh, int(hd)
+
+
+_WAY_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+def network_key(way: str, direction: int, chainage_start: float) -> str:
+    """``'ahornstrasse:+:300'``: the key of a map segment fixed to a road network."""
+    return f"{way}:{'+' if direction > 0 else '-'}:{int(round(chainage_start))}"
+
+
+def is_network_key(key: str) -> bool:
+    """Whether a map key is ``<way>:<+|->:<metres>`` (else it is an anchored ``<geohash>-<heading>`` key)."""
+    parts = key.split(":")
+    return len(parts) == 3 and bool(_WAY_RE.fullmatch(parts[0])) and parts[1] in "+-" and len(parts[1]) == 1 \
+        and parts[2].isdigit()
 
 
 @dataclass(frozen=True)
@@ -532,7 +564,9 @@ class Aggregator:
     ``rejected_by``.
     """
 
-    def __init__(self, params: FusionParams | None = None, limits: PassLimits | None = None) -> None:
+    def __init__(self, params: FusionParams | None = None, limits: PassLimits | None = None,
+                 network: Any = None) -> None:
+        self.network = network  # roadstream.fleet.network.RoadNetwork: the geometry of network segments
         self.params = params or FusionParams()
         self.limits = limits or PassLimits()
         self.cells: dict[str, MapCell] = {}
@@ -561,6 +595,8 @@ class Aggregator:
         return r, math.floor(lon / dlon)
 
     def _index(self, cell: MapCell) -> None:
+        if is_network_key(cell.key):  # fixed to a network: found by key, never by position
+            return
         self._grid.setdefault(self._row_col(cell.mid_lat, cell.mid_lon), []).append(cell.key)
 
     def match(self, mid_lat: float, mid_lon: float, heading: float) -> MapCell | None:
@@ -651,6 +687,39 @@ class Aggregator:
             raise _Reject("malformed", f"aggregator: field 'road_class' = {_show(cls)} is not a string")
         return lat0, lon0, lat1, lon1, float(iri), float(sd or 0.0)  # type: ignore[arg-type]
 
+    def network_ref(self, msg: Mapping[str, Any]) -> tuple[str, int, float, float] | None:
+        """(way, direction, chainage_start, chainage_end) of a pass fixed to a network, None for one without;
+        _Reject("network", reason) when the reference is partial or out of range."""
+        names = ("way", "direction", "chainage_start", "chainage_end")
+        present = [n for n in names if msg.get(n) is not None]
+        if not present:
+            return None
+        if len(present) != len(names):
+            missing = [n for n in names if n not in present]
+            raise _Reject("network", f"aggregator: network reference without {', '.join(map(repr, missing))}")
+        way, direc = msg["way"], msg["direction"]
+        if not isinstance(way, str) or not _WAY_RE.fullmatch(way):
+            raise _Reject("network", f"aggregator: field 'way' = {_show(way)} is not a way id "
+                                     "(1-64 of A-Z a-z 0-9 _ . -)")
+        if type(direc) is not int or direc not in (-1, 1):
+            raise _Reject("network", f"aggregator: field 'direction' = {_show(direc)} is not 1 or -1")
+        lim = self.limits
+        c0 = _number(msg, "chainage_start", 0.0, lim.max_distance_m, "network", " m")
+        c1 = _number(msg, "chainage_end", 0.0, lim.max_distance_m, "network", " m")
+        assert c0 is not None and c1 is not None
+        if not lim.min_length_m <= c1 - c0 <= lim.max_length_m:
+            raise _Reject("network", f"aggregator: chainage_end - chainage_start = {c1 - c0:.4g} m is "
+                                     f"outside [{lim.min_length_m:g}, {lim.max_length_m:g}] m")
+        if self.network is not None:
+            w = self.network.ways.get(way)
+            if w is None:
+                raise _Reject("network", f"aggregator: field 'way' = {_show(way)}: no such way in the "
+                                         "network")
+            if c1 > w.length + 1.0:
+                raise _Reject("network", f"aggregator: field 'chainage_end' = {c1:g} m is beyond the end "
+                                         f"of way {way!r} ({w.length:.1f} m)")
+        return way, direc, c0, c1
+
     def _new_cell_allowed(self, vehicle: str, clock_ns: int) -> str:
         """'' if the vehicle may create a map segment now, else the rejection code (counts it when allowed)."""
         lim = self.limits
@@ -679,6 +748,7 @@ class Aggregator:
         """
         try:
             lat0, lon0, lat1, lon1, iri, sd = self.check(vehicle, t_ns, msg)
+            ref = self.network_ref(msg)
             pid = (vehicle, pass_digest(msg))
         except _Reject as r:
             return self._reject(r.code, r.reason)
@@ -688,9 +758,15 @@ class Aggregator:
         if pid in self._seen:
             self.counts["duplicate"] += 1
             return IngestResult("duplicate")
+        key = None
+        if ref is not None:
+            key = network_key(ref[0], ref[1], ref[2])
+            if self.network is not None:  # the way's own geometry, whatever the pass says
+                (lat0, lon0), (lat1, lon1) = (self.network.point(ref[0], c) for c in
+                                              ((ref[2], ref[3]) if ref[1] > 0 else (ref[3], ref[2])))
         heading = heading_deg(lat0, lon0, lat1, lon1)
         mid_lat, mid_lon = 0.5 * (lat0 + lat1), 0.5 * (lon0 + lon1)
-        cell = self.match(mid_lat, mid_lon, heading)
+        cell = self.match(mid_lat, mid_lon, heading) if key is None else self.cells.get(key)
         created = cell is None
         if cell is None:
             code = self._new_cell_allowed(vehicle, t_ns if now_ns is None else int(now_ns))
@@ -700,9 +776,12 @@ class Aggregator:
                 return self._reject(code, f"aggregator: vehicle {_show(vehicle)}: new map segment refused: "
                                           f"{n} new segments in {lim.new_cell_window_s:g} s "
                                           f"({'this vehicle' if code == 'new_cells_vehicle' else 'all vehicles'})")
-            key = f"{geohash(mid_lat, mid_lon, self.params.geohash_precision)}-{int(round(heading)) % 360:03d}"
-            cell = MapCell(key, float(lat0), float(lon0), float(lat1), float(lon1), heading,
-                           haversine_m(lat0, lon0, lat1, lon1), first_ns=int(t_ns), last_ns=int(t_ns))
+            if key is None:
+                gh = geohash(mid_lat, mid_lon, self.params.geohash_precision)
+                key = f"{gh}-{int(round(heading)) % 360:03d}"
+            length = ref[3] - ref[2] if ref is not None else haversine_m(lat0, lon0, lat1, lon1)
+            cell = MapCell(key, float(lat0), float(lon0), float(lat1), float(lon1), heading, length,
+                           first_ns=int(t_ns), last_ns=int(t_ns))
             self.add_cell(cell)
             self.counts["created"] += 1
         self._seen.add(pid)

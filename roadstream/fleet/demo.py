@@ -1,5 +1,12 @@
 """``roadstream fleet-demo --vehicles K --out DIR``: K synthetic vehicles build one map over Zenoh.
 
+By default the cars drive a street network (``--network FILE``, default
+``config/network/demo_streets.geojson``: :func:`run_demo` with ``network``; docs/network.md):
+each car its own route through the intersections (:data:`NETWORK_ROUTES`), both directions,
+its own speed, over the same road per lane, and the map's segments are fixed to the ways'
+chainage (``<way>:<+|->:<chainage>``); the evaluation is against the truth IRI of every fixed
+segment (:func:`truth_network`). ``--network none`` (``network=None``) is the straight road below.
+
 Each vehicle has its own suspension (VehicleParams scaled), speed, error level and noise
 seed, and drives the same road (same route, same road seed) from the same start, some of
 it only part of the way (overlapping routes). Each vehicle's graph
@@ -45,17 +52,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from roadstream.io.zenoh_session import free_loopback_port as _free_port
 
 __all__ = [
+    "DEFAULT_NETWORK",
     "DEFAULT_REFERENCE_M",
     "DEFAULT_ROAD_SEED",
     "DEFAULT_ROUTE",
     "DemoVehicle",
     "calibrate_on_survey",
     "evaluate",
+    "NETWORK_ROUTES",
+    "add_network_arguments",
+    "demo_network_from_args",
+    "evaluate_network",
     "make_fleet",
+    "network_vehicle_graph",
     "run_demo",
+    "truth_network",
     "truth_segments",
     "vehicle_graph",
 ]
@@ -64,6 +79,23 @@ DEFAULT_ROUTE = "A:300,B:400,C:500,D:400,C:200,B:200"
 DEFAULT_ROAD_SEED = 7
 DEFAULT_REFERENCE_M = (500.0, 800.0)  # the surveyed calibration stretch: segments 5-7 (B, B, C)
 SPEEDS_KMH = (36.0, 45.0, 54.0, 40.0, 50.0, 60.0, 30.0)
+DEFAULT_NETWORK = Path(__file__).resolve().parents[2] / "config" / "network" / "demo_streets.geojson"
+# routes over demo_streets.geojson (way:from_m:to_m legs through its intersections): an Euler circuit of the
+# grid's 24 directed 300 m blocks with no U-turn, cut in three, and the same circuit reversed, cut in two; so
+# five cars drive every block of every street in both directions twice (no two routes alike, turns and
+# straight crossings)
+NETWORK_ROUTES = (
+    "eichenweg:0:300;ahornstrasse:0:600;ulmenring:300:600;birkenallee:600:0;eichenweg:600:0",
+    "lindenweg:0:600;ulmenring:0:300;ahornstrasse:600:300;kastanienstrasse:300:600;birkenallee:300:600;"
+    "ulmenring:600:0",
+    "lindenweg:600:300;kastanienstrasse:0:300;ahornstrasse:300:0;eichenweg:300:600;birkenallee:0:300;"
+    "kastanienstrasse:600:0;lindenweg:300:0",
+    "lindenweg:0:300;kastanienstrasse:0:600;birkenallee:300:0;eichenweg:600:300;ahornstrasse:0:300;"
+    "kastanienstrasse:300:0;lindenweg:300:600;ulmenring:0:600;birkenallee:600:300;kastanienstrasse:600:300",
+    "ahornstrasse:300:600;ulmenring:300:0;lindenweg:600:0;eichenweg:0:600;birkenallee:0:600;ulmenring:600:300;"
+    "ahornstrasse:600:0;eichenweg:300:0",
+)
+DEFAULT_SURVEY_WAYS = ("lindenweg",)  # the calibration survey: both directions of one street
 SCALES = ({"ms": 1.0}, {"ms": 1.2, "kt": 0.9}, {"ms": 0.85, "cs_l": 1.15}, {"ms": 1.1, "ks_l": 1.2},
           {"ms": 0.95, "kt": 1.1, "cs_l": 0.9})
 
@@ -257,16 +289,146 @@ def calibrate_on_survey(store: Any, route: str, road_seed: int, reference_m: tup
 
 
 
-def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road_seed: int = DEFAULT_ROAD_SEED,
-             seed: int = 0, port: int | None = None, png: bool = True, log: Any = print,
-             estimator: str = "chain", reference_m: tuple[float, float] | None = DEFAULT_REFERENCE_M
-             ) -> dict[str, Any]:
-    """Run the demo; returns the summary (also written to ``DIR/summary.json``).
+# ---- the street-network demo ---------------------------------------------------------------
+def add_network_arguments(parser: Any) -> None:
+    """``fleet-demo``'s network options (roadstream.fleet.__init__ adds them to its parser)."""
+    parser.add_argument("--network", default="default", metavar="FILE",
+                        help="street network to drive (GeoJSON or OSM XML); default: "
+                             "config/network/demo_streets.geojson; 'none': the straight road of --route")
 
-    ``estimator``: "chain" (the real narx -> pasckf -> arbiter) or "standin" (see vehicle_graph).
-    ``reference_m``: the surveyed stretch (start, end metres along the route) the vehicles are
-    calibrated on; None: no calibration.
+
+def demo_network_from_args(args: Any) -> Path | None:
+    """The network ``run_demo`` gets from the parsed options: None for the straight road (``--network none``,
+    or ``--route`` given without ``--network``)."""
+    value = getattr(args, "network", "default")
+    if value in (None, "none"):
+        return None
+    if value == "default":
+        return None if getattr(args, "route", None) else DEFAULT_NETWORK
+    return Path(value)
+
+
+def network_vehicle_graph(v: DemoVehicle, network_file: str, legs: str, road_seed: int, endpoint: str,
+                          params_file: str, estimator: str = "chain",
+                          segment_params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A vehicle's graph on the street network: the source follows ``legs``, segments fixed to the ways."""
+    g = vehicle_graph(v, DEFAULT_ROUTE, road_seed, endpoint, params_file, estimator, segment_params)
+    g["stages"][0]["params"] = {"network": network_file, "legs": legs, "speed_kmh": v.speed_kmh,
+                                "seed": v.noise_seed, "road_seed": road_seed}
+    seg = next(st for st in g["stages"] if st["id"] == "segments")
+    seg["params"] = {**seg["params"], "network": network_file}
+    return g
+
+
+@dataclass(frozen=True)
+class TruthNetSegment:
+    way: str
+    direction: int
+    chainage_start: float
+    chainage_end: float
+    iri: float
+    road_class: str
+
+
+def truth_network(net: Any, road_seed: int, length_m: float = 100.0, lead_in_m: float = 20.0,
+                  edge_tol_m: float = 1.0) -> dict[str, TruthNetSegment]:
+    """The truth of every fixed segment (key ``<way>:<+|->:<chainage_start>``), from the lane's true road.
+
+    The rules of the segments stage's network mode (roadstream.kernels.segments): bins of ``length_m``
+    along the way (a tail under half a bin joins the last), the golden car started ``lead_in_m`` before the
+    bin on the same lane but never across a junction, IRI over exactly the bin; the class from Gd(n0).
     """
+    from roadstream.analysis.iri import iri_cumulative
+    from roadstream.analysis.iso8608 import fit_gd_n0
+    from roadstream.kernels.segments import _way_bins
+
+    from .aggregator import network_key
+    from .network import lane_profile
+
+    out: dict[str, TruthNetSegment] = {}
+    for wid, w in net.ways.items():
+        edges = _way_bins(w.length, length_m)
+        for direc in (1, -1):
+            chain, z = lane_profile(w, direc, road_seed)
+            du = w.length / (z.size - 1)
+            junc_u = np.array(sorted(w.length - j if direc < 0 else j for j in w.junctions))
+            for e0, e1 in zip(edges[:-1], edges[1:], strict=True):
+                u0, u1 = (e0, e1) if direc > 0 else (w.length - e1, w.length - e0)
+                ul = max(u0 - lead_in_m, 0.0, float(junc_u[junc_u <= u0 + edge_tol_m].max(initial=0.0)))
+                il, i0, i1 = (int(round(u / du)) for u in (ul, u0, u1))
+                c = iri_cumulative(z[il:i1 + 1], du)
+                a, b = i0 - il, min(i1 - il, int(np.flatnonzero(np.isfinite(c))[-1]))
+                iri = float((c[b] * b - c[a] * a) / (b - a))
+                seg = z[i0:i1]
+                cls = fit_gd_n0(seg - seg.mean(), du).road_class
+                out[network_key(wid, direc, e0)] = TruthNetSegment(wid, direc, float(e0), float(e1), iri, cls)
+    return out
+
+
+def _stats(err: list[float]) -> dict[str, float]:
+    if not err:
+        return {"median": math.nan, "worst": math.nan, "p90": math.nan}
+    return {"median": float(np.median(err)), "worst": float(np.max(err)),
+            "p90": float(np.percentile(err, 90))}
+
+
+def evaluate_network(store: Any, truth: dict[str, TruthNetSegment], exclude: frozenset[str] = frozenset(),
+                     calibrated: bool = True) -> dict[str, Any]:
+    """The fused map and each vehicle's passes against the truth of the fixed segments, and the coverage.
+
+    ``exclude``: keys left out of the scores (the survey the vehicles were calibrated on).
+    Coverage: per way, the vehicles that drove it, the map segments per direction and the fewest passes.
+    """
+    fused: list[float] = []
+    cls_ok: list[bool] = []
+    single: dict[str, list[float]] = {}
+    worst_key, worst = "", -1.0
+    ways: dict[str, dict[str, Any]] = {}
+    for cell in store.cells():
+        t = truth.get(cell.key)
+        if t is None:
+            continue
+        wv = ways.setdefault(t.way, {"vehicles": set(), "segments": {"+": 0, "-": 0}, "min_passes": None})
+        wv["segments"]["+" if t.direction > 0 else "-"] += 1
+        wv["min_passes"] = cell.passes if wv["min_passes"] is None else min(wv["min_passes"], cell.passes)
+        passes = store.passes_of(cell.key)
+        wv["vehicles"].update(p["vehicle"] for p in passes)
+        if cell.key in exclude:
+            continue
+        e = abs(cell.iri - t.iri) / t.iri
+        fused.append(e)
+        cls_ok.append(cell.road_class == t.road_class)
+        if e > worst:
+            worst, worst_key = e, cell.key
+        for p in passes:
+            iri = _calibrated(p)[0] if calibrated else p["iri"]
+            single.setdefault(p["vehicle"], []).append(abs(iri - t.iri) / t.iri)
+    coverage = {w: {"vehicles": sorted(v["vehicles"]), "segments": v["segments"],
+                    "min_passes": v["min_passes"]} for w, v in sorted(ways.items())}
+    multi = [v for v in coverage.values() if len(v["vehicles"]) >= 2]
+    return {"fused": {"segments": len(fused),
+                      "class_accuracy": float(np.mean(cls_ok)) if cls_ok else math.nan,
+                      "iri_abs_rel_error": _stats(fused), "worst_segment": worst_key},
+            "vehicles": {v: {"passes": len(e), "iri_abs_rel_error": _stats(e)}
+                         for v, e in sorted(single.items())},
+            "coverage": coverage,
+            "streets_by_2_or_more_vehicles": len(multi),
+            "their_fewest_passes": min((v["min_passes"] for v in multi), default=None),
+            "excluded_segments": sorted(exclude), "calibrated": calibrated}
+
+
+def calibrate_on_ways(store: Any, truth: dict[str, TruthNetSegment], ways: tuple[str, ...],
+                      min_passes: int = 3) -> tuple[frozenset[str], dict[str, Any]]:
+    """The surveyed ``ways``' segments (both ways) get their true IRI, then every car is calibrated."""
+    refs = [(c.key, truth[c.key].iri, f"survey of the true road, {c.key}") for c in store.cells()
+            if c.key in truth and truth[c.key].way in ways]
+    store.set_reference(refs)
+    return frozenset(r[0] for r in refs), store.calibrate(min_passes=min_passes)
+
+
+def _run_fleet(fleet: list[DemoVehicle], graphs: list[dict[str, Any]], out: Path, store: Any, endpoint: str,
+               log: Any) -> list[dict[str, Any]]:
+    """Run each vehicle's graph in-process against the in-process aggregator (loopback Zenoh); the runs."""
     import yaml  # type: ignore[import-untyped]
 
     from roadstream.core.graph import ZenohSettings, compile_graph, parse_graph
@@ -274,34 +436,18 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
     from roadstream.io.zenoh_session import open_session
     from roadstream.physics.vehicle import VehicleParams
 
-    from .geojson import write_geojson
-    from .service import FleetService, map_geojson, query_map
-    from .store import MapStore
+    from .service import FleetService, query_map
 
-    if vehicles < 1:
-        raise ValueError(f"fleet-demo: --vehicles must be >= 1, got {vehicles}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for old in ("map.sqlite", "map.sqlite-wal", "map.sqlite-shm"):  # a demo builds a fresh map
-        if (out / old).exists():
-            (out / old).unlink()
-            if old == "map.sqlite":
-                log(f"fleet-demo: removed the previous run's {out / old}")
-    endpoint = f"tcp/127.0.0.1:{port or _free_port()}"
-    fleet = make_fleet(vehicles, seed)
-    t0 = time.monotonic()
-    store = MapStore(out / "map.sqlite")
     agg_session = open_session(ZenohSettings(mode="peer", listen=(endpoint,)))
     svc = FleetService(store, agg_session).start()
     expected = svc.handled
     runs = []
     try:
-        for v in fleet:
+        for v, g in zip(fleet, graphs, strict=True):
             vdir = out / "vehicles" / v.vehicle_id
             vdir.mkdir(parents=True, exist_ok=True)
             (vdir / "vehicle.yaml").write_text(yaml.safe_dump(VehicleParams().scaled(**v.scale).to_dict(),
                                                               sort_keys=False))
-            g = vehicle_graph(v, route, road_seed, endpoint, "vehicle.yaml", estimator=estimator)
             (vdir / "graph.yaml").write_text(yaml.safe_dump(g, sort_keys=False))
             plan = compile_graph(parse_graph(g, base_dir=vdir, path=vdir / "graph.yaml"))
             session = open_session(ZenohSettings(mode="peer", connect=(endpoint,)))
@@ -321,6 +467,139 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
     finally:
         svc.stop()
         agg_session.close()
+    return runs
+
+
+def _fresh_store(out: Path, log: Any) -> Any:
+    from .store import MapStore
+
+    out.mkdir(parents=True, exist_ok=True)
+    for old in ("map.sqlite", "map.sqlite-wal", "map.sqlite-shm"):  # a demo builds a fresh map
+        if (out / old).exists():
+            (out / old).unlink()
+            if old == "map.sqlite":
+                log(f"fleet-demo: removed the previous run's {out / old}")
+    return MapStore(out / "map.sqlite")
+
+
+def run_network_demo(vehicles: int, out: str | Path, network: str | Path = DEFAULT_NETWORK, *,
+                     routes: tuple[str, ...] = NETWORK_ROUTES, road_seed: int = DEFAULT_ROAD_SEED,
+                     seed: int = 0, port: int | None = None, png: bool = True, log: Any = print,
+                     estimator: str = "chain",
+                     survey_ways: tuple[str, ...] | None = DEFAULT_SURVEY_WAYS,
+                     fleet: list[DemoVehicle] | None = None) -> dict[str, Any]:
+    """K cars over a street network (module docstring); the summary (also ``DIR/summary.json``).
+
+    Car i drives ``routes[i % len(routes)]`` at its own speed; ``survey_ways``: the streets whose true IRI
+    calibrates the vehicles (their segments are left out of the scores); None: no calibration.
+    ``fleet``: the cars (default :func:`make_fleet`; each drives its whole route).
+    """
+    import shutil
+
+    from .geojson import write_geojson
+    from .network import load_network
+    from .service import map_geojson
+
+    if vehicles < 1:
+        raise ValueError(f"fleet-demo: --vehicles must be >= 1, got {vehicles}")
+    if not routes:
+        raise ValueError("fleet-demo: no routes")
+    out = Path(out)
+    t0 = time.monotonic()
+    net = load_network(network)
+    local = out / ("network" + (Path(network).suffix or ".geojson"))
+    out.mkdir(parents=True, exist_ok=True)
+    if Path(network).resolve() != local.resolve():
+        shutil.copyfile(network, local)
+    for r in routes:  # a bad route fails here, before any car drives
+        from .network import parse_legs
+
+        net.check_legs(parse_legs(r))
+    store = _fresh_store(out, log)
+    if hasattr(store, "aggregator"):
+        store.aggregator.network = net  # the network segments' geometry from the ways themselves
+    endpoint = f"tcp/127.0.0.1:{port or _free_port()}"
+    if fleet is None:
+        fleet = [DemoVehicle(v.vehicle_id, v.scale, v.speed_kmh, v.quality, v.noise_seed)
+                 for v in make_fleet(vehicles, seed)]
+    fleet = fleet[:vehicles]
+    graphs = [network_vehicle_graph(v, f"../../{local.name}", routes[i % len(routes)], road_seed, endpoint,
+                                    "vehicle.yaml", estimator) for i, v in enumerate(fleet)]
+    runs = _run_fleet(fleet, graphs, out, store, endpoint, log)
+    for i, run in enumerate(runs):
+        run["route"] = routes[i % len(routes)]
+    truth = truth_network(net, road_seed)
+    exclude: frozenset[str] = frozenset()
+    calibration: dict[str, Any] = {}
+    uncalibrated = None
+    if survey_ways:
+        exclude = frozenset(k for k, t in truth.items() if t.way in survey_ways)
+        uncalibrated = evaluate_network(store, truth, exclude, calibrated=False)
+        exclude, cal = calibrate_on_ways(store, truth, survey_ways)
+        calibration = {v: c.to_dict() for v, c in cal.items()}
+        log(f"fleet-demo: calibrated on the survey of {', '.join(survey_ways)}: " + ", ".join(
+            f"{v} x{c.factor:.3f} ({c.method})" for v, c in cal.items()))
+    fc = map_geojson(store)
+    write_geojson(out / "map.geojson", fc)
+    if png:
+        from .mapplot import plot_map
+
+        plot_map(fc["features"], out / "map.png",
+                 title=f"roadstream fleet-demo: {vehicles} vehicles, street network")
+    ev = evaluate_network(store, truth, exclude)
+    result: dict[str, Any] = {"vehicles": runs, "map": store.stats(), "evaluation": ev,
+                              "evaluation_uncalibrated": uncalibrated, "calibration": calibration,
+                              "survey_ways": list(survey_ways or ()), "network": str(network),
+                              "truth_segments": len(truth),
+                              "estimator": "narx -> pasckf -> arbiter (fusion)" if estimator == "chain"
+                              else "truth_standin (STAND-IN)", "road_seed": road_seed, "endpoint": endpoint,
+                              "wall_s": round(time.monotonic() - t0, 2)}
+    store.close()
+    (out / "summary.json").write_text(json.dumps(result, indent=2, default=str))
+    for name, e in (("uncalibrated", uncalibrated), ("calibrated" if survey_ways else "", ev)):
+        if e is None:
+            continue
+        f = e["fused"]
+        log(f"fleet-demo: {name + ': ' if name else ''}{f['segments']} segments scored"
+            f"{' (outside the survey)' if exclude else ''}: fused IRI error median "
+            f"{f['iri_abs_rel_error']['median']:.4f}, worst {f['iri_abs_rel_error']['worst']:.4f} "
+            f"({f['worst_segment']}), class accuracy {f['class_accuracy']:.3f}")
+    log(f"fleet-demo: map {out / 'map.geojson'}: {result['map']['cells']} segments; "
+        f"{ev['streets_by_2_or_more_vehicles']} streets driven by 2+ vehicles, their fewest passes per "
+        "segment "
+        f"{ev['their_fewest_passes']}")
+    return result
+
+
+def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road_seed: int = DEFAULT_ROAD_SEED,
+             seed: int = 0, port: int | None = None, png: bool = True, log: Any = print,
+             estimator: str = "chain", reference_m: tuple[float, float] | None = DEFAULT_REFERENCE_M,
+             network: str | Path | None = None) -> dict[str, Any]:
+    """Run the demo; returns the summary (also written to ``DIR/summary.json``).
+
+    ``estimator``: "chain" (the real narx -> pasckf -> arbiter) or "standin" (see vehicle_graph).
+    ``reference_m``: the surveyed stretch (start, end metres along the route) the vehicles are
+    calibrated on; None: no calibration. ``network``: drive that street network instead of the
+    straight ``route`` (:func:`run_network_demo`; calibrated on :data:`DEFAULT_SURVEY_WAYS` unless
+    ``reference_m`` is None).
+    """
+    if network is not None:
+        return run_network_demo(vehicles, out, network, road_seed=road_seed, seed=seed, port=port, png=png,
+                                log=log, estimator=estimator,
+                                survey_ways=None if reference_m is None else DEFAULT_SURVEY_WAYS)
+    from .geojson import write_geojson
+    from .service import map_geojson
+
+    if vehicles < 1:
+        raise ValueError(f"fleet-demo: --vehicles must be >= 1, got {vehicles}")
+    out = Path(out)
+    endpoint = f"tcp/127.0.0.1:{port or _free_port()}"
+    fleet = make_fleet(vehicles, seed)
+    t0 = time.monotonic()
+    store = _fresh_store(out, log)
+    graphs = [vehicle_graph(v, route, road_seed, endpoint, "vehicle.yaml", estimator=estimator)
+              for v in fleet]
+    runs = _run_fleet(fleet, graphs, out, store, endpoint, log)
     exclude: frozenset[int] = frozenset()
     calibration: dict[str, Any] = {}
     uncalibrated = None

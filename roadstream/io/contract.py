@@ -11,7 +11,9 @@ Port kind -> topics:
   when the columns are present, ``/estimate/narx``, ``/estimate/pasckf``, ``/estimate/sckf``,
   ``/estimate/smoother``; and ``/vehicle/identified`` at each row whose ``id_event`` is set (the
   identified car taken into use: the pasckf stage's ``id_*`` columns)
-* ``segments`` -> ``/segments``
+* ``segments`` -> ``/segments`` (with ``way``, ``direction``, ``chainage_start``, ``chainage_end`` when
+  the segments stage runs on a road network: columns way_index, direction, chainage_* and the batch's
+  ``meta["ways"]``, the way ids way_index points into)
 
 Zenoh key of a topic: ``roadstream/@v1/vehicle/<id>/<topic without the leading slash>``.
 """
@@ -165,6 +167,8 @@ SEGMENT_FLAGS = ("low_speed", "gap", "short")
 
 def _encode_segments(b: Batch, t: list[int]) -> Iterator[tuple[str, int, bytes]]:
     c = {k: _col(b, k) for k in b.columns}
+    meta_ways = b.meta.get("ways")
+    ways: list[Any] | tuple[Any, ...] | None = meta_ways if isinstance(meta_ways, (list, tuple)) else None
     n = len(t)
     for i in range(n):
         flags_bits = int(c["flags"][i]) if c.get("flags") else 0
@@ -182,6 +186,11 @@ def _encode_segments(b: Batch, t: list[int]) -> Iterator[tuple[str, int, bytes]]
         }
         if c.get("event_distance") is not None and math.isfinite(c["event_distance"][i]):
             msg["events"] = [{"distance": c["event_distance"][i], "iri": c["event_iri"][i]}]
+        if ways and c.get("way_index") is not None and math.isfinite(c["way_index"][i]) \
+                and 0 <= int(c["way_index"][i]) < len(ways):
+            # fixed to a road network (the segments stage's network mode): optional fields, docs/network.md
+            msg.update(way=str(ways[int(c["way_index"][i])]), direction=1 if c["direction"][i] > 0 else -1,
+                       chainage_start=c["chainage_start"][i], chainage_end=c["chainage_end"][i])
         yield "/segments", t[i], _dumps(msg)
 
 

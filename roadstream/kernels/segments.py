@@ -17,14 +17,16 @@ Pure function over the samples of one segment (plus a lead-in from the previous 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from ..analysis.iri import iri_continuous, iri_cumulative, iri_stroke
 from ..analysis.iso8608 import classify, fit_gd_n0
 
-__all__ = ["SegmentSpec", "analyse_segment", "FLAG_LOW_SPEED", "FLAG_GAP", "FLAG_SHORT", "SEGMENT_COLUMNS"]
+__all__ = ["SegmentSpec", "analyse_segment", "NETWORK_COLUMNS", "NetworkCutSpec", "NetState", "net_append",
+           "net_cut", "net_state", "FLAG_LOW_SPEED", "FLAG_GAP", "FLAG_SHORT", "SEGMENT_COLUMNS"]
 
 FLAG_LOW_SPEED, FLAG_GAP, FLAG_SHORT = 1, 2, 4
 CLASS_LETTERS = "ABCDEFGH"
@@ -126,3 +128,258 @@ def _iri_between(y: np.ndarray, dx: float, i0: int, i1: int) -> float:
         return float("nan")
     total1, total0 = c[i1] * i1, c[i0] * i0
     return float((total1 - total0) / (i1 - i0))
+
+
+# ---- segments fixed to a road network (docs/network.md) ------------------------------------
+# Rows are map-matched (position + heading over the last ``heading_base`` metres) to (way, direction),
+# the raw labels are smoothed by a majority over +-``mode_window`` metres of distance, and each run of
+# one label is a *visit* of a lane. When a visit ends (the car turned, left the network, or the stream
+# ended) its chainage is fused with the odometer: chainage = a + direction * distance, with ``a`` the
+# median over the visit's matched rows (a 1.5 m GPS error shrinks to ~0.2 m), so every pass cuts the
+# way at the same chainage. The visit's ends snap to a junction of the way within ``snap`` metres; every
+# fixed bin [k L, (k+1) L] of the way (a tail under L/2 joins the last bin) that the visit covers is one
+# segment, analysed by analyse_segment with a lead-in from the same lane only (none on the first bin).
+
+NETWORK_COLUMNS = ("way_index", "direction", "chainage_start", "chainage_end")
+_NET_BUF = ("t_ns", "distance", "elevation", "sigma", "speed", "latitude", "longitude", "stroke_rate", "gap",
+            "m_label", "m_chain", "label")
+
+
+@dataclass(frozen=True)
+class NetworkCutSpec:
+    length: float = 100.0  # m, bin length along the way
+    lead_in: float = 20.0  # m, golden-car run-in from the same lane
+    tolerance: float = 15.0  # m, map-matching distance
+    max_heading: float = 60.0  # deg, map-matching heading tolerance
+    heading_base: float = 15.0  # m of distance over which the heading is taken
+    mode_window: float = 5.0  # m, +- window of the label majority
+    snap: float = 25.0  # m, a visit's end snaps to a junction this close
+    min_visit: float = 20.0  # m, shorter visits are ignored
+    max_visit: float = 5000.0  # m, a longer visit is closed there (bounds the buffer)
+    edge_tol: float = 1.0  # m, a bin is complete when covered to within this of its edges
+
+
+@dataclass(frozen=True)
+class NetState:
+    """The network cutter's whole state (chunked == one pass: every decision waits for its data)."""
+
+    buf: dict[str, np.ndarray]
+    n_labelled: int = 0  # rows [0, n_labelled) carry their smoothed label
+    done: int = 0  # rows [0, done) belong to visits already cut
+    d0: float = float("nan")  # distance of the stream's first row
+    d_last: float = -np.inf  # the running maximum of the distance (the buffer's distance is made monotone)
+    ways: tuple[str, ...] = ()  # way ids in the order first reported (way_index indexes this)
+
+
+def net_state() -> NetState:
+    return NetState({c: np.zeros(0, np.int64 if c == "t_ns" else float) for c in _NET_BUF})
+
+
+def net_append(spec: NetworkCutSpec, net: Any, state: NetState, cols: dict[str, np.ndarray]) -> NetState:
+    """Append rows (columns of _NET_BUF[:9]) and match them to the network (raw label, chainage)."""
+    d = np.asarray(cols["distance"], float)
+    d = np.maximum.accumulate(np.concatenate([[state.d_last], np.where(np.isfinite(d), d, -np.inf)]))[1:]
+    n = d.size
+    if n == 0:
+        return state
+    d0 = state.d0 if np.isfinite(state.d0) or not np.isfinite(d[0]) else float(d[0])
+    if not np.isfinite(d0) and np.isfinite(d).any():
+        d0 = float(d[np.isfinite(d)][0])
+    new = {c: np.asarray(cols[c]) for c in _NET_BUF[:9]}
+    new["distance"] = d
+    new["m_label"] = np.full(n, -1.0)
+    new["m_chain"] = np.full(n, np.nan)
+    new["label"] = np.full(n, -2.0)
+    buf = {c: np.concatenate([state.buf[c], new[c]]) for c in _NET_BUF}
+    st = replace(state, buf=buf, d0=d0, d_last=float(d[-1]))
+    return _match_rows(st, net, n, spec.heading_base, spec.tolerance, spec.max_heading)
+
+
+def _match_rows(st: NetState, net: Any, n_new: int, base: float, tol: float, max_head: float) -> NetState:
+    b = st.buf
+    n = b["distance"].size
+    d = b["distance"]
+    x, y = net.to_xy(b["latitude"], b["longitude"])
+    valid = np.flatnonzero(np.isfinite(x) & np.isfinite(y) & np.isfinite(d))
+    rows = np.arange(n - n_new, n)
+    ref = d[rows] - base
+    heading = np.full(rows.size, np.nan)
+    if valid.size:
+        k = np.searchsorted(d[valid], ref, side="right") - 1
+        okk = (k >= 0) & np.isfinite(ref) & (ref >= st.d0)
+        j = valid[np.clip(k, 0, valid.size - 1)]
+        okk &= d[j] >= ref - 5.0
+        hx, hy = x[rows] - x[j], y[rows] - y[j]
+        okk &= np.hypot(hx, hy) > 0.2 * base
+        heading = np.where(okk, np.degrees(np.arctan2(hx, hy)) % 360.0, np.nan)
+    way, chain, direc, _ = net.match_xy(x[rows], y[rows], heading, tol, max_head)
+    lab = np.where(way >= 0, 2 * way + (direc > 0), -1).astype(float)
+    m_label, m_chain = b["m_label"].copy(), b["m_chain"].copy()
+    m_label[rows], m_chain[rows] = lab, chain
+    return replace(st, buf={**b, "m_label": m_label, "m_chain": m_chain})
+
+
+def _smooth_labels(st: NetState, spec: NetworkCutSpec, final: bool) -> NetState:
+    """Majority label over +-mode_window of distance (unmatched rows count half), once the window is in."""
+    b = st.buf
+    d, raw = b["distance"], b["m_label"]
+    n = d.size
+    i0 = st.n_labelled
+    H = spec.mode_window
+    i1 = n if final else int(np.searchsorted(d, st.d_last - H, side="left"))  # rows with d + H < d_last
+    if i1 <= i0:
+        return st
+    rows = np.arange(i0, i1)
+    lo = np.searchsorted(d, d[rows] - H, side="left")
+    hi = np.searchsorted(d, d[rows] + H, side="right")
+    a, z = int(lo.min()), int(hi.max())
+    seg = raw[a:z]
+    cands = np.unique(seg)
+    best = np.full(rows.size, -np.inf)
+    out = np.full(rows.size, -1.0)
+    for u in cands:  # ascending, -1 first: ties go to the lower label
+        cs = np.concatenate([[0.0], np.cumsum(seg == u)])
+        cnt = (cs[hi - a] - cs[lo - a]) * (0.5 if u < 0 else 1.0)
+        win = cnt > best
+        best = np.where(win, cnt, best)
+        out = np.where(win, u, out)
+    label = b["label"].copy()
+    label[rows] = out
+    return replace(st, buf={**b, "label": label}, n_labelled=i1)
+
+
+def net_cut(spec: NetworkCutSpec, seg: SegmentSpec, net: Any, state: NetState, final: bool
+            ) -> tuple[NetState, list[dict[str, float]], list[int]]:
+    """Smooth the new labels, cut every visit that has ended into its fixed bins; (state, rows, times)."""
+    st = _smooth_labels(state, spec, final)
+    rows: list[dict[str, float]] = []
+    times: list[int] = []
+    while True:
+        visit = _next_visit(st, spec, final)
+        if visit is None:
+            break
+        i0, i1 = visit
+        lab = int(st.buf["label"][i0])
+        if lab >= 0:
+            st = _cut_visit(spec, seg, net, st, i0, i1, lab, rows, times)
+        st = replace(st, done=i1 + 1)
+    return _trim(st, spec), rows, times
+
+
+def _next_visit(st: NetState, spec: NetworkCutSpec, final: bool) -> tuple[int, int] | None:
+    """(first, last row) of the next visit that has ended and whose exit snap is in the buffer, else None."""
+    b = st.buf
+    i0, n_lab = st.done, st.n_labelled
+    if i0 >= n_lab:
+        return None
+    lab, d = b["label"], b["distance"]
+    change = np.flatnonzero(lab[i0 + 1:n_lab] != lab[i0])
+    i1 = i0 + int(change[0]) if change.size else n_lab - 1
+    closed = change.size > 0 or (final and n_lab == d.size)
+    long_end = int(np.searchsorted(d, d[i0] + spec.max_visit, side="right"))
+    if long_end <= i1:  # a visit longer than max_visit closes there (the buffer stays bounded)
+        i1, closed = max(i0, long_end - 1), True
+    if not closed:
+        return None
+    if not final and not st.d_last > d[i1] + spec.snap + 1.0:
+        return None
+    return i0, i1
+
+
+def _way_bins(length: float, L: float) -> np.ndarray:
+    k = int(np.floor(length / L + 1e-9))
+    edges = [i * L for i in range(k + 1)]
+    if length - edges[-1] > 1e-6:
+        if length - edges[-1] < 0.5 * L and len(edges) > 1:
+            edges[-1] = length
+        else:
+            edges.append(length)
+    return np.array(edges)
+
+
+def _cut_visit(spec: NetworkCutSpec, seg: SegmentSpec, net: Any, st: NetState, i0: int, i1: int, lab: int,
+               rows: list[dict[str, float]], times: list[int]) -> NetState:
+    b = st.buf
+    d = b["distance"]
+    if d[i1] - d[i0] < spec.min_visit:
+        return st
+    way_id = net.way_ids[lab // 2]
+    direc = 1 if lab % 2 else -1
+    w = net.ways[way_id]
+    mine = np.flatnonzero(b["m_label"][i0:i1 + 1] == lab) + i0
+    mine = mine[np.isfinite(b["m_chain"][mine]) & np.isfinite(d[mine])]
+    if mine.size < 10:
+        return st
+    a = float(np.median(b["m_chain"][mine] - direc * d[mine]))
+    c_first, c_last = a + direc * float(d[i0]), a + direc * float(d[i1])
+    j = np.array(w.junctions)
+    # a visit's labels start late and end late at a turn (the heading lags): each end snaps to the nearest
+    # junction within snap, on either side
+    c_in, c_out = _snap(j, c_first, spec.snap), _snap(j, c_last, spec.snap)
+    # never claim road the data does not cover (the stream's first row, the buffer's last)
+    d_lo, d_hi = max(float(d[0]), st.d0), float(d[-1])
+    c_in = a + direc * max(direc * (c_in - a), d_lo)
+    c_out = a + direc * min(direc * (c_out - a), d_hi)
+    lo, hi = sorted((c_in, c_out))
+    edges = _way_bins(w.length, spec.length)
+    ways = st.ways
+    for e0, e1 in zip(edges[:-1], edges[1:], strict=True):
+        ov_lo, ov_hi = max(e0, lo), min(e1, hi)
+        if ov_hi - ov_lo <= spec.edge_tol:
+            continue
+        complete = e0 >= lo - spec.edge_tol and e1 <= hi + spec.edge_tol
+        ce, cx = (ov_lo, ov_hi) if direc > 0 else (ov_hi, ov_lo)
+        # the lead-in never crosses a junction: every route into the bin runs the golden car in alike
+        if direc > 0:
+            cl = max(ce - spec.lead_in, lo, float(j[j <= ce + spec.edge_tol].max(initial=-np.inf)))
+        else:
+            cl = min(ce + spec.lead_in, hi, float(j[j >= ce - spec.edge_tol].min(initial=np.inf)))
+        d_start, d_end, d_lead = direc * (ce - a), direc * (cx - a), direc * (cl - a)
+        i_end = int(np.searchsorted(d, d_end, side="left"))
+        i_end = min(i_end, d.size - 1)
+        i_start = int(np.searchsorted(d, d_start, side="left"))
+        i_lead = int(np.searchsorted(d, d_lead, side="left"))
+        if i_end - i_start < 2:
+            continue
+        sl = slice(i_lead, i_end + 1)
+        ts = b["t_ns"][i_start:i_end + 1]
+        dt = float(np.median(np.diff(ts))) / 1e9 if ts.size >= 2 else 0.01
+        seg_end = d_end if d[i_end] >= d_end else float(d[i_end])
+        row = analyse_segment(seg, d_start, seg_end, d[sl], b["elevation"][sl], b["sigma"][sl],
+                              b["speed"][sl], b["latitude"][sl], b["longitude"][sl], b["stroke_rate"][sl],
+                              b["gap"][sl], i_end + 1 - i_start, dt)
+        row["samples"] = float(i_end - i_start)
+        flags = int(row["flags"]) & ~FLAG_SHORT
+        if not complete or (ov_hi - ov_lo) < 0.5 * spec.length:
+            flags |= FLAG_SHORT
+        row["flags"] = float(flags)
+        (la0, lo0), (la1, lo1) = net.point(way_id, ce), net.point(way_id, cx)
+        row.update(start_lat=la0, start_lon=lo0, end_lat=la1, end_lon=lo1)
+        if way_id not in ways:
+            ways = (*ways, way_id)
+        row.update(way_index=float(ways.index(way_id)), direction=float(direc), chainage_start=float(ov_lo),
+                   chainage_end=float(ov_hi))
+        rows.append(row)
+        times.append(int(b["t_ns"][i_end]))
+    return replace(st, ways=ways)
+
+
+def _snap(junctions: np.ndarray, c: float, snap: float) -> float:
+    k = int(np.argmin(np.abs(junctions - c)))
+    return float(junctions[k]) if abs(junctions[k] - c) <= snap else c
+
+
+def _trim(st: NetState, spec: NetworkCutSpec) -> NetState:
+    """Drop rows no later decision looks at (the look-backs are bounded: snap, heading base, majority)."""
+    b = st.buf
+    d = b["distance"]
+    n = d.size
+    if n == 0:
+        return st
+    first = min(st.done, st.n_labelled, n - 1)
+    keep_d = d[first] - (spec.snap + spec.heading_base + spec.mode_window + 10.0)
+    k = int(np.searchsorted(d, keep_d, side="left"))
+    k = min(k, st.done, st.n_labelled)
+    if k <= 0:
+        return st
+    return replace(st, buf={c: a[k:] for c, a in b.items()}, n_labelled=st.n_labelled - k, done=st.done - k)

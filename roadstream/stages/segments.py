@@ -1,15 +1,35 @@
-"""Segment analysis stage: IRI, ISO 8608 class and position per fixed road segment."""
+"""Segment analysis stage: IRI, ISO 8608 class and position per fixed road segment.
+
+Without ``network`` the segments are fixed by distance (every ``length_m`` of the odometer).
+With ``network`` (a GeoJSON or OSM XML file, relative to the graph's folder) they are fixed to
+the road network: each row is map-matched, a segment is closed at every fixed 100 m boundary of
+the way's chainage and when the car leaves the way or turns, and each row carries way,
+direction, chainage_start and chainage_end (the numeric work: roadstream.kernels.segments
+``net_*``; docs/network.md).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.kernels.segments import SEGMENT_COLUMNS, SegmentSpec, analyse_segment
+from roadstream.core.stage import StageSnapshot
+from roadstream.kernels.segments import (
+    NETWORK_COLUMNS,
+    SEGMENT_COLUMNS,
+    NetState,
+    NetworkCutSpec,
+    SegmentSpec,
+    analyse_segment,
+    net_append,
+    net_cut,
+    net_state,
+)
 
 BUF = ("t_ns", "distance", "elevation", "sigma", "speed", "latitude", "longitude", "stroke_rate", "gap")
 
@@ -29,6 +49,16 @@ class SegmentsParams:
     event_min_iri: float = field(default=4.0, metadata={"unit": "m/km", "doc": "and at least this rough", "min": 0.0})
     uncertainty_draws: int = field(default=8, metadata={"doc": "perturbed profiles for the IRI uncertainty "
                                                         "(0 = off)", "min": 0})
+    network: Path | None = field(default=None, metadata={
+        "doc": "road network (GeoJSON or OSM XML, relative to the graph file): segments fixed to its ways' "
+               "chainage"})
+    match_tolerance_m: float = field(default=15.0, metadata={"unit": "m", "doc": "network mode: map-matching "
+                                                             "distance", "min": 1.0, "max": 30.0})
+    match_heading_deg: float = field(default=60.0, metadata={
+        "unit": "deg", "doc": "network mode: map-matching heading tolerance", "min": 5.0, "max": 89.0})
+    snap_m: float = field(default=25.0, metadata={
+        "unit": "m", "doc": "network mode: a way visit's end snaps to a junction this close", "min": 0.0,
+        "max": 100.0})
 
 
 class SegmentAnalysis(Stage):
@@ -69,11 +99,29 @@ class SegmentAnalysis(Stage):
             return ex
         return {"in": ex["in"].with_columns(**{col: ex["in"]["elevation"]})}
 
+    @classmethod
+    def can_resume(cls, snapshot: StageSnapshot, params: Any = None) -> bool:
+        """Same kind and version, and a state of the same mode (network or distance) as ``params``."""
+        if not super().can_resume(snapshot, params):
+            return False
+        net = getattr(params, "network", None) is not None
+        return snapshot.state is None or isinstance(snapshot.state, NetState) == net
+
     def _init(self, state: Any) -> None:
         p = self.params
         self.spec = SegmentSpec(length=p.length_m, min_speed=p.min_speed_kmh / 3.6, event_window=p.event_window_m,
                                 event_factor=p.event_factor, event_min_iri=p.event_min_iri,
                                 n_draws=p.uncertainty_draws)
+        self.net: Any = None
+        if p.network is not None:
+            from roadstream.fleet.network import load_network
+
+            self.net = load_network(p.network)
+            self.net_spec = NetworkCutSpec(length=p.length_m, lead_in=p.lead_in_m,
+                                           tolerance=p.match_tolerance_m, max_heading=p.match_heading_deg,
+                                           snap=p.snap_m)
+            self.nstate: NetState = state if isinstance(state, NetState) else net_state()
+            return
         if state is None:
             self.buf = {c: np.zeros(0, np.int64 if c == "t_ns" else float) for c in BUF}
             self.seg_start: float | None = None
@@ -81,7 +129,9 @@ class SegmentAnalysis(Stage):
             self.buf = {c: a.copy() for c, a in state[0].items()}
             self.seg_start = state[1]
 
-    def _snapshot(self) -> tuple[dict[str, np.ndarray], float | None]:
+    def _snapshot(self) -> Any:
+        if self.net is not None:
+            return self.nstate  # frozen; its arrays are replaced, never written
         return {c: a.copy() for c, a in self.buf.items()}, self.seg_start
 
     def _append(self, b: Batch) -> None:
@@ -96,12 +146,31 @@ class SegmentAnalysis(Stage):
     def _process_batch(self, batch: Batch) -> Batch | None:
         if len(batch) == 0:
             return None
+        if self.net is not None:
+            return self._net_step(batch, final=False)
         self._append(batch)
         return self._cut(final=False)
 
     def _flush(self) -> dict[str, Batch]:
-        out = self._cut(final=True)
+        out = self._net_step(None, final=True) if self.net is not None else self._cut(final=True)
         return {} if out is None else {"out": out}
+
+    def _net_step(self, b: Batch | None, final: bool) -> Batch | None:
+        """Network mode: append and match the rows, cut the visits that ended (the kernel does the work)."""
+        if b is not None:
+            n = len(b)
+            cols = {"t_ns": b.t_ns, "elevation": np.asarray(b[self.params.elevation_column], float)}
+            for c in BUF[1:]:
+                if c not in cols:
+                    cols[c] = np.asarray(b[c], float) if c in b else np.full(n, 0.0 if c in ("gap", "sigma")
+                                                                                else np.nan)
+            self.nstate = net_append(self.net_spec, self.net, self.nstate, cols)
+        self.nstate, rows, times = net_cut(self.net_spec, self.spec, self.net, self.nstate, final)
+        if not rows:
+            return None
+        names = SEGMENT_COLUMNS + NETWORK_COLUMNS
+        return Batch(np.array(times, np.int64), {c: np.array([r[c] for r in rows], float) for c in names},
+                     {"ways": self.nstate.ways})
 
     def _cut(self, final: bool) -> Batch | None:
         b = self.buf

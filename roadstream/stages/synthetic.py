@@ -1,8 +1,15 @@
-"""Synthetic vehicle: the truth simulation (roadstream.scenarios) emitted as the v1 input streams."""
+"""Synthetic vehicle: the truth simulation (roadstream.scenarios) emitted as the v1 input streams.
+
+With ``network`` and ``legs`` the car follows a path over a road network instead of a straight
+route: GPS along the ways' polylines, and under the tyre the road of each lane (way, direction)
+drawn from the way's ISO class with a seed of the way (roadstream.fleet.network.lane_profile),
+so every car sees the same road at the same place and direction (docs/network.md).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -38,6 +45,10 @@ class SyntheticParams:
     noise_sigma: float = field(default=-1.0, metadata={"unit": "m/s^2",
                                                        "doc": "accelerometer noise; negative = the scenario's"})
     truth: bool = field(default=True, metadata={"doc": "emit the truth port (simulation only)"})
+    network: Path | None = field(default=None, metadata={
+        "doc": "road network file (GeoJSON / OSM XML, relative to the graph file): drive ``legs`` over it"})
+    legs: str = field(default="", metadata={"doc": "path over the network 'way:from_m:to_m;...' (chainages; "
+                                            "to < from drives the way backwards); needs network"})
 
 
 class SyntheticSource(Stage):
@@ -84,8 +95,24 @@ class SyntheticSource(Stage):
                 factors[name.strip()] = float(val)
             truth = (vehicle or VehicleParams()).scaled(**factors)
         gps = GpsSpec(latitude=p.start_lat, longitude=p.start_lon, heading_deg=p.heading_deg)
-        self.drive = simulate(sc, seed=p.seed, duration_s=p.duration_s or None, vehicle=vehicle, gps=gps,
-                              road_seed=None if p.road_seed < 0 else p.road_seed, truth_vehicle=truth)
+        if p.network is not None or p.legs:
+            if p.network is None or not p.legs:
+                from roadstream.core.errors import ConfigError
+
+                raise ConfigError(f"stage {self.stage_id!r}: params 'network' and 'legs' go together "
+                                  f"(network = {p.network!r}, legs = {p.legs!r})")
+            from roadstream.fleet.network import load_network, parse_legs
+
+            sc = custom_scenario("C:100", p.speed_kmh or 36.0)
+            if p.noise_sigma >= 0:
+                sc = sc.with_(noise_sigma=p.noise_sigma)
+            road_seed = p.seed if p.road_seed < 0 else p.road_seed
+            path = NetworkPath(load_network(p.network), parse_legs(p.legs), road_seed)
+            self.drive = simulate_path(sc, path, seed=p.seed, duration_s=p.duration_s or None,
+                                       vehicle=vehicle, truth_vehicle=truth, gps_noise_m=gps.noise_m)
+        else:
+            self.drive = simulate(sc, seed=p.seed, duration_s=p.duration_s or None, vehicle=vehicle, gps=gps,
+                                  road_seed=None if p.road_seed < 0 else p.road_seed, truth_vehicle=truth)
         self.t_next = 0 if state is None else int(state)  # stream time (ns) of the next batch's start
         d = self.drive
         self._streams = {
@@ -113,3 +140,110 @@ class SyntheticSource(Stage):
 
     def _snapshot(self) -> int:
         return self.t_next
+
+
+class NetworkPath:
+    """A path over a road network (legs through intersections): the road and the position along it.
+
+    Path distance ``s`` runs from 0 at the first leg's start; on leg k (way w, direction r, from chainage
+    c0) the chainage is ``c0 + r (s - S_k)``. The road under the tyre is the lane profile of (w, r).
+    """
+
+    def __init__(self, network: Any, legs: list[Any], road_seed: int, dx: float = 0.05) -> None:
+        network.check_legs(legs)
+        self.network, self.legs, self.road_seed, self.dx = network, legs, int(road_seed), dx
+        self.starts = np.concatenate([[0.0], np.cumsum([leg.length for leg in legs])])
+        self.length = float(self.starts[-1])
+        self._lanes: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def lane(self, way_id: str, direction: int) -> tuple[np.ndarray, np.ndarray]:
+        """(chainage ascending, elevation) of one lane's road (cached)."""
+        from roadstream.fleet.network import lane_profile
+
+        key = (way_id, direction)
+        if key not in self._lanes:
+            c, z = lane_profile(self.network.way(way_id), direction, self.road_seed, self.dx)
+            self._lanes[key] = (c, z) if direction > 0 else (c[::-1].copy(), z[::-1].copy())
+        return self._lanes[key]
+
+    def locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(leg index, chainage) of path distances (clipped to the path)."""
+        s = np.clip(np.asarray(s, float), 0.0, self.length)
+        k = np.clip(np.searchsorted(self.starts, s, side="right") - 1, 0, len(self.legs) - 1)
+        c0 = np.array([leg.start for leg in self.legs])[k]
+        r = np.array([leg.direction for leg in self.legs])[k]
+        return k, c0 + r * (s - self.starts[k])
+
+    def elevation(self, s: np.ndarray) -> np.ndarray:
+        k, c = self.locate(s)
+        z = np.empty(c.size)
+        for i, leg in enumerate(self.legs):
+            m = k == i
+            if m.any():
+                lc, lz = self.lane(leg.way, leg.direction)
+                z[m] = np.interp(c[m], lc, lz)
+        return z
+
+    def latlon(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k, c = self.locate(s)
+        x, y = np.empty(c.size), np.empty(c.size)
+        for i, leg in enumerate(self.legs):
+            m = k == i
+            if m.any():
+                x[m], y[m] = self.network.xy_at(leg.way, c[m])
+        return self.network.to_latlon(x, y)
+
+
+def simulate_path(scenario: Any, path: NetworkPath, seed: int = 0, *, duration_s: float | None = None,
+                  vehicle: Any = None, truth_vehicle: Any = None, gps_noise_m: float = 1.5) -> Any:
+    """roadstream.scenarios.simulate over a network path: the same sensors, clocks and lead-in
+    (the path's first metres mirrored before distance 0), with the path's road and positions."""
+    from roadstream.physics.road import RoadProfile
+    from roadstream.physics.sensors import AccelSpec
+    from roadstream.physics.simulate import integrate
+    from roadstream.physics.vehicle import VehicleParams
+    from roadstream.scenarios import NS, Drive, _sample
+
+    vehicle = vehicle or VehicleParams()
+    truth_vehicle = truth_vehicle or vehicle
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
+    v0 = float(scenario.speeds_kmh[0]) / 3.6
+    dx = path.dx
+    xs = np.arange(int(np.ceil(path.length / dx)) + 1) * dx
+    zs = path.elevation(xs)
+    pad = int(np.ceil((scenario.lead_in_s * v0 + 1.0) / dx))
+    z = np.concatenate([zs[1:pad + 1][::-1], zs])
+    nan = np.full(z.size, np.nan)
+    road = RoadProfile(np.arange(z.size) * dx, z, nan, np.full(z.size, "?"), dx)
+    lead_m = pad * dx
+    run_s = duration_s if duration_s is not None else path.length / v0
+    run_s = float(np.floor(run_s * scenario.fs_sensor + 1e-9) / scenario.fs_sensor)
+    fs_sim = scenario.fs_sim
+    dec = int(round(fs_sim / scenario.fs_sensor))
+    sim = integrate(truth_vehicle, road, speeds=(v0,), segment_ends=(float(road.distance[-1]),),
+                    duration_s=scenario.lead_in_s + run_s, fs_sim=fs_sim, s0=lead_m - scenario.lead_in_s * v0)
+    start = int(round(scenario.lead_in_s * fs_sim))
+    accel = AccelSpec(noise_sigma=scenario.noise_sigma, antialias_hz=40.0)
+    a_s = _sample(sim.acc[:, 0], fs_sim, dec, accel, rng, start)
+    a_u = _sample(sim.acc[:, 1], fs_sim, dec, accel, rng, start)
+    idx = np.arange(start, sim.t.size, dec)
+    n = idx.size
+    t_ns = np.arange(n, dtype=np.int64) * int(round(NS / scenario.fs_sensor))
+    defl = sim.state[idx, 0] - sim.state[idx, 2] + rng.standard_normal(n) * 1e-4
+    dist = sim.distance[idx] - lead_m
+    truth = {"elevation": sim.zr[idx], "distance": dist, "gq_n0": np.full(n, np.nan),
+             "road_class": np.full(n, "?", object), "zs": sim.state[idx, 0], "vs": sim.state[idx, 1],
+             "zu": sim.state[idx, 2], "vu": sim.state[idx, 3], "acc_sprung": sim.acc[idx, 0],
+             "acc_unsprung": sim.acc[idx, 1], "speed": sim.speed[idx]}
+    sp_idx = np.arange(start, sim.t.size, max(1, int(round(fs_sim / 50.0))))
+    speed_t = ((sim.t[sp_idx] - scenario.lead_in_s) * NS).round().astype(np.int64)
+    speed = np.maximum(sim.speed[sp_idx] + rng.standard_normal(sp_idx.size) * 0.02, 0.0)
+    g_idx = np.arange(start, sim.t.size, max(1, int(round(fs_sim / 10.0))))
+    gps_t = ((sim.t[g_idx] - scenario.lead_in_s) * NS).round().astype(np.int64)
+    lat, lon = path.latlon(sim.distance[g_idx] - lead_m)
+    dn, de = rng.standard_normal(lat.shape) * gps_noise_m, rng.standard_normal(lat.shape) * gps_noise_m
+    lat = lat + np.degrees(dn / 6_371_008.8)
+    lon = lon + np.degrees(de / (6_371_008.8 * np.cos(np.radians(lat))))
+    gps = {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, 520.0)}
+    return Drive(scenario, seed, t_ns, {"acc_sprung": a_s, "acc_unsprung": a_u, "deflection": defl}, speed_t,
+                 speed, gps_t, gps, truth, truth_vehicle, vehicle)
