@@ -91,3 +91,27 @@ def test_identify_writes_the_vehicle_a_recording_implies(tmp_path: Path) -> None
     assert _cli("simulate", "--scenario", "P1", "--duration", "3", "--out", str(short)).returncode == 0
     r = _cli("identify", str(short))
     assert r.returncode == 2 and "identify:" in r.stdout and "Traceback" not in r.stderr
+
+
+def test_identify_on_absurd_finite_data_exits_2_not_1(tmp_path: Path) -> None:
+    """Accelerations of 1e300 are finite but unfittable: bad input (exit 2), one line, no traceback."""
+    import numpy as np
+
+    n = 6000
+    t = np.arange(n) * 10_000_000
+    rng = np.random.default_rng(0)
+    rows = ["t_ns,acc_sprung,acc_unsprung,speed"]
+    rows += [f"{ti},{v:.6e},{w:.6e},10.0" for ti, v, w in zip(t, 1e300 * rng.standard_normal(n),
+                                                                    1e300 * rng.standard_normal(n), strict=True)]
+    rec = tmp_path / "absurd.csv"
+    rec.write_text("\n".join(rows) + "\n")
+    r = _cli("identify", str(rec))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "identify:" in r.stdout and "Traceback" not in r.stderr
+
+
+def test_a_recording_that_cannot_be_read_is_bad_input_for_identify(tmp_path: Path) -> None:
+    rec = tmp_path / "wrong_header.csv"
+    rec.write_text("time_s,acc_sprung,acc_unsprung,speed\n0.0,0,0,10\n")
+    r = _cli("identify", str(rec))
+    assert r.returncode == 2 and "t_ns" in r.stderr and "internal error" not in r.stderr

@@ -111,6 +111,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
     except VehicleIdError as exc:
         print(f"identify: {args.recording}: {exc}")
         return EXIT_BAD_INPUT
+    except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ValueError) as exc:
+        # finite but absurd data (1e300 values overflow the FFT, the least squares do not converge): the
+        # recording's fault, not ours
+        print(f"identify: {args.recording}: the accelerations cannot be fitted ({type(exc).__name__}: {exc})")
+        return EXIT_BAD_INPUT
     print(f"{args.recording}: {res.duration_s:.0f} s at {fs:.0f} Hz, fit {'ok' if res.ok else 'NOT reliable'} "
           f"(explains {100 * res.suspension_r2:.2f} % of the sprung acceleration, damper {res.damper_model})")
     print("  the force law per unit mass (Eq. 3-5), +- jackknife standard error:")
@@ -367,11 +372,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ..core.errors import ConfigError
+
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError, KeyError) as exc:
+    except (ConfigError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError, KeyError) as exc:
         if os.environ.get("ROADSTREAM_DEBUG"):
             raise
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
