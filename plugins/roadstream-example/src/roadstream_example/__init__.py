@@ -1,0 +1,1 @@
+"""An example third-party roadstream plugin package (see plugins/README.md)."""
