@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q pip==$(PIP_VERSION)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e '.[test,train,dask,lint]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test,train,dask,lint,postgres]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -53,10 +53,10 @@ def _config_errors(fn: Any) -> Any:
 def _fleet_exports(args: argparse.Namespace) -> int:
     """``--export-geojson/--export-gpkg/--export-csv OUT [--bbox W,S,E,N] [--png PNG]``: write, return."""
     from .service import map_geojson, parse_bbox
-    from .store import MapStore
+    from .store import open_store
 
     bbox = parse_bbox(args.bbox) if args.bbox else None
-    with MapStore(args.db, readonly=True) as store:  # beside a running service (it holds the writer lock)
+    with open_store(args.db, readonly=True) as store:  # beside a running service (it holds the writer lock)
         n = len(store.in_bbox(*bbox)) if bbox is not None else store.stats()["cells"]
         if args.export_geojson:
             from .geojson import write_geojson
@@ -123,11 +123,11 @@ def cmd_fleet_calibrate(args: argparse.Namespace) -> int:
     from roadstream.core.errors import ConfigError
 
     from .calibration import VehicleCalibration, snap_reference
-    from .store import MapStore
+    from .store import open_store
 
-    if not Path(args.db).exists():
+    if "://" not in args.db and not Path(args.db).exists():
         raise ConfigError(f"fleet-calibrate: --db {args.db!r}: no such map store")
-    with MapStore(args.db) as store:
+    with open_store(args.db) as store:
         if args.reference:
             try:
                 fc = json.loads(Path(args.reference).read_text())
@@ -184,9 +184,9 @@ def cmd_replay_batch(args: argparse.Namespace) -> int:
 
     store = None
     if args.map:
-        from .store import MapStore
+        from .store import open_store
 
-        store = MapStore(args.map)
+        store = open_store(args.map)
     try:
         report = replay_files(args.input, workers=args.workers or 2, engine=args.engine, scheduler=args.scheduler,
                               graph=args.graph, store=store, geojson=args.geojson)
@@ -227,7 +227,7 @@ def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
 def add_fleet_commands(sub: Any) -> None:
     """Add ``fleet``, ``fleet-demo``, ``fleet-calibrate`` and ``fleet-ingest`` to the ``roadstream`` subparsers."""
     s = sub.add_parser("fleet", help="the fleet aggregator: fuse vehicles' segments into one map, serve it on Zenoh")
-    s.add_argument("--db", default="fleet/map.sqlite", help="map store (SQLite; created if missing)")
+    s.add_argument("--db", default="fleet/map.sqlite", help="map store: a SQLite file (created if missing) or postgresql://user@host:port/db[?schema=NAME] (docs/fleet_pg.md)")
     s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -275,7 +275,7 @@ def add_fleet_commands(sub: Any) -> None:
 
     s = sub.add_parser("fleet-calibrate", help="fit each vehicle's IRI factor (against surveyed reference segments) "
                                                "and re-fuse the map; run it while the aggregator is stopped")
-    s.add_argument("--db", required=True, help="map store (SQLite)")
+    s.add_argument("--db", required=True, help="map store (SQLite file or postgresql:// URL)")
     s.add_argument("--reference", metavar="GEOJSON",
                    help="surveyed segments: LineString features with an 'iri' property (m/km); replaces the "
                         "stored reference")

@@ -54,7 +54,7 @@ from typing import Any
 from roadstream.core.errors import ConfigError
 
 from .geojson import cell_feature, feature_collection, write_geojson
-from .store import MapStore
+from .store import MapStore, open_store
 
 __all__ = ["MAP_PREFIX", "SEGMENTS_KEY", "FleetService", "IngestLimits", "map_geojson", "parse_bbox", "query_map"]
 
@@ -368,7 +368,7 @@ def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[
         raise ConfigError("roadstream fleet: give --listen or --connect endpoints (or --multicast, --zenoh-config)")
     settings = with_security(ZenohSettings(mode=mode, listen=tuple(listen), connect=tuple(connect),
                                            scouting_multicast=multicast), dict(security or {}))
-    store = MapStore(db)
+    store = open_store(db)
     try:
         session = open_session(settings)
     except BaseException:
@@ -388,7 +388,7 @@ def run_service(db: str | Path, *, listen: tuple[str, ...] = (), connect: tuple[
             http_server = serve_map(store, service=svc, **web)  # a bad address: refused before the start
         svc.start()
         s = store.stats()
-        print(f"roadstream fleet: {s['cells']} map segments from {s['fused']} passes in {db}; serving "
+        print(f"roadstream fleet: {s['cells']} map segments from {s['fused']} passes in {s.get('path', '?')}; serving "
               f"{MAP_PREFIX}/** (listen {list(listen)}, connect {list(connect)})", flush=True)
         if http_server is not None:
             print(f"roadstream fleet: web map on {http_server.url}", flush=True)

@@ -37,6 +37,10 @@ the same, and a redelivery of the failed batch is fused then, not taken for a du
 pass whose ``ingest`` returned ``fused`` is committed (acknowledged): a restart keeps it, and
 a redelivery of it is a duplicate.
 
+Many aggregators writing into one map need the PostgreSQL store (:mod:`roadstream.fleet.store_pg`, same
+API, docs/fleet_pg.md): :func:`open_store` returns a :class:`MapStore` for a file path and a
+``PgMapStore`` for a ``postgresql://`` URL.
+
 >>> import tempfile, os
 >>> path = os.path.join(tempfile.mkdtemp(), "map.sqlite")
 >>> seg = {"start": {"latitude": 48.0, "longitude": 11.0}, "end": {"latitude": 48.0009, "longitude": 11.0},
@@ -59,6 +63,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 from roadstream.core.errors import ConfigError
 
@@ -79,16 +84,16 @@ try:
 except ImportError:  # pragma: no cover - not POSIX: no writer lock (the transactions still lose nothing)
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["SCHEMA_VERSION", "MapStore"]
+__all__ = ["SCHEMA_VERSION", "MapStore", "mask_url", "open_store"]
 
 SCHEMA_VERSION = 3
 
-_CELL_COLS = ("key", "start_lat", "start_lon", "end_lat", "end_lon", "heading", "length_m", "passes", "sw", "swx",
-              "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles", "trimmed")
+_CELL_COLS = ("key", "start_lat", "start_lon", "end_lat", "end_lon", "heading", "length_m", "passes", "sw",
+              "swx", "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles", "trimmed")
 
 # the order of RawPass's fields, then weight and factor (IngestResult.pass_row)
-_PASS_COLS = ("vehicle", "digest", "t_ns", "start_distance", "key", "iri", "iri_sigma", "road_class", "confidence",
-              "gq_n0", "weight", "factor")
+_PASS_COLS = ("vehicle", "digest", "t_ns", "start_distance", "key", "iri", "iri_sigma", "road_class",
+              "confidence", "gq_n0", "weight", "factor")
 
 _CONTRIB_COLS = ("win", "n", "m", "passes", "cur", "hist", "first_ns", "last_ns")  # VehicleContrib.to_row()
 
@@ -102,14 +107,15 @@ CREATE TABLE IF NOT EXISTS cells (
 CREATE INDEX IF NOT EXISTS cells_mid ON cells (mid_lat, mid_lon);
 CREATE TABLE IF NOT EXISTS passes (
     vehicle TEXT, digest TEXT, t_ns INTEGER, start_distance REAL, key TEXT, iri REAL, weight REAL,
-    road_class TEXT, confidence REAL, iri_sigma REAL, gq_n0 REAL, factor REAL DEFAULT 1.0, gen INTEGER DEFAULT 0,
-    PRIMARY KEY (vehicle, digest));
+    road_class TEXT, confidence REAL, iri_sigma REAL, gq_n0 REAL, factor REAL DEFAULT 1.0,
+    gen INTEGER DEFAULT 0, PRIMARY KEY (vehicle, digest));
 CREATE INDEX IF NOT EXISTS passes_key ON passes (key);
 CREATE TABLE IF NOT EXISTS contrib (
     key TEXT, vehicle TEXT, win INTEGER, n INTEGER, m INTEGER, passes INTEGER, cur TEXT, hist TEXT,
     first_ns INTEGER, last_ns INTEGER, gen INTEGER DEFAULT 0, PRIMARY KEY (key, vehicle));
 CREATE TABLE IF NOT EXISTS calibration (
-    vehicle TEXT PRIMARY KEY, factor REAL, sigma REAL, passes INTEGER, method TEXT, spread REAL, updated_ns INTEGER);
+    vehicle TEXT PRIMARY KEY, factor REAL, sigma REAL, passes INTEGER, method TEXT, spread REAL,
+    updated_ns INTEGER);
 CREATE TABLE IF NOT EXISTS reference (key TEXT PRIMARY KEY, iri REAL, source TEXT);
 """
 
@@ -149,7 +155,8 @@ class MapStore:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._acquire(lock_timeout_s)
         try:
-            self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None, timeout=10.0)
+            self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
+                                       timeout=10.0)
             self._closed = False
             params = self._open_schema(params)
             self.aggregator = Aggregator(params, limits)
@@ -181,9 +188,9 @@ class MapStore:
                     holder = f.read().strip()[:40] or "?"
                     f.close()
                     raise ConfigError(
-                        f"map store {str(self.path)!r} is open for writing by another aggregator or fleet-calibrate "
-                        f"(pid {holder}, lock {str(lp)!r}); one writer per store: stop it first, or open the store "
-                        "read-only") from None
+                        f"map store {str(self.path)!r} is open for writing by another aggregator or "
+                        f"fleet-calibrate (pid {holder}, lock {str(lp)!r}); one writer per store: stop it "
+                        "first, or open the store read-only") from None
                 time.sleep(0.05)
         f.seek(0)
         f.truncate()
@@ -201,8 +208,9 @@ class MapStore:
             stored = dict(db.execute("SELECT name, value FROM meta").fetchall()) if "name" in self._columns(
                 "meta") else {}
             if int(stored.get("schema_version", 0)) != SCHEMA_VERSION:
-                raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}; "
-                                  f"read-only needs {SCHEMA_VERSION} (open it for writing once to migrate)")
+                raise ConfigError(f"map store {str(self.path)!r}: schema version "
+                                  f"{stored.get('schema_version')}; read-only needs {SCHEMA_VERSION} "
+                                  "(open it for writing once to migrate)")
             return self._params(stored, params)
         db.execute("PRAGMA journal_mode=WAL")
         db.execute("PRAGMA synchronous=NORMAL")
@@ -213,8 +221,9 @@ class MapStore:
             if stored:
                 version = int(stored.get("schema_version", 0))
                 if version not in (1, 2, SCHEMA_VERSION):
-                    raise ConfigError(f"map store {str(self.path)!r}: schema version {stored.get('schema_version')}, "
-                                      f"this roadstream reads {SCHEMA_VERSION}")
+                    raise ConfigError(f"map store {str(self.path)!r}: schema version "
+                                      f"{stored.get('schema_version')}, this roadstream reads "
+                                      f"{SCHEMA_VERSION}")
                 params = self._params(stored, params)
                 if version == 1:
                     self._migrate_from_1()
@@ -245,7 +254,8 @@ class MapStore:
         return saved
 
     def _migrate_from_1(self) -> None:
-        """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0, factor."""
+        """Schema 1 -> 2: the raw iri_sigma (1/sqrt(weight): exact, the floor is idempotent), gq_n0,
+        factor."""
         have = self._columns("passes")
         for col, typ in (("iri_sigma", "REAL"), ("gq_n0", "REAL"), ("factor", "REAL DEFAULT 1.0")):
             if col not in have:
@@ -276,7 +286,8 @@ class MapStore:
         db.execute("DELETE FROM contrib")
         db.executemany(f"INSERT INTO contrib (key, vehicle, {', '.join(_CONTRIB_COLS)}, gen) "
                        f"VALUES ({', '.join('?' * (len(_CONTRIB_COLS) + 3))})",
-                       [(k, v, *vc.to_row(), 0) for k, c in agg.cells.items() for v, vc in c.contribs.items()])
+                       [(k, v, *vc.to_row(), 0) for k, c in agg.cells.items()
+                        for v, vc in c.contribs.items()])
         db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)",
                        [("schema_version", str(SCHEMA_VERSION)),
                         ("fusion", json.dumps(params.to_dict(), sort_keys=True)),
@@ -284,7 +295,8 @@ class MapStore:
 
     # ---- loading and catching up ------------------------------------------------------------
     def _meta_gens(self) -> tuple[int, int]:
-        m = dict(self._db.execute("SELECT name, value FROM meta WHERE name IN ('generation', 'calibration_gen')"))
+        m = dict(self._db.execute("SELECT name, value FROM meta "
+                                  "WHERE name IN ('generation', 'calibration_gen')"))
         return int(m.get("generation", 0)), int(m.get("calibration_gen", 0))
 
     def _load(self) -> None:
@@ -302,7 +314,7 @@ class MapStore:
         agg = self.aggregator
         where, args = ("", ()) if since is None else (" WHERE gen > ?", (since,))
         for row in self._db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells{where} ORDER BY key", args):
-            d = dict(zip(_CELL_COLS, row))
+            d = dict(zip(_CELL_COLS, row, strict=True))
             d["votes"] = [float(v) for v in json.loads(d["votes"])]
             d["vehicles"] = set(json.loads(d["vehicles"]))
             d["trimmed"] = int(d["trimmed"] or 0)
@@ -313,9 +325,9 @@ class MapStore:
             agg.add_cell(cell)
         for key, vehicle, *rest in self._db.execute(
                 f"SELECT key, vehicle, {', '.join(_CONTRIB_COLS)} FROM contrib{where}", args):
-            cell = agg.cells.get(key)
-            if cell is not None:
-                cell.contribs[vehicle] = VehicleContrib.from_row(rest)
+            owner = agg.cells.get(key)
+            if owner is not None:
+                owner.contribs[vehicle] = VehicleContrib.from_row(rest)
         n0 = len(agg._seen)
         for vehicle, digest in self._db.execute(f"SELECT vehicle, digest FROM passes{where}", args):
             agg.mark_seen(vehicle, digest)
@@ -388,9 +400,9 @@ class MapStore:
 
     @staticmethod
     def _cell_row(c: MapCell, gen: int) -> tuple[Any, ...]:
-        return (c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw, c.swx,
-                c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns, json.dumps(sorted(c.vehicles)),
-                c.trimmed, c.mid_lat, c.mid_lon, gen)
+        return (c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw,
+                c.swx, c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns,
+                json.dumps(sorted(c.vehicles)), c.trimmed, c.mid_lat, c.mid_lon, gen)
 
     def _put_cells(self, cells: Iterable[MapCell], gen: int) -> None:
         self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon, gen) "
@@ -399,8 +411,8 @@ class MapStore:
 
     def _put_contribs(self, pairs: Iterable[tuple[str, str]], gen: int) -> None:
         cells = self.aggregator.cells
-        self._db.executemany(f"INSERT OR REPLACE INTO contrib (key, vehicle, {', '.join(_CONTRIB_COLS)}, gen) "
-                             f"VALUES ({', '.join('?' * (len(_CONTRIB_COLS) + 3))})",
+        self._db.executemany(f"INSERT OR REPLACE INTO contrib (key, vehicle, {', '.join(_CONTRIB_COLS)}, "
+                             f"gen) VALUES ({', '.join('?' * (len(_CONTRIB_COLS) + 3))})",
                              [(k, v, *cells[k].contribs[v].to_row(), gen) for k, v in pairs])
 
     # ---- ingest ---------------------------------------------------------------------------
@@ -418,10 +430,11 @@ class MapStore:
         def fn(gen: int) -> tuple[list[IngestResult], bool, bool]:
             agg = self.aggregator
             results = agg.ingest_many(items, now_ns=now)
-            fused = [r for r in results if r.status == "fused" and r.key is not None and r.pass_row is not None]
+            fused = [r for r in results
+                     if r.status == "fused" and r.key is not None and r.pass_row is not None]
             if not fused:
                 return results, False, False
-            self._put_cells([agg.cells[k] for k in sorted({r.key for r in fused})], gen)  # type: ignore[misc]
+            self._put_cells([agg.cells[k] for k in sorted({str(r.key) for r in fused})], gen)
             self._put_contribs(sorted({(r.key, r.pass_row[0]) for r in fused}), gen)  # type: ignore[index,misc]
             self._db.executemany(f"INSERT OR IGNORE INTO passes ({', '.join(_PASS_COLS)}, gen) "
                                  f"VALUES ({', '.join('?' * (len(_PASS_COLS) + 1))})",
@@ -448,12 +461,12 @@ class MapStore:
         ``iri``, ``road_class`` and ``gq_n0`` are as the vehicle reported them (raw); ``factor`` is
         the calibration factor the pass was fused with (calibrated IRI = factor * iri).
         """
-        names = ("vehicle", "t_ns", "start_distance", "iri", "weight", "road_class", "confidence", "iri_sigma",
-                 "gq_n0", "factor")
+        names = ("vehicle", "t_ns", "start_distance", "iri", "weight", "road_class", "confidence",
+                 "iri_sigma", "gq_n0", "factor")
         with self._lock:
-            rows = self._db.execute(f"SELECT {', '.join(names)} FROM passes WHERE key = ? ORDER BY t_ns, vehicle",
-                                    (key,)).fetchall()
-        return [dict(zip(names, r)) for r in rows]
+            rows = self._db.execute(f"SELECT {', '.join(names)} FROM passes WHERE key = ? "
+                                    "ORDER BY t_ns, vehicle", (key,)).fetchall()
+        return [dict(zip(names, r, strict=True)) for r in rows]
 
     # ---- calibration ----------------------------------------------------------------------
     def raw_passes(self) -> list[RawPass]:
@@ -527,8 +540,10 @@ class MapStore:
             db.executemany("INSERT INTO calibration VALUES (?, ?, ?, ?, ?, ?, ?)",
                            [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
                              int(updated_ns)) for c in cals])
-            db.executemany("UPDATE passes SET weight = ?, factor = ?, gen = ? WHERE vehicle = ? AND digest = ?",
-                           [(w, f, gen, p.vehicle, p.digest) for p, (w, f) in zip(raw, applied)])
+            db.executemany("UPDATE passes SET weight = ?, factor = ?, gen = ? "
+                           "WHERE vehicle = ? AND digest = ?",
+                           [(w, f, gen, p.vehicle, p.digest)
+                            for p, (w, f) in zip(raw, applied, strict=True)])
             self._put_cells(agg.sorted_cells(), gen)
             db.execute("DELETE FROM contrib")
             self._put_contribs([(k, v) for k, c in agg.cells.items() for v in c.contribs], gen)
@@ -560,6 +575,45 @@ class MapStore:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def mask_url(url: str) -> str:
+    """The URL with its password (in the userinfo or a ``password=`` parameter) replaced by ``***``."""
+    try:
+        parts = urlsplit(url)
+        netloc = parts.netloc
+        if "@" in netloc:
+            userinfo, host = netloc.rsplit("@", 1)
+            if ":" in userinfo:
+                netloc = f"{userinfo.split(':', 1)[0]}:***@{host}"
+        query = urlencode([(k, "***" if k == "password" else v)
+                           for k, v in parse_qsl(parts.query, keep_blank_values=True)])
+        return urlunsplit((parts.scheme, netloc, parts.path, query, ""))
+    except ValueError:
+        return "<unreadable URL>"
+
+
+def open_store(url_or_path: str | os.PathLike[str], params: FusionParams | None = None, **kw: Any) -> Any:
+    """The map store at ``url_or_path``: a :class:`MapStore` (SQLite) for a file path, a
+    :class:`~roadstream.fleet.store_pg.PgMapStore` for a ``postgresql://`` (or ``postgres://``) URL.
+
+    ``kw`` goes to the store (``readonly``, ``limits``, ``clock``, ``lock_timeout_s``; for PostgreSQL also
+    ``schema`` and the others of ``PgMapStore``). Another ``scheme://`` is a ConfigError, not a file name.
+    Both stores have the same public API, so callers need not know which one they got.
+    """
+    text = os.fspath(url_or_path)
+    scheme, sep, _ = text.partition("://")
+    if sep and scheme.lower() in ("postgresql", "postgres"):
+        try:
+            from .store_pg import PgMapStore
+        except ImportError as exc:  # psycopg is the optional extra 'postgres'
+            raise ConfigError(f"map store {mask_url(text)!r}: the PostgreSQL store needs psycopg ({exc}); "
+                              "pip install 'roadstream[postgres]'") from None
+        return PgMapStore(text, params, **kw)
+    if sep and scheme.isidentifier():
+        raise ConfigError(f"map store {mask_url(text)!r}: unknown URL scheme {scheme!r}; give an SQLite "
+                          "file path or a postgresql:// URL")
+    return MapStore(text, params, **kw)
 
 
 def _nan(v: Any) -> float:
