@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -207,6 +207,15 @@ class FilterParams(SensorFilterParams, IdentifyParams):
                                                            "high-pass of the 'integrated' correction (below it "
                                                            "the output is the posterior zr)", "min": 1e-4,
                                                            "max": 5.0})
+    filled: str = field(default="measured", metadata={
+        "choices": ["measured", "inflate", "skip"],
+        "doc": "accelerations the resampler interpolated across a short gap (its ``filled`` column): "
+               "'measured' (used as they are), 'inflate' (used with R of that channel x filled_r_factor^2 "
+               "for that step) or 'skip' (not used: predicted over, eta = inf); tools/gap_study.py "
+               "measures them"})
+    filled_r_factor: float = field(default=10.0, metadata={
+        "min": 1.0, "max": 1e4,
+        "doc": "'inflate': the sensor sigma of a filled sample is sigma_acc times this"})
 
 
 @dataclass(frozen=True)
@@ -344,6 +353,42 @@ class Pasckf(Stage):
         z, self.hp_zi = highpass_inputs(self.sos, self.hp_zi, batch)
         return z
 
+    def _run_filled(self, batch: Batch, z: np.ndarray, road_class: Any) -> tuple[SckfState, Any]:
+        """pasckf_run over the batch, filled samples (the resampler's ``filled`` bit mask: 1 acc_sprung,
+        2 acc_unsprung) treated as ``filled`` says: skipped (NaN: predicted over), or each run of them
+        filtered with the inflated sigma of its channels (one call per run, the state carried over)."""
+        mode = self.params.filled
+        bits = batch["filled"].astype(np.int64) if "filled" in batch and mode != "measured" else None
+        if bits is None or not bits.any():
+            return pasckf_run(self.sckf, batch.t_ns, z, batch["speed"], road_class, self.kp)
+        if mode == "skip":
+            return pasckf_run(self.sckf, batch.t_ns, np.where(bits[:, None] > 0, np.nan, z), batch["speed"],
+                              road_class, self.kp)
+        from roadstream.kernels.pasckf import PasckfOutputs
+        from roadstream.kernels.sckf import SckfOutputs
+
+        state, parts = self.sckf, []
+        cuts = np.flatnonzero(np.diff(bits)) + 1
+        speed = np.broadcast_to(np.asarray(batch["speed"], float), (len(batch),))
+        rc = road_class if isinstance(road_class, str) else np.broadcast_to(np.asarray(road_class, float),
+                                                                             (len(batch),))
+        for i0, i1 in zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(batch)]]).tolist(),
+                          strict=True):
+            kp = self.kp
+            b = int(bits[i0])
+            if b:
+                f1, f2 = ((self.params.filled_r_factor if b & (1 << c) else 1.0) for c in range(2))
+                sig = (kp.sckf.sigma_acc[0] * f1, kp.sckf.sigma_acc[1] * f2)
+                kp = replace(kp, sckf=replace(kp.sckf, sigma_acc=sig))
+            state, o = pasckf_run(state, batch.t_ns[i0:i1], z[i0:i1], speed[i0:i1],
+                                  rc if isinstance(rc, str) else rc[i0:i1], kp)
+            parts.append(o)
+        sk = SckfOutputs(**{f.name: None if getattr(parts[0].sckf, f.name) is None else
+                            np.concatenate([getattr(o.sckf, f.name) for o in parts])
+                            for f in fields(SckfOutputs)})
+        return state, PasckfOutputs(sk, *(np.concatenate([getattr(o, n) for o in parts])
+                                          for n in ("gamma", "eta", "converged")))
+
     def _filter(self, batch: Batch, event_at: int | None) -> Batch | None:
         if len(batch) == 0:
             return None
@@ -352,7 +397,7 @@ class Pasckf(Stage):
             road_class: Any = batch["narx_gq"] if "narx_gq" in batch else self.params.road_class
         else:
             road_class = self.params.road_class
-        self.sckf, out = pasckf_run(self.sckf, batch.t_ns, z, batch["speed"], road_class, self.kp)
+        self.sckf, out = self._run_filled(batch, z, road_class)
         s = out.sckf
         lagged = getattr(s, "zr_lag", None)
         est = s.x[:, 4] if lagged is None or self.params.lag == 0 else lagged

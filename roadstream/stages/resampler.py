@@ -10,9 +10,11 @@ from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
+from roadstream.kernels.gap_fill import fill_nan_runs, interp_across
 
 NS = 1_000_000_000
 SUSP = ("acc_sprung", "acc_unsprung", "deflection")
+FILL_BITS = {"acc_sprung": 1.0, "acc_unsprung": 2.0}  # the ``filled`` column: which accelerations were filled
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,20 @@ class ResamplerParams:
                                                      "a gap of days would be 1e8 points); flagged as a gap "
                                                      "(gap = 1, issues long_gaps), the distance integrates the "
                                                      "speed samples across it", "min": 0.01})
+    fill_samples: int = field(default=5, metadata={
+        "unit": "samples", "min": 0, "max": 50,
+        "doc": "short gaps of the suspension are filled: a run of at most this many null (NaN) values of a "
+               "channel, and a time gap of at most this many missing samples, interpolated (Lagrange, "
+               "fill_points each side: roadstream/kernels/gap_fill.py) and flagged in ``filled``; 0: never "
+               "(NaN stays NaN, time gaps linear)"})
+    fill_points: int = field(default=3, metadata={
+        "unit": "samples", "min": 1, "max": 8,
+        "doc": "samples used on each side of a filled gap (1: linear, 2: cubic, 3: 6-point Lagrange)"})
+    reorder_s: float = field(default=0.05, metadata={
+        "unit": "s", "min": 0.0, "max": 10.0,
+        "doc": "reorder window: a grid point is emitted once the suspension is this far past it, so a sample "
+               "up to about reorder_s - 1 sample period late is merged in place instead of dropped as late "
+               "(the latency this adds); 0: emit as soon as possible"})
 
 
 @dataclass(frozen=True)
@@ -46,6 +62,8 @@ class ResamplerState:
     fast_input: bool | None
     zi: np.ndarray | None  # anti-alias filter state (fast input only)
     counters: dict[str, int]
+    aa_hold: np.ndarray | None = None  # fast input: the last finite value of each acceleration (NaN held)
+    in_gap: bool = False  # the last grid point built lay inside a gap: the next one emitted is flagged
 
 
 def _copy_pending(p: dict) -> dict:
@@ -61,13 +79,16 @@ class Resampler(Stage):
     Suspension faster than 1.5 x the grid rate is low-passed (4th-order Butterworth at
     ``antialias_hz``) before interpolation. A grid point is emitted once every channel has
     data at or past it (speed and GPS are waited for up to their timeouts, then held), so
-    the output does not depend on how the input was batched. Gaps in the suspension longer
-    than ``gap_s`` are not filled: the first sample after one has ``gap = 1``, which resets
-    the estimators downstream.
+    the output does not depend on how the input was batched (for input in time order; a sample
+    late by less than ``reorder_s`` is merged in place). Short gaps (``fill_samples``: runs of
+    null values, missing samples) are interpolated from ``fill_points`` samples each side and
+    flagged in ``filled``; gaps in the suspension longer than ``gap_s`` are not filled: the first
+    sample after one has ``gap = 1``, which resets the estimators downstream.
 
     Output ``out`` (port type ``road_estimate``, no estimate columns yet): acc_sprung, acc_unsprung, deflection (NaN if
     absent), speed (m/s), distance (m, integrated speed), latitude, longitude (deg, NaN
-    before the first fix), gap (0/1).
+    before the first fix), gap (0/1), filled (a bit mask: 1 acc_sprung, 2 acc_unsprung at this grid
+    point was interpolated across a gap, not from its two neighbouring samples; 0 measured).
 
     >>> r = Resampler()
     >>> t = np.arange(0, 30) * 10_000_000 + 3_000_000  # 100 Hz, 3 ms off the grid
@@ -93,7 +114,7 @@ class Resampler(Stage):
     def _init(self, state: ResamplerState | None) -> None:
         if state is None:
             state = ResamplerState({}, None, None, 0.0, None, False, None, None,
-                                   {"duplicates": 0, "late": 0, "out_of_order": 0, "gaps": 0})
+                                   {"duplicates": 0, "late": 0, "out_of_order": 0, "gaps": 0, "filled": 0})
         self.pending = _copy_pending(state.pending)
         self.next_k, self.cut_ns = state.next_k, state.cut_ns
         self.distance, self.prev_speed = state.distance, state.prev_speed
@@ -101,11 +122,15 @@ class Resampler(Stage):
         self.zi = None if state.zi is None else state.zi.copy()
         self.issues = dict(state.counters)
         self.period_ns = NS / self.params.rate_hz
+        hold = getattr(state, "aa_hold", None)
+        self.aa_hold = None if hold is None else np.array(hold, float)
+        self.in_gap = bool(getattr(state, "in_gap", False))
 
     def _snapshot(self) -> ResamplerState:
         return ResamplerState(_copy_pending(self.pending), self.next_k, self.cut_ns, self.distance, self.prev_speed,
                               self.seen_gps, self.fast_input, None if self.zi is None else self.zi.copy(),
-                              dict(self.issues))
+                              dict(self.issues),
+                              None if self.aa_hold is None else self.aa_hold.copy(), self.in_gap)
 
     def _accept(self, port: str, batch: Batch) -> None:
         if len(batch) == 0:
@@ -162,12 +187,27 @@ class Resampler(Stage):
         fs_in = NS / float(np.median(np.diff(t))) if t.size >= 2 else 2 * self.params.rate_hz
         sos = butter(4, min(self.params.antialias_hz, 0.45 * fs_in), fs=fs_in, output="sos")
         names = [c for c in ("acc_sprung", "acc_unsprung") if c in cols]
+        # a NaN entering the IIR would poison its state for good: the filter sees the last finite value
+        # held, and the output there stays NaN (filled on the grid like any null value)
+        hold = self.aa_hold if self.aa_hold is not None and self.aa_hold.size == len(names) else np.full(
+            len(names), np.nan)
+        src = {}
+        for i, c in enumerate(names):
+            x = np.asarray(cols[c], float)
+            ok = np.isfinite(x)
+            idx = np.maximum.accumulate(np.where(ok, np.arange(x.size), -1))
+            held = np.where(idx >= 0, x[np.maximum(idx, 0)], hold[i])
+            if ok.any():
+                hold[i] = x[np.flatnonzero(ok)[-1]]
+            src[c] = (np.where(np.isfinite(held), held, 0.0), ok)
+        self.aa_hold = hold
         if self.zi is None:
-            self.zi = np.stack([sosfilt_zi(sos) * cols[c][0] for c in names])
+            self.zi = np.stack([sosfilt_zi(sos) * src[c][0][0] for c in names])
         out = dict(cols)
         zi = self.zi.copy()
         for i, c in enumerate(names):
-            out[c], zi[i] = sosfilt(sos, cols[c], zi=zi[i])
+            y, zi[i] = sosfilt(sos, src[c][0], zi=zi[i])
+            out[c] = np.where(src[c][1], y, np.nan)
         self.zi = zi
         return out
 
@@ -188,10 +228,11 @@ class Resampler(Stage):
         susp = self.pending.get("suspension")
         if susp is None or susp[0].size == 0:
             return {}
-        ts, sc = susp
+        ts, raw = susp
         if self.next_k is None:
             self.next_k = int(np.ceil(ts[0] / self.period_ns))
-        k_end = self._k_end(ts, final)
+        sc, fmask, limit = self._fill(ts, raw, final)
+        k_end = self._k_end(ts, final, limit)
         if k_end is None:
             return {}
         # gaps beyond max_gap_s: the grid stops at the sample before one and restarts at the one after
@@ -208,7 +249,7 @@ class Resampler(Stage):
                 break
             k_stop = min(k_end, int(np.floor(a / self.period_ns)))
             if k_stop >= self.next_k:
-                pieces.append(self._emit_range(ts, sc, k_stop, restart))
+                pieces.append(self._emit_range(ts, sc, raw, fmask, k_stop, restart))
                 restart = False
             if self.cut_ns is not None:  # the distance across the gap, from the speed samples in it
                 self.distance += self._speed_integral(self.cut_ns, round(k_resume * self.period_ns))
@@ -217,7 +258,7 @@ class Resampler(Stage):
             restart = True
             self.issues["long_gaps"] = self.issues.get("long_gaps", 0) + 1
         if k_end >= self.next_k:
-            pieces.append(self._emit_range(ts, sc, k_end, restart))
+            pieces.append(self._emit_range(ts, sc, raw, fmask, k_end, restart))
         pieces = [p for p in pieces if len(p)]
         if not pieces:
             return {}
@@ -235,10 +276,36 @@ class Resampler(Stage):
         vv = np.where(np.isfinite(vv), vv, 0.0)
         return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * np.diff(tt)) / NS)
 
-    def _k_end(self, ts: np.ndarray, final: bool) -> int | None:
-        """The last grid index that can be emitted now (every channel has data at or past it), or None."""
+    def _fill(self, ts: np.ndarray, raw: Mapping[str, np.ndarray],
+              final: bool) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], int | None]:
+        """The suspension with its short NaN runs filled, which samples were, and the time (ns) before
+        which the grid can be built now (a run whose right-hand samples have not all arrived; None: no
+        such run)."""
+        p = self.params
+        if p.fill_samples <= 0:
+            return dict(raw), {}, None
+        vals, masks, limit = {}, {}, None
+        for c, v in raw.items():
+            if c not in SUSP:
+                vals[c] = v
+                continue
+            vals[c], masks[c], first = fill_nan_runs(ts, v, p.fill_samples, p.fill_points, final)
+            if first is not None:
+                t_lim = int(ts[first - 1])
+                limit = t_lim if limit is None else min(limit, t_lim)
+        return vals, masks, limit
+
+    def _k_end(self, ts: np.ndarray, final: bool, limit: int | None = None) -> int | None:
+        """The last grid index that can be emitted now (every channel has data at or past it, the reorder
+        window and the fill stencils are past it), or None."""
         horizon = int(ts[-1])
         if not final:
+            p = self.params
+            horizon -= int(round(p.reorder_s * NS))
+            if p.fill_samples > 0:  # a time gap's stencil reaches fill_points samples past its interval
+                horizon = min(horizon, int(ts[max(0, ts.size - p.fill_points)]))
+            if limit is not None:
+                horizon = min(horizon, limit)
             for port, timeout in (("speed", self.params.speed_timeout_s), ("gps", self.params.gps_timeout_s)):
                 last = self._last(port)
                 if last is None:
@@ -250,7 +317,8 @@ class Resampler(Stage):
         k_end = int(np.floor(horizon / self.period_ns))
         return None if k_end < self.next_k else k_end
 
-    def _emit_range(self, ts: np.ndarray, sc: Mapping[str, np.ndarray], k_end: int, restart: bool) -> Batch:
+    def _emit_range(self, ts: np.ndarray, sc: Mapping[str, np.ndarray], raw: Mapping[str, np.ndarray],
+                    fmask: Mapping[str, np.ndarray], k_end: int, restart: bool) -> Batch:
         """Grid points next_k..k_end (``restart``: the first one follows a long gap: flagged, no distance step)."""
         grid = np.round(np.arange(self.next_k, k_end + 1) * self.period_ns).astype(np.int64)
         out = {c: np.interp(grid, ts, sc[c]) if c in sc else np.full(grid.size, np.nan) for c in SUSP}
@@ -260,14 +328,16 @@ class Resampler(Stage):
         lo = ts[np.clip(idx - 1, 0, ts.size - 1)]
         inside = ~exact & ((ts[idx] - lo) > self.params.gap_s * NS)
         inside |= grid < ts[0]
+        filled = self._filled_points(ts, sc, raw, fmask, grid, idx, exact, inside, out)
         gap = np.zeros(grid.size)
         if grid.size:
             starts = np.flatnonzero(~inside[1:] & inside[:-1]) + 1
             gap[starts] = 1.0
             self.issues["gaps"] += int(starts.size)
-            if restart and not inside[0]:
+            if (restart or self.in_gap) and not inside[0]:  # a gap that ended with the previous range
                 gap[0] = 1.0
                 self.issues["gaps"] += 1
+            self.in_gap = bool(inside[-1])
         spd = self._interp("speed", grid, "speed", self.params.speed_timeout_s)
         spd = np.where(np.isfinite(spd), spd, 0.0)
         lat = self._interp("gps", grid, "latitude", self.params.gps_timeout_s, from_first=False)
@@ -282,16 +352,63 @@ class Resampler(Stage):
             self._consume(port, int(grid[-1]))
         keep = ~inside
         cols = {c: out[c][keep] for c in SUSP}
-        cols.update(speed=spd[keep], distance=dist[keep], latitude=lat[keep], longitude=lon[keep], gap=gap[keep])
+        cols.update(speed=spd[keep], distance=dist[keep], latitude=lat[keep], longitude=lon[keep],
+                    gap=gap[keep], filled=filled[keep])
+        self.issues["filled"] = self.issues.get("filled", 0) + int(np.count_nonzero(filled[keep]))
         return Batch(grid[keep], cols)
 
+    def _filled_points(self, ts: np.ndarray, sc: Mapping[str, np.ndarray], raw: Mapping[str, np.ndarray],
+                       fmask: Mapping[str, np.ndarray], grid: np.ndarray, idx: np.ndarray, exact: np.ndarray,
+                       inside: np.ndarray,
+                       out: dict[str, np.ndarray]) -> np.ndarray:
+        """The ``filled`` bit mask of the grid points (the values in short time gaps re-interpolated in ``out``).
+
+        A grid point is filled for a channel when one of its two neighbouring samples (the sample itself
+        when it is on one) had a null value that was filled, or when it lies in a time gap (an interval
+        of the suspension longer than 1.5 x the shorter of the intervals next to it: a missing row);
+        in a gap of at most ``fill_samples`` missing samples its values come from the Lagrange stencil of the
+        measured samples (``raw``: a null value next to the gap, filled or not yet, is not a node)."""
+        p = self.params
+        filled = np.zeros(grid.size)
+        if p.fill_samples <= 0 or grid.size == 0:
+            return filled
+        left = np.clip(idx - 1, 0, ts.size - 1)
+        for c, bit in FILL_BITS.items():
+            m = fmask.get(c)
+            if m is not None and m.any():
+                filled += bit * np.where(exact, m[idx], m[left] | m[idx])
+        d = np.diff(ts).astype(float)
+        if d.size < 2:
+            return np.minimum(filled, 3.0)
+        ref = np.minimum(np.concatenate([[np.inf], d[:-1]]), np.concatenate([d[1:], [np.inf]]))
+        gap_iv = d > 1.5 * ref  # interval j: a missing row between samples j and j + 1
+        j = idx - 1
+        hit = ~exact & ~inside & (j >= 0) & gap_iv[np.clip(j, 0, d.size - 1)]
+        if hit.any():
+            filled[hit] = 3.0
+            for jj in np.unique(j[hit]).tolist():
+                missing = int(round(d[jj] / ref[jj])) - 1
+                if missing > p.fill_samples:
+                    continue  # a longer gap (up to gap_s): linear, flagged
+                sel = hit & (j == jj)
+                for c in SUSP:
+                    if c in raw and c in sc:
+                        out[c][sel] = interp_across(ts, raw[c], jj, grid[sel], p.fill_points, sc[c])
+        bits = np.minimum(filled, 3.0).astype(np.int64)
+        for c, bit in FILL_BITS.items():  # a value not filled (NaN: not measured) is not flagged
+            bits &= ~np.where(np.isnan(out[c]), int(bit), 0)
+        return bits.astype(float)
+
     def _consume(self, port: str, cut: int) -> None:
-        """Drop samples no longer needed: keep the newest one at or before ``cut`` to interpolate from."""
+        """Drop samples no longer needed: keep the newest one at or before ``cut`` to interpolate from (the
+        suspension: the newest fill_samples + fill_points + 1, the stencil of a gap reaching past ``cut``)."""
         pend = self.pending.get(port)
         if pend is None or pend[0].size == 0:
             return
         t, cols = pend
-        j = max(0, int(np.searchsorted(t, cut, side="right")) - 1)
+        keep = self.params.fill_samples + self.params.fill_points + 1 if (
+            port == "suspension" and self.params.fill_samples > 0) else 1
+        j = max(0, int(np.searchsorted(t, cut, side="right")) - keep)
         self.pending[port] = (t[j:], {c: a[j:] for c, a in cols.items()})
 
     def _interp(self, port: str, grid: np.ndarray, col: str, timeout_s: float, from_first: bool = True) -> np.ndarray:

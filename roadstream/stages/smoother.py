@@ -78,6 +78,7 @@ class Smoother(Stage):
     """
 
     Params = SmootherParams
+    state_version = 2  # v2 added held, identified, identify_done: a v1 snapshot is not resumed (built fresh, reported)
     inputs = {"in": "road_estimate"}
     outputs = {"out": "road_estimate"}
 
@@ -102,8 +103,7 @@ class Smoother(Stage):
         else:
             self.sckf, self.hp_zi = state.sckf, None if state.hp_zi is None else state.hp_zi.copy()
             self.tail, self.pending, self.trace = state.tail, state.pending, state.trace
-            self.held, self.identified = getattr(state, "held", None), getattr(state, "identified", None)
-            self.identify_done = bool(getattr(state, "identify_done", True))
+            self.held, self.identified, self.identify_done = state.held, state.identified, state.identify_done
             if self.identified is not None and self.identified.ok:
                 self.kp = self._params_for(self.identified)
 
