@@ -20,6 +20,28 @@ The output convention is the NARX's: sample k estimates the road at t_{k - delay
 anti-alias filter delays the accelerations by about one 10 ms sample). Non-finite accelerations
 are read as 0 (as the NARX does). Pure kernel: ``road_inverse_run(params, state, a_s, a_u, car)``;
 chunked processing equals one pass to the bit (compiled sosfilt, bit-identical to scipy's).
+
+Filled samples (issue 13, item 4; the resampler's ``filled`` bit mask, 1 acc_sprung, 2 acc_unsprung,
+passed as ``filled=``): at 100 Hz a_u is nearly white, so a missing sample cannot be interpolated (the
+6-point fill is off by ~12 m/s^2 rms), and each fill error e is a wheel-velocity step T e that random-
+walks in HP(zu) for ~20 s. The suspension closes that path: ms a_s = -Fs(d) - Fd(d') holds at every
+sample, so the residual ``a_s + F(d, d')/ms`` of the stroke d = HP(I^2 (a_s - a_u)) and its rate jumps
+by ~(dF/dd')/ms T e after a fill error. At the first sample after a run of filled a_u whose predecessor
+is measured too (the *anchor*, both channels), the kernel finds the correction delta to the filled a_u
+values that puts the residual back to its value just before the run (a 1-D monotone root: the damper is
+dissipative) and applies it to the filters' states as if it had been in the input: the wheel velocity is
+re-anchored, the position error it had built up removed. The outputs between the fill and the anchor
+(normally 2-3 samples) keep the fill's small error. The tyre term keeps the fill (its instantaneous
+value matters there, and the fill is the better one). ``law``: the force law per unit sprung mass (ks_l,
+ks_n, cs_l, cs_a, cs_n)/ms (:func:`suspension_law`), default the paper's car.
+Without ``filled`` (or with no a_u bit set) the output is bit-identical to the plain kernel's.
+
+Measured (scratch scripts, see docs/RELIABILITY.md "Gaps and jitter"): with the car's true force law the
+inverse's loss to 2 % null a_u falls from 0.04-0.22 to 0.003-0.005 of in-band R^2 on three of four held-
+out cars, but grows on a car with weak compression damping (the correction's noise, sigma_acc / (F' T),
+exceeds the fill error there), and with the paper's nominal law instead of the car's it is far worse
+than the fill. So it is opt-in (the stage passes ``filled`` and the identified law) until it is gated by
+its own accuracy.
 """
 
 from __future__ import annotations
@@ -27,13 +49,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from scipy.signal import butter
 
 from roadstream.kernels.sos import sosfilt_fast
 
-__all__ = ["RoadInverseParams", "RoadInverseState", "road_inverse_init", "road_inverse_run"]
+__all__ = ["RoadInverseParams", "RoadInverseState", "road_inverse_init", "road_inverse_run", "suspension_law"]
+
+BIT_SPRUNG, BIT_UNSPRUNG = 1, 2  # the resampler's ``filled`` bits
+MAX_PENDING = 32  # samples from a filled run's start within which its anchor must come (else not corrected)
+DELTA_BOUND = 1000.0  # m/s^2: the correction is searched within +- this (a road's a_u stays far inside)
+Law = tuple[float, float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -49,6 +77,11 @@ class RoadInverseParams:
 @dataclass(frozen=True)
 class RoadInverseState:
     zi: np.ndarray  # (sections, 2, 2): the low-pass of a_u and the high-pass of the tyre term
+    # gap-aware mode only (``filled`` given): the stroke filters' states (1, 2, 2: rate, stroke), the
+    # suspension residual at the last sample, and the open filled run (residual before it, its a_u mask)
+    stroke: np.ndarray | None = None  # (2, 3): the last two samples' (a_s, a_s - a_u, stroke)
+    pending: tuple[Any, np.ndarray, bool] | None = None  # open run: (reference, a_u mask, last sample clean)
+    stroke_zi: np.ndarray | None = None  # (1, 2): the stroke filter's state
 
 
 @lru_cache(maxsize=8)
@@ -67,20 +100,186 @@ def _filters(hp_hz: float, fs: float) -> tuple[np.ndarray, np.ndarray]:
     return zu, hp
 
 
+@lru_cache(maxsize=8)
+def _stroke_filter(hp_hz: float, fs: float) -> np.ndarray:
+    """HP(I^2 x) of the stroke acceleration x = a_s - a_u, Numerov's rule as zu (no drift from the biases)."""
+    zu, _ = _filters(hp_hz, fs)
+    return zu
+
+
+def suspension_law(source: Any = None) -> Law:
+    """(ks_l, ks_n, cs_l, cs_a, cs_n) per unit sprung mass from a VehicleIdResult (its coefficients), a
+    VehicleParams, a mapping with the ``ks_l/ms``... keys, or None (the paper's car)."""
+    from roadstream.physics.vehicle import VehicleParams
+
+    coef = getattr(source, "coefficients", None)
+    if source is None:
+        source = VehicleParams()
+    if coef is None and isinstance(source, dict):
+        coef = source
+    if coef is not None:
+        law = tuple(float(coef[f"{k}/ms"]) for k in ("ks_l", "ks_n", "cs_l", "cs_a", "cs_n"))
+    else:
+        ms = float(source.ms)
+        law = tuple(float(getattr(source, k)) / ms for k in ("ks_l", "ks_n", "cs_l", "cs_a", "cs_n"))
+    if not all(math.isfinite(x) for x in law) or law[2] <= 0:
+        raise ValueError(f"road inverse: suspension law (ks_l, ks_n, cs_l, cs_a, cs_n)/ms must be finite "
+                         f"with cs_l > 0, got {law!r}")
+    return law  # type: ignore[return-value]
+
+
+def _force(law: Law, d: float, v: float) -> float:
+    ks_l, ks_n, cs_l, cs_a, cs_n = law
+    av = abs(v)
+    return ks_l * d + ks_n * d ** 3 + cs_l * v + cs_a * av + cs_n * math.copysign(math.sqrt(av), v)
+
+
 def road_inverse_init(params: RoadInverseParams) -> RoadInverseState:
     zu, _ = _filters(params.hp_hz, params.fs)
     return RoadInverseState(np.zeros((zu.shape[0], 2, 2)))
 
 
 def road_inverse_run(params: RoadInverseParams, state: RoadInverseState, acc_sprung: np.ndarray,
-                     acc_unsprung: np.ndarray, car: tuple[float, float]) -> tuple[RoadInverseState, np.ndarray]:
-    """(new state, HP(zr) estimates): ``car`` = (ms/mu, kt/mu) of the car driven."""
+                     acc_unsprung: np.ndarray, car: tuple[float, float], filled: np.ndarray | None = None,
+                     law: Law | None = None) -> tuple[RoadInverseState, np.ndarray]:
+    """(new state, HP(zr) estimates): ``car`` = (ms/mu, kt/mu) of the car driven. ``filled``: the
+    resampler's per-sample bit mask (None: the plain kernel); ``law``: see :func:`suspension_law`."""
     r, w2 = car
     if not (math.isfinite(r) and math.isfinite(w2) and r > 0 and w2 > 0):
         raise ValueError(f"road inverse: car (ms/mu, kt/mu) must be finite and > 0, got {car!r}")
     a_s = np.nan_to_num(np.asarray(acc_sprung, float), nan=0.0, posinf=0.0, neginf=0.0)
     a_u = np.nan_to_num(np.asarray(acc_unsprung, float), nan=0.0, posinf=0.0, neginf=0.0)
     zu, hp = _filters(params.hp_hz, params.fs)
-    y_zu, zi_zu = sosfilt_fast(zu, a_u, state.zi[:, :, 0])
-    y_hp, zi_hp = sosfilt_fast(hp, (a_u + r * a_s) / w2, state.zi[:, :, 1])
-    return RoadInverseState(np.stack([zi_zu, zi_hp], axis=2)), y_zu + y_hp
+    if filled is None:
+        y_zu, zi_zu = sosfilt_fast(zu, a_u, state.zi[:, :, 0])
+        y_hp, zi_hp = sosfilt_fast(hp, (a_u + r * a_s) / w2, state.zi[:, :, 1])
+        return RoadInverseState(np.stack([zi_zu, zi_hp], axis=2)), y_zu + y_hp
+    return _run_gap_aware(params, state, a_s, a_u, car, _bits(filled, a_s.size),
+                          suspension_law(None) if law is None else law)
+
+
+def _bits(filled: np.ndarray, n: int) -> np.ndarray:
+    f = np.asarray(filled, float)
+    if f.shape != (n,):
+        raise ValueError(f"road inverse: filled has shape {f.shape}, the accelerations {n} samples")
+    return np.where(np.isfinite(f), f, 0.0).astype(np.int64) & (BIT_SPRUNG | BIT_UNSPRUNG)
+
+
+class _Gap:
+    """The gap-aware pass over one batch: the filters run in stretches, corrected at each anchor.
+
+    The stroke rate at sample m is read one sample late, from the Numerov stroke and the stroke
+    acceleration around it, v_m = (d_{m+1} - d_{m-1}) / 2T - T (x_{m+1} - x_{m-1}) / 12 (error
+    0.3 % at 10 Hz, where the trapezoid rule's is 3 % and the residual would follow the wheel hop)."""
+
+    def __init__(self, params: RoadInverseParams, state: RoadInverseState, a_s: np.ndarray, a_u: np.ndarray,
+                 car: tuple[float, float], law: Law) -> None:
+        self.zu, self.hp = _filters(params.hp_hz, params.fs)
+        self.sd = _stroke_filter(params.hp_hz, params.fs)
+        self.t = 1.0 / params.fs
+        self.a_u, self.law = a_u, law
+        self.tyre = (a_u + car[0] * a_s) / car[1]
+        hist = state.stroke if state.stroke is not None else np.zeros((2, 3))  # last two (a_s, x, d)
+        self.a_s = np.concatenate([hist[:, 0], a_s])  # index m + 2 holds the batch's sample m
+        self.x = np.concatenate([hist[:, 1], a_s - a_u])
+        self.d = np.concatenate([hist[:, 2], np.zeros(a_s.size)])
+        zi = state.zi
+        szi = state.stroke_zi if state.stroke_zi is not None else np.zeros((1, 2))
+        self.z = [zi[:, :, 0].copy(), zi[:, :, 1].copy(), szi.copy()]
+        self.y = np.empty(a_s.size)
+
+    def run(self, i0: int, i1: int) -> None:
+        if i1 <= i0:
+            return
+        y_zu, self.z[0] = sosfilt_fast(self.zu, self.a_u[i0:i1], self.z[0])
+        y_hp, self.z[1] = sosfilt_fast(self.hp, self.tyre[i0:i1], self.z[1])
+        self.d[i0 + 2:i1 + 2], self.z[2] = sosfilt_fast(self.sd, self.x[i0 + 2:i1 + 2], self.z[2])
+        self.y[i0:i1] = y_zu + y_hp
+
+    def rate(self, m: int) -> float:
+        """The stroke rate at batch sample m (needs m + 1 run)."""
+        i = m + 2
+        t = self.t
+        return float((self.d[i + 1] - self.d[i - 1]) / (2 * t) - t * (self.x[i + 1] - self.x[i - 1]) / 12)
+
+    def ref(self, m: int) -> tuple[float, float, float]:
+        """(a_s, d, v) at batch sample m: the residual's reference before a run that starts at m + 1."""
+        return float(self.a_s[m + 2]), float(self.d[m + 2]), self.rate(m)
+
+    def anchor(self, k: int, ref: tuple[float, float, float], pattern: np.ndarray) -> None:
+        """Sample k + 1 run, k and k + 1 measured: correct the filled run ``pattern`` (its a_u mask from its
+        start to k + 1) so that the residual at k equals the one before the run (``ref``)."""
+        t, law = self.t, self.law
+        z0 = np.zeros((1, 2))
+        pu, zu_p = sosfilt_fast(self.zu, pattern, z0)
+        pd, zd_p = sosfilt_fast(self.sd, pattern, z0)
+        pp = np.concatenate([[0.0, 0.0], pattern])
+        pdd = np.concatenate([[0.0, 0.0], pd])
+        # a_u + delta pattern: x - delta pattern, d - delta pd (both linear in delta)
+        g_ref = pdd[2] / (2 * t) - t * pp[2] / 12  # the reference's rate reads the run's first sample
+        g_v = (pdd[-1] - pdd[-3]) / (2 * t) - t * (pp[-1] - pp[-3]) / 12
+        g_d = float(pdd[-2])
+        a_r, d_r, v_r = ref
+        a, d, v = float(self.a_s[k + 2]), float(self.d[k + 2]), self.rate(k)
+
+        def g(delta: float) -> float:
+            after = a + _force(law, d - delta * g_d, v - delta * g_v)
+            return after - a_r - _force(law, d_r, v_r - delta * g_ref)
+
+        lo, hi = -DELTA_BOUND, DELTA_BOUND
+        if not (g(lo) >= 0 >= g(hi)):
+            return  # no root inside the bound (a broken law or input): not corrected
+        for _ in range(60):  # bisection: the damper is dissipative, so g decreases with delta
+            mid = 0.5 * (lo + hi)
+            if g(mid) > 0:
+                lo = mid
+            else:
+                hi = mid
+        delta = 0.5 * (lo + hi)
+        self.y[k + 1] += delta * float(pu[-1])
+        self.z[0] = self.z[0] + delta * zu_p
+        self.z[2] = self.z[2] - delta * zd_p
+        self.d[k + 2:k + 4] -= delta * pd[-2:]
+
+    def state(self, pending: Any) -> RoadInverseState:
+        return RoadInverseState(np.stack([self.z[0], self.z[1]], axis=2),
+                                np.stack([self.a_s[-2:], self.x[-2:], self.d[-2:]], axis=1), pending,
+                                self.z[2].copy())
+
+
+def _run_gap_aware(params: RoadInverseParams, state: RoadInverseState, a_s: np.ndarray, a_u: np.ndarray,
+                   car: tuple[float, float], bits: np.ndarray,
+                   law: Law) -> tuple[RoadInverseState, np.ndarray]:
+    """Runs of filled a_u: opened at their first sample j (the reference read at j - 1 once j is run), closed
+    at the anchor A, the first sample with A - 1 and A measured on both channels (corrected there)."""
+    n = a_s.size
+    run = _Gap(params, state, a_s, a_u, car, law)
+    ufill = (bits & BIT_UNSPRUNG) > 0
+    both = np.concatenate([[state.pending is None or state.pending[2]], bits == 0])  # index m + 1: sample m
+    anchors = np.flatnonzero(both[1:] & both[:-1])  # sample A with A - 1 and A measured
+    starts = np.flatnonzero(ufill)
+    pending, pos = state.pending, 0
+    while pos < n:
+        if pending is None:
+            i = int(np.searchsorted(starts, pos))
+            j = int(starts[i]) if i < starts.size else n
+            run.run(pos, min(j + 1, n))
+            if j >= n:
+                break
+            pending, pos = (run.ref(j - 1), np.ones(1), False), j + 1
+            continue
+        ref, pat, _ = pending
+        i = int(np.searchsorted(anchors, pos))
+        k = int(anchors[i]) if i < anchors.size else n
+        if ref is not None:
+            pat = np.concatenate([pat, ufill[pos:min(k + 1, n)].astype(float)])
+            if pat.size >= MAX_PENDING:  # no anchor in time: this run stays as filled
+                ref, pat = None, np.zeros(0)
+        run.run(pos, min(k + 1, n))
+        if k >= n:  # the run continues into the next batch
+            pending = (ref, pat, bool(bits[-1] == 0))
+            break
+        if ref is not None:
+            run.anchor(k - 1, ref, pat)
+        pending, pos = None, k + 1
+    return run.state(pending), run.y

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from roadstream.analysis.metrics import m2_inband
-from roadstream.kernels.road_inverse import RoadInverseParams, road_inverse_init, road_inverse_run
+from roadstream.kernels.road_inverse import (
+    RoadInverseParams,
+    road_inverse_init,
+    road_inverse_run,
+    suspension_law,
+)
 from roadstream.physics.vehicle import VehicleParams
 from roadstream.scenarios import custom_scenario, simulate
 
@@ -14,7 +21,8 @@ P = RoadInverseParams()
 
 
 def _r2(d, car: tuple[float, float]) -> float:
-    _, y = road_inverse_run(P, road_inverse_init(P), d.suspension["acc_sprung"], d.suspension["acc_unsprung"], car)
+    s = d.suspension
+    _, y = road_inverse_run(P, road_inverse_init(P), s["acc_sprung"], s["acc_unsprung"], car)
     return m2_inband(d.truth["distance"], d.truth["elevation"], np.concatenate([y[1:], y[-1:]])).r2
 
 
@@ -49,3 +57,76 @@ def test_chunked_equals_one_pass_and_bad_samples_are_zero() -> None:
     assert np.all(np.isfinite(one))
     with pytest.raises(ValueError, match="car"):
         road_inverse_run(P, road_inverse_init(P), a, u, (float("nan"), 1.0))
+
+
+# ---- the gap-aware mode (issue 13, item 4): the resampler's ``filled`` mask ------------------------
+def _filled_drive(seed: int = 2, every: int = 53):
+    """A D road at 36 km/h; every ``every``-th a_u sample (runs of 1-3) replaced by the mean of its
+    neighbours and flagged as the resampler would, an a_s fill inside a run, a run across a batch cut."""
+    car = VehicleParams()
+    d = simulate(custom_scenario("D:300", 36.0, 0.03), seed=seed, duration_s=20.0, truth_vehicle=car)
+    a, u = d.suspension["acc_sprung"].copy(), d.suspension["acc_unsprung"].copy()
+    bits = np.zeros(a.size)
+    rng = np.random.default_rng(seed)
+    for j in range(60, a.size - 10, every):
+        run = int(rng.integers(1, 4))
+        u[j:j + run] = 0.5 * (u[j - 1] + u[j + run])
+        bits[j:j + run] = 2.0
+    bits[matching := 60 + 5 * every] += 1.0  # an a_s fill inside a run: the anchor waits
+    u[999:1001] = 0.5 * (u[998] + u[1001])
+    bits[999:1001] = 2.0  # a run across the batch cut at 1000
+    assert bits[matching] == 3.0
+    return d, car, a, u, bits
+
+
+def test_no_filled_a_u_is_bit_identical_to_the_plain_kernel() -> None:
+    d, car, a, u, bits = _filled_drive()
+    ratios = (car.ms / car.mu, car.kt / car.mu)
+    _, plain = road_inverse_run(P, road_inverse_init(P), a, u, ratios)
+    only_s = np.where(bits == 3.0, 1.0, 0.0)  # sprung fills alone never correct a_u
+    law = suspension_law(car)
+    _, masked = road_inverse_run(P, road_inverse_init(P), a, u, ratios, filled=only_s, law=law)
+    np.testing.assert_array_equal(masked, plain)
+
+
+def test_gap_aware_chunked_equals_one_pass() -> None:
+    d, car, a, u, bits = _filled_drive()
+    ratios, law = (car.ms / car.mu, car.kt / car.mu), suspension_law(car)
+    _, one = road_inverse_run(P, road_inverse_init(P), a, u, ratios, filled=bits, law=law)
+    rng = np.random.default_rng(3)
+    random_cuts = sorted(rng.choice(np.arange(1, a.size), 150, replace=False).tolist())
+    for cuts in ([1, 2, 3, 1000, 1001], random_cuts):
+        st, parts = road_inverse_init(P), []
+        edges = [0, *cuts, a.size]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            st, y = road_inverse_run(P, st, a[lo:hi], u[lo:hi], ratios, filled=bits[lo:hi], law=law)
+            parts.append(y)
+        np.testing.assert_array_equal(np.concatenate(parts), one)
+    assert np.all(np.isfinite(one))
+
+
+def test_gap_aware_undoes_most_of_the_fill_error() -> None:
+    """With the car's own force law the fills' wheel-velocity steps are re-anchored: the estimate stays
+    much closer to the one from the true samples than the plain kernel's on the same filled input."""
+    d, car, a, u, bits = _filled_drive()
+    ratios = (car.ms / car.mu, car.kt / car.mu)
+    _, truth_in = road_inverse_run(P, road_inverse_init(P), a, d.suspension["acc_unsprung"], ratios)
+    _, plain = road_inverse_run(P, road_inverse_init(P), a, u, ratios)
+    _, aware = road_inverse_run(P, road_inverse_init(P), a, u, ratios, filled=bits, law=suspension_law(car))
+    e_plain, e_aware = np.std(plain - truth_in), np.std(aware - truth_in)
+    assert e_aware < 0.3 * e_plain, (e_aware, e_plain)
+
+
+def test_gap_aware_bad_inputs() -> None:
+    d, car, a, u, bits = _filled_drive()
+    ratios = (car.ms / car.mu, car.kt / car.mu)
+    with pytest.raises(ValueError, match="filled"):
+        road_inverse_run(P, road_inverse_init(P), a, u, ratios, filled=bits[:-1])
+    with pytest.raises(ValueError, match="suspension law"):
+        suspension_law({"ks_l/ms": 1.0, "ks_n/ms": 0.0, "cs_l/ms": math.nan, "cs_a/ms": 0.0, "cs_n/ms": 0.0})
+    junk = bits.copy()
+    junk[::7] = np.nan  # a hostile mask: NaN reads as not filled, never an error
+    a2 = a.copy()
+    a2[500] = np.inf
+    _, y = road_inverse_run(P, road_inverse_init(P), a2, u, ratios, filled=junk)
+    assert np.all(np.isfinite(y))
