@@ -20,6 +20,11 @@ rate (FleetEstimator.step without Zenoh) for the same N in this run. ``--md PATH
 table as markdown with the machine, the exact command and the date (docs/FLEET_INGEST.md).
 
     .venv/bin/python tools/fleet_ingest_bench.py [--quick] [--n 10 100 1000] [--json out.json] [--md docs/FLEET_INGEST.md]
+
+``--shard I/N``: the ingest runs ``--shard I/N`` while the publisher still sends ALL N vehicles, as
+one of N shards sees them (docs/FLEET_INGEST.md, "Sharding"): offered, achieved and the CPU per
+vehicle-step are then the shard's own vehicles', and ``foreign_frames`` counts the others' frames it
+dropped by their key. ``--md`` keeps a hand-written "## Sharding" section of the file it rewrites.
 """
 
 from __future__ import annotations
@@ -80,14 +85,17 @@ def _threads_cpu() -> dict[str, float]:
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
-def ingest_proc(ep: str, q: mp.Queue, stop: mp.Event, handler: str = "fifo", publish: str = "session") -> None:
+def ingest_proc(ep: str, q: mp.Queue, stop: mp.Event, handler: str = "fifo", publish: str = "session",
+                shard: str | None = None) -> None:
     _pin(0)
     from roadstream.core.graph import ZenohSettings
     from roadstream.fleet.ingest import FleetIngestService
+    from roadstream.fleet.ingest.shard import ShardSpec
     from roadstream.io.zenoh_session import open_session
 
     s = open_session(ZenohSettings(mode="peer", listen=(ep,)))
-    svc = FleetIngestService(s, link="main", tick_s=0.1, handler=handler, publish=publish).start()
+    svc = FleetIngestService(s, link="main", tick_s=0.1, handler=handler, publish=publish,
+                             shard=ShardSpec.parse(shard) if shard else None).start()
     c_ready = time.process_time()
     q.put(("ready", None))
     stop.wait()
@@ -160,17 +168,19 @@ def kernel_only(n: int, ticks: int = 60) -> float:
     return n * ROWS * ticks / (time.perf_counter() - t0)
 
 
-def run_one(n: int, dur: float, handler: str = "fifo", publish: str = "session") -> dict:
+def run_one(n: int, dur: float, handler: str = "fifo", publish: str = "session",
+            shard: str | None = None) -> dict:
     import numpy as np
 
     from roadstream.core.graph import ZenohSettings
+    from roadstream.fleet.ingest.shard import ShardSpec
     from roadstream.io.zenoh_session import open_session
 
     ctx = mp.get_context("spawn")
     ep = f"tcp/127.0.0.1:{free_port()}"
     q_i, q_p = ctx.Queue(), ctx.Queue()
     stop = ctx.Event()
-    ing = ctx.Process(target=ingest_proc, args=(ep, q_i, stop, handler, publish), daemon=True)
+    ing = ctx.Process(target=ingest_proc, args=(ep, q_i, stop, handler, publish, shard), daemon=True)
     ing.start()
     assert q_i.get(timeout=60)[0] == "ready"
     _pin(os.cpu_count() - 1)
@@ -215,9 +225,10 @@ def run_one(n: int, dur: float, handler: str = "fifo", publish: str = "session")
     lat = r[ok, 0] - (t0 + frame[ok] * 0.1)
     st, tm = rep["stats"], rep["timers"]
     steps = max(1, st["samples_out"])
-    offered = n * 100.0
-    total_rows = n * pinfo["frames"] * ROWS
-    keeps = (st["samples_out"] == total_rows and achieved >= 0.97 * offered and st["max_backlog"] <= 3 * n
+    own = n if not shard else sum(ShardSpec.parse(shard).owns(f"v{i:04d}") for i in range(n))
+    offered = own * 100.0
+    total_rows = own * pinfo["frames"] * ROWS
+    keeps = (st["samples_out"] == total_rows and achieved >= 0.97 * offered and st["max_backlog"] <= 3 * own
              and (float(np.percentile(lat, 99)) < 1.0 if lat.size else False))
     return {
         "n": n, "duration_s": dur, "offered": offered, "achieved": achieved, "keeps_up": bool(keeps),
@@ -226,7 +237,8 @@ def run_one(n: int, dur: float, handler: str = "fifo", publish: str = "session")
         "lat_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
         "lat_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
         "tick_p50_ms": rep["tick_p50_s"] * 1e3, "tick_p99_ms": rep["tick_p99_s"] * 1e3,
-        "handler": handler, "publish": publish,
+        "handler": handler, "publish": publish, "shard": shard, "own_vehicles": own,
+        "frames_decoded": st["frames"], "foreign_frames": st.get("foreign_frames", 0),
         "us_per_step": {k: tm.get(k, 0.0) / steps * 1e6 for k in ("receive", "decode", "collect", "kernels", "encode_publish", "narx",
                                                            "road_class", "pasckf", "arbiter", "assemble")},
         "cpu_us_per_step": rep["cpu_s"] / steps * 1e6,
@@ -319,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the ingest's Zenoh subscriber: FIFO channel drained by the tick (default) or a callback")
     ap.add_argument("--publish", choices=("session", "publisher"), default="session",
                     help="the ingest's output: session.put per frame (default) or one declared publisher per vehicle")
+    ap.add_argument("--shard", default=None, metavar="I/N",
+                    help="the ingest runs this shard (the publisher sends all vehicles, as N shards see "
+                         "them)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--md", default=None, metavar="PATH",
                     help="write the table as markdown here (with the machine, the command and the date)")
@@ -328,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in a.n:
         dur = (12.0 if n >= 1000 else 4.0) if a.quick else a.duration
-        res = run_one(n, dur, a.handler, a.publish)
+        res = run_one(n, dur, a.handler, a.publish, a.shard)
         res["kernel_only"] = kernel_only(n, ticks=20 if a.quick else 60)
         rows.append(res)
         u = res["us_per_step"]
@@ -339,7 +354,11 @@ def main(argv: list[str] | None = None) -> int:
               f"kernels {u['kernels']:.2f} (narx {u['narx']:.2f} class {u['road_class']:.2f} pasckf {u['pasckf']:.2f} "
               f"arb {u['arbiter']:.2f} asm {u['assemble']:.2f}) enc+pub {u['encode_publish']:.2f} "
               f"cpu {res['cpu_us_per_step']:.2f} | kernel-only {res['kernel_only']:.0f} "
-              f"steps/s | backlog {res['max_backlog_frames']} late ticks {res['late_ticks']}", flush=True)
+              f"steps/s | backlog {res['max_backlog_frames']} late ticks {res['late_ticks']}"
+              + (f" | shard {a.shard}: {res['own_vehicles']} own vehicles, frames decoded "
+                 f"{res['frames_decoded']}, foreign frames dropped {res['foreign_frames']}"
+                 if a.shard else ""),
+              flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)
@@ -348,8 +367,14 @@ def main(argv: list[str] | None = None) -> int:
         if a.baseline:
             with open(a.baseline) as f:
                 base = json.load(f)
+        keep = ""
+        if os.path.exists(a.md):  # a hand-written "## Sharding" section (and what follows it) is kept
+            with open(a.md) as f:
+                old = f.read()
+            if "\n## Sharding" in old:
+                keep = "\n" + old[old.index("\n## Sharding") + 1:]
         with open(a.md, "w") as f:
-            f.write(markdown(rows, command, base))
+            f.write(markdown(rows, command, base) + keep)
     return 0
 
 

@@ -78,11 +78,16 @@ sender (``new_streams``: the old stream ends, the new one starts from a fresh st
 ``max_frame_rows`` rows is dropped (``oversize``), and a vehicle's frames beyond ``max_tick_rows``
 rows in a tick wait for the next ticks (the tick's tables are rows x vehicles: one fast sender
 must not blow them up), up to 8 x ``max_tick_rows`` waiting (beyond: dropped, ``oversize``). ``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
+
+Several processes or machines split a fleet with ``--shard I/N`` (a stable BLAKE2b hash of the vehicle
+id) or ``--vehicles KEYEXPR`` (:mod:`.shard`; docs/FLEET_INGEST.md, "Sharding"); liveliness claims make an
+overlap or an uncovered vehicle visible in the stats.
 """
 
 from .cli import add_ingest_command, cmd_fleet_ingest
 from .estimator import ESTIMATE_COLUMNS, FleetEstimator, FleetOutput, FleetParams, IngestError, estimate_key
 from .service import FleetIngestService
+from .shard import ShardSpec, shard_of
 
 __all__ = [
     "ESTIMATE_COLUMNS",
@@ -91,7 +96,9 @@ __all__ = [
     "FleetOutput",
     "FleetParams",
     "IngestError",
+    "ShardSpec",
     "add_ingest_command",
     "cmd_fleet_ingest",
     "estimate_key",
+    "shard_of",
 ]

@@ -1,6 +1,9 @@
-"""``fleet-ingest``'s service: link frames from Zenoh into vehicle slots, the estimator per tick, estimates out.
+"""``fleet-ingest``'s service: link frames from Zenoh into vehicle slots, the estimator per tick, estimates
+out.
 
-See :mod:`roadstream.fleet.ingest` for the frame rules and limits."""
+See :mod:`roadstream.fleet.ingest` for the frame rules and limits, :mod:`.shard` for how several processes
+split a fleet (``shard``, ``vehicles``: the frames of other shards' vehicles are dropped by their key, before
+their payload is copied or decoded)."""
 
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from .estimator import (
     IngestError,
     estimate_key,
 )
+from .shard import ShardRegistry, ShardSpec, VehicleFilter, check_disjoint, vehicle_selector
 
 log = logging.getLogger("roadstream.fleet.ingest")
 
@@ -43,7 +47,7 @@ class _Plan:
 
 
 def _column(buf: np.ndarray, off: int, dt: np.dtype, r: int, k: int, m: int) -> np.ndarray:
-    """(k, m * r): the column at byte ``off`` of k vehicles' m frames each (rows ``buf``, one frame per row)."""
+    """(k, m * r): the column at byte ``off`` of k vehicles' m frames each (rows ``buf``, one frame a row)."""
     return buf[:, off:off + r * dt.itemsize].view(dt).reshape(k, m * r)
 
 
@@ -55,13 +59,14 @@ def _plan(lay: Any, port: str) -> _Plan | None:
     for name, dt, shape, off in pl.columns:
         by[name] = (dt, shape, off)  # a repeated name: the last wins, as in the batch's dict
     ok = all(c in by for c in REQUIRED) and all(
-        by[c][1] == (pl.rows,) and by[c][0].kind in "fiub" and by[c][0].itemsize > 0 for c in _IN_COLS if c in by)
+        by[c][1] == (pl.rows,) and by[c][0].kind in "fiub" and by[c][0].itemsize > 0
+        for c in _IN_COLS if c in by)
     cols = tuple((c, by[c][2], by[c][0]) for c in _IN_COLS if c in by)
     return _Plan(pl, lay.size, ok, pl.t_off, cols)
 
 
 _PRESSURE_IDLE_S = 10.0  # while every slot is taken, a vehicle this long without a frame makes room
-_DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicate; further below: another stream
+_DUP_WINDOW = 64  # a seq at most this far below the next expected is a duplicate; further: another stream
 
 
 class _Stream:
@@ -100,11 +105,14 @@ class FleetIngestService:
     (:class:`roadstream.io.frame_fast.EstimateEncoder`), byte for byte what encode_frame gives.
     """
 
-    def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1, params: FleetParams | None = None,
-                 port: str = "estimate", out_name: str = "fleet", handler: str = "fifo",
+    def __init__(self, session: Any, link: str = "main", tick_s: float = 0.1,
+                 params: FleetParams | None = None, port: str = "estimate", out_name: str = "fleet",
+                 handler: str = "fifo",
                  fifo_capacity: int = 1 << 17, publish: str = "session", *, max_vehicles: int = 5000,
                  idle_timeout_s: float = 300.0, max_seq_jump: int = 1000, resync_frames: int = 3,
-                 max_frame_rows: int = 2000, max_tick_rows: int = 2000, clock: Any = time.monotonic) -> None:
+                 max_frame_rows: int = 2000, max_tick_rows: int = 2000, clock: Any = time.monotonic,
+                 shard: ShardSpec | None = None, vehicles: Sequence[str] = (), claims: bool = True,
+                 claim_grace_s: float = 5.0) -> None:
         from roadstream.io.frame_fast import EstimateEncoder, FrameDecoder
 
         if handler not in ("fifo", "callback"):
@@ -118,6 +126,15 @@ class FleetIngestService:
                 raise ValueError(f"fleet-ingest: {name} must be an integer >= {lo}, got {v!r}")
         if not idle_timeout_s > 0:
             raise ValueError(f"fleet-ingest: idle_timeout_s must be > 0, got {idle_timeout_s!r}")
+        if not (isinstance(claim_grace_s, (int, float)) and math.isfinite(claim_grace_s)
+                and claim_grace_s > 0):
+            raise ValueError(f"fleet-ingest: claim_grace_s must be a finite number > 0, got "
+                             f"{claim_grace_s!r}")
+        if shard is not None and not isinstance(shard, ShardSpec):
+            raise ValueError(f"fleet-ingest: shard must be a ShardSpec (ShardSpec.parse('I/N')), got "
+                             f"{shard!r}")
+        selectors = [vehicle_selector(v, link) for v in vehicles]  # ValueError naming the selector
+        check_disjoint(selectors)
         if max_frame_rows > max_tick_rows:
             raise ValueError(f"fleet-ingest: max_frame_rows {max_frame_rows} must not exceed max_tick_rows "
                              f"{max_tick_rows} (a frame must fit a tick)")
@@ -138,18 +155,31 @@ class FleetIngestService:
         self.max_tick_rows = max_tick_rows
         self.clock = clock
         self.estimator = FleetEstimator(params)
-        self.key = f"roadstream/@v1/vehicle/*/link/{link}"
+        self.filter = VehicleFilter(shard, tuple(selectors))
+        self.keys = selectors or [f"roadstream/@v1/vehicle/*/link/{link}"]  # one subscriber each
+        self.key = self.keys[0]
+        self.claims = bool(claims)
+        self.claim_grace_s = float(claim_grace_s)
+        self.registry: ShardRegistry | None = None  # start() declares it (liveliness: claims, instances)
         self.stats = {"frames": 0, "samples_in": 0, "samples_out": 0, "frames_out": 0, "errors": 0, "lost": 0,
                       "duplicates": 0, "ticks": 0, "late_ticks": 0, "ended": 0, "max_backlog": 0,
                       # rejections (each also counted in "errors" where it is logged):
                       "bad_frames": 0,  # frames that do not decode (FrameError): that frame only
-                      "refused": 0,  # frames of a new vehicle while max_vehicles streams are open, or a bad id
+                      "refused": 0,  # frames of a new vehicle while max_vehicles streams are open / a bad id
                       "evicted": 0,  # vehicles ended after idle_timeout_s without a frame (slot freed)
                       "seq_rejected": 0,  # frames outside the stream's seq window or of another stream id
                       "eos_ignored": 0,  # end frames of another stream / outside the window / of no stream
                       "new_streams": 0,  # a vehicle's stream replaced after resync_frames consistent frames
                       "oversize": 0,  # frames over max_frame_rows rows, or over 8 x max_tick_rows waiting
-                      "vehicles": 0}  # streams open now
+                      "vehicles": 0,  # streams open now
+                      # sharding (roadstream.fleet.ingest.shard):
+                      "foreign_frames": 0,  # frames of vehicles outside this shard, dropped before decoding
+                      "foreign_vehicles": 0,  # such vehicles seen in the last claim_grace_s (now)
+                      "foreign_claimed": 0,  # of them, those seen claimed by another fleet-ingest (once each)
+                      "unclaimed": 0,  # ... that NO fleet-ingest claimed within claim_grace_s: not estimated
+                      "overlap": 0,  # vehicles also claimed by another fleet-ingest: estimates sent twice
+                      "overlap_now": 0,  # of them, still both claimed now
+                      "instances": 0}  # live fleet-ingest processes with this out_name (this one included)
         self.timers = {"receive": 0.0, "decode": 0.0, "tick": 0.0, "kernels": 0.0, "encode_publish": 0.0,
                        "collect": 0.0}
         self.tick_durations: deque[float] = deque(maxlen=100_000)
@@ -157,9 +187,16 @@ class FleetIngestService:
         self._lock = threading.Lock()
         self._tick_lock = threading.Lock()
         self._queue: deque[tuple[str, bytes]] = deque()  # (vehicle, payload) in arrival order
-        self._carry: list[tuple[str, bytes]] = []  # frames of a vehicle whose stream ends this tick: the next's
-        self._later: dict[str, list[Any]] = {}  # accepted frames over max_tick_rows: the next tick's (None: end)
-        self._vid_of: dict[str, str] = {}
+        self._carry: list[tuple[str, bytes]] = []  # frames of a vehicle whose stream ends this tick: next's
+        self._later: dict[str, list[Any]] = {}  # frames over max_tick_rows: the next tick's (None: the end)
+        self._vid_of: dict[str, tuple[str, bool]] = {}  # key -> (vehicle, in this shard)
+        self._own: dict[str, bool] = {}  # vehicle -> whether this process estimates it (on_frame)
+        self._foreign_tick: dict[str, None] = {}  # foreign vehicles seen this tick
+        self._foreign_seen: dict[str, float] = {}  # foreign vehicle -> the clock when last seen
+        self._foreign_pending: dict[str, float] = {}  # foreign vehicle -> since when it is seen unclaimed
+        self._foreign_verified: set[str] = set()
+        self._foreign_flagged: set[str] = set()
+        self._next_claim_check = -math.inf
         self._decoder = FrameDecoder()
         self._plans: dict[int, tuple[Any, _Plan | None]] = {}
         self._encoder = EstimateEncoder(ESTIMATE_COLUMNS, "estimate")
@@ -172,7 +209,7 @@ class FleetIngestService:
         self._pubs: dict[str, Any] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._sub: Any = None
+        self._subs: list[Any] = []
 
     # ---- input -----------------------------------------------------------------------------------
     def _error(self, msg: str) -> None:
@@ -186,40 +223,64 @@ class FleetIngestService:
         if not quiet:
             log.error("fleet-ingest: %s", msg)
 
-    def _vid(self, key: str) -> str:
-        vid = self._vid_of.get(key)
-        if vid is None:
+    def _route(self, key: str) -> str | None:
+        """The vehicle of a sample's key, or None (counted) when it is another shard's: its payload is not
+        even copied. (Selectors act in the subscription: Zenoh delivers only their keys.)"""
+        hit = self._vid_of.get(key)
+        if hit is None:
             parts = key.split("/")
             vid = parts[3] if len(parts) > 3 else "?"
             if len(self._vid_of) >= 4 * self.max_vehicles:  # bounded: fake ids must not grow it
                 self._vid_of.clear()
-            self._vid_of[key] = vid
-        return vid
+            hit = self._vid_of[key] = (vid, self.filter.in_shard(vid))
+        if hit[1]:
+            return hit[0]
+        self.stats["foreign_frames"] += 1
+        self._foreign_tick[hit[0]] = None
+        return None
 
     def _on_sample(self, sample: Any) -> None:
         t0 = time.thread_time()
         try:
-            self._queue.append((self._vid(str(sample.key_expr)), sample.payload.to_bytes()))
+            vid = self._route(str(sample.key_expr))
+            if vid is not None:
+                self._queue.append((vid, sample.payload.to_bytes()))
         except Exception as exc:  # noqa: BLE001 - never raise into Zenoh's thread
             self._error(f"failed on a frame: {exc}")
         self.timers["receive"] += time.thread_time() - t0
 
     def on_frame(self, vid: str, payload: bytes) -> None:
-        """Queue one link frame of vehicle ``vid``; the next tick decodes it (the Zenoh callback calls this)."""
+        """Queue one link frame of vehicle ``vid``; the next tick decodes it (the Zenoh callback calls this).
+
+        With a shard or selectors, a frame of a vehicle this process does not estimate is dropped (counted
+        in ``foreign_frames``)."""
+        if self.filter.active:
+            own = self._own.get(vid)
+            if own is None:
+                if len(self._own) >= 4 * self.max_vehicles:
+                    self._own.clear()
+                own = self._own[vid] = self.filter.selected(vid) and self.filter.in_shard(vid)
+            if not own:
+                self.stats["foreign_frames"] += 1
+                self._foreign_tick[vid] = None
+                return
         self._queue.append((vid, payload))
 
     def _drain(self) -> list[tuple[str, bytes]]:
         """Everything received so far, in arrival order (the FIFO channel first, then the queue)."""
         out: list[tuple[str, bytes]] = []
-        sub = self._sub
-        if self.handler == "fifo" and sub is not None:
-            recv, vid = sub.try_recv, self._vid
-            try:
-                while (s := recv()) is not None:
-                    out.append((vid(str(s.key_expr)), s.payload.to_bytes()))
-            except Exception as exc:  # noqa: BLE001 - e.g. the subscriber was undeclared meanwhile
-                if not self._stop.is_set():
-                    self._error(f"failed to receive: {exc}")
+        if self.handler == "fifo":
+            route = self._route
+            for sub in self._subs:
+                recv = sub.try_recv
+                try:
+                    while (s := recv()) is not None:
+                        v = route(str(s.key_expr))
+                        if v is not None:
+                            out.append((v, s.payload.to_bytes()))
+                except Exception as exc:  # noqa: BLE001 - e.g. the subscriber was undeclared meanwhile
+                    if not self._stop.is_set():
+                        self._error(f"failed to receive: {exc}")
         q = self._queue
         pop = q.popleft
         for _ in range(len(q)):
@@ -256,8 +317,8 @@ class FleetIngestService:
 
     def _sort(self, raw: list[tuple[str, bytes]], ending: Sequence[str] = ()
               ) -> tuple[dict[str, list], list[str]]:
-        """Decode the frames' headers, check stream ids and sequence numbers: {vehicle: [(plan, payload), ...]},
-        ended (``ending``: vehicles ended anyway, e.g. idle).
+        """Decode the frames' headers, check stream ids and sequence numbers: {vehicle: [(plan, payload),
+        ...]}, ended (``ending``: vehicles ended anyway, e.g. idle).
 
         A vehicle's stream is its first frame's stream id and seq. A frame fits it when it has the same
         stream id and a seq from 64 below the next expected (a duplicate, dropped) to ``max_seq_jump``
@@ -267,20 +328,98 @@ class FleetIngestService:
         consecutive seqs are a new stream (a restarted sender): the old one ends this tick and those
         frames start the new one next tick (``new_streams``).
         """
-        from roadstream.io.zenoh_codec import FrameError
-
-        read, plans, port = self._decoder.read, self._plans, self.port
+        read, plans = self._decoder.read, self._plans
         streams, st = self._streams, self.stats
         now = self.clock()
-        window, max_v, max_rows, max_tick = self.max_seq_jump, self.max_vehicles, self.max_frame_rows, \
-            self.max_tick_rows
+        max_rows, max_tick = self.max_frame_rows, self.max_tick_rows
         per: dict[str, list] = {v: [] for v in ending}
         ended: dict[str, None] = dict.fromkeys(ending)
         tick = self.stats["ticks"]
-        frames = samples = refused = 0
-        later, self._later = self._later, {}
-        for vid, items in later.items():  # frames deferred last tick (over max_tick_rows) go first, in order
+        frames = refused = 0
+        samples = self._take_later(per, ended, tick)
+        later = self._later
+        for vid, payload in raw:
+            try:
+                seq, sid, lay, data = read(payload)
+            except Exception as exc:  # noqa: BLE001 - whatever the bytes, only this frame is lost
+                self._bad_frame(vid, exc)
+                continue
             s = streams.get(vid)
+            if s is None:
+                s = self._new_stream(vid, seq, sid, lay, now)
+                if s is None:
+                    refused += not lay.eos
+                    continue
+            elif s.ending:  # its stream ends this tick: the frame belongs to the next one
+                self._carry.append((vid, payload))
+                continue
+            if seq == s.next and sid == s.stream:  # the usual case
+                s.next = seq + 1
+                s.seen = now
+                if s.cand is not None:
+                    s.cand = None
+            elif not self._off_seq(vid, s, seq, sid, lay, payload, per, ended, now):
+                continue
+            frames += 1
+            fr = per.get(vid)
+            if fr is None:
+                fr = per[vid] = []
+            if lay.eos:
+                self._end_frame(vid, s, ended)
+                continue
+            hit = plans.get(id(lay))
+            pl = hit[1] if hit is not None and hit[0] is lay else self._plan_of(lay)
+            if pl is not None and pl.port.rows:
+                r = pl.port.rows
+                if s.tick != tick:
+                    s.tick, s.rows = tick, 0
+                if r > max_rows or vid in later or s.rows + r > max_tick:
+                    self._over(vid, seq, pl, data, r)
+                    continue
+                s.rows += r
+                fr.append((pl, data))
+                samples += r
+        if refused:
+            st["refused"] += refused
+            self._error(f"{refused} frame(s) of new vehicles refused: {len(streams)} streams open "
+                        f"(max_vehicles {self.max_vehicles}) or a vehicle id over 128 characters")
+        st["frames"] += frames
+        st["samples_in"] += samples
+        # the old order of the ended list: first arrival in the tick
+        return per, [v for v in per if v in ended]
+
+    def _end_frame(self, vid: str, s: _Stream, ended: dict[str, None]) -> None:
+        """The stream's own end frame: it ends this tick, or after its deferred frames."""
+        if vid in self._later:
+            self._later[vid].append(None)
+        else:
+            ended[vid] = None
+            s.ending = True
+
+    def _plan_of(self, lay: Any) -> _Plan | None:
+        """The layout's plan, made and cached (bounded) on its first sight."""
+        if len(self._plans) > 8192:
+            self._plans.clear()
+        pl = _plan(lay, self.port)
+        self._plans[id(lay)] = (lay, pl)
+        return pl
+
+    def _over(self, vid: str, seq: int, pl: _Plan, data: bytes, r: int) -> None:
+        """A frame beyond the vehicle's max_tick_rows this tick waits for the next ticks (up to 8 x), one over
+        max_frame_rows or beyond that is dropped (``oversize``)."""
+        max_rows, max_tick = self.max_frame_rows, self.max_tick_rows
+        if r <= max_rows and self._defer(vid, (pl, data), r):
+            return
+        self.stats["oversize"] += 1
+        self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
+                    f"{max_tick} a vehicle a tick and {8 * max_tick} waiting)")
+
+    def _take_later(self, per: dict[str, list], ended: dict[str, None], tick: int) -> int:
+        """Frames deferred last tick (over max_tick_rows) go first, in order; the samples taken."""
+        later, self._later = self._later, {}
+        samples = 0
+        for vid, items in later.items():
+            s = self._streams.get(vid)
             if s is None or s.ending:
                 continue
             fr = per.setdefault(vid, [])
@@ -291,118 +430,83 @@ class FleetIngestService:
                     s.ending = True
                     break
                 r = it[0].port.rows
-                if s.rows + r > max_tick:
+                if s.rows + r > self.max_tick_rows:
                     self._later[vid] = items[k:]
                     break
                 s.rows += r
                 fr.append(it)
                 samples += r
-        later = self._later
-        for vid, payload in raw:
-            try:
-                seq, sid, lay, data = read(payload)
-            except FrameError as exc:
-                st["bad_frames"] += 1
-                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {exc}")
-                continue
-            except Exception as exc:  # noqa: BLE001 - whatever the bytes, only this frame is lost
-                st["bad_frames"] += 1
-                self._error(f"vehicle {vid!r}: frame dropped, does not decode: {type(exc).__name__}: {exc}")
-                continue
-            s = streams.get(vid)
-            if s is None:
-                if lay.eos:  # nothing to end
-                    st["eos_ignored"] += 1
-                    continue
-                if len(streams) >= max_v or len(vid) > 128:
-                    refused += 1
-                    continue
-                s = streams[vid] = _Stream(seq, sid, now)
-            elif s.ending:  # its stream ends this tick: the frame belongs to the next one
-                self._carry.append((vid, payload))
-                continue
-            nxt = s.next
-            if seq == nxt and sid == s.stream:  # the usual case
-                s.next = seq + 1
-                s.seen = now
-                if s.cand is not None:
-                    s.cand = None
-            elif sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + window:
-                s.seen = now
-                s.cand = None
-                if seq < nxt:
-                    st["duplicates"] += 1
-                    continue
-                if seq > nxt:
-                    st["lost"] += seq - nxt
-                    log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
-                                seq - nxt, nxt, seq)
-                s.next = seq + 1
-            else:
-                if lay.eos:
-                    st["eos_ignored"] += 1
-                    self._error(f"vehicle {vid!r}: end frame ignored: stream {sid!r} seq {seq} does not fit its "
-                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
-                    continue
-                st["seq_rejected"] += 1
-                c = s.cand
-                if c is not None and sid == s.cand_stream and seq == s.cand_next:
-                    c.append((vid, payload))
-                else:
-                    c = s.cand = [(vid, payload)]
-                    s.cand_stream = sid
-                    self._error(f"vehicle {vid!r}: frame rejected: stream {sid!r} seq {seq} does not fit its "
-                                f"stream {s.stream!r} (next seq {nxt}, window {window})")
-                s.cand_next = seq + 1
-                if len(c) >= self.resync_frames:  # a new stream: end the old one now, start it next tick
-                    st["new_streams"] += 1
-                    log.warning("fleet-ingest: vehicle %r: new stream %r from seq %d (was %r at %d)", vid, sid,
-                                seq + 1 - len(c), s.stream, nxt)
-                    s.ending, s.cand = True, None
-                    self._end_reason[vid] = "new_stream"
-                    ended[vid] = None
-                    per.setdefault(vid, [])
-                    self._carry.extend(c)
-                continue
-            frames += 1
-            fr = per.get(vid)
-            if fr is None:
-                fr = per[vid] = []
-            if lay.eos:
-                if vid in later:  # after its deferred frames
-                    later[vid].append(None)
-                    continue
-                ended[vid] = None
-                s.ending = True
-                continue
-            hit = plans.get(id(lay))
-            if hit is None or hit[0] is not lay:
-                if len(plans) > 8192:
-                    plans.clear()
-                hit = plans[id(lay)] = (lay, _plan(lay, port))
-            pl = hit[1]
-            if pl is not None and pl.port.rows:
-                r = pl.port.rows
-                if s.tick != tick:
-                    s.tick, s.rows = tick, 0
-                if r > max_rows or vid in later or s.rows + r > max_tick:
-                    if r <= max_rows and self._defer(vid, (pl, data), r):
-                        continue
-                    st["oversize"] += 1
-                    self._error(f"vehicle {vid!r}: frame {seq} dropped: {r} rows (limits: {max_rows} a frame, "
-                                f"{max_tick} a vehicle a tick and {8 * max_tick} waiting)")
-                    continue
-                s.rows += r
-                fr.append((pl, data))
-                samples += r
-        if refused:
-            st["refused"] += refused
-            self._error(f"{refused} frame(s) of new vehicles refused: {len(streams)} streams open "
-                        f"(max_vehicles {max_v}) or a vehicle id over 128 characters")
-        st["frames"] += frames
-        st["samples_in"] += samples
-        # the old order of the ended list: first arrival in the tick
-        return per, [v for v in per if v in ended]
+        return samples
+
+    def _bad_frame(self, vid: str, exc: Exception) -> None:
+        from roadstream.io.zenoh_codec import FrameError
+
+        self.stats["bad_frames"] += 1
+        what = str(exc) if isinstance(exc, FrameError) else f"{type(exc).__name__}: {exc}"
+        self._error(f"vehicle {vid!r}: frame dropped, does not decode: {what}")
+
+    def _new_stream(self, vid: str, seq: int, sid: str, lay: Any, now: float) -> _Stream | None:
+        """The stream a vehicle's first frame opens; None for an end frame (ignored, counted) or when refused
+        (max_vehicles streams open, or an id over 128 characters: the caller counts it)."""
+        if lay.eos:  # nothing to end
+            self.stats["eos_ignored"] += 1
+            return None
+        if len(self._streams) >= self.max_vehicles or len(vid) > 128:
+            return None
+        s = self._streams[vid] = _Stream(seq, sid, now)
+        if self.registry is not None:
+            self.registry.claim(vid)  # queued: a worker declares the liveliness token
+        return s
+
+    def _off_seq(self, vid: str, s: _Stream, seq: int, sid: str, lay: Any, payload: bytes,
+                 per: dict[str, list], ended: dict[str, None], now: float) -> bool:
+        """A frame not the next expected: True to take it (frames were lost before it), False when it is a
+        duplicate (dropped, counted) or does not fit the stream (:meth:`_misfit`)."""
+        nxt = s.next
+        if sid == s.stream and nxt - _DUP_WINDOW <= seq <= nxt + self.max_seq_jump:
+            s.seen = now
+            s.cand = None
+            if seq < nxt:
+                self.stats["duplicates"] += 1
+                return False
+            if seq > nxt:
+                self.stats["lost"] += seq - nxt
+                log.warning("fleet-ingest: vehicle %r: %d frame(s) lost (expected %d, got %d)", vid,
+                            seq - nxt, nxt, seq)
+            s.next = seq + 1
+            return True
+        self._misfit(vid, s, seq, sid, lay, payload, per, ended)
+        return False
+
+    def _misfit(self, vid: str, s: _Stream, seq: int, sid: str, lay: Any, payload: bytes,
+                per: dict[str, list], ended: dict[str, None]) -> None:
+        """A frame that does not fit its vehicle's stream: ignored (an end frame) or rejected, and the
+        resync_frames-th consecutive one of another stream starts that stream (the old one ends now)."""
+        st, nxt, window = self.stats, s.next, self.max_seq_jump
+        if lay.eos:
+            st["eos_ignored"] += 1
+            self._error(f"vehicle {vid!r}: end frame ignored: stream {sid!r} seq {seq} does not fit its "
+                        f"stream {s.stream!r} (next seq {nxt}, window {window})")
+            return
+        st["seq_rejected"] += 1
+        c = s.cand
+        if c is not None and sid == s.cand_stream and seq == s.cand_next:
+            c.append((vid, payload))
+        else:
+            c = s.cand = [(vid, payload)]
+            s.cand_stream = sid
+            self._error(f"vehicle {vid!r}: frame rejected: stream {sid!r} seq {seq} does not fit its "
+                        f"stream {s.stream!r} (next seq {nxt}, window {window})")
+        s.cand_next = seq + 1
+        if len(c) >= self.resync_frames:  # a new stream: end the old one now, start it next tick
+            st["new_streams"] += 1
+            log.warning("fleet-ingest: vehicle %r: new stream %r from seq %d (was %r at %d)", vid, sid,
+                        seq + 1 - len(c), s.stream, nxt)
+            s.ending, s.cand = True, None
+            self._end_reason[vid] = "new_stream"
+            ended[vid] = None
+            per.setdefault(vid, [])
+            self._carry.extend(c)
 
     def _collect(self, per: dict[str, list]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
         """The tick's input tables: lanes of vehicles whose frames share a layout are filled in bulk."""
@@ -510,9 +614,14 @@ class FleetIngestService:
                 self._out_seq.pop(v, None)
                 self._pubs.pop(v, None)
                 self._end_reason.pop(v, None)
+                if self.registry is not None:
+                    self.registry.release(v)
         self.stats["vehicles"] = len(self._streams)
+        if self._foreign_tick or self.registry is not None:
+            self._check_claims(self.clock())
         if self._suppressed:
-            log.error("fleet-ingest: %d more error(s) this tick, not logged (counted in stats)", self._suppressed)
+            log.error("fleet-ingest: %d more error(s) this tick, not logged (counted in stats)",
+                      self._suppressed)
         return out
 
     def _publisher(self, vid: str) -> Any:
@@ -559,16 +668,104 @@ class FleetIngestService:
             if fast:
                 frames = self._encoder.frames(seqs, sel, n, out.t_ns, out.cols)
             else:
-                frames = [encode_frame(s, {"estimate": out.batch(i)}) for s, i in zip(seqs, sel.tolist())]
-            for vid, seq, f in zip(vids, seqs, frames):
+                frames = [encode_frame(s, {"estimate": out.batch(i)})
+                          for s, i in zip(seqs, sel.tolist(), strict=True)]
+            for vid, seq, f in zip(vids, seqs, frames, strict=True):
                 self._publisher(vid)(f)
                 osq[vid] = seq + 1
             self.stats["frames_out"] += len(vids)
             self.stats["samples_out"] += n * len(vids)
         for vid in ended:
             seq = osq.get(vid, 0)
-            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason=self._end_reason.get(vid, "end_of_stream")))
+            reason = self._end_reason.get(vid, "end_of_stream")
+            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason=reason))
             osq[vid] = seq + 1
+
+    def _check_claims(self, now: float) -> None:
+        """Follow the foreign vehicles (frames dropped as another shard's): each must be claimed by another
+        fleet-ingest within claim_grace_s, else it is counted ``unclaimed`` and logged: nobody estimates it.
+        And take the registry's overlap counters (vehicles claimed by this and another process)."""
+        reg, st, grace = self.registry, self.stats, self.claim_grace_s
+        seen, pending = self._foreign_seen, self._foreign_pending
+        cap = 4 * self.max_vehicles
+        if self._foreign_tick:
+            ft, self._foreign_tick = self._foreign_tick, {}  # (callback handler: Zenoh's threads add to it)
+            for vid in list(ft):
+                if vid not in seen and len(seen) >= cap:  # bounded: fake ids must not grow it
+                    seen.clear()
+                    pending.clear()
+                seen[vid] = now
+                if reg is None:
+                    continue
+                if reg.claimed_by_others(vid, now - grace):
+                    pending.pop(vid, None)
+                    self._foreign_flagged.discard(vid)
+                    self._verified(vid)
+                elif vid not in pending and vid not in self._foreign_flagged:
+                    pending[vid] = now
+        if now < self._next_claim_check:
+            return
+        self._next_claim_check = now + min(1.0, grace / 2)
+        for vid in [v for v, t in seen.items() if t < now - grace]:
+            del seen[vid]
+        st["foreign_vehicles"] = len(seen)
+        if reg is None:
+            return
+        flagged = []
+        for vid, t in list(pending.items()):
+            if now - t < grace:
+                continue
+            del pending[vid]
+            if reg.claimed_by_others(vid, t):
+                self._verified(vid)
+            else:
+                if len(self._foreign_flagged) >= cap:
+                    self._foreign_flagged.clear()
+                self._foreign_flagged.add(vid)
+                flagged.append(vid)
+        if flagged:
+            st["unclaimed"] += len(flagged)
+            self._error(f"{len(flagged)} vehicle(s) outside this shard ({self.filter.spec_chunk()}) "
+                        f"estimated by no fleet-ingest for {grace:g} s (a shard missing, full or with "
+                        "another N?): "
+                        + ", ".join(repr(v) for v in flagged[:5]) + (" ..." if len(flagged) > 5 else ""))
+        st["overlap"] = reg.stats["overlap"]
+        st["overlap_now"] = reg.overlapping()
+        st["instances"] = len(reg.instances())
+
+    def _verified(self, vid: str) -> None:
+        if vid not in self._foreign_verified:
+            if len(self._foreign_verified) >= 4 * self.max_vehicles:
+                self._foreign_verified.clear()
+            self._foreign_verified.add(vid)
+            self.stats["foreign_claimed"] += 1
+
+    def shard_status(self) -> dict[str, Any]:
+        """This process's part of the fleet and what it sees of the others (for the report and the CLI)."""
+        out: dict[str, Any] = {"shard": str(self.filter.shard) if self.filter.shard else None,
+                               "selectors": list(self.filter.selectors), "subscriptions": list(self.keys),
+                               "spec": self.filter.spec_chunk()}
+        if self.registry is not None:
+            out.update(self.registry.coverage())
+            out["zid"] = self.registry.zid
+        return out
+
+    def _coverage_changed(self) -> None:
+        """Log the live instances and the hash space's coverage whenever an instance comes or goes."""
+        if self.registry is None:
+            return
+        cov = self.registry.coverage()
+        specs = ", ".join(cov["specs"])
+        if cov["uncovered"] is None:
+            log.warning("fleet-ingest: %d instance(s) on estimate/%s: %s (selectors: coverage not computed; "
+                        "see the 'overlap' and 'unclaimed' counters)", cov["instances"], self.out_name, specs)
+        elif cov["uncovered"] or cov["overlapped"]:
+            log.error("fleet-ingest: %d instance(s) on estimate/%s: %s: %.1f %% of the vehicles in no shard, "
+                      "%.1f %% in more than one", cov["instances"], self.out_name, specs,
+                      100 * cov["uncovered"], 100 * cov["overlapped"])
+        else:
+            log.info("fleet-ingest: %d instance(s) on estimate/%s: %s: every vehicle in exactly one",
+                     cov["instances"], self.out_name, specs)
 
     def _loop(self) -> None:
         nxt = time.monotonic() + self.tick_s
@@ -600,9 +797,15 @@ class FleetIngestService:
         if self.handler == "fifo":
             import zenoh
 
-            self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(self.fifo_capacity))
+            self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(self.fifo_capacity))
+                          for k in self.keys]
         else:
-            self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+            self._subs = [self.session.declare_subscriber(k, self._on_sample) for k in self.keys]
+        if self.claims and hasattr(self.session, "liveliness"):  # after the subscribers: a peer that sees
+            # this instance's token has its subscriptions too
+            self.registry = ShardRegistry(self.session, self.out_name, self.filter.spec_chunk(),
+                                          clock=self.clock, max_ids=8 * self.max_vehicles,
+                                          on_change=self._coverage_changed).start()
         self._thread = threading.Thread(target=self._loop, name="fleet-ingest-tick", daemon=True)
         self._thread.start()
         return self
@@ -612,15 +815,16 @@ class FleetIngestService:
         if self._thread is not None:
             self._thread.join(timeout=10.0)
             self._thread = None
-        if self._sub is not None:
+        if self._subs:
             try:
                 if self.handler == "fifo":  # keep what the channel holds for the final tick
                     with self._tick_lock:
                         self._queue.extend(self._drain())
-                self._sub.undeclare()
+                for sub in self._subs:
+                    sub.undeclare()
             except Exception:  # noqa: BLE001 - the session may be closed
                 pass
-            self._sub = None
+            self._subs = []
         if final_tick:
             try:
                 self.tick()
@@ -633,13 +837,16 @@ class FleetIngestService:
             except Exception:  # noqa: BLE001
                 pass
         self._declared.clear()
+        if self.registry is not None:  # after the final tick: its end frames are out; then the claims go
+            self.stats["overlap"] = self.registry.stats["overlap"]
+            self.registry.stop()
 
     def report(self) -> dict[str, Any]:
         d = np.array(self.tick_durations) if self.tick_durations else np.zeros(1)
         return {"stats": dict(self.stats), "timers": {**self.timers, **self.estimator.timers},
                 "vehicles": self.estimator.live, "fits": self.estimator.fits,
                 "tick_p50_s": float(np.percentile(d, 50)), "tick_p99_s": float(np.percentile(d, 99)),
-                "tick_max_s": float(d.max())}
+                "tick_max_s": float(d.max()), "shards": self.shard_status()}
 
 
 def _concat_any(batches: list[Batch]) -> Batch:
@@ -647,7 +854,8 @@ def _concat_any(batches: list[Batch]) -> Batch:
     names = batches[0].columns
     for b in batches[1:]:
         if set(b.columns) != set(names):
-            raise IngestError(f"frames of one tick carry different columns: {list(names)} vs {list(b.columns)}")
+            raise IngestError(f"frames of one tick carry different columns: {list(names)} vs "
+                              f"{list(b.columns)}")
     return Batch.concat([b.select(names) for b in batches])
 
 
