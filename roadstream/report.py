@@ -61,13 +61,29 @@ def write_report(mcap: str | Path, out_dir: str | Path) -> str:
     result: dict[str, Any] = {"file": str(mcap), "topics": sorted(topics), "estimates": {}}
     truth = read_columns(mcap, "/truth/road", ["elevation", "distance", "gq_n0"]) if "/truth/road" in topics else None
     ests = {tp: read_columns(mcap, tp, ["elevation", "sigma", "distance"]) for tp in ESTIMATE_TOPICS if tp in topics}
-    figs: list[str] = []
+    figs = [_plot_elevation(plt, out, truth, ests, result["estimates"]), _plot_psd(plt, out, truth, ests)]
+    if "/segments" in topics:
+        figs.append(_plot_segments(plt, out, mcap, result))
+    result["figures"] = figs
+    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=True))
+    (out / "metrics.md").write_text(_markdown(result))
+    lines = [f"report: {len(ests)} estimate topic(s), truth {'yes' if truth is not None else 'no'} -> {out}/"]
+    for tp, m in result["estimates"].items():
+        lines.append(f"  {tp}: in-band R^2 {m['M2']['r2']:.3f}, RMSE {1000 * m['M2']['rmse']:.2f} mm"
+                     + (f", class {100 * m['M3']['accuracy']:.0f} %" if "M3" in m else "")
+                     + (f", IRI err {100 * m['M4']['median_abs_rel_error']:.1f} %" if "M4" in m else ""))
+    return "\n".join(lines)
 
+
+def _plot_elevation(plt: Any, out: Path, truth: dict[str, np.ndarray] | None, ests: dict[str, dict[str, np.ndarray]],
+                    metrics: dict[str, Any]) -> str:
+    """elevation.png: raw and in-band elevation of the truth and the estimates over time; the M1-M4 of each
+    estimate with enough samples in common with the truth go into ``metrics`` (by topic)."""
     fig, axes = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
+    dx = 0.05
     if truth is not None:
         t0 = truth["t_ns"][0]
         axes[0].plot((truth["t_ns"] - t0) / 1e9, truth["elevation"], "k", lw=1.2, label="truth")
-        dx = 0.05
         grid = np.arange(truth["distance"][0], truth["distance"][-1], dx)
         true_band = bandpass_distance(np.interp(grid, truth["distance"], truth["elevation"]), dx)
         axes[1].plot(np.interp(grid, truth["distance"], (truth["t_ns"] - t0) / 1e9), true_band, "k", lw=1.2,
@@ -82,7 +98,7 @@ def write_report(mcap: str | Path, out_dir: str | Path) -> str:
             if it.size > 100:
                 d, z = truth["distance"][it], e["elevation"][ie]
                 okm = np.isfinite(z)
-                result["estimates"][tp] = evaluate((truth["t_ns"][it] - t0) / 1e9, d, truth["elevation"][it], z)
+                metrics[tp] = evaluate((truth["t_ns"][it] - t0) / 1e9, d, truth["elevation"][it], z)
                 zg = np.interp(grid, d[okm], z[okm])
                 axes[1].plot(np.interp(grid, truth["distance"], (truth["t_ns"] - t0) / 1e9),
                              bandpass_distance(zg, dx), lw=0.8, label=name)
@@ -97,15 +113,13 @@ def write_report(mcap: str | Path, out_dir: str | Path) -> str:
     fig.tight_layout()
     fig.savefig(out / "elevation.png", dpi=110)
     plt.close(fig)
-    figs.append("elevation.png")
+    return "elevation.png"
 
-    # PSD against the ISO 8608 class bands
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    n_line = np.logspace(np.log10(0.01), np.log10(10), 100)
-    for i, c in enumerate(CLASS_LETTERS[:6]):
-        lower = class_gd_n0(c) / 2 * (n_line / 0.1) ** -2
-        ax.loglog(n_line, lower, color="0.75", lw=0.8)
-        ax.text(0.011, class_gd_n0(c) * (0.011 / 0.1) ** -2, c, color="0.4", fontsize=9)
+
+def _psd_series(truth: dict[str, np.ndarray] | None,
+                ests: dict[str, dict[str, np.ndarray]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{name: (distance, elevation)} of the truth and of each estimate with a distance (its own, or the truth's
+    at the common log_times)."""
     series = {}
     if truth is not None:
         series["truth"] = (truth["distance"], truth["elevation"])
@@ -117,7 +131,19 @@ def write_report(mcap: str | Path, out_dir: str | Path) -> str:
             d[ie] = truth["distance"][it]
         if d is not None:
             series[tp.rsplit("/", 1)[-1]] = (d, e["elevation"])
-    for name, (d, z) in series.items():
+    return series
+
+
+def _plot_psd(plt: Any, out: Path, truth: dict[str, np.ndarray] | None,
+              ests: dict[str, dict[str, np.ndarray]]) -> str:
+    """psd.png: the displacement PSD of the truth and the estimates against the ISO 8608 class bands."""
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    n_line = np.logspace(np.log10(0.01), np.log10(10), 100)
+    for c in CLASS_LETTERS[:6]:
+        lower = class_gd_n0(c) / 2 * (n_line / 0.1) ** -2
+        ax.loglog(n_line, lower, color="0.75", lw=0.8)
+        ax.text(0.011, class_gd_n0(c) * (0.011 / 0.1) ** -2, c, color="0.4", fontsize=9)
+    for name, (d, z) in _psd_series(truth, ests).items():
         ok = np.isfinite(d) & np.isfinite(z)
         if ok.sum() < 100 or d[ok][-1] - d[ok][0] < 20:
             continue
@@ -135,50 +161,46 @@ def write_report(mcap: str | Path, out_dir: str | Path) -> str:
     fig.tight_layout()
     fig.savefig(out / "psd.png", dpi=110)
     plt.close(fig)
-    figs.append("psd.png")
+    return "psd.png"
 
-    if "/segments" in topics:
-        seg = read_columns(mcap, "/segments", ["start_distance", "end_distance", "iri", "iri_sigma", "road_class",
-                                               "confidence"])
-        result["segments"] = [{"start": float(a), "end": float(b), "iri": None if not np.isfinite(c) else float(c),
-                               "road_class": str(k)} for a, b, c, k in zip(seg["start_distance"], seg["end_distance"],
-                                                                        seg["iri"], seg["road_class"])]
-        fig, ax = plt.subplots(figsize=(10, 4))
-        mid = 0.5 * (seg["start_distance"] + seg["end_distance"])
-        ax.bar(mid, seg["iri"], width=0.9 * (seg["end_distance"] - seg["start_distance"]),
-               yerr=seg["iri_sigma"], color="tab:orange", alpha=0.8, label="estimated IRI")
-        for m, k in zip(mid, seg["road_class"]):
-            ax.text(m, 0, str(k), ha="center", va="bottom", fontsize=10)
-        ax.set_xlabel("distance (m)")
-        ax.set_ylabel("IRI (m/km)")
-        ax.set_title("standard IRI and ISO class per segment")
-        fig.tight_layout()
-        fig.savefig(out / "segments.png", dpi=110)
-        plt.close(fig)
-        figs.append("segments.png")
-    result["figures"] = figs
-    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=True))
-    (out / "metrics.md").write_text(_markdown(result))
-    lines = [f"report: {len(ests)} estimate topic(s), truth {'yes' if truth is not None else 'no'} -> {out}/"]
-    for tp, m in result["estimates"].items():
-        lines.append(f"  {tp}: in-band R^2 {m['M2']['r2']:.3f}, RMSE {1000 * m['M2']['rmse']:.2f} mm"
-                     + (f", class {100 * m['M3']['accuracy']:.0f} %" if "M3" in m else "")
-                     + (f", IRI err {100 * m['M4']['median_abs_rel_error']:.1f} %" if "M4" in m else ""))
-    return "\n".join(lines)
+
+def _plot_segments(plt: Any, out: Path, mcap: str | Path, result: dict[str, Any]) -> str:
+    """segments.png: IRI (with its sigma) and ISO class per segment; the segments also go into ``result``."""
+    seg = read_columns(mcap, "/segments", ["start_distance", "end_distance", "iri", "iri_sigma", "road_class",
+                                           "confidence"])
+    result["segments"] = [{"start": float(a), "end": float(b), "iri": None if not np.isfinite(c) else float(c),
+                           "road_class": str(k)}
+                          for a, b, c, k in zip(seg["start_distance"], seg["end_distance"], seg["iri"],
+                                                seg["road_class"], strict=True)]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    mid = 0.5 * (seg["start_distance"] + seg["end_distance"])
+    ax.bar(mid, seg["iri"], width=0.9 * (seg["end_distance"] - seg["start_distance"]),
+           yerr=seg["iri_sigma"], color="tab:orange", alpha=0.8, label="estimated IRI")
+    for m, k in zip(mid, seg["road_class"], strict=True):
+        ax.text(m, 0, str(k), ha="center", va="bottom", fontsize=10)
+    ax.set_xlabel("distance (m)")
+    ax.set_ylabel("IRI (m/km)")
+    ax.set_title("standard IRI and ISO class per segment")
+    fig.tight_layout()
+    fig.savefig(out / "segments.png", dpi=110)
+    plt.close(fig)
+    return "segments.png"
 
 
 def _markdown(r: dict[str, Any]) -> str:
     lines = [f"# roadstream report: {Path(r['file']).name}", "", f"Topics: {', '.join(r['topics'])}", ""]
     if r["estimates"]:
-        lines += ["| estimate | M1 RMSE (mm) | M1 MAE (mm) | M1 R^2 | M2 RMSE (mm) | M2 R^2 | M2 r | M3 class acc. | M4 IRI err. |",
+        lines += ["| estimate | M1 RMSE (mm) | M1 MAE (mm) | M1 R^2 | M2 RMSE (mm) | M2 R^2 | M2 r | M3 class acc. "
+                  "| M4 IRI err. |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for tp, m in r["estimates"].items():
             m3 = f"{100 * m['M3']['accuracy']:.0f} % ({m['M3']['n_segments']})" if "M3" in m else "-"
             m4 = f"{100 * m['M4']['median_abs_rel_error']:.1f} % ({m['M4']['n_segments']})" if "M4" in m else "-"
             lines.append(f"| {tp} | {1000 * m['M1']['rmse']:.2f} | {1000 * m['M1']['mae']:.2f} | {m['M1']['r2']:.3f} "
                          f"| {1000 * m['M2']['rmse']:.2f} | {m['M2']['r2']:.3f} | {m['M2']['r']:.3f} | {m3} | {m4} |")
-        lines += ["", "M1: raw elevation from t = 5 s (paper Eq. 29-31). M2: in-band, 0.5-30 m wavelengths, in distance "
-                  "(the headline). M3: ISO 8608 class per 100 m. M4: median relative error of the standard IRI per 100 m.", ""]
+        lines += ["", "M1: raw elevation from t = 5 s (paper Eq. 29-31). M2: in-band, 0.5-30 m wavelengths, in "
+                  "distance (the headline). M3: ISO 8608 class per 100 m. M4: median relative error of the standard "
+                  "IRI per 100 m.", ""]
     else:
         lines += ["No estimate topics with a matching truth in this file.", ""]
     if r.get("segments"):

@@ -219,7 +219,8 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
     dist = sim.distance[idx] - lead_m
     cls, gq = road.class_at(sim.distance[idx])
     truth = {
-        "elevation": sim.zr[idx], "distance": dist, "gq_n0": np.asarray(gq, float), "road_class": np.asarray(cls, object),
+        "elevation": sim.zr[idx], "distance": dist, "gq_n0": np.asarray(gq, float),
+        "road_class": np.asarray(cls, object),
         "zs": sim.state[idx, 0], "vs": sim.state[idx, 1], "zu": sim.state[idx, 2], "vu": sim.state[idx, 3],
         "acc_sprung": sim.acc[idx, 0], "acc_unsprung": sim.acc[idx, 1], "speed": sim.speed[idx],
     }
@@ -232,7 +233,8 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
     gspec = gps or GpsSpec()
     lat, lon = gps_track(sim.distance[g_idx] - lead_m, gspec, rng)
     return Drive(scenario, seed, t_ns, {"acc_sprung": a_s, "acc_unsprung": a_u, "deflection": defl},
-                 speed_t, speed, gps_t, {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, gspec.altitude)},
+                 speed_t, speed, gps_t,
+                 {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, gspec.altitude)},
                  truth, truth_vehicle, vehicle)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import yaml
+
 from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 REPO = Path(__file__).resolve().parents[1]

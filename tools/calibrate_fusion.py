@@ -7,8 +7,9 @@ For each ISO class A-E, each sensor noise (0.001 and 0.03 m/s^2) and each speed 
 70 km/h), 80 s drives of that class by population cars (tools/population/cars.py, training
 seeds 30000+: disjoint from every evaluation seed; each cell its own cars) run through the
 same NARX and PASCKF stages as the graph, told the nominal vehicle file and identifying the
-car online after 30 s; the errors count from 35 s on (the identified car's steady state). The arbiter interpolates the weight linearly in speed and takes the noise row nearest
-(in log) to the PASCKF's sensor noise (its ``pasckf_sigma_acc`` column). The PASCKF estimate is high-passed like
+car online after 30 s; the errors count from 35 s on (the identified car's steady state). The
+arbiter interpolates the weight linearly in speed and takes the noise row nearest (in log) to the
+PASCKF's sensor noise (its ``pasckf_sigma_acc`` column). The PASCKF estimate is high-passed like
 the NARX target (the arbiter does the same). In the M2 band (0.5-30 m) it measures, per class:
 the residual std of each estimate (sigma_n, sigma_p), their correlation rho, and the weight of
 the PASCKF that minimises the variance of w p + (1 - w) n:

@@ -45,14 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cars", type=int, default=None, help="number of cars (default 50; --quick: 2)")
     p.add_argument("--seed-base", type=int, default=900_000, help="first seed (evaluation seeds: 900000.. shared, "
                    "770000.. held out; < 100000 is refused)")
-    p.add_argument("--quick", action="store_true", help="short drives (40 s), a 4 s lead-in and 600 harmonics: a smoke test")
+    p.add_argument("--quick", action="store_true",
+                   help="short drives (40 s), a 4 s lead-in and 600 harmonics: a smoke test")
     p.add_argument("--duration", type=float, default=None, help="every drive this long, s (default: each its own)")
     p.add_argument("--workers", type=int, default=2, help="processes (at most 2; 0 or 1: in this process)")
     p.add_argument("--out", default=str(REPO / "docs" / "POPULATION.md"), help="Markdown report")
     p.add_argument("--json", default=str(REPO / "docs" / "population.json"), help="all numbers, per car and summary")
     p.add_argument("--baseline", default=None, help="a previous --json to show as 'before'")
     p.add_argument("--no-baseline", action="store_true", help="show no 'before'")
-    p.add_argument("--render-only", action="store_true", help="re-read --json (identification re-parsed, summary re-aggregated) and rewrite it and --out")
+    p.add_argument("--render-only", action="store_true",
+                   help="re-read --json (identification re-parsed, summary re-aggregated) and rewrite it and --out")
     p.add_argument("--keep", default=None, help="keep each drive's recordings and outputs under this directory")
     p.add_argument("--no-identify", action="store_true", help="skip roadstream identify")
     p.add_argument("--roadstream", default=None, help="checkout whose roadstream/plugins/config to run")
@@ -105,8 +107,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from tools.population.cars import check_evaluation_seed
     from tools.population.harness import Options, evaluate_population
-    from tools.population.report import (aggregate, dump_doc, render_markdown, render_targets_text, rescore,
-                                         targets_table)
+    from tools.population.report import (
+        aggregate,
+        dump_doc,
+        render_markdown,
+        render_targets_text,
+        rescore,
+        targets_table,
+    )
 
     out_md, out_json = Path(args.out), Path(args.json)
     if args.render_only:
@@ -130,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evaluate_population: {exc}", file=sys.stderr)
         return 2
     duration = args.duration if args.duration is not None else (40.0 if args.quick else None)
-    opts = Options(duration_s=duration, lead_s=4.0 if args.quick else None, n_harmonics=600 if args.quick else 1500, identify=not args.no_identify,
-                   keep_dir=args.keep)
+    opts = Options(duration_s=duration, lead_s=4.0 if args.quick else None, n_harmonics=600 if args.quick else 1500,
+                   identify=not args.no_identify, keep_dir=args.keep)
     import roadstream
 
     rs_path = str(Path(roadstream.__file__).resolve().parents[1])

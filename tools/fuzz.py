@@ -163,7 +163,7 @@ def corpus(kind: str) -> bytes:
                 w.add_message(cid, log_time=t, publish_time=t, sequence=i, data=json.dumps(
                     {"acc_sprung": float(d.suspension["acc_sprung"][i]),
                      "acc_unsprung": float(d.suspension["acc_unsprung"][i])}).encode())
-            for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist()):
+            for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist(), strict=True):
                 w.add_message(sp, log_time=t, publish_time=t, data=json.dumps({"speed": v}).encode())
             w.finish()
     elif kind == "csv":
@@ -558,7 +558,8 @@ def warm_up() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0, help="total time, shared by the targets (default 60)")
     p.add_argument("--target", action="append", choices=sorted(TARGETS), help="run only these (repeatable)")
     p.add_argument("--list", action="store_true", help="list the targets and exit")

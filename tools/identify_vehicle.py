@@ -28,8 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the repository's roadstream
 
 from roadstream.evaluation import run_estimators, score, score_per_class
 from roadstream.kernels.vehicle_id import VehicleIdResult, identify_drive
@@ -78,7 +77,8 @@ def accuracy_table(seeds: list[int]) -> list[dict]:
 
 def identification_table(drives: dict[tuple[str, int], Drive]) -> dict:
     print("\n## 2. Identified against true (whole drive, hold mu_ks; ratios relative to the vehicle file)\n")
-    print("| scenario | seed | ks/ms | cs/ms | kt/mu | ms/mu (free fit) | scales ms, ks, cs, kt | gated | susp. R^2 | ok |")
+    print("| scenario | seed | ks/ms | cs/ms | kt/mu | ms/mu (free fit) | scales ms, ks, cs, kt | gated | susp. R^2 "
+          "| ok |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     out = {}
     for (name, seed), d in drives.items():

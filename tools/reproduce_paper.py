@@ -34,7 +34,8 @@ PAPER = {  # Tables 4-6 of the paper (simulation, 36 km/h): RMSE (m), MAE (m), R
     ("P2", "narx_pasckf"): (0.0028, 0.0031, 0.9743),
 }
 NAMES = {"sckf": "SCKF (constant Q)", "narx": "NARX (paper net, narx_v1)", "bp": "BP net",
-         "narx_pasckf": "NARX-PASCKF (the paper's chain and arbiter)", "inverse": "Eq. 5 inverse (identified car, ours)",
+         "narx_pasckf": "NARX-PASCKF (the paper's chain and arbiter)",
+         "inverse": "Eq. 5 inverse (identified car, ours)",
          "pasckf": "PASCKF (identified car)", "fusion": "fusion of inverse and PASCKF (the shipped default)",
          "smoother": "SR cubature RTS smoother (offline, ours)"}
 
@@ -256,7 +257,8 @@ NOTES = """\
   ratios.
 - **The offline smoother** is the shipped `smoother` stage with its defaults (a 20 s sliding window of
   the square-root cubature RTS smoother, Q per sample from the NARX class, two bias states, the car
-  identified on the first 30 s): >= 0.99 on every case but P3-20 (just under; see above). Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2
+  identified on the first 30 s): >= 0.99 on every case but P3-20 (just under; see above). \
+Bias states beat the 0.02 Hz input high-pass here, with and without a 0.02 m/s^2 bias (P2
   0.9915 against 0.9874).
 - **PASCKF vs SCKF.** The class-adaptive Q is one class behind at every class change of P2/P4: the
   NARX's class comes from a 10 s window and the segments last 10 s. On stationary roads the two are

@@ -92,8 +92,8 @@ class LoopSource(Stage):
     outputs = {"suspension": "suspension", "speed": "speed", "gps": "gps", "truth": "truth"}
 
     def _init(self, state: Any) -> None:
-        from roadstream.stages.synthetic import class_index
         from roadstream.scenarios import get_scenario, simulate
+        from roadstream.stages.synthetic import class_index
 
         p = self.params
         vehicle = self.context.vehicle_params() if self.context.vehicle_params_path is not None else None
@@ -311,38 +311,51 @@ def analyse_live_counts(final: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_parent(args: argparse.Namespace) -> int:
-    workers = [w for w in ("live", "fleet") if args.only in (None, w)]
+def _start_workers(args: argparse.Namespace, workers: list[str]) -> dict[str, subprocess.Popen]:
+    """One child process of this script per worker (``--worker live|fleet``), JSON lines on its stdout."""
     base = [sys.executable, str(Path(__file__).resolve()), "--minutes", str(args.minutes), "--sample-s",
             str(args.sample_s), "--vehicles", str(args.vehicles), "--loop-s", str(args.loop_s)]
     if args.keep_mcap:
         base += ["--keep-mcap", args.keep_mcap]
-    procs: dict[str, subprocess.Popen] = {}
-    lines: dict[str, list[dict[str, Any]]] = {w: [] for w in workers}
-    rss: dict[str, list[tuple[float, float]]] = {w: [] for w in workers}
-    t0 = time.monotonic()
-    for w in workers:
-        procs[w] = subprocess.Popen(base + ["--worker", w], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                    cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    readers = []
-    stderr_tail: dict[str, list[str]] = {w: [] for w in workers}
+    return {w: subprocess.Popen(base + ["--worker", w], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"}) for w in workers}
 
-    def read(w: str) -> None:
-        for line in procs[w].stdout:  # type: ignore[union-attr]
+
+class _Outputs:
+    """The workers' stdout JSON lines (others skipped) and the last 20 lines of their stderr, read by threads."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen]) -> None:
+        self.procs = procs
+        self.lines: dict[str, list[dict[str, Any]]] = {w: [] for w in procs}
+        self.stderr_tail: dict[str, list[str]] = {w: [] for w in procs}
+        self.readers: list[threading.Thread] = []
+        for w in procs:
+            for fn in (self._read, self._read_err):
+                th = threading.Thread(target=fn, args=(w,), daemon=True)
+                th.start()
+                self.readers.append(th)
+
+    def _read(self, w: str) -> None:
+        for line in self.procs[w].stdout:  # type: ignore[union-attr]
             try:
-                lines[w].append(json.loads(line))
+                self.lines[w].append(json.loads(line))
             except json.JSONDecodeError:
                 pass
 
-    def read_err(w: str) -> None:
-        for line in procs[w].stderr:  # type: ignore[union-attr]
-            stderr_tail[w] = (stderr_tail[w] + [line.rstrip()])[-20:]
+    def _read_err(self, w: str) -> None:
+        for line in self.procs[w].stderr:  # type: ignore[union-attr]
+            self.stderr_tail[w] = (self.stderr_tail[w] + [line.rstrip()])[-20:]
 
-    for w in workers:
-        for fn in (read, read_err):
-            th = threading.Thread(target=fn, args=(w,), daemon=True)
-            th.start()
-            readers.append(th)
+    def join(self) -> None:
+        for th in self.readers:
+            th.join(timeout=10)
+
+
+def _sample_rss(procs: dict[str, subprocess.Popen], args: argparse.Namespace,
+                t0: float) -> dict[str, list[tuple[float, float]]]:
+    """(seconds since ``t0``, RSS MB) of each running worker every ``sample_s`` until all exit; past the time
+    limit (the run, then 300 s for its flush and the fleet's last car) all are killed."""
+    rss: dict[str, list[tuple[float, float]]] = {w: [] for w in procs}
     limit = args.minutes * 60.0 + 300.0  # the run, then its flush and the fleet's last car
     while any(p.poll() is None for p in procs.values()):
         now = time.monotonic() - t0
@@ -354,64 +367,90 @@ def run_parent(args: argparse.Namespace) -> int:
                 p.kill()
             break
         time.sleep(args.sample_s)
-    for th in readers:
-        th.join(timeout=10)
-    report: dict[str, Any] = {"minutes": args.minutes, "sample_s": args.sample_s, "host": platform.node(),
-                              "cpus": os.cpu_count(), "python": platform.python_version(),
-                              "started": time.strftime("%Y-%m-%d %H:%M:%S"), "workers": {}}
-    ok = True
+    return rss
+
+
+def _fleet_counts(final: dict[str, Any]) -> dict[str, Any]:
+    """The fleet worker's message accounting: every published message handled and fused, a duplicate or an
+    expected rejection; no errors."""
+    counts = {"published": final["published"], "handled": final["handled"],
+              "all_arrived": final["all_arrived"], "rejected": final["map"].get("rejected"),
+              "rounds_started": final["rounds"], "runs": final["runs"]}
+    m = final["map"]
+    accounted = int(m.get("fused") or 0) + int(m.get("duplicate") or 0) + int(m.get("rejected") or 0)
+    unexpected = {k: v for k, v in (m.get("rejected_by") or {}).items() if k not in EXPECTED_REJECTIONS}
+    counts.update(fused=m.get("fused"), duplicate=m.get("duplicate"), rejected_by=m.get("rejected_by"),
+                  accounted=accounted)
+    counts["ok"] = bool(final["all_arrived"] and final["handled"] == final["published"] == accounted
+                        and not unexpected and not final["errors"])
+    return counts
+
+
+def _judge_worker(w: str, returncode: int | None, lines: list[dict[str, Any]], rss: list[tuple[float, float]],
+                  stderr_tail: list[str], args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
+    """(report entry, failures) of one worker from its final report, status lines and RSS samples."""
+    finals = [x for x in lines if x.get("kind") == "final"]
+    statuses = [x for x in lines if x.get("kind") == "status"]
+    entry: dict[str, Any] = {"returncode": returncode, "rss": rss, "status_lines": len(statuses)}
+    if not finals:
+        entry["ok"] = False
+        entry["stderr"] = stderr_tail
+        return entry, [f"{w}: no final report (exit {returncode})"]
+    final = finals[-1]
+    mem = analyse_memory(rss, args.minutes * 60.0, args.warmup_s, args.max_growth_mb)
+    entry.update(final=final, memory=mem)
+    if w == "live":
+        entry["queues"] = analyse_queues(statuses, final)
+        entry["counts"] = analyse_live_counts(final)
+        checks = {"memory": mem["ok"], "queues": entry["queues"]["ok"], "counts": entry["counts"]["ok"]}
+    else:
+        entry["counts"] = _fleet_counts(final)
+        checks = {"memory": mem["ok"], "counts": entry["counts"]["ok"]}
+    entry["checks"] = checks
+    entry["ok"] = all(checks.values()) and returncode == 0
     failures: list[str] = []
-    for w in workers:
-        finals = [x for x in lines[w] if x.get("kind") == "final"]
-        statuses = [x for x in lines[w] if x.get("kind") == "status"]
-        entry: dict[str, Any] = {"returncode": procs[w].returncode, "rss": rss[w], "status_lines": len(statuses)}
-        if not finals:
-            entry["ok"] = False
-            entry["stderr"] = stderr_tail[w]
-            failures.append(f"{w}: no final report (exit {procs[w].returncode})")
-            ok = False
-            report["workers"][w] = entry
-            continue
-        final = finals[-1]
-        mem = analyse_memory(rss[w], args.minutes * 60.0, args.warmup_s, args.max_growth_mb)
-        entry.update(final=final, memory=mem)
-        if w == "live":
-            entry["queues"] = analyse_queues(statuses, final)
-            entry["counts"] = analyse_live_counts(final)
-            checks = {"memory": mem["ok"], "queues": entry["queues"]["ok"], "counts": entry["counts"]["ok"]}
-        else:
-            counts = {"published": final["published"], "handled": final["handled"],
-                      "all_arrived": final["all_arrived"], "rejected": final["map"].get("rejected"),
-                      "rounds_started": final["rounds"], "runs": final["runs"]}
-            m = final["map"]
-            accounted = int(m.get("fused") or 0) + int(m.get("duplicate") or 0) + int(m.get("rejected") or 0)
-            unexpected = {k: v for k, v in (m.get("rejected_by") or {}).items() if k not in EXPECTED_REJECTIONS}
-            counts.update(fused=m.get("fused"), duplicate=m.get("duplicate"), rejected_by=m.get("rejected_by"),
-                          accounted=accounted)
-            counts["ok"] = bool(final["all_arrived"] and final["handled"] == final["published"] == accounted
-                                and not unexpected and not final["errors"])
-            entry["counts"] = counts
-            checks = {"memory": mem["ok"], "counts": counts["ok"]}
-        entry["checks"] = checks
-        entry["ok"] = all(checks.values()) and procs[w].returncode == 0
-        if not entry["ok"]:
-            ok = False
-            failures += [f"{w}: {k} failed" for k, v in checks.items() if not v]
-            entry["stderr"] = stderr_tail[w]
-        report["workers"][w] = entry
-    report["ok"] = ok
-    report["failures"] = failures
-    report["wall_s"] = round(time.monotonic() - t0, 1)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2, default=float))
+    if not entry["ok"]:
+        failures = [f"{w}: {k} failed" for k, v in checks.items() if not v]
+        entry["stderr"] = stderr_tail
+    return entry, failures
+
+
+def _print_report(report: dict[str, Any], out: Path) -> None:
+    """One line per worker (memory growth, counts), then the verdict."""
     for w, e in report["workers"].items():
         m = e.get("memory", {})
         print(f"soak {w}: {'ok' if e.get('ok') else 'FAILED'}; RSS {m.get('rss_after_warmup_mb')} -> "
               f"{m.get('rss_end_mb')} MB after the warm-up (floor {m.get('growth_floor_mb'):+} MB, median "
               f"{m.get('growth_median_mb'):+} MB, "
               f"{m.get('slope_mb_per_min')} MB/min); counts {e.get('counts')}")
+    ok, failures = report["ok"], report["failures"]
     print(f"soak: {'ok' if ok else 'FAILED: ' + '; '.join(failures)} -> {out}")
+
+
+def run_parent(args: argparse.Namespace) -> int:
+    """Run the workers as child processes, sample their RSS, judge their reports; write ``--out``; 0 if all ok."""
+    workers = [w for w in ("live", "fleet") if args.only in (None, w)]
+    t0 = time.monotonic()
+    procs = _start_workers(args, workers)
+    outputs = _Outputs(procs)
+    rss = _sample_rss(procs, args, t0)
+    outputs.join()
+    report: dict[str, Any] = {"minutes": args.minutes, "sample_s": args.sample_s, "host": platform.node(),
+                              "cpus": os.cpu_count(), "python": platform.python_version(),
+                              "started": time.strftime("%Y-%m-%d %H:%M:%S"), "workers": {}}
+    failures: list[str] = []
+    for w in workers:
+        entry, failed = _judge_worker(w, procs[w].returncode, outputs.lines[w], rss[w], outputs.stderr_tail[w], args)
+        report["workers"][w] = entry
+        failures += failed
+    ok = all(e["ok"] for e in report["workers"].values())
+    report["ok"] = ok
+    report["failures"] = failures
+    report["wall_s"] = round(time.monotonic() - t0, 1)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2, default=float))
+    _print_report(report, out)
     return 0 if ok else 1
 
 

@@ -51,7 +51,12 @@ sys.path.insert(0, str(ROOT))
 
 from roadstream.analysis.metrics import m2_inband  # noqa: E402
 from roadstream.kernels.narx import (  # noqa: E402
-    NarxModel, NarxState, aligned_estimate, car_inputs, narx_init_state, narx_run,
+    NarxModel,
+    NarxState,
+    aligned_estimate,
+    car_inputs,
+    narx_init_state,
+    narx_run,
 )
 from roadstream.physics.vehicle import VehicleParams  # noqa: E402
 from roadstream.scenarios import custom_scenario, get_scenario, simulate  # noqa: E402
@@ -295,7 +300,7 @@ class Problem:
     def run(self, theta: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
         rs: list[np.ndarray] = []
         Js: list[np.ndarray] = []
-        for b, a, yn in zip(self.blocks, self.acc_n, self.y_n):
+        for b, a, yn in zip(self.blocks, self.acc_n, self.y_n, strict=True):
             if self.mode == "static":
                 out, J = _forward_jac_static(theta, self.n_h, a, want_jac)
             else:
@@ -446,7 +451,8 @@ def residual_std(model: NarxModel, blocks: list[Block]) -> tuple[float, dict[str
     for b in blocks:
         y = np.array(b.y)
         if model.n_feedback:  # start from the data's delay states, as in training
-            st = NarxState(np.array([[b.acc[1, 0], b.acc[0, 0]], [b.acc[1, 1], b.acc[0, 1]]]), np.array([b.y[1], b.y[0]]))
+            st = NarxState(np.array([[b.acc[1, 0], b.acc[0, 0]], [b.acc[1, 1], b.acc[0, 1]]]),
+                           np.array([b.y[1], b.y[0]]))
             _, y[2:] = narx_run(model, st, b.acc[2:, 0], b.acc[2:, 1])
         else:
             _, y = narx_run(model, narx_init_state(model), b.acc[:, 0], b.acc[:, 1])
@@ -531,7 +537,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{args.data_seed}..{args.data_seed - 1 + len(classes) * len(noises) * len(speeds)}",
         "population": args.population,
         "target": f"zr high-passed in time, 2nd-order Butterworth {HP_HZ} Hz, {DELAY} sample late",
-        "loss_band_hz": list(BAND_HZ), "loss_full_band_weight": ANCHOR}, "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
+        "loss_band_hz": list(BAND_HZ), "loss_full_band_weight": ANCHOR},
+        "trainer": "tools/train_narx.py (Levenberg-Marquardt, trainlm schedule)",
         "n_hidden": N_HIDDEN}
     results = {}
     for name, theta, nfb, hist, extra in (
@@ -555,7 +562,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         model.save(args.out / f"{name}.json")
         results[name] = meta
-        print(f"{name}: val in-band residual {rs * 1e3:.3f} mm (by class {json.dumps({k: round(v * 1e3, 3) for k, v in rs_cls.items()})}), "
+        by_class = json.dumps({k: round(v * 1e3, 3) for k, v in rs_cls.items()})
+        print(f"{name}: val in-band residual {rs * 1e3:.3f} mm (by class {by_class}), "
               f"test {ts * 1e3:.3f} mm; M2 {meta.get('eval_m2')}")
     # the stage-1 (open-loop) net, closed loop: what the paper's training gives
     m_open = make_model(th_open, norm, 2, {}, math.nan)

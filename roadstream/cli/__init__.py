@@ -226,7 +226,12 @@ def _secured(command: str, func: Callable[[argparse.Namespace], int]) -> Callabl
     endpoints off loopback refused unless --allow-insecure."""
     def run(a: argparse.Namespace) -> int:
         from ..core.graph import ZenohSettings
-        from ..io.zenoh_session import check_network_exposure, security_defaults, security_from_args, with_security
+        from ..io.zenoh_session import (
+            check_network_exposure,
+            security_defaults,
+            security_from_args,
+            with_security,
+        )
 
         def go() -> int:
             security = security_from_args(a)

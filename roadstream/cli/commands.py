@@ -10,7 +10,6 @@ Each returns an exit code and prints errors as one line on stderr, never a trace
 
 from __future__ import annotations
 
-
 import logging
 import sys
 from dataclasses import replace
@@ -51,6 +50,101 @@ def _secure_spec(spec: GraphSpec, security: Mapping[str, Any] | None, allow_inse
     return spec
 
 
+def _compile_checked(spec: GraphSpec, control_policy: Any) -> Any:
+    """The spec's plan; a ``zenoh.control`` graph must also have mutual TLS and an ACL (unless the policy waives it).
+
+    Raises :class:`ConfigError` (bad input: nothing is opened yet).
+    """
+    plan = compile_graph(spec)
+    if spec.zenoh is not None and spec.zenoh.control and getattr(control_policy, "require_auth", True):
+        from roadstream.io.zenoh_session import security_problems
+
+        problems = security_problems(spec.zenoh)
+        if problems:
+            raise ConfigError("zenoh.control: true needs mutual TLS and access control: " + "; ".join(problems)
+                              + " (docs/SECURITY.md; or set zenoh.control: false)")
+    return plan
+
+
+class _Services:
+    """What ``run_spec`` starts around the runtime (control queryable, status publisher, file watcher, session).
+
+    Each is recorded as soon as it is started, so that :meth:`close` stops exactly what was started, even when a
+    later one fails to start.
+    """
+
+    def __init__(self, provider: Any) -> None:
+        self.provider = provider
+        self.control: Any = None
+        self.publisher: Any = None
+        self.watcher: Any = None
+
+    def start_zenoh(self, rt: Any, spec: GraphSpec, reload: Any, control_policy: Any) -> None:
+        """The control queryable (``zenoh.control``) and the status publisher (``zenoh.status_period_s > 0``)."""
+        from roadstream.control.server import ControlServer
+        from roadstream.io.zenoh_session import StatusPublisher
+
+        if self.provider is None or spec.zenoh is None:
+            return
+        if spec.zenoh.control:
+            text_loader = None
+            if reload is not None:
+                def text_loader(text: str) -> GraphSpec:
+                    return reload(text)
+            self.control = ControlServer(rt, self.provider(), spec_from_text=text_loader,
+                                         settings=self.provider.settings, policy=control_policy).start()
+        if spec.zenoh.status_period_s > 0:
+            extra = {"control": self.control.stats} if self.control is not None else None
+            self.publisher = StatusPublisher(self.provider(), spec.vehicle_id, extra=extra)
+            rt.status_listeners.append(self.publisher)
+
+    def start_watcher(self, rt: Any, watch_path: Path | None, reload: Any, err: IO[str]) -> None:
+        """Reload the graph when ``watch_path`` changes (``--watch``)."""
+        from roadstream.control.watcher import GraphWatcher
+
+        if watch_path is not None:
+            self.watcher = GraphWatcher(rt, watch_path, load=reload and (lambda: reload(None)),
+                                        report=lambda m: print(f"roadstream: {m}", file=err)).start()
+
+    def close(self) -> None:
+        """Stop what was started, the session last."""
+        if self.watcher is not None:
+            self.watcher.stop()
+        if self.control is not None:
+            self.control.stop()
+        if self.publisher is not None:
+            self.publisher.close()
+        if self.provider is not None:
+            self.provider.close()
+
+
+def _make_runtime(plan: Any, spec: GraphSpec, provider: Any, err: IO[str], status: bool | None,
+                  rate: float | None) -> Any:
+    """The runtime: status line on ``err`` when asked (default: when it is a terminal), paced at ``rate`` x real
+    time when given."""
+    from roadstream.core.runtime import Runtime
+
+    show = status if status is not None else bool(getattr(err, "isatty", lambda: False)())
+    interval = spec.zenoh.status_period_s if spec.zenoh is not None and spec.zenoh.status_period_s > 0 else 1.0
+    clock = None
+    if rate:
+        from roadstream.core.clock import RealtimeClock
+
+        clock = RealtimeClock(speed=rate)  # paced replay: `rate` x real time
+    return Runtime(plan, clock=clock, status_stream=err if show else None, status_interval_s=interval,
+                   zenoh_provider=provider)
+
+
+def _summary_exit(summary: Any, err: IO[str]) -> int:
+    """Print the run's summary; a run that stopped on a stage failure exits 1 with that failure's message."""
+    print(summary.format(), file=err)
+    if not summary.ok:
+        first = next(e for e in summary.errors if e["action"] in ("stopped the graph", "restart failed"))
+        _err(f"{first['message']}", err)
+        return EXIT_FAILURE
+    return EXIT_OK
+
+
 def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = None, duration: float | None = None,
              status: bool | None = None, out: IO[str] | None = None, rate: float | None = None,
              control_policy: Any = None) -> int:
@@ -59,53 +153,21 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
     ``control_policy``: the :class:`~roadstream.control.server.ControlPolicy` of the control queryable
     (when the graph turns ``zenoh.control`` on; it then needs mTLS and an ACL, docs/SECURITY.md).
     """
-    from roadstream.io.zenoh_session import SharedSession, StatusPublisher
-
-    from roadstream.control.server import ControlServer
-    from roadstream.control.watcher import GraphWatcher
-    from roadstream.core.runtime import Runtime, install_signal_handlers
+    from roadstream.core.runtime import install_signal_handlers
+    from roadstream.io.zenoh_session import SharedSession
 
     err = out or sys.stderr
     try:
-        plan = compile_graph(spec)
-        if spec.zenoh is not None and spec.zenoh.control and getattr(control_policy, "require_auth", True):
-            from roadstream.io.zenoh_session import security_problems
-
-            problems = security_problems(spec.zenoh)
-            if problems:
-                raise ConfigError("zenoh.control: true needs mutual TLS and access control: " + "; ".join(problems)
-                                  + " (docs/SECURITY.md; or set zenoh.control: false)")
+        plan = _compile_checked(spec, control_policy)
     except ConfigError as exc:
         _err(str(exc), err)
         return EXIT_BAD_INPUT
-    provider = SharedSession(spec.zenoh) if spec.zenoh is not None else None
-    show = status if status is not None else bool(getattr(err, "isatty", lambda: False)())
-    interval = spec.zenoh.status_period_s if spec.zenoh is not None and spec.zenoh.status_period_s > 0 else 1.0
-    clock = None
-    if rate:
-        from roadstream.core.clock import RealtimeClock
-
-        clock = RealtimeClock(speed=rate)  # paced replay: `rate` x real time
-    rt = Runtime(plan, clock=clock, status_stream=err if show else None, status_interval_s=interval,
-                 zenoh_provider=provider)
-    publisher = control = watcher = None
+    services = _Services(SharedSession(spec.zenoh) if spec.zenoh is not None else None)
+    rt = _make_runtime(plan, spec, services.provider, err, status, rate)
     try:
         rt.open()
-        if provider is not None and spec.zenoh is not None:
-            if spec.zenoh.control:
-                text_loader = None
-                if reload is not None:
-                    def text_loader(text: str) -> GraphSpec:
-                        return reload(text)
-                control = ControlServer(rt, provider(), spec_from_text=text_loader, settings=provider.settings,
-                                        policy=control_policy).start()
-            if spec.zenoh.status_period_s > 0:
-                extra = {"control": control.stats} if control is not None else None
-                publisher = StatusPublisher(provider(), spec.vehicle_id, extra=extra)
-                rt.status_listeners.append(publisher)
-        if watch_path is not None:
-            watcher = GraphWatcher(rt, watch_path, load=reload and (lambda: reload(None)),
-                                   report=lambda m: print(f"roadstream: {m}", file=err)).start()
+        services.start_zenoh(rt, spec, reload, control_policy)
+        services.start_watcher(rt, watch_path, reload, err)
         with install_signal_handlers(rt):
             summary = rt.run(duration)
     except RoadstreamError as exc:
@@ -116,20 +178,8 @@ def run_spec(spec: GraphSpec, *, watch_path: Path | None = None, reload: Any = N
         _err(f"internal failure: {type(exc).__name__}: {exc}", err)
         return EXIT_FAILURE
     finally:
-        if watcher is not None:
-            watcher.stop()
-        if control is not None:
-            control.stop()
-        if publisher is not None:
-            publisher.close()
-        if provider is not None:
-            provider.close()
-    print(summary.format(), file=err)
-    if not summary.ok:
-        first = next(e for e in summary.errors if e["action"] in ("stopped the graph", "restart failed"))
-        _err(f"{first['message']}", err)
-        return EXIT_FAILURE
-    return EXIT_OK
+        services.close()
+    return _summary_exit(summary, err)
 
 
 def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None = None, fast: bool | None = None,
@@ -149,7 +199,6 @@ def cmd_run(graph_path: str | Path, watch: bool = False, duration: float | None 
     streams live on this ``HOST:PORT`` (a foxglove sink wired like the MCAP sink).
     """
     from roadstream.control.server import ControlPolicy
-
     from roadstream.resources import packaged_graph, rebase_outputs
 
     packaged = packaged_graph(graph_path)  # `roadstream run live`: a graph shipped in the package

@@ -68,7 +68,8 @@ _PATH_NAMES = ("path", "file", "dir")
 
 
 def _path_params(params: Any, base_dir: Path) -> Iterator[tuple[str, Path]]:
-    """Every file path in a stage's params: ``Path`` values, and strings in fields named ``*path``/``*file``/``*dir``."""
+    """Every file path in a stage's params: ``Path`` values, and strings in fields named ``*path``, ``*file`` or
+    ``*dir``."""
     def walk(where: str, value: Any, named: bool) -> Iterator[tuple[str, Path]]:
         if isinstance(value, Path):
             yield where, value
@@ -153,7 +154,7 @@ class ControlServer:
         if spec.settings_key() != running.spec.settings_key():  # before compile: no file-existence oracle
             raise ConfigError("graph-level settings (vehicle, clock, batch, zenoh) cannot change over control")
         preloaded = {}
-        for sid, p in running.stages.items():
+        for p in running.stages.values():
             if plugin_kind(p.spec.plugin, running.spec.base_dir) in ("local", "module"):
                 preloaded[p.spec.plugin] = p.cls
         for s in spec.stages:

@@ -442,66 +442,61 @@ def _check_structure(spec: GraphSpec, preloaded: Mapping[str, type[Stage]]) -> N
         raise GraphError(f"{name}: field 'vehicle.params' = {str(spec.vehicle_params)!r}: file does not exist")
 
 
-def compile_graph(spec: GraphSpec, *, preloaded: Mapping[str, type[Stage]] | None = None) -> GraphPlan:
-    """Check the graph's meaning; open nothing. Raises :class:`GraphError` naming stage, field and value.
-
-    The structure is checked first (:func:`_check_structure`): a graph rejected there imports no
-    plugin. ``preloaded`` maps plugin names to classes already loaded (the running graph's, for a
-    swap over control): those are used as they are, neither checked against the policy nor re-imported.
-    """
+def _plan_stage(spec: GraphSpec, s: StageSpec, preloaded: Mapping[str, type[Stage]]) -> StagePlan:
+    """One stage's plan: its class (preloaded or resolved under the policy), checked params and ports."""
     name = spec.name
-    preloaded = dict(preloaded or {})
-    _check_structure(spec, preloaded)
+    try:
+        cls = preloaded[s.plugin] if s.plugin in preloaded else resolve(s.plugin, spec.base_dir, spec.plugin_policy)
+    except PluginError as exc:
+        raise GraphError(f"{name}: stage {s.id!r}: field 'plugin' = {s.plugin!r}: {exc}") from None
+    try:
+        params = build_params(cls.Params, s.params, s.id, spec.base_dir)
+    except ParamError as exc:
+        raise ParamError(f"{name}: {exc}") from None
+    try:
+        ins, outs = cls.ports(params)
+    except Exception as exc:
+        raise GraphError(f"{name}: stage {s.id!r}: plugin {s.plugin!r} cannot list its ports: {exc}") from None
+    return StagePlan(s, cls, params, ins, outs, local_file_of(s.plugin, spec.base_dir))
 
-    plans: dict[str, StagePlan] = {}
-    # built-ins and entry points first: a param error there rejects the graph before a local file runs
-    trusted_first = sorted(spec.stages, key=lambda st: st.plugin not in preloaded
-                           and local_file_of(st.plugin, spec.base_dir) is not None)
-    for s in trusted_first:
-        try:
-            cls = preloaded[s.plugin] if s.plugin in preloaded else resolve(s.plugin, spec.base_dir,
-                                                                             spec.plugin_policy)
-        except PluginError as exc:
-            raise GraphError(f"{name}: stage {s.id!r}: field 'plugin' = {s.plugin!r}: {exc}") from None
-        try:
-            params = build_params(cls.Params, s.params, s.id, spec.base_dir)
-        except ParamError as exc:
-            raise ParamError(f"{name}: {exc}") from None
-        try:
-            ins, outs = cls.ports(params)
-        except Exception as exc:
-            raise GraphError(f"{name}: stage {s.id!r}: plugin {s.plugin!r} cannot list its ports: {exc}") from None
-        plans[s.id] = StagePlan(s, cls, params, ins, outs, local_file_of(s.plugin, spec.base_dir))
 
-    plans = {s.id: plans[s.id] for s in spec.stages}
-    for s in spec.stages:
-        p = plans[s.id]
-        if not p.in_ports and s.inputs:
-            raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' = {[i.port for i in s.inputs]}: "
-                             f"plugin {s.plugin!r} is a source and takes no inputs")
-        for inp in s.inputs:
-            field_name = f"inputs.{inp.port}"
-            value = f"{inp.stage}.{inp.src_port}"
-            if inp.port not in p.in_ports and VARIADIC not in p.in_ports:
-                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r}: plugin {s.plugin!r} has no input "
-                                 f"port {inp.port!r}; ports: {sorted(p.in_ports)}")
-            if inp.stage not in plans:
-                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r} comes from unknown "
-                                 f"stage {inp.stage!r}; known: {sorted(plans)}")
-            src = plans[inp.stage]
-            if inp.src_port not in src.out_ports:
-                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: stage "
-                                 f"{inp.stage!r} ({src.spec.plugin}) has no output port {inp.src_port!r}; "
-                                 f"ports: {sorted(src.out_ports)}")
-            out_type = src.out_ports[inp.src_port]
-            in_type = p.in_ports.get(inp.port, p.in_ports.get(VARIADIC, "any"))
-            if not ports_compatible(out_type, in_type):
-                raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: port type mismatch: "
-                                 f"{value} is {out_type!r}, {s.id}.{inp.port} expects {in_type!r}")
-        if p.in_ports and not s.inputs:
-            raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' is empty: plugin {s.plugin!r} needs "
-                             f"{sorted(p.in_ports)}")
+def _check_input(name: str, s: StageSpec, inp: InputSpec, p: StagePlan, plans: Mapping[str, StagePlan]) -> None:
+    """One input of stage ``s``: a port it has, from a known stage's output port, of a compatible type."""
+    field_name = f"inputs.{inp.port}"
+    value = f"{inp.stage}.{inp.src_port}"
+    if inp.port not in p.in_ports and VARIADIC not in p.in_ports:
+        raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r}: plugin {s.plugin!r} has no input "
+                         f"port {inp.port!r}; ports: {sorted(p.in_ports)}")
+    if inp.stage not in plans:
+        raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r} comes from unknown "
+                         f"stage {inp.stage!r}; known: {sorted(plans)}")
+    src = plans[inp.stage]
+    if inp.src_port not in src.out_ports:
+        raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: stage "
+                         f"{inp.stage!r} ({src.spec.plugin}) has no output port {inp.src_port!r}; "
+                         f"ports: {sorted(src.out_ports)}")
+    out_type = src.out_ports[inp.src_port]
+    in_type = p.in_ports.get(inp.port, p.in_ports.get(VARIADIC, "any"))
+    if not ports_compatible(out_type, in_type):
+        raise GraphError(f"{name}: stage {s.id!r}: field {field_name!r} = {value!r}: port type mismatch: "
+                         f"{value} is {out_type!r}, {s.id}.{inp.port} expects {in_type!r}")
 
+
+def _check_wiring(name: str, s: StageSpec, plans: Mapping[str, StagePlan]) -> None:
+    """Stage ``s``'s inputs against its ports: a source takes none, a consumer needs some, each one valid."""
+    p = plans[s.id]
+    if not p.in_ports and s.inputs:
+        raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' = {[i.port for i in s.inputs]}: "
+                         f"plugin {s.plugin!r} is a source and takes no inputs")
+    for inp in s.inputs:
+        _check_input(name, s, inp, p, plans)
+    if p.in_ports and not s.inputs:
+        raise GraphError(f"{name}: stage {s.id!r}: field 'inputs' is empty: plugin {s.plugin!r} needs "
+                         f"{sorted(p.in_ports)}")
+
+
+def _topological_order(spec: GraphSpec) -> list[str]:
+    """Stage ids, each after the stages it reads from; ties in file order (the graph is acyclic)."""
     ids = [s.id for s in spec.stages]
     deps = {s.id: [i.stage for i in s.inputs] for s in spec.stages}  # acyclic: checked by _check_structure
     order: list[str] = []
@@ -512,7 +507,30 @@ def compile_graph(spec: GraphSpec, *, preloaded: Mapping[str, type[Stage]] | Non
                 order.append(sid)
                 placed.add(sid)
                 break
-    return GraphPlan(spec, plans, order)
+    return order
+
+
+def compile_graph(spec: GraphSpec, *, preloaded: Mapping[str, type[Stage]] | None = None) -> GraphPlan:
+    """Check the graph's meaning; open nothing. Raises :class:`GraphError` naming stage, field and value.
+
+    The structure is checked first (:func:`_check_structure`): a graph rejected there imports no
+    plugin. ``preloaded`` maps plugin names to classes already loaded (the running graph's, for a
+    swap over control): those are used as they are, neither checked against the policy nor re-imported.
+    """
+    preloaded = dict(preloaded or {})
+    _check_structure(spec, preloaded)
+
+    plans: dict[str, StagePlan] = {}
+    # built-ins and entry points first: a param error there rejects the graph before a local file runs
+    trusted_first = sorted(spec.stages, key=lambda st: st.plugin not in preloaded
+                           and local_file_of(st.plugin, spec.base_dir) is not None)
+    for s in trusted_first:
+        plans[s.id] = _plan_stage(spec, s, preloaded)
+
+    plans = {s.id: plans[s.id] for s in spec.stages}
+    for s in spec.stages:
+        _check_wiring(spec.name, s, plans)
+    return GraphPlan(spec, plans, _topological_order(spec))
 
 
 def validate_graph_file(path: str | Path, **kwargs: Any) -> GraphPlan:

@@ -50,6 +50,63 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
+def _coerce_union(tp: Any, args: tuple[Any, ...], value: Any, where: str, base_dir: Path | None) -> Any:
+    """``Optional[X]`` / ``X | Y``: ``None`` where allowed, else the first member type that takes the value."""
+    if value is None and type(None) in args:
+        return None
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return _coerce(arg, value, where, base_dir)
+        except ParamError:
+            pass
+    raise ParamError(f"{where} = {value!r} is not a {_type_name(tp)}")
+
+
+def _coerce_sequence(origin: Any, args: tuple[Any, ...], value: Any, where: str, base_dir: Path | None) -> Any:
+    """``tuple[X, ...]``, ``tuple[X, Y]`` (exactly that many items), ``list[X]``: each item coerced."""
+    if not isinstance(value, (list, tuple)):
+        raise ParamError(f"{where} = {value!r} is not a list")
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        items = tuple(_coerce(args[0], v, f"{where}[{i}]", base_dir) for i, v in enumerate(value))
+    elif origin is tuple and args:
+        if len(args) != len(value):
+            raise ParamError(f"{where} = {value!r} needs {len(args)} items, got {len(value)}")
+        items = tuple(_coerce(a, v, f"{where}[{i}]", base_dir)
+                      for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    else:
+        a = args[0] if args else Any
+        items = tuple(_coerce(a, v, f"{where}[{i}]", base_dir) for i, v in enumerate(value))
+    return items if origin is tuple else list(items)
+
+
+def _coerce_scalar(tp: Any, value: Any, where: str) -> Any:
+    """``bool``, ``int`` (a bool is not one), ``float`` (an int is taken, as a float) or ``str``."""
+    not_bool = not isinstance(value, bool)
+    if tp is bool:
+        ok, what = isinstance(value, bool), "a bool (true/false)"
+    elif tp is int:
+        ok, what = isinstance(value, int) and not_bool, "an int"
+    elif tp is float:
+        ok, what = isinstance(value, (int, float)) and not_bool, "a number"
+    else:
+        ok, what = isinstance(value, str), "a string"
+    if not ok:
+        raise ParamError(f"{where} = {value!r} is not {what}")
+    return float(value) if tp is float else value
+
+
+def _coerce_path(value: Any, where: str, base_dir: Path | None) -> Path:
+    """A ``str`` or ``Path``, ``~`` expanded, relative ones resolved against the graph file's folder."""
+    if not isinstance(value, (str, Path)):
+        raise ParamError(f"{where} = {value!r} is not a path")
+    p = Path(value).expanduser()
+    if base_dir is not None and not p.is_absolute():
+        p = base_dir / p
+    return p
+
+
 def _coerce(tp: Any, value: Any, where: str, base_dir: Path | None) -> Any:
     """Check ``value`` against the annotation ``tp``; return it converted (int -> float, str -> Path)."""
     origin = typing.get_origin(tp)
@@ -57,61 +114,21 @@ def _coerce(tp: Any, value: Any, where: str, base_dir: Path | None) -> Any:
     if tp is Any:
         return value
     if origin in (Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(arg, value, where, base_dir)
-            except ParamError as exc:
-                errors.append(str(exc))
-        raise ParamError(f"{where} = {value!r} is not a {_type_name(tp)}")
+        return _coerce_union(tp, args, value, where, base_dir)
     if origin is Literal:
         if value in args:
             return value
         raise ParamError(f"{where} = {value!r} is not one of {list(args)}")
     if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise ParamError(f"{where} = {value!r} is not a list")
-        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
-            items = tuple(_coerce(args[0], v, f"{where}[{i}]", base_dir) for i, v in enumerate(value))
-        elif origin is tuple and args:
-            if len(args) != len(value):
-                raise ParamError(f"{where} = {value!r} needs {len(args)} items, got {len(value)}")
-            items = tuple(_coerce(a, v, f"{where}[{i}]", base_dir) for i, (a, v) in enumerate(zip(args, value)))
-        else:
-            a = args[0] if args else Any
-            items = tuple(_coerce(a, v, f"{where}[{i}]", base_dir) for i, v in enumerate(value))
-        return items if origin is tuple else list(items)
+        return _coerce_sequence(origin, args, value, where, base_dir)
     if origin is dict:
         if not isinstance(value, Mapping):
             raise ParamError(f"{where} = {value!r} is not a mapping")
         return dict(value)
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ParamError(f"{where} = {value!r} is not a bool (true/false)")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise ParamError(f"{where} = {value!r} is not an int")
-    if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise ParamError(f"{where} = {value!r} is not a number")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ParamError(f"{where} = {value!r} is not a string")
+    if tp is bool or tp is int or tp is float or tp is str:
+        return _coerce_scalar(tp, value, where)
     if tp is Path or (isinstance(tp, type) and issubclass(tp, Path)):
-        if not isinstance(value, (str, Path)):
-            raise ParamError(f"{where} = {value!r} is not a path")
-        p = Path(value).expanduser()
-        if base_dir is not None and not p.is_absolute():
-            p = base_dir / p
-        return p
+        return _coerce_path(value, where, base_dir)
     if isinstance(tp, type):
         if isinstance(value, tp):
             return value

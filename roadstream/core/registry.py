@@ -220,7 +220,8 @@ def _load_local(path: Path, attr: str, name: str) -> type[Stage]:
 
 
 def resolve(name: str, base_dir: Path | None = None, policy: PluginPolicy | None = None) -> type[Stage]:
-    """The Stage class for a plugin name (built-in, entry point, or -- if ``policy`` allows -- a file or module spec)."""
+    """The Stage class for a plugin name (built-in, entry point, or -- if ``policy`` allows -- a file or module
+    spec)."""
     kind = check_name(name, base_dir, policy)
     builtins = builtin_plugins()
     if name in builtins:

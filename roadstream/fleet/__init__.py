@@ -227,7 +227,9 @@ def add_replay_batch_args(s: argparse.ArgumentParser) -> None:
 def add_fleet_commands(sub: Any) -> None:
     """Add ``fleet``, ``fleet-demo``, ``fleet-calibrate`` and ``fleet-ingest`` to the ``roadstream`` subparsers."""
     s = sub.add_parser("fleet", help="the fleet aggregator: fuse vehicles' segments into one map, serve it on Zenoh")
-    s.add_argument("--db", default="fleet/map.sqlite", help="map store: a SQLite file (created if missing) or postgresql://user@host:port/db[?schema=NAME] (docs/fleet_pg.md)")
+    s.add_argument("--db", default="fleet/map.sqlite",
+                   help="map store: a SQLite file (created if missing) or "
+                        "postgresql://user@host:port/db[?schema=NAME] (docs/fleet_pg.md)")
     s.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

@@ -414,10 +414,10 @@ class VehicleContrib:
             self.win, self.first_ns, self.last_ns = win, t_ns, t_ns
         elif win > self.win:  # a new window: the current one is closed as one pass-equivalent
             inv = 1.0 / self.n
-            self.hist = [h + c * inv for h, c in zip(self.hist, self.cur)]
+            self.hist = [h + c * inv for h, c in zip(self.hist, self.cur, strict=True)]
             self.m += 1
             self.cur, self.n, self.win = [0.0] * _NS, 0, win
-        self.cur = [c + x for c, x in zip(self.cur, sums)]
+        self.cur = [c + x for c, x in zip(self.cur, sums, strict=True)]
         self.n += 1
         self.passes += 1
         self.first_ns = min(self.first_ns, t_ns)
@@ -427,7 +427,7 @@ class VehicleContrib:
         """(sw, swx, swxx, sc, sclg) scaled to at most ``max_windows`` pass-equivalents, and the mean vote."""
         inv = 1.0 / self.n if self.n else 0.0
         k = self.m + (1 if self.n else 0)
-        tot = [h + c * inv for h, c in zip(self.hist, self.cur)]
+        tot = [h + c * inv for h, c in zip(self.hist, self.cur, strict=True)]
         scale = min(1.0, max_windows / k) if k else 0.0
         return [v * scale for v in tot[:5]], [v / k for v in tot[5:]] if k else [0.0] * len(CLASS_LETTERS)
 
@@ -837,7 +837,7 @@ class Aggregator:
             med = median(means)
             mad = median(abs(m - med) for m in means)
             scale = max(1.4826 * mad, p.outlier_floor_rel * abs(med), p.sigma_floor)
-            keep = [e for e, m in zip(eff, means) if abs(m - med) <= p.outlier_k * scale]
+            keep = [e for e, m in zip(eff, means, strict=True) if abs(m - med) <= p.outlier_k * scale]
         sw = swx = swxx = sc = sclg = 0.0
         votes = [0.0] * len(CLASS_LETTERS)
         for _, sums, vv in keep:
@@ -846,7 +846,7 @@ class Aggregator:
             swxx += sums[2]
             sc += sums[3]
             sclg += sums[4]
-            votes = [a + b for a, b in zip(votes, vv)]
+            votes = [a + b for a, b in zip(votes, vv, strict=True)]
         cell.sw, cell.swx, cell.swxx, cell.sc, cell.sclg, cell.votes = sw, swx, swxx, sc, sclg, votes
         cs = cell.contribs.values()
         cell.passes = sum(c.passes for c in cs)

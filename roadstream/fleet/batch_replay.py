@@ -6,8 +6,9 @@ A *job* turns one recording into ``(vehicle, log_time_ns, segment message)`` ite
   recorded with ``mcap_sink``); the vehicle id is the ``roadstream.graph`` metadata's
   ``vehicle_id``, else the file name;
 * with ``graph``, it runs that graph file over the recording (fast clock): every stage
-  with plugin ``recording`` (or an alias: ``mcap_source``, ``can_source``, ``csv_source``) gets ``path = the recording``, sinks are dropped and the
-  output of the stage with plugin ``segments`` is collected.
+  with plugin ``recording`` (or an alias: ``mcap_source``, ``can_source``, ``csv_source``) gets
+  ``path = the recording``, sinks are dropped and the output of the stage with plugin ``segments``
+  is collected.
 
 Jobs run in a local process pool (``engine="process"``, ``workers`` processes) or on a
 Dask cluster (``engine="dask"``, the optional extra ``pip install 'roadstream[dask]'``):
@@ -171,7 +172,7 @@ def _dask_attempt(client: Any, paths: Sequence[str], graph: str | None,
     is a failed attempt of its file, not the end of the batch."""
     futs = client.map(run_job, list(paths), graph=graph, job=job, pure=False)
     out: dict[str, FileResult] = {}
-    for p, fut in zip(paths, futs):
+    for p, fut in zip(paths, futs, strict=True):
         try:
             out[p] = fut.result()
         except Exception as exc:  # noqa: BLE001 - reported per file, the batch goes on

@@ -632,7 +632,8 @@ def run_demo(vehicles: int, out: str | Path, *, route: str = DEFAULT_ROUTE, road
         log(f"fleet-demo: {name + ': ' if name else ''}{ev['fused']['segments']} segments"
             f"{' (outside the survey)' if exclude else ''}: fused class accuracy "
             f"{ev['fused']['class_accuracy']:.3f} (best single {ev['best_single_class_accuracy']:.3f}), fused IRI "
-            f"median error {ev['fused']['iri_median_abs_rel_error']:.4f} (best single {ev['best_single_iri_error']:.4f})")
+            f"median error {ev['fused']['iri_median_abs_rel_error']:.4f} "
+            f"(best single {ev['best_single_iri_error']:.4f})")
     log(f"fleet-demo: map {out / 'map.geojson'}: {result['map']['cells']} segments")
     return result
 

@@ -249,7 +249,8 @@ class CanDecoder:
 # -- log files -------------------------------------------------------------------------------
 
 _BENIGN = re.compile(r"^\s*($|//|;|\$|date\s|base\s|(no\s+)?internal\s+events|begin\s+triggerblock|"
-                     r"end\s+triggerblock|([\d.]+\s+)?start\s+of\s+measurement|timestamp,arbitration_id)", re.IGNORECASE)
+                     r"end\s+triggerblock|([\d.]+\s+)?start\s+of\s+measurement|timestamp,arbitration_id)",
+                     re.IGNORECASE)
 
 
 _ASC_DATE = re.compile(r"^\s*(?:(begin\s+triggerblock)|date)\s+\w+\s+(\w+)\s+(\d{1,2})\s+(\d{1,2}):(\d{2}):(\d{2})"
@@ -268,7 +269,8 @@ def asc_start_ns(line: str) -> tuple[bool, int] | None:
     The fraction of the seconds is milliseconds: CANoe writes three digits; python-can's writer writes
     the milliseconds unpadded (``.5`` for 5 ms), so fewer than three digits are read as a number of ms.
 
-    >>> asc_start_ns("Begin Triggerblock Thu Jan 01 00:00:00.5 1970")[1] - asc_start_ns("date Thu Jan 01 00:00:00 1970")[1]
+    >>> (asc_start_ns("Begin Triggerblock Thu Jan 01 00:00:00.5 1970")[1]
+    ...  - asc_start_ns("date Thu Jan 01 00:00:00 1970")[1])
     5000000
     """
     import datetime as dt

@@ -86,7 +86,7 @@ def encode(kind: str, batch: Batch) -> Iterator[tuple[str, int, bytes]]:
         for i, ti in enumerate(t):
             yield "/vehicle/suspension", ti, _dumps({c: v[i] for c, v in cols if math.isfinite(v[i])})
     elif kind == "speed":
-        for ti, v in zip(t, batch["speed"].tolist()):
+        for ti, v in zip(t, batch["speed"].tolist(), strict=True):
             yield "/vehicle/speed", ti, _dumps({"speed": v})
     elif kind == "gps":
         lat, lon = _col(batch, "latitude"), _col(batch, "longitude")

@@ -287,8 +287,9 @@ class CsvSource(SensorReader):
         try:
             raw = float(s)
         except ValueError:
-            self.issues.add(IssueKind.MALFORMED_RECORD, f"{self.path}:{line}: column {col.column!r} value {s[:40]!r} is "
-                            "not a number", channel=channel, t_ns=t, where=where)
+            self.issues.add(IssueKind.MALFORMED_RECORD,
+                            f"{self.path}:{line}: column {col.column!r} value {s[:40]!r} is not a number",
+                            channel=channel, t_ns=t, where=where)
             return math.nan
         x = to_float(raw, self.issues, f"{self.path}:{line}: column {col.column!r}", t_ns=t, channel=channel,
                      where=where)

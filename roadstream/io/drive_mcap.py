@@ -58,7 +58,7 @@ def write_drive_to(w: McapJsonWriter, drive: "Drive", *, truth: bool = True, def
     cols = [susp_cols[n].tolist() for n in names]
     for i, t in enumerate(drive.t_ns.tolist()):
         events.append((t, 0, "/vehicle/suspension", TOPICS["/vehicle/suspension"],
-                       json.dumps({n: c[i] for n, c in zip(names, cols)}).encode()))
+                       json.dumps({n: c[i] for n, c in zip(names, cols, strict=True)}).encode()))
     if truth:
         tr = drive.truth
         el, di, gq, cl = tr["elevation"].tolist(), tr["distance"].tolist(), tr["gq_n0"].tolist(), list(tr["road_class"])
@@ -67,12 +67,12 @@ def write_drive_to(w: McapJsonWriter, drive: "Drive", *, truth: bool = True, def
             events.append((t, 1, "/truth/road", TOPICS["/truth/road"], json.dumps(
                 {"elevation": el[i], "distance": di[i], "road_class": str(cl[i]),
                  "gq_n0": None if g != g else g}).encode()))
-    for t, v in zip(drive.speed_t_ns.tolist(), drive.speed.tolist()):
+    for t, v in zip(drive.speed_t_ns.tolist(), drive.speed.tolist(), strict=True):
         events.append((t, 2, "/vehicle/speed", TOPICS["/vehicle/speed"], json.dumps({"speed": v}).encode()))
     cov = [2.25, 0.0, 0.0, 0.0, 2.25, 0.0, 0.0, 0.0, 9.0]
     g = drive.gps
     for t, la, lo, al in zip(drive.gps_t_ns.tolist(), g["latitude"].tolist(), g["longitude"].tolist(),
-                             g["altitude"].tolist()):
+                             g["altitude"].tolist(), strict=True):
         # foxglove.LocationFix requires numbers: a fix without a position is left out; without an altitude
         # it is written with altitude 0 and covariance type 0 (unknown), as the sink writes one
         if not (math.isfinite(la) and math.isfinite(lo)):

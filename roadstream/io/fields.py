@@ -10,8 +10,8 @@ import math
 
 from ..core.errors import ConfigError
 
-__all__ = ["CHANNELS", "FIELDS", "G0", "RECORDING_EXTENSIONS", "T_MAX_NS", "T_MIN_NS", "UNITS", "InputError", "seconds_to_ns",
-           "time_in_range", "unit_factor"]
+__all__ = ["CHANNELS", "FIELDS", "G0", "RECORDING_EXTENSIONS", "T_MAX_NS", "T_MIN_NS", "UNITS", "InputError",
+           "seconds_to_ns", "time_in_range", "unit_factor"]
 
 log = logging.getLogger("roadstream.io")
 

@@ -47,7 +47,16 @@ What the readers clean, and what they only flag:
 from __future__ import annotations
 
 from .checks import CheckConfig, StreamChecker
-from .fields import CHANNELS, FIELDS, RECORDING_EXTENSIONS, UNITS, InputError, seconds_to_ns, time_in_range, unit_factor
+from .fields import (
+    CHANNELS,
+    FIELDS,
+    RECORDING_EXTENSIONS,
+    UNITS,
+    InputError,
+    seconds_to_ns,
+    time_in_range,
+    unit_factor,
+)
 from .issues import Issue, IssueKind, IssueLog, to_float
 from .recordings import READERS, default_dbc_path, open_recording, read_recording
 from .streams import RowJoiner, SensorReader, SensorStreams

@@ -116,7 +116,7 @@ def scan_records(data: bytes | bytearray | memoryview | np.ndarray) -> RecordSca
     raw = data if isinstance(data, np.ndarray) else np.frombuffer(data, np.uint8)
     op, start, rec_len, cid, log_time, end = _scan(raw)
     msg = (op == MESSAGE_OPCODE) & (cid >= 0)
-    other = [(int(o), int(s), int(n)) for o, s, n in zip(op[~msg], start[~msg], rec_len[~msg])]
+    other = [(int(o), int(s), int(n)) for o, s, n in zip(op[~msg], start[~msg], rec_len[~msg], strict=True)]
     return RecordScan(raw, cid[msg].astype(np.uint16), log_time[msg], start[msg] + MESSAGE_HEADER,
                       rec_len[msg] - (MESSAGE_HEADER - 9), other, bool(end == raw.shape[0]), int(end))
 
@@ -372,7 +372,7 @@ class Packed:
 
     def payloads(self) -> list[bytes]:
         b = self.buf.tobytes()
-        return [b[o:o + n] for o, n in zip(self.off.tolist(), self.length.tolist())]
+        return [b[o:o + n] for o, n in zip(self.off.tolist(), self.length.tolist(), strict=True)]
 
 
 def interleave(topics: Sequence[str], t_ns: np.ndarray, per_topic: Sequence[Field]) -> Packed:
@@ -381,7 +381,8 @@ def interleave(topics: Sequence[str], t_ns: np.ndarray, per_topic: Sequence[Fiel
     n = int(np.asarray(t_ns).size)
     bases = np.cumsum([0] + [f.buf.size for f in per_topic[:-1]]).astype(np.int64)
     buf = np.concatenate([f.buf for f in per_topic]) if per_topic else np.empty(0, np.uint8)
-    off = np.stack([f.off + b for f, b in zip(per_topic, bases)], axis=1).reshape(-1) if k else np.empty(0, np.int64)
+    off = (np.stack([f.off + b for f, b in zip(per_topic, bases, strict=True)], axis=1).reshape(-1) if k
+           else np.empty(0, np.int64))
     length = np.stack([f.length for f in per_topic], axis=1).reshape(-1) if k else np.empty(0, np.int64)
     return Packed(tuple(topics), np.tile(np.arange(k, dtype=np.int64), n), np.repeat(np.asarray(t_ns, np.int64), k),
                   buf, off, length)
@@ -389,8 +390,8 @@ def interleave(topics: Sequence[str], t_ns: np.ndarray, per_topic: Sequence[Fiel
 
 def pack_records(channel_id: np.ndarray, sequence: np.ndarray, log_time: np.ndarray, data: np.ndarray,
                  off: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Message records (publish_time = log_time) as one uint8 array, payload i being ``data[off[i]:off[i] + length[i]]``,
-    and each record's offset in it."""
+    """Message records (publish_time = log_time) as one uint8 array, payload i being
+    ``data[off[i]:off[i] + length[i]]``, and each record's offset in it."""
     n = int(length.size)
     out = np.empty(int(length.sum()) + MESSAGE_HEADER * n, np.uint8)
     rec_off = np.empty(n, np.int64)

@@ -9,7 +9,8 @@ exact float64 values.
 >>> import tempfile, os, numpy as np
 >>> path = os.path.join(tempfile.mkdtemp(), "x.mcap")
 >>> with McapJsonWriter(path) as w:
-...     w.write_columns("/vehicle/speed", "roadstream.Speed", np.array([0, 20_000_000]), {"speed": np.array([10.0, 10.5])})
+...     w.write_columns("/vehicle/speed", "roadstream.Speed", np.array([0, 20_000_000]),
+...                     {"speed": np.array([10.0, 10.5])})
 >>> read_columns(path, "/vehicle/speed")["speed"].tolist()
 [10.0, 10.5]
 """
@@ -270,7 +271,7 @@ class McapJsonWriter:
         cols = [np.asarray(columns[n]).tolist() for n in names]
         extra = dict(constants or {})
         for i, t in enumerate(np.asarray(t_ns, np.int64).tolist()):
-            msg = {n: _clean(c[i]) for n, c in zip(names, cols)}
+            msg = {n: _clean(c[i]) for n, c in zip(names, cols, strict=True)}
             msg.update(extra)
             self.write_encoded(topic, schema_name, t, json.dumps(msg, allow_nan=False).encode())
 

@@ -26,7 +26,8 @@ decoder reads on a mapped topic is an ``unknown_schema`` issue (each message cou
 >>> from roadstream.io.mcap_io import McapJsonWriter
 >>> path = os.path.join(tempfile.mkdtemp(), "x.mcap")
 >>> with McapJsonWriter(path) as w:
-...     w.write_columns("/vehicle/speed", "roadstream.Speed", np.array([0, 20_000_000]), {"speed": np.array([10.0, 10.5])})
+...     w.write_columns("/vehicle/speed", "roadstream.Speed", np.array([0, 20_000_000]),
+...                     {"speed": np.array([10.0, 10.5])})
 >>> McapSource(path).read().speed["speed"].tolist()
 [10.0, 10.5]
 """
@@ -45,12 +46,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from .jsoncodec import loads_lenient as fast_loads
 from .checks import CheckConfig
 from .fields import CHANNELS, FIELDS, InputError
 from .issues import IssueKind, to_float
-from .streams import RowJoiner, SensorReader
+from .jsoncodec import loads_lenient as fast_loads
 from .mcap_fast import MAGIC, RecordScan, float_column, json_rows, scan_records
+from .streams import RowJoiner, SensorReader
 
 if TYPE_CHECKING:
     from ..core.batch import Batch
@@ -146,6 +147,35 @@ class FieldSource:
         if self.scale == 1.0 and self.offset == 0.0:
             return x
         return x * self.scale + self.offset
+
+
+#: {topic: [(channel, field, source)]}: what the bulk path decodes from each topic
+_BulkPlan = dict[str, list[tuple[str, str, FieldSource]]]
+#: {channel: (message indices in the chunk, {field: column})}: what the bulk path decoded
+_Columns = dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]
+
+
+def _known_opcode(op: int) -> bool:
+    """Opcodes 0x01-0x0F are MCAP's records, 0x80-0xFF private ones; 0x10-0x7F are reserved for future records,
+    which the spec says readers skip; 0x00 is never a record."""
+    return 0x01 <= op <= 0x0F or op >= 0x80
+
+
+def _field_column(rows: list[Any], name: str, src: FieldSource) -> np.ndarray | None:
+    """Field ``name`` of decoded JSON ``rows`` as a float column, converted; NaN where an optional field is absent
+    from every row. None when the checked path must see it: a null, a string, a missing required field, or a
+    finite value the conversion overflows (the checked path counts it)."""
+    col = float_column(rows, src.field)
+    if col is None:
+        if FIELDS[name][2] or any(isinstance(r, dict) and src.field in r for r in rows):
+            return None  # a null, a string, a missing required field: checked path
+        return np.full(len(rows), np.nan)
+    if src.scale != 1.0 or src.offset != 0.0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            col = col * src.scale + src.offset
+        if not np.isfinite(col).all():
+            return None  # a finite value the conversion overflows: the checked path counts it
+    return col
 
 
 V1_MAPPING: dict[str, FieldSource] = {
@@ -319,58 +349,72 @@ class McapSource(SensorReader):
 
     # -- scan -------------------------------------------------------------------------------
     def _scan(self, fh: Any, size: int) -> list[_Block]:
+        """The data blocks (chunks, and messages outside chunks) of the file, record headers only; schemas and
+        channels are registered on the way. Damage ends the scan, reported unless in the summary section."""
         blocks: list[_Block] = []
         pos = 8
         in_summary = False
         while True:
             fh.seek(pos)
             hdr = fh.read(9)
-            if len(hdr) < 9:
-                if not in_summary:
-                    self._damage(IssueKind.TRUNCATED, pos, size, blocks, f"file ends at byte {size} inside a "
-                                 f"record header at byte {pos}")
+            if self._scan_ends(hdr, pos, size, blocks, in_summary):
                 return blocks
             op, length = hdr[0], struct.unpack("<Q", hdr[1:])[0]
-            if op == _OP_FOOTER:
-                return blocks
-            # opcodes 0x01-0x0F are MCAP's records, 0x80-0xFF private ones; 0x10-0x7F are reserved for
-            # future records, which the spec says readers skip; 0x00 is never a record
-            known = 0x01 <= op <= 0x0F or op >= 0x80
-            if op == 0x00 or (not known and length > size - pos - 9):
-                if not in_summary:
-                    self._damage(IssueKind.CORRUPT, pos, size, blocks, f"garbage at byte {pos} (opcode 0x{op:02X} "
-                                 f"with a length of {length} bytes is not an MCAP record)")
-                return blocks
-            if length > size - pos - 9:
-                if not in_summary:
-                    self._damage(IssueKind.TRUNCATED, pos, size, blocks, f"record (opcode 0x{op:02X}) at byte {pos} "
-                                 f"needs {length} bytes but the file ends at byte {size}")
-                return blocks
-            if in_summary or not known:
-                pass
-            elif op == _OP_CHUNK:
-                if length < _CHUNK_FIXED:
-                    self._bad_record(pos, f"chunk record of {length} bytes is shorter than its fixed fields")
-                else:
-                    start, end = struct.unpack("<QQ", fh.read(16))
-                    blocks.append(_Block(pos, length, start, end, True))
-            elif op == _OP_MESSAGE:
-                if length < _MESSAGE_FIXED:
-                    self._bad_record(pos, f"message record of {length} bytes is shorter than its {_MESSAGE_FIXED}-"
-                                     "byte header")
-                else:
-                    _cid, _seq, log_time = struct.unpack("<HIQ", fh.read(14))
-                    blocks.append(_Block(pos, length, log_time, log_time, False))
+            if not in_summary and _known_opcode(op):
+                self._scan_data_record(fh, op, pos, length, blocks)
             if op in (_OP_SCHEMA, _OP_CHANNEL):
-                if length > self.max_chunk_bytes:
-                    self._bad_record(pos, f"schema/channel record of {length} bytes is over the "
-                                     f"{self.max_chunk_bytes}-byte limit")
-                else:
-                    fh.seek(pos + 9)
-                    self._register_bytes(op, fh.read(length), f"at byte {pos}", pos)
+                self._scan_register(fh, op, pos, length)
             elif op == _OP_DATA_END:
                 in_summary = True
             pos += 9 + length
+
+    def _scan_ends(self, hdr: bytes, pos: int, size: int, blocks: list[_Block], in_summary: bool) -> bool:
+        """Whether the scan stops at the record header ``hdr`` read at ``pos``: the footer, a header cut short,
+        garbage, or a record longer than the rest of the file (the last three are damage, reported outside the
+        summary section)."""
+        if len(hdr) < 9:
+            kind, what = IssueKind.TRUNCATED, f"file ends at byte {size} inside a record header at byte {pos}"
+        else:
+            op, length = hdr[0], struct.unpack("<Q", hdr[1:])[0]
+            if op == _OP_FOOTER:
+                return True
+            if op == 0x00 or (not _known_opcode(op) and length > size - pos - 9):
+                kind, what = IssueKind.CORRUPT, (f"garbage at byte {pos} (opcode 0x{op:02X} with a length of "
+                                                 f"{length} bytes is not an MCAP record)")
+            elif length > size - pos - 9:
+                kind, what = IssueKind.TRUNCATED, (f"record (opcode 0x{op:02X}) at byte {pos} needs {length} bytes "
+                                                   f"but the file ends at byte {size}")
+            else:
+                return False
+        if not in_summary:
+            self._damage(kind, pos, size, blocks, what)
+        return True
+
+    def _scan_data_record(self, fh: Any, op: int, pos: int, length: int, blocks: list[_Block]) -> None:
+        """A Chunk or a Message record at ``pos`` (the file just after its header) as a block; one too short for
+        its fixed fields is skipped with an issue. Other records are not data blocks."""
+        if op == _OP_CHUNK:
+            if length < _CHUNK_FIXED:
+                self._bad_record(pos, f"chunk record of {length} bytes is shorter than its fixed fields")
+            else:
+                start, end = struct.unpack("<QQ", fh.read(16))
+                blocks.append(_Block(pos, length, start, end, True))
+        elif op == _OP_MESSAGE:
+            if length < _MESSAGE_FIXED:
+                self._bad_record(pos, f"message record of {length} bytes is shorter than its {_MESSAGE_FIXED}-"
+                                 "byte header")
+            else:
+                _cid, _seq, log_time = struct.unpack("<HIQ", fh.read(14))
+                blocks.append(_Block(pos, length, log_time, log_time, False))
+
+    def _scan_register(self, fh: Any, op: int, pos: int, length: int) -> None:
+        """Register the Schema or Channel record at ``pos`` (one over the size limit is skipped with an issue)."""
+        if length > self.max_chunk_bytes:
+            self._bad_record(pos, f"schema/channel record of {length} bytes is over the "
+                             f"{self.max_chunk_bytes}-byte limit")
+        else:
+            fh.seek(pos + 9)
+            self._register_bytes(op, fh.read(length), f"at byte {pos}", pos)
 
     def _bad_record(self, pos: int, what: str) -> None:
         self.issues.add(IssueKind.CORRUPT, f"{self.path}: {what} (at byte {pos}): skipped, reading goes on after it",
@@ -471,7 +515,7 @@ class McapSource(SensorReader):
                         "reading goes on after it", where=f"byte {block.offset}", t_ns=block.start)
 
     # -- bulk path ----------------------------------------------------------------------------
-    def _bulk_plan(self) -> dict[str, list[tuple[str, str, FieldSource]]] | None:
+    def _bulk_plan(self) -> _BulkPlan | None:
         """{topic: [(channel, field, source)]} when every channel's fields come from its row topic by
         plain keys (so no join is needed and a chunk's payloads decode as columns); else None."""
         plan: dict[str, list[tuple[str, str, FieldSource]]] = {}
@@ -486,7 +530,7 @@ class McapSource(SensorReader):
                 plan.setdefault(src.topic, []).append((ch, name, src))
         return plan
 
-    def _bulk_chunks(self, fh: Any, blocks: list[_Block], plan: dict[str, list[tuple[str, str, FieldSource]]],
+    def _bulk_chunks(self, fh: Any, blocks: list[_Block], plan: _BulkPlan,
                      seen: set[str]) -> Iterator[dict[str, Batch]]:
         for block in blocks:
             data = self._chunk_data(fh, block)
@@ -501,21 +545,47 @@ class McapSource(SensorReader):
             self.fast_chunks += 1
             yield from cols
 
-    def _bulk_decode(self, scan: RecordScan, order: np.ndarray | None, plan: dict[str, list[tuple[str, str, FieldSource]]],
+    def _bulk_decode(self, scan: RecordScan, order: np.ndarray | None, plan: _BulkPlan,
                      seen: set[str]) -> list[dict[str, Batch]] | None:
-        from ..core.batch import Batch
-
+        """A chunk's mapped topics decoded as columns, in batches of ``chunk_size`` mapped messages (log_time
+        order); its side topics' rows stashed. None when some message needs the checked per-message path (which
+        names what is wrong with it)."""
         cid = scan.channel_id if order is None else scan.channel_id[order]
         t = scan.log_time if order is None else scan.log_time[order]
         start = scan.data_start if order is None else scan.data_start[order]
         length = scan.data_len if order is None else scan.data_len[order]
+        topic_of = self._chunk_topics(cid, plan)
+        if topic_of is None:
+            return None
+        rows_of = self._topic_rows(scan.raw, cid, start, length, topic_of, plan)
+        if rows_of is None:
+            return None
+        mapped = np.zeros(cid.size, bool)
+        out_cols = self._decode_columns(rows_of, plan, mapped, seen)
+        if out_cols is None:
+            return None
+        for topic in self._side:
+            if topic in rows_of:
+                idx, rows = rows_of[topic]
+                self._side[topic][0].append(t[idx])
+                self._side[topic][1].extend(rows)
+        return self._column_batches(t, mapped, out_cols)
+
+    def _chunk_topics(self, cid: np.ndarray, plan: _BulkPlan) -> dict[int, str] | None:
+        """{channel id: topic} of a chunk's messages; None for an unknown channel, or a mapped topic that is not
+        JSON (other decoders: the per-message path)."""
         topic_of = {}
         for c in np.unique(cid).tolist():
             ch = self._channels.get(c)
             if ch is None or (ch.topic in plan and ch.message_encoding != "json"):
                 return None  # unknown channel / other decoders: the per-message path names it
             topic_of[c] = ch.topic
-        mapped = np.zeros(cid.size, bool)
+        return topic_of
+
+    def _topic_rows(self, raw: np.ndarray, cid: np.ndarray, start: np.ndarray, length: np.ndarray,
+                    topic_of: dict[int, str], plan: _BulkPlan) -> dict[str, tuple[np.ndarray, list[Any]]] | None:
+        """{topic: (message indices, decoded rows)} of the mapped and side topics; None when a mapped topic's
+        payloads do not decode in bulk (a side topic's are then decoded one by one, the bad ones counted)."""
         per_topic: dict[str, np.ndarray] = {}
         for c, topic in topic_of.items():
             if topic in plan or topic in self._side:
@@ -524,38 +594,37 @@ class McapSource(SensorReader):
         rows_of: dict[str, tuple[np.ndarray, list[Any]]] = {}
         for topic, sel in per_topic.items():
             idx = np.flatnonzero(sel)
-            rows = json_rows(scan.raw, start[idx], length[idx])
+            rows = json_rows(raw, start[idx], length[idx])
             if rows is None:
                 if topic in plan:
                     return None
-                rows = self._side_rows(scan.raw, start[idx], length[idx])
+                rows = self._side_rows(raw, start[idx], length[idx])
             rows_of[topic] = (idx, rows)
-        out_cols: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        return rows_of
+
+    def _decode_columns(self, rows_of: dict[str, tuple[np.ndarray, list[Any]]], plan: _BulkPlan,
+                        mapped: np.ndarray, seen: set[str]) -> _Columns | None:
+        """{channel: (message indices, {field: column})} of the mapped topics (marked in ``mapped``, added to
+        ``seen``, counted in ``messages``); None when a field needs the checked path."""
+        out_cols: _Columns = {}
         for topic, fields in plan.items():
             if topic not in rows_of:
                 continue
             idx, rows = rows_of[topic]
             for ch, name, src in fields:
-                col = float_column(rows, src.field)
+                col = _field_column(rows, name, src)
                 if col is None:
-                    if FIELDS[name][2] or any(isinstance(r, dict) and src.field in r for r in rows):
-                        return None  # a null, a string, a missing required field: checked path
-                    col = np.full(len(rows), np.nan)
-                elif src.scale != 1.0 or src.offset != 0.0:
-                    with np.errstate(over="ignore", invalid="ignore"):
-                        col = col * src.scale + src.offset
-                    if not np.isfinite(col).all():
-                        return None  # a finite value the conversion overflows: the checked path counts it
+                    return None
                 out_cols.setdefault(ch, (idx, {}))[1][name] = col
             mapped[idx] = True
             seen.add(topic)
             self.messages += len(rows)
-        for topic in self._side:
-            if topic in rows_of:
-                idx, rows = rows_of[topic]
-                self._side[topic][0].append(t[idx])
-                self._side[topic][1].extend(rows)
-        # batches of chunk_size mapped messages, in log_time order
+        return out_cols
+
+    def _column_batches(self, t: np.ndarray, mapped: np.ndarray, out_cols: _Columns) -> list[dict[str, Batch]]:
+        """Batches of ``chunk_size`` mapped messages, in log_time order; a channel's fields not mapped are NaN."""
+        from ..core.batch import Batch
+
         pos = np.cumsum(mapped) - 1  # rank of each mapped message
         n_mapped = int(mapped.sum())
         pieces = []
@@ -580,7 +649,8 @@ class McapSource(SensorReader):
 
     def _side_rows(self, raw: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[Any]:
         mv = memoryview(raw)
-        return [self._side_row(mv[s0:s0 + n0].tobytes()) for s0, n0 in zip(start.tolist(), length.tolist())]
+        return [self._side_row(mv[s0:s0 + n0].tobytes())
+                for s0, n0 in zip(start.tolist(), length.tolist(), strict=True)]
 
     def _records_of(self, scan: RecordScan, order: np.ndarray | None) -> Iterator[Any]:
         idx = range(len(scan)) if order is None else order.tolist()

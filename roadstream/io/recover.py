@@ -116,11 +116,58 @@ def _check_magic(path: Path) -> None:
         raise InputError(f"{path}: not an MCAP file (no MCAP magic at the start)")
 
 
-def walk(path: str | Path, rep: RecoverReport) -> Iterator[Any]:
-    """Yield the keepable records of ``path`` in file order, filling ``rep`` as it goes (see the module)."""
-    from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
+def _record_end(mm: Any, pos: int, size: int, rep: RecoverReport) -> int | None:
+    """The end offset of the record at ``pos``; None (and ``rep.stopped`` says why) when it runs past the end."""
+    if pos + 9 > size:
+        rep.stopped = f"a record header cut off at offset {pos}"
+        return None
+    op = mm[pos]
+    (length,) = struct.unpack_from("<Q", mm, pos + 1)
+    end = pos + 9 + length
+    if length > MAX_RECORD or end > size:
+        rep.stopped = f"record opcode 0x{op:02x} at offset {pos} is {length} bytes long, past the end of the file"
+        return None
+    return end
+
+
+def _chunk_records(body: bytes, pos: int, rep: RecoverReport) -> list[Any]:
+    """The records of the chunk at ``pos`` (CRC and decompression checked); [] and counted as damaged if not."""
+    from mcap.records import Chunk
     from mcap.stream_reader import breakup_chunk
 
+    try:
+        out = breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
+    except Exception as exc:  # noqa: BLE001 - any failure is damage to this chunk
+        rep.chunks_damaged += 1
+        rep.damage.append(f"chunk at offset {pos}: {type(exc).__name__}: {exc}")
+        return []
+    rep.chunks += 1
+    return out
+
+
+def _parse_record(op: int, body: bytes, length: int, pos: int, rep: RecoverReport) -> list[Any]:
+    """The keepable records in one record's ``body``: the record itself, or a chunk's contents; none for a data
+    end (``rep.complete``) or an opcode not kept. A record that does not parse is damage noted in ``rep``."""
+    from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+
+    readers: dict[int, Any] = {OP_HEADER: Header, OP_SCHEMA: Schema, OP_CHANNEL: Channel, OP_METADATA: Metadata,
+                               OP_ATTACHMENT: Attachment}
+    try:
+        if op == OP_CHUNK:
+            return _chunk_records(body, pos, rep)
+        if op == OP_MESSAGE:
+            return [Message.read(_stream(body), length)]
+        if op == OP_DATA_END:
+            rep.complete = True
+        elif op in readers:
+            return [readers[op].read(_stream(body))]
+    except Exception as exc:  # noqa: BLE001 - a record that does not parse is damage
+        rep.damage.append(f"record opcode 0x{op:02x} at offset {pos}: {type(exc).__name__}: {exc}")
+    return []
+
+
+def walk(path: str | Path, rep: RecoverReport) -> Iterator[Any]:
+    """Yield the keepable records of ``path`` in file order, filling ``rep`` as it goes (see the module)."""
     path = Path(path)
     _check_magic(path)
     with open(path, "rb") as fh:
@@ -131,43 +178,11 @@ def walk(path: str | Path, rep: RecoverReport) -> Iterator[Any]:
             return
         with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
             while pos < size:
-                if pos + 9 > size:
-                    rep.stopped = f"a record header cut off at offset {pos}"
-                    break
-                op = mm[pos]
-                (length,) = struct.unpack_from("<Q", mm, pos + 1)
-                end = pos + 9 + length
-                if length > MAX_RECORD or end > size:
-                    rep.stopped = (f"record opcode 0x{op:02x} at offset {pos} is {length} bytes long, "
-                                   f"past the end of the file")
+                end = _record_end(mm, pos, size, rep)
+                if end is None:
                     break
                 body = mm[pos + 9:end]  # a copy (bytes)
-                out: list[Any] = []
-                try:
-                    if op == OP_HEADER:
-                        out.append(Header.read(_stream(body)))
-                    elif op == OP_SCHEMA:
-                        out.append(Schema.read(_stream(body)))
-                    elif op == OP_CHANNEL:
-                        out.append(Channel.read(_stream(body)))
-                    elif op == OP_MESSAGE:
-                        out.append(Message.read(_stream(body), length))
-                    elif op == OP_CHUNK:
-                        try:
-                            out = breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
-                        except Exception as exc:  # noqa: BLE001 - any failure is damage to this chunk
-                            rep.chunks_damaged += 1
-                            rep.damage.append(f"chunk at offset {pos}: {type(exc).__name__}: {exc}")
-                        else:
-                            rep.chunks += 1
-                    elif op == OP_METADATA:
-                        out.append(Metadata.read(_stream(body)))
-                    elif op == OP_ATTACHMENT:
-                        out.append(Attachment.read(_stream(body)))
-                    elif op == OP_DATA_END:
-                        rep.complete = True
-                except Exception as exc:  # noqa: BLE001 - a record that does not parse is damage
-                    rep.damage.append(f"record opcode 0x{op:02x} at offset {pos}: {type(exc).__name__}: {exc}")
+                out = _parse_record(mm[pos], body, end - pos - 9, pos, rep)
                 del body
                 pos = rep.good_until = end
                 yield from out

@@ -81,7 +81,7 @@ def integrated_elevation(state: ElevationState, t_ns: np.ndarray, x: np.ndarray,
     cs = np.empty_like(step)
     hp = np.empty_like(step)
     starts = [0] + [int(i) for i in np.flatnonzero(reinit) if i > 0] + [step.size]
-    for a, b in zip(starts[:-1], starts[1:]):
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
         if reinit[a]:
             d0 = 0.0
             zi = np.zeros_like(zi)

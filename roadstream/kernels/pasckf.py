@@ -36,10 +36,10 @@ eta (Eq. 28), on the two channels together:
 
 a_cal = h(x+), the accelerations calculated from the posterior mean (z_post). The one-step
 prediction z- is no use here: the road moves ~2 mm per step at 36 km/h, which alone changes
-the wheel acceleration by kt/mu x 2 mm ~ 6 m/s^2 (measured median eta 0.6 with z-). The floor (default 0.05 m/s^2, above the sensor noise)
-guards the near-zero denominator: when the car barely moves, eta measures the prediction error
-against the floor instead of exploding. Samples that were not used (NaN, saturated) get
-eta = +inf, so an arbiter with "eta < threshold" never picks them.
+the wheel acceleration by kt/mu x 2 mm ~ 6 m/s^2 (measured median eta 0.6 with z-). The floor
+(default 0.05 m/s^2, above the sensor noise) guards the near-zero denominator: when the car
+barely moves, eta measures the prediction error against the floor instead of exploding. Samples
+that were not used (NaN, saturated) get eta = +inf, so an arbiter with "eta < threshold" never picks them.
 
 >>> import numpy as np
 >>> p = PasckfParams()
@@ -56,7 +56,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from roadstream.kernels.road_model import class_gq
-from roadstream.kernels.sckf import FLAG_CONVERGED, FLAG_UPDATED, SckfOutputs, SckfParams, SckfState, sckf_init
+from roadstream.kernels.sckf import (
+    FLAG_CONVERGED,
+    FLAG_UPDATED,
+    SckfOutputs,
+    SckfParams,
+    SckfState,
+    sckf_init,
+)
 from roadstream.kernels.sckf_numba import sckf_run
 
 __all__ = ["PasckfParams", "PasckfOutputs", "pasckf_init", "pasckf_run", "gamma_of", "eta_of"]

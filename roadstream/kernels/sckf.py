@@ -119,6 +119,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy.stats import chi2
 
+from roadstream.kernels.force_law import accelerations_np
 from roadstream.kernels.road_model import (
     N0,
     NC,
@@ -127,7 +128,6 @@ from roadstream.kernels.road_model import (
     process_noise_table,
     stationary_std,
 )
-from roadstream.kernels.force_law import accelerations_np
 from roadstream.physics.vehicle import VehicleParams
 
 __all__ = [
@@ -165,7 +165,8 @@ N_CFG = 20
 
 
 @lru_cache(maxsize=16)
-def _cached_table(vehicle: VehicleParams, dt: float, v_max: float, dv: float, n0: float, nc: float) -> ProcessNoiseTable:
+def _cached_table(vehicle: VehicleParams, dt: float, v_max: float, dv: float, n0: float,
+                  nc: float) -> ProcessNoiseTable:
     return process_noise_table(vehicle, dt=dt, v_max=v_max, dv=dv, n0=n0, nc=nc)
 
 
@@ -321,8 +322,8 @@ class SckfParams:
 class SckfState:
     """Resume state of every SCKF kernel (immutable; chunked runs equal one pass).
 
-    x: posterior mean [zs, zs', zu, zu', zr(, bs, bu)(, zr_{k-1} .. zr_{k-L})]; S: lower factor of P; t_ns: time of the last
-    sample (valid when started); v_last: last valid speed (m/s); nis_ema: moving average of
+    x: posterior mean [zs, zs', zu, zu', zr(, bs, bu)(, zr_{k-1} .. zr_{k-L})]; S: lower factor of P; t_ns: time
+    of the last sample (valid when started); v_last: last valid speed (m/s); nis_ema: moving average of
     NIS; n_since_init: samples since the last (re)initialisation; n_reinit: re-inits so far.
     """
 
@@ -362,13 +363,15 @@ class SckfOutputs:
     @staticmethod
     def allocate(n: int, nx: int) -> "SckfOutputs":
         return SckfOutputs(
-            x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), z_post=np.zeros((n, NZ)), innov=np.zeros((n, NZ)),
-            nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8), zr_lag=np.zeros(n), sigma_zr_lag=np.zeros(n),
+            x=np.zeros((n, nx)), sigma_zr=np.zeros(n), z_pred=np.zeros((n, NZ)), z_post=np.zeros((n, NZ)),
+            innov=np.zeros((n, NZ)), nis=np.zeros(n), nis_ema=np.zeros(n), flags=np.zeros(n, np.uint8),
+            zr_lag=np.zeros(n), sigma_zr_lag=np.zeros(n),
         )
 
     @staticmethod
     def concat(parts: list["SckfOutputs"]) -> "SckfOutputs":
-        return SckfOutputs(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in SckfOutputs.__dataclass_fields__})
+        return SckfOutputs(**{k: np.concatenate([getattr(p, k) for p in parts])
+                              for k in SckfOutputs.__dataclass_fields__})
 
     @property
     def converged(self) -> np.ndarray:

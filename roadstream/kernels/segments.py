@@ -54,25 +54,15 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
     row = dict.fromkeys(SEGMENT_COLUMNS, np.nan)
     row.update(start_distance=start, end_distance=end, samples=float(n_in_segment), flags=0.0)
     seg = slice(distance.size - n_in_segment, distance.size)
-    flags = 0
     sp = speed[seg]
     row["speed_mean"] = float(np.mean(sp)) if sp.size else 0.0
-    if row["speed_mean"] < spec.min_speed:
-        flags |= FLAG_LOW_SPEED
-    if np.any(gap[seg] > 0):
-        flags |= FLAG_GAP
     ok = np.isfinite(elevation) & np.isfinite(distance)
     d, z, s = distance[ok], elevation[ok], sigma[ok]
-    if d.size < 2 or d[-1] - max(d[0], start - 1e9) < 0.9 * spec.length or (d[-1] - start) < 0.9 * (end - start):
-        flags |= FLAG_SHORT
-    valid = np.flatnonzero(np.isfinite(lat[seg]) & np.isfinite(lon[seg]))
-    if valid.size:
-        i0, i1 = seg.start + valid[0], seg.start + valid[-1]
-        row.update(start_lat=lat[i0], start_lon=lon[i0], end_lat=lat[i1], end_lon=lon[i1])
+    row["flags"] = float(_flags(spec, row["speed_mean"], gap[seg], d, start, end))
+    _add_position(row, seg, lat, lon)
     st = stroke[seg]
     if st.size and np.all(np.isfinite(st)) and end > start:
         row["iri_stroke"] = iri_stroke(st, dt, end - start)
-    row["flags"] = float(flags)
     # distance must increase for the profile; drop standstill samples
     keep = np.concatenate([[True], np.diff(d) > 1e-6])
     d, z, s = d[keep], z[keep], s[keep]
@@ -88,15 +78,49 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
     row["iri"] = iri
     sx = np.interp(x, d, np.where(np.isfinite(s), s, 0.0))
     if np.any(sx > 0) and spec.n_draws > 1:
-        rng = np.random.default_rng([spec.seed, int(round(start * 100))])
-        k = max(1, int(round(1.0 / spec.dx)))
-        kern = np.ones(k) / np.sqrt(k)
-        draws = []
-        for _ in range(spec.n_draws):
-            e = np.convolve(rng.standard_normal(x.size + k - 1), kern, mode="valid")[: x.size]
-            draws.append(_iri_between(y + sx * e, spec.dx, i_start, i_end))
-        row["iri_sigma"] = float(np.std(draws, ddof=1))
-    segz = y[i_start:i_end]
+        row["iri_sigma"] = _iri_sigma(spec, start, y, sx, i_start, i_end)
+    _add_class(spec, row, y[i_start:i_end], iri)
+    _add_event(spec, row, x, y, i_start, i_end, iri)
+    return row
+
+
+def _flags(spec: SegmentSpec, speed_mean: float, gap: np.ndarray, d: np.ndarray, start: float, end: float) -> int:
+    """FLAG_LOW_SPEED (mean speed below ``min_speed``), FLAG_GAP (a gap inside), FLAG_SHORT (the finite
+    profile ``d`` covers under 90 % of the segment)."""
+    flags = 0
+    if speed_mean < spec.min_speed:
+        flags |= FLAG_LOW_SPEED
+    if np.any(gap > 0):
+        flags |= FLAG_GAP
+    if d.size < 2 or d[-1] - max(d[0], start - 1e9) < 0.9 * spec.length or (d[-1] - start) < 0.9 * (end - start):
+        flags |= FLAG_SHORT
+    return flags
+
+
+def _add_position(row: dict[str, float], seg: slice, lat: np.ndarray, lon: np.ndarray) -> None:
+    """The segment's first and last finite GPS position (left NaN without one)."""
+    valid = np.flatnonzero(np.isfinite(lat[seg]) & np.isfinite(lon[seg]))
+    if valid.size:
+        i0, i1 = seg.start + valid[0], seg.start + valid[-1]
+        row.update(start_lat=lat[i0], start_lon=lon[i0], end_lat=lat[i1], end_lon=lon[i1])
+
+
+def _iri_sigma(spec: SegmentSpec, start: float, y: np.ndarray, sx: np.ndarray, i_start: int, i_end: int) -> float:
+    """1-sigma spread of the IRI of ``n_draws`` profiles perturbed by ``sx`` x noise smoothed over 1 m (seeded
+    by the spec's seed and the segment's start, so a segment's draws do not depend on the batch cut)."""
+    rng = np.random.default_rng([spec.seed, int(round(start * 100))])
+    k = max(1, int(round(1.0 / spec.dx)))
+    kern = np.ones(k) / np.sqrt(k)
+    draws = []
+    for _ in range(spec.n_draws):
+        e = np.convolve(rng.standard_normal(y.size + k - 1), kern, mode="valid")[: y.size]
+        draws.append(_iri_between(y + sx * e, spec.dx, i_start, i_end))
+    return float(np.std(draws, ddof=1))
+
+
+def _add_class(spec: SegmentSpec, row: dict[str, float], segz: np.ndarray, iri: float) -> None:
+    """ISO 8608 class, Gd(n0) and confidence of the segment's profile ``segz`` (at least half a segment); the
+    confidence is reduced when the IRI uncertainty could move the class."""
     if segz.size >= 2 and segz.size * spec.dx >= 0.5 * spec.length:
         fit = fit_gd_n0(segz - np.mean(segz), spec.dx)
         row["gq_n0"] = fit.gd_n0
@@ -108,15 +132,18 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
         lo, hi = classify(row["gq_n0"] * np.exp(-rel)), classify(row["gq_n0"] * np.exp(rel))
         if lo != hi:
             row["confidence"] *= 1.0 / (1.0 + rel)
-    if i_end - i_start < 2:
-        return row
+
+
+def _add_event(spec: SegmentSpec, row: dict[str, float], x: np.ndarray, y: np.ndarray, i_start: int, i_end: int,
+               iri: float) -> None:
+    """The worst ``event_window`` sliding IRI, as an event when above ``event_factor`` x the segment's IRI and
+    ``event_min_iri``."""
     win = iri_continuous(y[i_start:i_end + 1], spec.dx, window=spec.event_window, step=1.0, start_m=float(x[i_start]))
     if win:
         worst = max(win, key=lambda w: w.iri_m_per_km)
         if worst.iri_m_per_km > max(spec.event_factor * iri, spec.event_min_iri):
             row["event_distance"] = 0.5 * (worst.start_m + worst.end_m)
             row["event_iri"] = worst.iri_m_per_km
-    return row
 
 
 def _iri_between(y: np.ndarray, dx: float, i0: int, i1: int) -> float:

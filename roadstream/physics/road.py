@@ -175,7 +175,7 @@ def _harmonic(gd: np.ndarray, dx: float, rng: np.random.Generator, ends: np.ndar
     if transition_m > 0 and len(ends) > 1:
         # raised-cosine ramp of log Gd across each boundary, so the scale (and z) is continuous
         log_gd_s = log_gd.copy()
-        for j, e in enumerate(ends[:-1]):
+        for e in ends[:-1]:
             lo, hi = np.log(gd[x < e][-1]), np.log(gd[x >= e][0])
             m = np.abs(x - e) < transition_m / 2
             w = 0.5 - 0.5 * np.cos(np.pi * (x[m] - (e - transition_m / 2)) / transition_m)

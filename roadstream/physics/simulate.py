@@ -88,9 +88,11 @@ def _rk4_loop(p: np.ndarray, h: float, n: int, dx: float, z: np.ndarray, ends: n
         zr_half = _road_at(s_half, dx, z)
         zr1 = _road_at(s_next, dx, z)
         k1 = (vs, a1s, vu, a1u)
-        a2s, a2u = _acc(p, zs + 0.5 * h * k1[0], vs + 0.5 * h * k1[1], zu + 0.5 * h * k1[2], vu + 0.5 * h * k1[3], zr_half)
+        a2s, a2u = _acc(p, zs + 0.5 * h * k1[0], vs + 0.5 * h * k1[1], zu + 0.5 * h * k1[2], vu + 0.5 * h * k1[3],
+                        zr_half)
         k2 = (vs + 0.5 * h * k1[1], a2s, vu + 0.5 * h * k1[3], a2u)
-        a3s, a3u = _acc(p, zs + 0.5 * h * k2[0], vs + 0.5 * h * k2[1], zu + 0.5 * h * k2[2], vu + 0.5 * h * k2[3], zr_half)
+        a3s, a3u = _acc(p, zs + 0.5 * h * k2[0], vs + 0.5 * h * k2[1], zu + 0.5 * h * k2[2], vu + 0.5 * h * k2[3],
+                        zr_half)
         k3 = (vs + 0.5 * h * k2[1], a3s, vu + 0.5 * h * k2[3], a3u)
         a4s, a4u = _acc(p, zs + h * k3[0], vs + h * k3[1], zu + h * k3[2], vu + h * k3[3], zr1)
         k4 = (vs + h * k3[1], a4s, vu + h * k3[3], a4u)

@@ -176,7 +176,8 @@ class VehicleParams:
         with open(path, encoding="utf-8") as fh:
             data = yaml.safe_load(fh) or {}
         if not isinstance(data, dict):
-            raise VehicleParamsError(f"vehicle parameters file {str(path)!r}: expected a mapping, got {type(data).__name__}")
+            raise VehicleParamsError(f"vehicle parameters file {str(path)!r}: expected a mapping, "
+                                     f"got {type(data).__name__}")
         return cls.from_mapping(data)
 
     def to_dict(self) -> dict[str, Any]:

@@ -15,7 +15,8 @@ from roadstream.io.mcap_fast import Packed
 
 @dataclass(frozen=True)
 class McapSinkParams:
-    path: Path = field(default=Path("out/roadstream.mcap"), metadata={"doc": "output MCAP file (relative to the graph file)"})
+    path: Path = field(default=Path("out/roadstream.mcap"),
+                       metadata={"doc": "output MCAP file (relative to the graph file)"})
     chunk_kib: int = field(default=1024, metadata={"unit": "KiB", "doc": "MCAP chunk size", "min": 1})
 
 

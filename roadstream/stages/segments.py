@@ -17,8 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from roadstream.core.batch import Batch
-from roadstream.core.stage import Stage
-from roadstream.core.stage import StageSnapshot
+from roadstream.core.stage import Stage, StageSnapshot
 from roadstream.kernels.segments import (
     NETWORK_COLUMNS,
     SEGMENT_COLUMNS,

@@ -13,9 +13,16 @@ from roadstream.kernels.sckf import SckfState, sckf_init
 from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth
 
-from .pasckf import (IdentifyParams, SensorFilterParams, filter_example_input, highpass_inputs, identified_sigma,
-                     identify_vehicle,
-                     input_highpass, sckf_params)
+from .pasckf import (
+    IdentifyParams,
+    SensorFilterParams,
+    filter_example_input,
+    highpass_inputs,
+    identified_sigma,
+    identify_vehicle,
+    input_highpass,
+    sckf_params,
+)
 
 NEW = ("smoother_elevation", "smoother_sigma")
 _Z = ("_smoother_zs", "_smoother_zu")  # the high-passed accelerations of rows waiting for their pairing

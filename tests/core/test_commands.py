@@ -11,8 +11,8 @@ import sys
 import time
 
 import pytest
-
 from core_helpers import REPO, chain, write_graph
+
 from roadstream.cli.commands import cmd_graph, cmd_plugins, cmd_run
 
 FILE_SINK = '''

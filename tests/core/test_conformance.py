@@ -7,8 +7,8 @@ that declares ``conformance_skip`` is skipped with its reason (it opens a device
 from __future__ import annotations
 
 import pytest
-
 from core_helpers import VEHICLE_YAML
+
 from roadstream.core.registry import list_plugins
 from roadstream.core.stage import Stage
 from roadstream.testing import check_stage

@@ -8,8 +8,8 @@ import importlib
 import pytest
 
 MODULES = ["roadstream.core.errors", "roadstream.core.clock", "roadstream.core.params", "roadstream.core.stage",
-           "roadstream.core.registry", "roadstream.core.runtime", "roadstream.testing.stages", "roadstream.stages.passthrough",
-           "roadstream.io.zenoh_session"]
+           "roadstream.core.registry", "roadstream.core.runtime", "roadstream.testing.stages",
+           "roadstream.stages.passthrough", "roadstream.io.zenoh_session"]
 
 
 @pytest.mark.parametrize("name", MODULES)

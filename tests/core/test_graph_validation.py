@@ -6,11 +6,10 @@ import copy
 from pathlib import Path
 
 import pytest
+from core_helpers import chain, write_graph
 
 from roadstream.core.errors import GraphError, ParamError
 from roadstream.core.graph import compile_graph, draw_graph, load_graph, validate_graph_file
-
-from core_helpers import chain, write_graph
 
 
 def check(tmp_path: Path, data, *patterns: str, exc=GraphError) -> str:

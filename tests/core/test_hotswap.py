@@ -9,14 +9,14 @@ import time
 import numpy as np
 import pytest
 import yaml
-
 from core_helpers import chain, plan_of, write_graph
-from roadstream.core.graph import compile_graph, load_graph, parse_graph
+
 from roadstream.control.server import ControlPolicy, ControlServer
 from roadstream.control.watcher import GraphWatcher
-from roadstream.core.swap import SwapResult
-from roadstream.core.runtime import Runtime
 from roadstream.core.clock import RealtimeClock
+from roadstream.core.graph import compile_graph, load_graph, parse_graph
+from roadstream.core.runtime import Runtime
+from roadstream.core.swap import SwapResult
 
 
 def iir_ref(x: np.ndarray, alpha: float, y0: float = 0.0) -> np.ndarray:

@@ -1,15 +1,15 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from importlib.metadata import EntryPoint
+from pathlib import Path
 
 import pytest
 
 import roadstream.core.registry as registry
-from roadstream.stages import BUILTIN_PLUGINS
 from roadstream.core.errors import PluginError
 from roadstream.core.stage import Stage
+from roadstream.stages import BUILTIN_PLUGINS
 
 STAGE_FILE = """
 import numpy as np
@@ -34,7 +34,8 @@ def test_unknown_and_broken(monkeypatch):
     with pytest.raises(PluginError, match=r"unknown plugin 'zzz'; known: \[.*'testing.gain'"):
         registry.resolve("zzz")
     monkeypatch.setitem(BUILTIN_PLUGINS, "broken", "roadstream.stages.does_not_exist:Thing")
-    with pytest.raises(PluginError, match=r"plugin 'broken': module 'roadstream.stages.does_not_exist' failed to import"):
+    with pytest.raises(PluginError,
+                       match=r"plugin 'broken': module 'roadstream.stages.does_not_exist' failed to import"):
         registry.resolve("broken")
     monkeypatch.setitem(BUILTIN_PLUGINS, "notastage", "roadstream.testing.stages:COLLECTED")
     with pytest.raises(PluginError, match="is not a Stage subclass"):

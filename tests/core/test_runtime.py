@@ -5,12 +5,12 @@ import time
 
 import numpy as np
 import pytest
-
 from core_helpers import chain, plan_of
-from roadstream.core.clock import Clock, RealtimeClock
-from roadstream.core.runtime import Edge, Runtime
-from roadstream.core.graph import InputSpec
+
 from roadstream.core.batch import Batch
+from roadstream.core.clock import Clock, RealtimeClock
+from roadstream.core.graph import InputSpec
+from roadstream.core.runtime import Edge, Runtime
 
 
 class LateClock(Clock):

@@ -5,10 +5,10 @@ import pickle
 import numpy as np
 import pytest
 
-from roadstream.testing.stages import Collect, CounterSource, FailAfter, Gain, Iir, Merge, RunningSum
 from roadstream.core.batch import Batch
 from roadstream.core.errors import ParamError, StageError, StateError
 from roadstream.core.stage import Stage, StageContext, StageSnapshot
+from roadstream.testing.stages import Collect, CounterSource, FailAfter, Gain, Iir, Merge, RunningSum
 
 
 def batch(n: int = 5, start: int = 0) -> Batch:

@@ -9,15 +9,14 @@ import time
 
 import numpy as np
 import pytest
-
 from core_helpers import chain, free_port, plan_of, write_graph
+
 from roadstream.control.server import ControlServer, control_key
 from roadstream.core.runtime import Runtime
 
 zenoh = pytest.importorskip("zenoh")
 
-from roadstream.io.zenoh_session import (  # noqa: E402
-    SharedSession, StatusPublisher, open_session, vehicle_acl, vehicle_key)
+from roadstream.io.zenoh_session import SharedSession, StatusPublisher, open_session, vehicle_acl, vehicle_key  # noqa: E402
 
 
 @pytest.fixture(scope="module")

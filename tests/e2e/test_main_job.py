@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from roadstream.analysis.metrics import m2_inband
 from roadstream.cli.commands import cmd_run
 from roadstream.io.mcap_io import read_columns, topics_of

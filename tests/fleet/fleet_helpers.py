@@ -11,8 +11,6 @@ from roadstream.fleet.batch_replay import segments_from_mcap
 from roadstream.io.zenoh_session import free_loopback_port as free_port
 
 
-
-
 def segment(lat: float, lon: float, iri: float = 3.0, sigma: float | None = 0.1, cls: str = "B",
             conf: float | None = 0.8, dlat: float = 0.0009, dlon: float = 0.0, **extra: object) -> dict:
     msg = {"start_distance": 0.0, "end_distance": 100.0, "iri": iri, "iri_sigma": sigma, "iri_stroke": None,

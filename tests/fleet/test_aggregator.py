@@ -22,10 +22,10 @@ def test_inverse_variance_fusion_with_floor_and_spread():
     (cell,) = agg.cells.values()
     w = [1 / 0.1**2, 1 / 0.2**2, 1 / 0.05**2]
     x = [2.0, 4.0, 3.0]
-    mean = sum(wi * xi for wi, xi in zip(w, x)) / sum(w)
+    mean = sum(wi * xi for wi, xi in zip(w, x, strict=True)) / sum(w)
     assert cell.passes == 3 and cell.iri == pytest.approx(mean)
     assert cell.iri_sigma == pytest.approx(1 / math.sqrt(sum(w)))
-    var = sum(wi * (xi - mean) ** 2 for wi, xi in zip(w, x)) / sum(w)
+    var = sum(wi * (xi - mean) ** 2 for wi, xi in zip(w, x, strict=True)) / sum(w)
     assert cell.spread == pytest.approx(math.sqrt(var))
     assert cell.last_ns == 3 and cell.first_ns == 1 and len(cell.vehicles) == 3
 

@@ -14,10 +14,10 @@ import json
 import pytest
 from fleet_helpers import served_store
 
-zenoh = pytest.importorskip("zenoh")
-
 from roadstream.fleet.demo import DEFAULT_ROAD_SEED, DEFAULT_ROUTE, evaluate, run_demo
 from roadstream.fleet.service import query_map
+
+zenoh = pytest.importorskip("zenoh")
 
 
 @pytest.fixture(scope="module")

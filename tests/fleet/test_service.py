@@ -7,12 +7,12 @@ import json
 import pytest
 from fleet_helpers import free_port, segment
 
-zenoh = pytest.importorskip("zenoh")
-
 from roadstream.core.graph import ZenohSettings
 from roadstream.fleet.service import FleetService, query_map
 from roadstream.fleet.store import MapStore
 from roadstream.io.zenoh_session import open_session
+
+zenoh = pytest.importorskip("zenoh")
 
 
 def test_service_fuses_published_segments_and_answers_queries(tmp_path):

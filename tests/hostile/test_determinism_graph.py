@@ -196,7 +196,8 @@ def test_one_batch_equals_the_mcap_replay(drive, reference, tmp_path):
 
 @settings(max_examples=6, deadline=None, database=None, phases=[Phase.explicit, Phase.generate],  # no shrinking:
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])  # a run is seconds
-@given(st.lists(st.floats(min_value=0.0, max_value=1.0), min_size=1, max_size=40), st.integers(min_value=0, max_value=3))
+@given(st.lists(st.floats(min_value=0.0, max_value=1.0), min_size=1, max_size=40),
+       st.integers(min_value=0, max_value=3))
 @example(where=[0.0], fine=1)  # one message per batch at the start: the GPS fix at t=0 after its grid point
 def test_random_batches_do_not_change_the_output(drive, reference, tmp_path, where, fine):
     """Cut anywhere; ``fine`` adds a run of one-message batches after the first cut (the per-message case)."""

@@ -16,8 +16,8 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from roadstream.stages.segments import SegmentAnalysis  # noqa: E402
 from roadstream.core.batch import Batch  # noqa: E402
+from roadstream.stages.segments import SegmentAnalysis  # noqa: E402
 
 PARAMS = {"length_m": 30.0, "lead_in_m": 10.0, "uncertainty_draws": 4}
 

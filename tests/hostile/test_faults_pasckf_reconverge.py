@@ -64,9 +64,9 @@ def run(stage, batch: Batch) -> Batch:
 
 @pytest.fixture(scope="module")
 def drive():
+    from roadstream.scenarios import get_scenario, simulate
     from roadstream.stages.narx import Narx
     from roadstream.stages.resampler import Resampler
-    from roadstream.scenarios import get_scenario, simulate
 
     d = simulate(get_scenario("P1"), seed=4, duration_s=DURATION)
     r = Resampler(None, context=ctx("align"))

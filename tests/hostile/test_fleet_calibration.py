@@ -12,7 +12,8 @@ REF = {k: LEVELS[k] for k in ("k0", "k1", "k2")}
 
 
 def fleet(factors: dict[str, float], skip_ref: tuple[str, ...] = ()) -> list:
-    return [(v, k, iri / f) for v, f in factors.items() for k, iri in LEVELS.items() if not (v in skip_ref and k in REF)]
+    return [(v, k, iri / f) for v, f in factors.items() for k, iri in LEVELS.items()
+            if not (v in skip_ref and k in REF)]
 
 
 def test_many_passes_of_one_vehicle_weigh_as_one_vehicle_in_the_transfer():

@@ -6,9 +6,7 @@ import struct
 
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.ingest import FleetIngestService
 from roadstream.io.frame_fast import FrameDecoder
 from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.ingest import FleetIngestService
 from roadstream.io.zenoh_codec import decode_frame, encode_frame
 

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
 
 pytest.importorskip("zenoh")

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.ingest import FleetEstimator, FleetIngestService, FleetOutput, FleetParams
 from roadstream.io.zenoh_codec import decode_frame, encode_frame
 

@@ -17,18 +17,17 @@ import tracemalloc
 import numpy as np
 import pytest
 
-hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.core.batch import Batch
 from roadstream.fleet.aggregator import Aggregator, IngestResult, SegmentError, decode_segment
 from roadstream.fleet.store import MapStore
 from roadstream.io.frame_fast import FrameDecoder
 from roadstream.io.zenoh_codec import FrameError, decode_frame, encode_frame
+
+hypothesis = pytest.importorskip("hypothesis")
+# the decorators need hypothesis at import time: after the skip, as in test_determinism_*.py
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
 
 FAST = settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.too_slow,
                                                                         HealthCheck.function_scoped_fixture])

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.aggregator import Aggregator
 from roadstream.fleet.store import MapStore
 

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import random
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.aggregator import Aggregator, PassLimits
 from roadstream.fleet.store import MapStore
 

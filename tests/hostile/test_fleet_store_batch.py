@@ -6,9 +6,7 @@ import sqlite3
 
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.aggregator import Aggregator
 from roadstream.fleet.store import MapStore
 
@@ -42,7 +40,7 @@ def test_one_malformed_message_in_a_batch_rejects_only_itself(tmp_path):
     with MapStore(db) as st:
         res = st.ingest(batch)
         assert [r.status for r in res] == ["fused"] * 100 + ["rejected"] * len(bad) + ["fused"] * 100
-        for r, (_, field, code) in zip(res[100:], MALFORMED):
+        for r, (_, field, code) in zip(res[100:100 + len(bad)], MALFORMED, strict=True):
             assert r.code == code and field in r.reason and r.reason.startswith("aggregator:"), r.reason
         stats = st.stats()
         assert stats["fused"] == 200 and stats["rejected"] == len(bad)

@@ -10,9 +10,7 @@ from pathlib import Path
 
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.fleet.aggregator import Aggregator
 from roadstream.fleet.store import MapStore
 

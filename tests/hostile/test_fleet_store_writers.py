@@ -8,9 +8,7 @@ from pathlib import Path
 
 import pytest
 
-
 from hostile import fleet_helpers as H  # package-qualified: tests/fleet has a fleet_helpers.py too
-
 from roadstream.core.errors import ConfigError
 from roadstream.fleet.aggregator import Aggregator
 from roadstream.fleet.store import MapStore

@@ -13,8 +13,8 @@ try:
 except ImportError:  # tests/hostile as a package
     from .inputs_helpers import memory_cap  # type: ignore
 
-from roadstream.stages.resampler import Resampler
 from roadstream.core.batch import Batch
+from roadstream.stages.resampler import Resampler
 
 MS = 1_000_000
 GAP = 10**8 * 10 * MS  # 1e8 samples at 100 Hz (about 11.6 days)

@@ -234,11 +234,12 @@ def test_replay_of_a_log_time_beyond_int64_writes_a_valid_file(tmp_path: Path) -
         for i, t in enumerate(d.t_ns.tolist()):
             w.add_message(su, log_time=t, publish_time=t, data=json.dumps({"acc_sprung": a[i],
                                                                          "acc_unsprung": u[i]}).encode())
-        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist()):
+        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist(), strict=True):
             w.add_message(sp, log_time=t, publish_time=t, data=json.dumps({"speed": v}).encode())
         tr = w.register_channel("/truth/road", "json", w.register_schema("roadstream.TruthRoad", "jsonschema", b"{}"))
         for t in d.t_ns.tolist()[::10]:
-            w.add_message(tr, log_time=t, publish_time=t, data=b'{"elevation": 0.0, "distance": 1.0, "road_class": "A"}')
+            w.add_message(tr, log_time=t, publish_time=t,
+                          data=b'{"elevation": 0.0, "distance": 1.0, "road_class": "A"}')
         for ch in (sp, tr):  # the replay graph records /truth/road: the bad time reached the sink
             w.add_message(ch, log_time=(1 << 63) + 5, publish_time=0, data=b'{"speed": 10.0, "elevation": 0.0}')
         w.finish()

@@ -14,9 +14,9 @@ import pytest
 import yaml
 
 from hostile import evil_plugin, query_json, wait_until, write_acl
+from roadstream.control.server import ControlPolicy, ControlServer, control_key
 from roadstream.core.errors import ConfigError
 from roadstream.core.graph import ZenohSettings, compile_graph, parse_graph
-from roadstream.control.server import ControlPolicy, ControlServer, control_key
 from roadstream.core.runtime import Runtime
 
 REPO = Path(__file__).resolve().parents[2]

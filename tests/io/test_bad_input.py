@@ -169,7 +169,7 @@ def test_mcap_unknown_schema_on_a_mapped_topic(tmp_path: Path) -> None:
         jid = w.register_channel("/vehicle/speed", "json", w.register_schema("roadstream.Speed", "jsonschema", b"{}"))
         for t in d.t_ns[:20].tolist():
             w.add_message(cid, log_time=t, publish_time=t, data=b"\xa1\x01\x02")
-        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist()):
+        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist(), strict=True):
             w.add_message(jid, log_time=t, publish_time=t, data=json.dumps({"speed": v}).encode())
         w.finish()
     s = McapSource(path).read()
@@ -182,8 +182,10 @@ def test_mcap_unknown_schema_on_a_mapped_topic(tmp_path: Path) -> None:
 def test_mcap_null_nan_inf_and_bad_json(tmp_path: Path) -> None:
     path = tmp_path / "values.mcap"
     with McapJsonWriter(path) as w:
-        for i, body in enumerate([b'{"acc_sprung": 0.1, "acc_unsprung": 0.2}', b'{"acc_sprung": null, "acc_unsprung": 0.2}',
-                                  b'{"acc_sprung": NaN, "acc_unsprung": Infinity}', b'{"acc_sprung": "x", "acc_unsprung": 1}',
+        for i, body in enumerate([b'{"acc_sprung": 0.1, "acc_unsprung": 0.2}',
+                                  b'{"acc_sprung": null, "acc_unsprung": 0.2}',
+                                  b'{"acc_sprung": NaN, "acc_unsprung": Infinity}',
+                                  b'{"acc_sprung": "x", "acc_unsprung": 1}',
                                   b'{"acc_unsprung": 0.2}', b'{not json', b'{"acc_sprung": 0.3, "acc_unsprung": 0.4}']):
             w.write_encoded("/vehicle/suspension", "roadstream.Suspension", i * 10_000_000, body)
     s = McapSource(path).read()

@@ -17,11 +17,11 @@ from mcap.stream_reader import StreamReader
 
 from roadstream.core.batch import Batch
 from roadstream.io.contract import encode, encode_packed
+from roadstream.io.drive_mcap import write_drive
 from roadstream.io.inputs import IssueKind, SensorStreams
-from roadstream.io.mcap_fast import interleave, json_objects, float_field, scan_records, pack_messages
+from roadstream.io.mcap_fast import float_field, interleave, json_objects, pack_messages, scan_records
 from roadstream.io.mcap_io import McapJsonWriter
 from roadstream.io.mcap_source import McapSource
-from roadstream.io.drive_mcap import write_drive
 from roadstream.scenarios import get_scenario, simulate
 
 
@@ -82,7 +82,7 @@ def test_packed_writes_the_same_file_as_per_message(tmp_path: Path) -> None:
         assert w.write_packed(packed, schemas) == 2 * n
     with McapJsonWriter(tmp_path / "b.mcap", chunk_size=10_000) as w:
         w.write_encoded("/p", "roadstream.Speed", 0, b'{"x":0.0}')
-        for topic_i, ti, payload in zip(packed.topic.tolist(), packed.t_ns.tolist(), packed.payloads()):
+        for topic_i, ti, payload in zip(packed.topic.tolist(), packed.t_ns.tolist(), packed.payloads(), strict=True):
             w.write_encoded(packed.topics[topic_i], "roadstream.Speed", ti, payload)
     assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
     msgs, summary = _read_all(tmp_path / "a.mcap")
@@ -116,7 +116,8 @@ def test_encode_packed_equals_encode(drop: tuple[str, ...]) -> None:
     p = encode_packed("estimate", b)
     assert p is not None
     rows = list(encode("estimate", b))
-    assert [(p.topics[i], t, d) for i, t, d in zip(p.topic.tolist(), p.t_ns.tolist(), p.payloads())] == rows
+    assert [(p.topics[i], t, d)
+            for i, t, d in zip(p.topic.tolist(), p.t_ns.tolist(), p.payloads(), strict=True)] == rows
 
 
 def test_encode_packed_other_kinds() -> None:
@@ -133,8 +134,8 @@ def test_encode_packed_other_kinds() -> None:
     for kind, b in cases.items():
         p = encode_packed(kind, b)
         assert p is not None, kind
-        assert [(p.topics[i], ti, d) for i, ti, d in zip(p.topic.tolist(), p.t_ns.tolist(), p.payloads())] == \
-            list(encode(kind, b)), kind
+        got = [(p.topics[i], ti, d) for i, ti, d in zip(p.topic.tolist(), p.t_ns.tolist(), p.payloads(), strict=True)]
+        assert got == list(encode(kind, b)), kind
     holes = Batch(t, {"acc_sprung": np.where(t % 5 == 0, np.nan, 1.0), "acc_unsprung": np.ones(n)})
     assert encode_packed("suspension", holes) is None  # per-row keys differ: encode() writes those
     assert encode_packed("gps", Batch(t, {"latitude": np.ones(n), "longitude": np.ones(n)})) is None

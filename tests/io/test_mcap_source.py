@@ -76,10 +76,10 @@ def write_imu(path: Path, d: Drive) -> None:
     """A Foxglove-style recording: two IMUs with gravity in z, odometry in km/h, no deflection."""
     with McapJsonWriter(path, chunk_size=4096) as w:
         for topic, col in (("/imu/body", "acc_sprung"), ("/imu/wheel", "acc_unsprung")):
-            for t, a in zip(d.t_ns.tolist(), d.suspension[col].tolist()):
+            for t, a in zip(d.t_ns.tolist(), d.suspension[col].tolist(), strict=True):
                 msg = {"linear_acceleration": {"x": 0.0, "y": 0.0, "z": a + 9.80665}}
                 w.write_encoded(topic, "roadstream.Speed", t, json.dumps(msg).encode())  # schema name irrelevant
-        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist()):
+        for t, v in zip(d.speed_t_ns.tolist(), d.speed.tolist(), strict=True):
             w.write_encoded("/odom", "roadstream.Speed", t, json.dumps({"twist": {"linear": [v * 3.6, 0, 0]}}).encode())
 
 
@@ -139,7 +139,8 @@ def test_ros2msg_recording(tmp_path: Path) -> None:
     with open(path, "wb") as fh:
         w = Writer(fh)
         schema = w.register_msgdef("sensor_msgs/msg/ImuLite", ROS2_IMU)
-        for t, a, u in zip(d.t_ns.tolist(), d.suspension["acc_sprung"].tolist(), d.suspension["acc_unsprung"].tolist()):
+        for t, a, u in zip(d.t_ns.tolist(), d.suspension["acc_sprung"].tolist(), d.suspension["acc_unsprung"].tolist(),
+                           strict=True):
             w.write_message("/imu/body", schema, {"linear_acceleration": {"x": 0.0, "y": 0.0, "z": a}}, log_time=t,
                             publish_time=t)
             w.write_message("/imu/wheel", schema, {"linear_acceleration": {"x": 0.0, "y": 0.0, "z": u}}, log_time=t,

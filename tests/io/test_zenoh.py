@@ -32,11 +32,10 @@ from roadstream.io.zenoh_codec import (
     encode_time,
     raw_columns,
 )
-
-zenoh = pytest.importorskip("zenoh")
-
 from roadstream.io.zenoh_session import SharedSession, open_session
 from roadstream.io.zenoh_session import free_loopback_port as free_port
+
+zenoh = pytest.importorskip("zenoh")
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -178,8 +177,8 @@ def test_zenoh_source_receives_raw_streams_counts_malformed_and_ends_on_end_mess
 
 
 def test_zenoh_source_idle_timeout_ends_the_stream():
-    from roadstream.stages.zenoh_source import ZenohSource
     from roadstream.core.stage import StageContext
+    from roadstream.stages.zenoh_source import ZenohSource
 
     port = free_port()
     shared = SharedSession(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
@@ -283,7 +282,8 @@ def test_sink_reaches_a_subscriber_in_another_process_and_a_late_joiner_gets_the
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     thread = threading.Thread(target=rt.run, daemon=True)
     try:
-        assert sub.stdout is not None and sub.stdout.readline().strip() == "READY", sub.stderr.read() if sub.stderr else ""
+        assert sub.stdout is not None and sub.stdout.readline().strip() == "READY", \
+            sub.stderr.read() if sub.stderr else ""
         thread.start()
         sim = rt.stage("sim")
         wait_for(lambda: sim.t_next > sim._t_end and not any(e.queue for e in rt.edges.values()), 30,

@@ -25,13 +25,12 @@ from roadstream.core.errors import StageError
 from roadstream.core.graph import ZenohSettings, compile_graph, parse_graph
 from roadstream.core.runtime import Runtime
 from roadstream.core.stage import StageContext
-
-zenoh = pytest.importorskip("zenoh")
-
-from roadstream.stages.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
 from roadstream.io.zenoh_codec import encode_frame
 from roadstream.io.zenoh_session import SharedSession, open_session
 from roadstream.io.zenoh_session import free_loopback_port as free_port
+from roadstream.stages.zenoh_link import ZenohLinkIn, ZenohLinkOut, link_key
+
+zenoh = pytest.importorskip("zenoh")
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "config"
@@ -89,7 +88,7 @@ def mcap_messages(path: Path) -> dict[str, list[tuple[int, int, bytes]]]:
 
     out: dict[str, list[tuple[int, int, bytes]]] = {}
     with open(path, "rb") as fh:
-        for schema, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+        for _schema, ch, m in make_reader(fh).iter_messages(log_time_order=False):
             out.setdefault(ch.topic, []).append((m.log_time, m.publish_time, m.data))
     return out
 
@@ -138,7 +137,8 @@ def test_two_process_split_graph_equals_the_single_process_graph(tmp_path):
     assert "did not confirm" not in veh_err, veh_err  # the cloud half got the end frame
 
     one, two = mcap_messages(tmp_path / "single.mcap"), mcap_messages(tmp_path / "split.mcap")
-    assert set(one) >= {"/estimate/road", "/estimate/narx", "/estimate/pasckf", "/segments", "/vehicle/suspension", "/vehicle/speed", "/vehicle/gps", "/truth/road"}
+    assert set(one) >= {"/estimate/road", "/estimate/narx", "/estimate/pasckf", "/segments", "/vehicle/suspension",
+                        "/vehicle/speed", "/vehicle/gps", "/truth/road"}
     assert set(two) == set(one)
     for topic in one:
         assert len(two[topic]) == len(one[topic]), topic

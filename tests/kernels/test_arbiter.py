@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from roadstream.kernels.arbiter import (
-    FUSED, NARX_ETA, NARX_INVALID, NARX_UNCONVERGED, NARX_WARMUP, PASCKF, SOURCE_NAMES, ArbiterParams,
-    arbiter_init_state, arbiter_run,
+    FUSED,
+    NARX_ETA,
+    NARX_INVALID,
+    NARX_UNCONVERGED,
+    NARX_WARMUP,
+    PASCKF,
+    SOURCE_NAMES,
+    ArbiterParams,
+    arbiter_init_state,
+    arbiter_run,
 )
 
 DT_NS = 10_000_000
@@ -169,7 +177,8 @@ def test_fusion_lookup_paths_agree() -> None:
 
     from roadstream.kernels.arbiter import FusionTable
 
-    table = FusionTable.from_json(json.loads((resources.files("roadstream") / "models" / "fusion_v2.json").read_text()), "v2")
+    fusion_json = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
+    table = FusionTable.from_json(json.loads(fusion_json), "v2")
     rng = np.random.default_rng(9)
     n = 400
     ci = rng.integers(0, 8, n)

@@ -4,16 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from kernels_sim import simulate
+from test_sckf import FIELDS, close, hostile
+
 from roadstream.kernels.sckf import (
-    FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED, NX, SckfOutputs, SckfParams, ckf_run_numpy, sckf_init,
+    FLAG_GAP,
+    FLAG_INVALID,
+    FLAG_REINIT,
+    FLAG_UPDATED,
+    NX,
+    SckfOutputs,
+    SckfParams,
+    ckf_run_numpy,
+    sckf_init,
     sckf_run_numpy,
 )
 from roadstream.kernels.sckf_numba import sckf_run, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth
 from roadstream.physics.vehicle import VehicleParams
-from test_sckf import FIELDS, close, hostile
 
 LAG_FIELDS = (*FIELDS, "zr_lag", "sigma_zr_lag")
 LINEAR = VehicleParams(ks_n=0.0, cs_n=0.0, cs_a=0.0)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from roadstream.kernels import force_law
-from roadstream.physics.simulate import integrate
 from roadstream.physics.road import generate_route
+from roadstream.physics.simulate import integrate
 from roadstream.physics.vehicle import VehicleParams, VehicleParamsError
 
 DYNO = {"rebound": [[0.05, 220], [0.1, 420], [0.3, 700], [0.6, 1000], [1.2, 1500]],

@@ -14,7 +14,12 @@ import pytest
 from roadstream.analysis.metrics import m2_inband
 from roadstream.kernels import bp
 from roadstream.kernels.narx import (
-    NarxModel, aligned_estimate, load_model, narx_init_state, narx_run, narx_run_numpy,
+    NarxModel,
+    aligned_estimate,
+    load_model,
+    narx_init_state,
+    narx_run,
+    narx_run_numpy,
 )
 from roadstream.kernels.road_class import RoadClassParams, road_class_init_state, road_class_run
 from roadstream.scenarios import custom_scenario, simulate
@@ -94,7 +99,7 @@ def test_chunked_equals_one_pass_bitwise(model: NarxModel, drive_c) -> None:
     parts = []
     rng = np.random.default_rng(0)
     cuts = np.sort(rng.choice(np.arange(1, a.size), 25, replace=False))
-    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, a.size]):
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, a.size], strict=True):
         s, y = narx_run(model, s, a[lo:hi], u[lo:hi])
         parts.append(y)
     s, y_empty = narx_run(model, s, a[:0], u[:0])

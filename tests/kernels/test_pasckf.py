@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
 from kernels_sim import simulate
+
 from roadstream.kernels.pasckf import PasckfParams, eta_of, gamma_of, pasckf_init, pasckf_run
 from roadstream.kernels.road_model import ROAD_CLASS_GQ
 from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, sckf_init

@@ -6,7 +6,12 @@ from scipy.linalg import expm
 from scipy.signal import welch
 
 from roadstream.kernels.road_model import (
-    ROAD_CLASS_GQ, continuous_jacobian, ou_coefficients, process_noise_table, simulate_ou_road, stationary_std,
+    ROAD_CLASS_GQ,
+    continuous_jacobian,
+    ou_coefficients,
+    process_noise_table,
+    simulate_ou_road,
+    stationary_std,
     van_loan,
 )
 from roadstream.physics.vehicle import VehicleParams
@@ -38,5 +43,6 @@ def test_van_loan_equals_integral():
 def test_table_factor():
     tab = process_noise_table(VehicleParams(), v_max=20.0, dv=1.0)
     for i in (0, 5, 20):
-        np.testing.assert_allclose(tab.SQ_unit[i] @ tab.SQ_unit[i].T, tab.Q_unit[i], atol=1e-12 * max(tab.Q_unit[i].max(), 1e-30))
+        np.testing.assert_allclose(tab.SQ_unit[i] @ tab.SQ_unit[i].T, tab.Q_unit[i],
+                                   atol=1e-12 * max(tab.Q_unit[i].max(), 1e-30))
     assert tab.index(7.4) == 7 and tab.index(1e3) == 20

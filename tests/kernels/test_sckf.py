@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-
 from kernels_sim import inband, simulate
+
 from roadstream.kernels.sckf import (
-    FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED, NX, SckfOutputs, SckfParams, _sq_total, ckf_run_numpy,
-    f_numpy, h_numpy, sckf_init, sckf_run_numpy, tria_numpy,
+    FLAG_GAP,
+    FLAG_INVALID,
+    FLAG_REINIT,
+    FLAG_UPDATED,
+    NX,
+    SckfOutputs,
+    SckfParams,
+    _sq_total,
+    ckf_run_numpy,
+    f_numpy,
+    h_numpy,
+    sckf_init,
+    sckf_run_numpy,
+    tria_numpy,
 )
 from roadstream.kernels.sckf_numba import sckf_run, tria_nb
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
 from kernels_sim import inband, simulate
+
 from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, sckf_init
 from roadstream.kernels.sckf_numba import SckfTrace, sckf_run_traced
 from roadstream.kernels.smoother import srcks_smooth

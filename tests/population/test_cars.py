@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-
-REPO = Path(__file__).resolve().parents[2]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 from tools.population.cars import (
     HELDOUT_BASE,
@@ -24,6 +19,8 @@ from tools.population.cars import (
     check_evaluation_seed,
     population,
 )
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_keys_are_those_of_the_vehicle_file_and_nominal_is_the_file() -> None:

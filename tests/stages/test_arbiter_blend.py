@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from roadstream.stages.arbiter import Arbiter
 from roadstream.core.batch import Batch
+from roadstream.stages.arbiter import Arbiter
 
 
 def _input(n: int = 4000) -> Batch:
@@ -20,7 +20,7 @@ def _input(n: int = 4000) -> Batch:
 
 def _run(stage: Arbiter, b: Batch, cuts: list[int]) -> Batch:
     parts = []
-    for a, c in zip([0, *cuts], [*cuts, len(b)]):
+    for a, c in zip([0, *cuts], [*cuts, len(b)], strict=True):
         o = stage.process({"in": b.slice(a, c)}).get("out")
         if o is not None:
             parts.append(o)

@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
-
-from roadstream.stages.pasckf import Pasckf, Sckf
-from roadstream.analysis.iri import iri_segments
 from graph_helpers import run_stage
+
+from roadstream.analysis.iri import iri_segments
 from roadstream.core.batch import Batch
 from roadstream.core.stage import StageContext
 from roadstream.scenarios import get_scenario, simulate
+from roadstream.stages.pasckf import Pasckf, Sckf
 
 
 @pytest.fixture(scope="module")

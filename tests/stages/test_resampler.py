@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from roadstream.stages.resampler import Resampler
 from roadstream.core.batch import Batch
+from roadstream.stages.resampler import Resampler
 
 MS = 1_000_000
 

@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
-
-from roadstream.stages.smoother import Smoother
 from graph_helpers import run_stage
+
 from roadstream.core.batch import Batch
 from roadstream.core.stage import StageContext
 from roadstream.evaluation import score, smooth
 from roadstream.scenarios import get_scenario, simulate
+from roadstream.stages.smoother import Smoother
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,8 @@ def test_a_window_holding_the_record_is_the_whole_record_smoother(drive, tmp_pat
     assert len(out) == drive.t_ns.size and np.array_equal(out.t_ns, drive.t_ns)
     ref = smooth(drive)  # NaN for the last sample, whose measurement never comes; the stage predicts it
     # (the predicted last row adds nothing but rounding to the backward pass)
-    assert np.max(np.abs(out["smoother_elevation"][:-1] - ref[:-1])) < 1e-12 and np.isfinite(out["smoother_elevation"][-1])
+    assert np.max(np.abs(out["smoother_elevation"][:-1] - ref[:-1])) < 1e-12
+    assert np.isfinite(out["smoother_elevation"][-1])
 
 
 def test_the_default_lag_is_within_a_hair_of_the_whole_record(drive, tmp_path):

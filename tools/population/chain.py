@@ -124,7 +124,8 @@ def parse_identified(msg: dict[str, Any], nominal: dict[str, float]) -> dict[str
                 if key not in out and num(d.get(k)):
                     out[key] = float(d[k])
     rel = msg.get("ratios") if isinstance(msg.get("ratios"), dict) else {}
-    base = {"ks/ms": ("ks_l/ms", nominal["ks_l"] / nominal["ms"]), "cs/ms": ("cs_l/ms", nominal["cs_l"] / nominal["ms"]),
+    base = {"ks/ms": ("ks_l/ms", nominal["ks_l"] / nominal["ms"]),
+            "cs/ms": ("cs_l/ms", nominal["cs_l"] / nominal["ms"]),
             "kt/mu": ("kt/mu", nominal["kt"] / nominal["mu"])}
     for key, (name, b) in base.items():
         if name not in out and num(rel.get(key)):

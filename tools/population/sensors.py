@@ -157,13 +157,13 @@ def write_mcap(rec: Recording, path: str | Path, metadata: dict[str, str] | None
     from roadstream.io.mcap_io import McapJsonWriter
 
     events: list[tuple[int, int, str, bytes]] = []
-    for t, a, u in zip(rec.acc_t_ns.tolist(), rec.acc_sprung.tolist(), rec.acc_unsprung.tolist()):
+    for t, a, u in zip(rec.acc_t_ns.tolist(), rec.acc_sprung.tolist(), rec.acc_unsprung.tolist(), strict=True):
         events.append((t, 0, "/vehicle/suspension", json.dumps({"acc_sprung": a, "acc_unsprung": u}).encode()))
-    for t, v in zip(rec.speed_t_ns.tolist(), rec.speed.tolist()):
+    for t, v in zip(rec.speed_t_ns.tolist(), rec.speed.tolist(), strict=True):
         events.append((t, 1, "/vehicle/speed", json.dumps({"speed": v}).encode()))
     cov = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 4.0]
     for t, la, lo, al in zip(rec.gps_t_ns.tolist(), rec.latitude.tolist(), rec.longitude.tolist(),
-                             rec.altitude.tolist()):
+                             rec.altitude.tolist(), strict=True):
         events.append((t, 2, "/vehicle/gps", json.dumps({
             "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": "gps",
             "latitude": la, "longitude": lo, "altitude": al, "position_covariance": cov,
