@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Calibrate the arbiter's fusion mode: in-band error of the NARX and of the PASCKF per road class.
 
-    .venv/bin/python tools/calibrate_fusion.py        # writes roadstream/models/fusion_v2.json
+    .venv/bin/python tools/calibrate_fusion.py --out roadstream/models/fusion_v2.json   # ~1 h on 2 cores
 
 For each ISO class A-E, each sensor noise (0.001 and 0.03 m/s^2) and each speed (20, 36, 50,
 70 km/h), 80 s drives of that class by population cars (tools/population/cars.py, training
@@ -85,7 +85,13 @@ def _weight(e_n: np.ndarray, e_p: np.ndarray) -> dict[str, float]:
             "sigma_fused_m": float(np.std(w * e_p + (1 - w) * e_n)), "n": int(e_n.size)}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="tools/calibrate_fusion.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="the fusion table to write (the shipped one: "
+                    "roadstream/models/fusion_v2.json)")
+    args = ap.parse_args(argv)
     t0 = time.perf_counter()
     sos = butter(2, 0.05, btype="highpass", fs=100.0, output="sos")
     out: dict[str, dict[str, list[list[float]]]] = {}
@@ -113,7 +119,7 @@ def main() -> int:
                           "narx_model_sha256": hashlib.sha256(
                               (REPO / "roadstream" / "models" / "narx_v2.json").read_bytes()).hexdigest(),
                           "wall_s": round(time.perf_counter() - t0, 1)}}
-    path = REPO / "roadstream" / "models" / "fusion_v2.json"
+    path = Path(args.out)
     path.write_text(json.dumps(model, indent=1) + "\n")
     print(f"wrote {path} in {time.perf_counter() - t0:.0f} s")
     return 0
