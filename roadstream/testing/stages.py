@@ -15,6 +15,7 @@ import numpy as np
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import ANY, Stage
+from roadstream.stages.memory_sink import MemorySink
 
 __all__ = ["CounterSource", "Gain", "RunningSum", "Iir", "Merge", "Collect", "FailAfter", "COLLECTED"]
 
@@ -223,11 +224,13 @@ class Merge(Stage):
 @dataclass(frozen=True)
 class CollectParams:
     accepts: str = field(default=ANY, metadata={"doc": "type of the input port (for wiring tests)"})
+    max_rows: int = field(default=0, metadata={"doc": "refuse (raise) beyond this many rows; 0 = no limit", "min": 0})
     store: str = field(default="", metadata={"doc": "also append batches to testing.COLLECTED[store]"})
 
 
-class Collect(Stage):
-    """Sink that keeps every batch it receives (``.batches``, ``.result()``); ``flushed`` at end.
+class Collect(MemorySink):
+    """The memory sink, which can also publish what it receives in ``COLLECTED[store]`` (for tests in
+    another thread or process than the graph's).
 
     >>> c = Collect()
     >>> c.process({"in": Batch(np.arange(2), {"x": np.ones(2)})})
@@ -237,33 +240,20 @@ class Collect(Stage):
     """
 
     Params = CollectParams
-    outputs: Mapping[str, str] = {}
-
-    @classmethod
-    def ports(cls, params: Any = None) -> tuple[dict[str, str], dict[str, str]]:
-        return {"in": params.accepts if params is not None else ANY}, {}
 
     @classmethod
     def example_input(cls) -> dict[str, Batch]:
         return {"in": _ramp()}
 
     def _init(self, state: None) -> None:
-        self.batches: list[Batch] = []
-        self.flushed = False
+        super()._init(state)
         if self.params.store:
             COLLECTED.setdefault(self.params.store, [])
 
     def _process_batch(self, batch: Batch) -> None:
-        self.batches.append(batch)
+        super()._process_batch(batch)
         if self.params.store:
             COLLECTED[self.params.store].append(batch)
-
-    def _flush(self) -> dict[str, Batch]:
-        self.flushed = True
-        return {}
-
-    def result(self) -> Batch:
-        return Batch.concat(self.batches)
 
 
 @dataclass(frozen=True)
