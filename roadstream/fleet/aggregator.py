@@ -113,17 +113,37 @@ none) dates it and picks its vehicle window.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import numbers
-import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from statistics import median
-from typing import Any, NamedTuple
+from typing import Any
+
+from roadstream.analysis.iso8608 import CLASS_LETTERS
 
 from .calibration import VehicleCalibration
+from .geo import EARTH_RADIUS_M, angle_diff, geohash, haversine_m, heading_deg
+from .passes import (
+    _WAY_RE,
+    PassLimits,
+    RawPass,
+    SegmentError,
+    _finite,
+    _is_map,
+    _num_or_none,
+    _number,
+    _position,
+    _Reject,
+    _show,
+    _show_flags,
+    decode_segment,
+    is_network_key,
+    network_key,
+    parse_segment_key,
+    pass_digest,
+)
 
 __all__ = [
     "CLASS_LETTERS",
@@ -145,90 +165,6 @@ __all__ = [
     "pass_digest",
 ]
 
-CLASS_LETTERS = "ABCDEFGH"
-EARTH_RADIUS_M = 6_371_008.8
-_GH32 = "0123456789bcdefghjkmnpqrstuvwxyz"
-
-
-def geohash(lat: float, lon: float, precision: int = 9) -> str:
-    """The geohash of a point (precision 9: a 4.8 m x 4.8 m cell).
-
-    >>> geohash(57.64911, 10.40744, 11)
-    'u4pruydqqvj'
-    """
-    lat_lo, lat_hi, lon_lo, lon_hi = -90.0, 90.0, -180.0, 180.0
-    out: list[str] = []
-    bits, ch, even = 0, 0, True
-    while len(out) < precision:
-        if even:
-            mid = (lon_lo + lon_hi) / 2
-            if lon >= mid:
-                ch, lon_lo = ch * 2 + 1, mid
-            else:
-                ch, lon_hi = ch * 2, mid
-        else:
-            mid = (lat_lo + lat_hi) / 2
-            if lat >= mid:
-                ch, lat_lo = ch * 2 + 1, mid
-            else:
-                ch, lat_hi = ch * 2, mid
-        even = not even
-        bits += 1
-        if bits == 5:
-            out.append(_GH32[ch])
-            bits, ch = 0, 0
-    return "".join(out)
-
-
-def haversine_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Great-circle distance in metres."""
-    p1, p2 = math.radians(lat1), math.radians(lat2)
-    dp, dl = p2 - p1, math.radians(lon2 - lon1)
-    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a)))
-
-
-def heading_deg(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Initial bearing from point 1 to point 2, degrees clockwise from north in [0, 360)."""
-    p1, p2 = math.radians(lat1), math.radians(lat2)
-    dl = math.radians(lon2 - lon1)
-    y = math.sin(dl) * math.cos(p2)
-    x = math.cos(p1) * math.sin(p2) - math.sin(p1) * math.cos(p2) * math.cos(dl)
-    return math.degrees(math.atan2(y, x)) % 360.0
-
-
-def pass_digest(msg: Mapping[str, Any]) -> str:
-    """A stable digest of a segment message (canonical JSON, SHA-1, 16 hex digits)."""
-    text = json.dumps(msg, sort_keys=True, separators=(",", ":"), allow_nan=True)
-    return hashlib.sha1(text.encode()).hexdigest()[:16]
-
-
-def _angle_diff(a: float, b: float) -> float:
-    d = abs(a - b) % 360.0
-    return min(d, 360.0 - d)
-
-
-def parse_segment_key(key: str) -> tuple[str, int]:
-    """``'u281z7j5k-060'`` -> (geohash, heading); raises ValueError on another shape."""
-    gh, sep, hd = key.rpartition("-")
-    if not sep or not gh or not hd.isdigit() or any(c not in _GH32 for c in gh):
-        raise ValueError(f"map key {key!r}: expected '<geohash>-<heading 000-359>'")
-    return gh, int(hd)
-
-
-_WAY_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
-
-
-def network_key(way: str, direction: int, chainage_start: float) -> str:
-    """``'ahornstrasse:+:300'``: the key of a map segment fixed to a road network."""
-    return f"{way}:{'+' if direction > 0 else '-'}:{int(round(chainage_start))}"
-
-
-def is_network_key(key: str) -> bool:
-    """Whether a map key is ``<way>:<+|->:<metres>`` (else it is an anchored ``<geohash>-<heading>`` key)."""
-    parts = key.split(":")
-    return len(parts) == 3 and bool(_WAY_RE.fullmatch(parts[0])) and parts[1] in "+-" and len(parts[1]) == 1 \
-        and parts[2].isdigit()
 
 
 @dataclass(frozen=True)
@@ -253,53 +189,6 @@ class FusionParams:
 
     def to_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-@dataclass(frozen=True)
-class PassLimits:
-    """What a segment message may hold to be fused, and how fast new map segments may appear."""
-
-    max_iri: float = 50.0  # m/km (the roughest unpaved roads are about 20)
-    max_iri_sigma: float = 50.0  # m/km
-    min_length_m: float = 1.0  # start -> end
-    max_length_m: float = 2_000.0
-    max_distance_m: float = 1e8  # |start_distance|, |end_distance|
-    max_samples: int = 100_000_000
-    max_gq_n0: float = 1.0  # m^3 (class H is 0.004 and up)
-    max_vehicle_id: int = 128  # characters
-    max_new_cells_per_vehicle: int = 5_000  # per window (~ 500 km of new road an hour)
-    max_new_cells_total: int = 50_000  # per window, all vehicles together
-    new_cell_window_s: float = 3_600.0
-    max_message_bytes: int = 1 << 20  # decode_segment
-
-
-class SegmentError(ValueError):
-    """A segment payload cannot be read (not JSON, nested too deep, too large, not an object)."""
-
-
-def decode_segment(payload: bytes | bytearray | memoryview | str, max_bytes: int = PassLimits.max_message_bytes
-                   ) -> dict[str, Any]:
-    """A segment message (a JSON object) from its payload; raises :class:`SegmentError` (only).
-
-    >>> decode_segment(b'{"iri": 2.0}')
-    {'iri': 2.0}
-    >>> decode_segment(b"[" * 100_000)
-    Traceback (most recent call last):
-    ...
-    roadstream.fleet.aggregator.SegmentError: segment message is not JSON: RecursionError: ...
-    """
-    try:
-        n = len(payload)
-        if n > max_bytes:
-            raise SegmentError(f"segment message of {n} bytes is over the limit of {max_bytes}")
-        msg = json.loads(bytes(payload) if not isinstance(payload, (bytes, str)) else payload)
-    except SegmentError:
-        raise
-    except (ValueError, TypeError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
-        raise SegmentError(f"segment message is not JSON: {type(exc).__name__}: {str(exc)[:120]}") from None
-    if not isinstance(msg, dict):
-        raise SegmentError(f"segment message is a JSON {type(msg).__name__}, expected an object")
-    return msg
 
 
 @dataclass
@@ -461,94 +350,6 @@ class IngestResult:
     code: str = ""
 
 
-class RawPass(NamedTuple):
-    """One fused pass as the vehicle reported it (before calibration): what a rebuild starts from."""
-
-    vehicle: str
-    digest: str
-    t_ns: int
-    start_distance: float
-    key: str
-    iri: float
-    iri_sigma: float | None
-    road_class: str  # letter or "?"
-    confidence: float | None
-    gq_n0: float | None
-
-
-def _is_num(v: Any) -> bool:
-    """int or float (numpy's too), not bool; the plain types first (isinstance on an ABC is slow)."""
-    t = type(v)
-    return t is float or t is int or (t is not bool and isinstance(v, numbers.Real))
-
-
-def _is_map(v: Any) -> bool:
-    return type(v) is dict or isinstance(v, Mapping)
-
-
-def _finite(v: Any) -> bool:
-    return _is_num(v) and math.isfinite(v)
-
-
-class _Reject(Exception):
-    def __init__(self, code: str, reason: str) -> None:
-        super().__init__(reason)
-        self.code, self.reason = code, reason
-
-
-def _show(v: Any) -> str:
-    try:
-        r = repr(v)
-    except Exception:  # noqa: BLE001 - a repr that fails (or recurses) is shown by its type
-        r = f"<{type(v).__name__}>"
-    return r if len(r) <= 80 else r[:77] + "..."
-
-
-def _number(msg: Mapping[str, Any], name: str, lo: float, hi: float, code: str, unit: str = "",
-            required: bool = False) -> float | None:
-    """A numeric field in [lo, hi] (None when absent/null and not required); else _Reject naming it."""
-    v = msg.get(name)
-    if v is None:
-        if required:
-            raise _Reject(code, f"aggregator: field {name!r} is missing")
-        return None
-    if not _is_num(v):
-        raise _Reject("malformed", f"aggregator: field {name!r} = {_show(v)} is not a number")
-    f = float(v)
-    if not lo <= f <= hi:  # NaN fails too
-        raise _Reject(code, f"aggregator: field {name!r} = {_show(v)} is outside [{lo:g}, {hi:g}]{unit}")
-    return f
-
-
-def _position(msg: Mapping[str, Any], end: str) -> tuple[float, float]:
-    p = msg.get(end)
-    if p is None:
-        raise _Reject("no_position", "no position")
-    if not _is_map(p):
-        raise _Reject("malformed", f"aggregator: field {end!r} = {_show(p)} is not an object")
-    out = []
-    for name, lim in (("latitude", 90.0), ("longitude", 180.0)):
-        v = p.get(name)
-        if v is None or (isinstance(v, float) and math.isnan(v)):
-            raise _Reject("no_position", "no position")
-        if not _is_num(v):
-            raise _Reject("malformed", f"aggregator: field '{end}.{name}' = {_show(v)} is not a number")
-        if not -lim <= v <= lim:
-            raise _Reject("position_range", f"aggregator: field '{end}.{name}' = {_show(v)} is outside "
-                                            f"[{-lim:g}, {lim:g}]")
-        out.append(float(v))
-    return out[0], out[1]
-
-
-def _num_or_none(v: Any) -> float | None:
-    return float(v) if _finite(v) else None
-
-
-def _show_flags(flags: Any) -> str:
-    text = "flagged " + ",".join(flags or ["invalid"])
-    return text if len(text) <= 120 else text[:117] + "..."
-
-
 def _classify(gd_n0: float) -> str:
     from roadstream.analysis.iso8608 import classify
 
@@ -609,7 +410,7 @@ class Aggregator:
             for c in (c0 - 1, c0, c0 + 1):
                 for key in self._grid.get((r, c), ()):
                     cell = self.cells[key]
-                    if _angle_diff(cell.heading, heading) > p.max_heading_deg:
+                    if angle_diff(cell.heading, heading) > p.max_heading_deg:
                         continue
                     d = haversine_m(mid_lat, mid_lon, cell.mid_lat, cell.mid_lon)
                     if d <= p.match_radius_m and d < best_d:

@@ -61,6 +61,8 @@ from dataclasses import asdict, dataclass
 from statistics import median
 from typing import Any
 
+from .geo import heading_deg
+
 __all__ = ["METHODS", "VehicleCalibration", "fit_calibration", "snap_reference"]
 
 METHODS = ("reference", "transfer", "relative", "manual", "none")
@@ -226,8 +228,6 @@ def snap_reference(aggregator: Any, features: Iterable[Mapping[str, Any]], sourc
     (:meth:`Aggregator.match`). Returns ``(key, iri, source)`` for the matched ones and a
     one-line reason for each feature that did not match.
     """
-    from .aggregator import heading_deg
-
     matched: list[tuple[str, float, str]] = []
     problems: list[str] = []
     for i, f in enumerate(features):

@@ -342,8 +342,8 @@ def truth_network(net: Any, road_seed: int, length_m: float = 100.0, lead_in_m: 
     from roadstream.analysis.iso8608 import fit_gd_n0
     from roadstream.kernels.segments import _way_bins
 
-    from .aggregator import network_key
     from .network import lane_profile
+    from .passes import network_key
 
     out: dict[str, TruthNetSegment] = {}
     for wid, w in net.ways.items():

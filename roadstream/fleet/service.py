@@ -246,7 +246,7 @@ class FleetService:
     def _ingest(self, batch: list[tuple[str, int, bytes]]) -> None:
         items = []
         bad = 0
-        from .aggregator import SegmentError, decode_segment
+        from .passes import SegmentError, decode_segment
 
         for vehicle, t_ns, payload in batch:
             try:  # bounded size and nesting: a hostile payload is one counted rejection, never a dead worker
