@@ -324,7 +324,9 @@ def _override_zenoh(spec: GraphSpec, param: str, value: Any, key: str) -> GraphS
     values = [value] if isinstance(value, str) else value
     if not isinstance(values, list) or not all(isinstance(v, str) and v for v in values) or len(values) > 16:
         raise GraphError(f"override {key!r}: expected an endpoint or a list of at most 16 endpoints, not {value!r}")
-    return replace(spec, zenoh=replace(spec.zenoh, **{param: tuple(values)}))
+    endpoints = tuple(values)
+    z = replace(spec.zenoh, listen=endpoints) if param == "listen" else replace(spec.zenoh, connect=endpoints)
+    return replace(spec, zenoh=z)
 
 
 def apply_overrides(spec: GraphSpec, overrides: Mapping[str, Any] | Iterable[str] | None) -> GraphSpec:
