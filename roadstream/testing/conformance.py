@@ -170,8 +170,8 @@ def check_docs(cls: type[Stage]) -> None:
     """The class has its own docstring; Params is a frozen dataclass and every field has a ``doc``."""
     assert (cls.__dict__.get("__doc__") or "").strip(), f"{cls.__name__} has no docstring"
     if cls.Params is not NoParams:
-        params_cls: Any = cls.Params
-        assert dataclasses.is_dataclass(params_cls) and params_cls.__dataclass_params__.frozen, \
+        dc_params = getattr(cls.Params, "__dataclass_params__", None)  # set by @dataclass
+        assert dataclasses.is_dataclass(cls.Params) and dc_params is not None and dc_params.frozen, \
             f"{cls.__name__}.Params must be a frozen dataclass"
         missing = [f.name for f in dataclasses.fields(cls.Params) if not f.metadata.get("doc")]
         assert not missing, f"{cls.__name__}.Params fields without metadata['doc']: {missing}"
