@@ -59,7 +59,8 @@ from scipy.signal import butter
 from roadstream.analysis.iso8608 import CLASS_LETTERS
 
 __all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run",
-           "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES",
+           "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES", "select_source", "arbiter_clock",
+           "load_fusion_table",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
 
 NARX_WARMUP = 0
@@ -126,43 +127,75 @@ def arbiter_run(params: ArbiterParams, state: ArbiterState, t_ns: np.ndarray, na
     if t.size == 0:
         return state, ArbiterOutput(np.empty(0), np.empty(0, np.int8), np.empty(0))
     st = state if state.started else ArbiterState(int(t[0]), True)
-    el = t - st.t0_ns  # int ns since the first sample
-    warm = el < int(round(params.warmup_s * 1e9))
-    late = el >= int(round(params.converge_timeout_s * 1e9))
+    _, warm2, late2 = arbiter_clock(t[:, None], np.array([st.t0_ns]), np.array([t.size]), params.warmup_s,
+                                    params.converge_timeout_s)
+    warm, late = warm2[:, 0], late2[:, 0]
     zn, zp, sp, e = cols["narx"], cols["pasckf"], cols["pasckf_sigma"], cols["eta"]
     valid = np.isfinite(zp) & np.isfinite(e) & (np.isfinite(sp) if params.mode == "fusion" else True)
 
-    source = np.empty(t.size, np.int8)
-    weight = np.zeros(t.size)
     unconv = late & ~conv
-    if params.mode == "paper":
-        use_p = e < params.eta_threshold
-        source[:] = np.where(use_p, PASCKF, NARX_ETA)
-        weight[:] = use_p
-    elif pasckf_weight is not None:
+    share: np.ndarray | None = None
+    if params.mode == "fusion" and pasckf_weight is not None:
         # calibrated weight per sample (e.g. per road class, from the estimators' in-band error
         # variances and their correlation: tools/calibrate_fusion.py)
-        w = np.asarray(pasckf_weight, float)
-        if w.shape != t.shape:
-            raise ValueError(f"arbiter: pasckf_weight has shape {w.shape}, t_ns has {t.shape}")
-        source[:] = FUSED
-        weight[:] = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
-    else:
+        share = np.asarray(pasckf_weight, float)
+        if share.shape != t.shape:
+            raise ValueError(f"arbiter: pasckf_weight has shape {share.shape}, t_ns has {t.shape}")
+    elif params.mode == "fusion":
         sn = cols["narx_sigma"] if narx_sigma is not None else np.full(t.size, params.narx_sigma_m)
         if not np.all(np.isfinite(sn[~warm & valid & ~unconv])):
             raise ValueError("arbiter: fusion mode needs a finite NARX sigma (narx_sigma or params.narx_sigma_m)")
         vn, vp = sn * sn, sp * sp
         with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(vn + vp > 0, vn / (vn + vp), 0.5)
-        source[:] = FUSED
-        weight[:] = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
-    # precedence: warm-up, invalid PASCKF, unconverged after the timeout, then the rule above
-    for mask, code in ((unconv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
-        source[mask] = code
-        weight[mask] = 0.0
+            share = np.where(vn + vp > 0, vn / (vn + vp), 0.5)
+    source, weight = select_source(params.mode, warm, late, conv, valid, e, params.eta_threshold, share)
     zp_safe = np.where(np.isfinite(zp), zp, 0.0)
     est = np.where(weight >= 1.0, zp_safe, np.where(weight <= 0.0, zn, weight * zp_safe + (1.0 - weight) * zn))
     return st, ArbiterOutput(est, source, weight)
+
+
+def arbiter_clock(t_ns: np.ndarray, t0_ns: np.ndarray, counts: np.ndarray, warmup_s: float,
+                  converge_timeout_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(new t0 (A,), warm (N, A), late (N, A)) for rows t_ns (N, A): t0 = each lane's first sample
+    (-1: none yet), warm = t - t0 < warmup_s, late = t - t0 >= converge_timeout_s, in integer ns."""
+    t0 = np.where((t0_ns < 0) & (counts > 0), t_ns[0] if t_ns.shape[0] else t0_ns, t0_ns)
+    el = t_ns - t0[None, :]
+    return t0, el < int(round(warmup_s * 1e9)), el >= int(round(converge_timeout_s * 1e9))
+
+
+def select_source(mode: str, warm: np.ndarray, late: np.ndarray, converged: np.ndarray, valid: np.ndarray,
+                  eta: np.ndarray, eta_threshold: float, share: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(source codes int8, PASCKF share): the mode's rule, then the precedence (any shape, elementwise).
+
+    paper: PASCKF where eta < eta_threshold, else NARX_ETA (share 0/1); fusion: FUSED with ``share``
+    (NaN -> 0, clipped to 0..1). Then NARX_UNCONVERGED where late and not converged, NARX_INVALID
+    where not valid, NARX_WARMUP where warm, each with share 0 (the later rule wins).
+    """
+    if mode == "paper":
+        use_p = eta < eta_threshold
+        source = np.where(use_p, PASCKF, NARX_ETA).astype(np.int8)
+        weight = use_p.astype(float)
+    else:
+        source = np.full(np.shape(warm), FUSED, np.int8)
+        weight = np.clip(np.nan_to_num(np.asarray(share, float), nan=0.0), 0.0, 1.0)
+    for mask, code in ((late & ~converged, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
+        source[mask] = code
+        weight[mask] = 0.0
+    return source, weight
+
+
+def load_fusion_table(path: Any = None) -> FusionTable:
+    """The fusion table of ``path`` (None: the packaged roadstream/models/fusion_v2.json)."""
+    import json
+    from pathlib import Path
+
+    if path is None:
+        from importlib import resources
+
+        text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
+    else:
+        text = Path(path).read_text()
+    return FusionTable.from_json(json.loads(text), path or "roadstream/models/fusion_v2.json")
 
 
 @dataclass(frozen=True)

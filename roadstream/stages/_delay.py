@@ -1,10 +1,12 @@
-"""Row alignment for estimators that answer for an earlier sample.
+"""Row alignment for estimator stages that answer for an earlier sample: the Batch shell of
+:mod:`roadstream.kernels.align` (one lane).
 
-An estimator whose output at input sample k is the estimate for sample k - D (the NARX
-with its one-sample delay, a fixed-lag filter) holds back the last D input rows, so every
-row it emits carries, side by side, the inputs and the estimates of the same instant. The
-held rows are part of the stage's state; at end of stream they are emitted with NaN
-estimates (no data ever came to estimate them).
+An estimator whose output at input sample k is the estimate for sample k - D (the NARX with
+its one-sample delay, a fixed-lag filter) holds back the last D input rows, so every row it
+emits carries, side by side, the inputs and the estimates of the same instant. The held rows
+(a Batch of at most D rows) are part of the stage's state; at end of stream they are emitted
+with NaN estimates (no data ever came to estimate them). Fleet-ingest runs the same kernel over
+its vehicle lanes.
 """
 
 from __future__ import annotations
@@ -14,8 +16,19 @@ from typing import Mapping
 import numpy as np
 
 from roadstream.core.batch import Batch
+from roadstream.kernels.align import delay_column, delay_estimate
 
 __all__ = ["delay_merge", "flush_held"]
+
+
+def _through(held: np.ndarray | None, h: int, x: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray]:
+    """(emitted rows, new held rows) of one column, one lane."""
+    store = np.zeros((1, delay, *x.shape[1:]), x.dtype)
+    if h:
+        store[0, delay - h:] = held
+    cnt = np.array([x.shape[0]], np.int64)
+    y, n_out, new, nh = delay_column(store, np.array([h], np.int64), x[:, None], cnt, delay)
+    return y[:int(n_out[0]), 0], new[0, delay - int(nh[0]):]
 
 
 def delay_merge(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndarray],
@@ -24,23 +37,25 @@ def delay_merge(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndar
 
     The estimates of the stream's first ``delay`` samples refer to before its start and are dropped.
     """
-    n = len(batch)
+    new = {k: np.asarray(v, float) for k, v in new_cols.items()}
     if delay == 0:
-        return None, batch.with_columns(**{k: np.asarray(v, float) for k, v in new_cols.items()})
-    if held is not None and len(held) == delay == n:  # the live steady state: emit the held rows, hold the new
-        return batch, held.select(batch.columns).with_columns(**{k: np.asarray(v, float) for k, v in new_cols.items()})
-    combined = batch if held is None or len(held) == 0 else Batch.concat([held.select(batch.columns), batch])
-    h = len(combined) - n  # held rows in front
-    # estimate k refers to combined row h + k - delay; keep those with a row index >= 0
-    k0 = max(0, delay - h)
-    rows = np.arange(h + k0 - delay, h + n - delay)
-    out = combined.slice(int(rows[0]), int(rows[-1]) + 1) if rows.size else combined.slice(0, 0)
-    out = out.with_columns(**{k: np.asarray(v, float)[k0:] for k, v in new_cols.items()})
-    new_held = combined.slice(len(combined) - min(delay, len(combined)), len(combined))
-    return new_held, out
+        return None, batch.with_columns(**new)
+    h = 0 if held is None else len(held)
+    n = len(batch)
+    if h == delay == n:  # the live steady state: emit the held rows, hold the new (what the kernel gives)
+        return batch, held.select(batch.columns).with_columns(**new)  # type: ignore[union-attr]
+    t, t_held = _through(None if held is None else held.t_ns, h, batch.t_ns, delay)
+    out, keep = {}, {}
+    for name in batch.columns:
+        out[name], keep[name] = _through(None if held is None else held[name], h, batch[name], delay)
+    hn, cn = np.array([h], np.int64), np.array([n], np.int64)
+    for name, v in new.items():
+        out[name] = delay_estimate(v[:, None], hn, cn, delay)[:, 0]
+    return Batch(t_held, keep, batch.meta), Batch(t, out, batch.meta)
 
 
 def flush_held(held: Batch | None, names: tuple[str, ...]) -> Batch | None:
+    """The held rows at end of stream, with NaN in the estimate columns ``names``."""
     if held is None or len(held) == 0:
         return None
     return held.with_columns(**{k: np.full(len(held), np.nan) for k in names})

@@ -2,24 +2,16 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter, sosfilt_zi
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-from roadstream.kernels.sos import sosfilt_fast
-from roadstream.kernels.arbiter import (
-    FUSED, NARX_WARMUP, PASCKF, ArbiterParams, ArbiterState, FusionTable, arbiter_init_state, arbiter_run,
-    increment_blend, increment_blend_sos, settle_ramp,
-)
-
-# contract source codes (roadstream.io.contract.SOURCE_NAMES): 0 narx, 1 pasckf, 2 fused, 3 none
-_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)
+from roadstream.kernels.arbiter import load_fusion_table
+from roadstream.kernels.arbiter_rules import ArbiterLanes, arbiter_lanes_init, arbiter_setup, arbiter_step
 
 
 @dataclass(frozen=True)
@@ -53,12 +45,7 @@ class ArbiterStageParams:
 
 @dataclass(frozen=True)
 class ArbiterStageState:
-    arbiter: ArbiterState
-    zi: np.ndarray | None  # high-pass state; None until the first valid PASCKF sample
-    zi_blend: np.ndarray | None = None  # fusion: state of the blend filter F
-    last_class: int = -1  # fusion: the NARX class of the last sample, and since when (ns)
-    class_since_ns: int = 0
-    d_prev: float = float("nan")  # fusion: the last sample's pasckf - narx (NaN: not valid)
+    arbiter: ArbiterLanes  # one lane (roadstream.kernels.arbiter_rules)
 
 
 class Arbiter(Stage):
@@ -93,108 +80,30 @@ class Arbiter(Stage):
                                 "pasckf_elevation": road * 1.02, "pasckf_sigma": np.full(n, 1e-3), "eta": eta,
                                 "converged": (np.arange(n) > 200).astype(float), "narx_class": np.full(n, 2.0)})}
 
+    state_version = 2  # 2: the kernel's lane state (v1 snapshots: a fresh arbiter, the swap reports it)
+
     def _init(self, state: ArbiterStageState | None) -> None:
         p = self.params
-        self.kp = ArbiterParams(mode=p.mode, warmup_s=p.warmup_s, eta_threshold=p.eta_threshold,
-                                converge_timeout_s=p.converge_timeout_s)
-        self.sos = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos")
-        self.sos_blend = increment_blend_sos(p.blend_hz)
-        self.fusion: FusionTable | None = None
-        if p.mode == "fusion":
-            path = p.fusion_model
-            if path is None:
-                from importlib import resources
-
-                text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
-            else:
-                text = Path(path).read_text()
-            self.fusion = FusionTable.from_json(json.loads(text), path or "roadstream/models/fusion_v2.json")
-        if state is None:
-            self.state, self.zi, self.zi_blend = arbiter_init_state(), None, None
-            self.last_class, self.class_since_ns, self.d_prev = -1, 0, float("nan")
-        else:
-            self.state, self.zi = state.arbiter, None if state.zi is None else state.zi.copy()
-            zb = getattr(state, "zi_blend", None)
-            self.zi_blend = None if zb is None or np.shape(zb) != (1, 2) else np.array(zb, float)
-            self.last_class = getattr(state, "last_class", -1)
-            self.class_since_ns = getattr(state, "class_since_ns", 0)
-            self.d_prev = float(getattr(state, "d_prev", float("nan")))
+        self.setup = arbiter_setup(p, load_fusion_table(p.fusion_model) if p.mode == "fusion" else None)
+        self.state = arbiter_lanes_init(1) if state is None else state.arbiter
 
     @classmethod
     def can_resume(cls, snapshot: Any, params: Any = None) -> bool:
         return super().can_resume(snapshot, params)  # the mode may change across a swap: same state layout
 
     def _snapshot(self) -> ArbiterStageState:
-        return ArbiterStageState(self.state, None if self.zi is None else self.zi.copy(),
-                                 None if self.zi_blend is None else self.zi_blend.copy(), self.last_class,
-                                 self.class_since_ns, self.d_prev)
-
-    def _settled(self, t_ns: np.ndarray, ci: np.ndarray) -> np.ndarray:
-        """0 -> 1 over settle_s after each change of the NARX class and after the warm-up (settle_ramp)."""
-        t0 = self.state.t0_ns if self.state.started else int(t_ns[0])
-        ramp, cls, since = settle_ramp(t_ns[:, None], ci[:, None], np.array([ci.size]), np.array([self.last_class]),
-                                       np.array([self.class_since_ns]),
-                                       np.array([t0 + int(round(self.params.warmup_s * 1e9))]), self.params.settle_s)
-        self.last_class, self.class_since_ns = int(cls[0]), int(since[0])
-        return ramp[:, 0]
-
-    def _highpassed(self, zp_raw: np.ndarray, okp: np.ndarray) -> np.ndarray:
-        """Paper mode: the PASCKF estimate high-passed like the NARX target (NaN where it is not valid)."""
-        n = zp_raw.size
-        if self.zi is None and okp.any():
-            # start in the steady state of the first value: the filter's absolute level (unobservable,
-            # metres off) must not ring through the high-pass
-            self.zi = sosfilt_zi(self.sos) * zp_raw[np.flatnonzero(okp)[0]]
-        if self.zi is None:
-            return np.full(n, np.nan)
-        held = np.where(okp, zp_raw, np.nan)
-        idx = np.where(okp, np.arange(n), 0)
-        np.maximum.accumulate(idx, out=idx)
-        held = np.where(okp, zp_raw, held[idx])  # hold the last valid value through NaNs
-        held = np.where(np.isfinite(held), held, zp_raw[np.flatnonzero(okp)[0]] if okp.any() else 0.0)
-        zp, self.zi = sosfilt_fast(self.sos, held, self.zi)
-        return np.where(okp, zp, np.nan)
+        return ArbiterStageState(self.state)  # the kernel never modifies a state: no copy needed
 
     def _process_batch(self, batch: Batch) -> Batch | None:
         n = len(batch)
         if n == 0:
             return None
-        zp_raw = batch["pasckf_elevation"]
-        okp = np.isfinite(zp_raw)
-        zn = batch["narx_elevation"]
-        if self.fusion is None:
-            zp = self._highpassed(zp_raw, okp)
-        else:  # fusion blends the increments of pasckf - narx below instead: no 0.05 Hz pass; the kernel decides validity
-            zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)
-        sn = batch["narx_sigma"] if "narx_sigma" in batch else np.full(n, np.nan)
-        sp = batch["pasckf_sigma"]
-        cls = batch["narx_class"] if "narx_class" in batch else np.full(n, 2.0)
-        ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
-        w = s_fused = None
-        if self.fusion is not None:
-            speed = batch["speed"] if "speed" in batch else np.full(n, np.nan)
-            noise = batch["pasckf_sigma_acc"] if "pasckf_sigma_acc" in batch else np.full(n, np.nan)
-            w, s_fused = self.fusion.lookup(ci, speed, noise)
-            w = w * self._settled(batch.t_ns, ci)
-        zn0 = np.where(np.isfinite(zn), zn, 0.0)
-        self.state, out = arbiter_run(self.kp, self.state, batch.t_ns, zn0, zp, sp,
-                                      batch["eta"], batch["converged"] > 0.5, pasckf_weight=w)
-        est = out.estimate
-        if self.fusion is not None:
-            # the share (0 where the kernel chose the NARX: warm-up, invalid, unconverged) weights the
-            # increments of d = pasckf - narx, so a change of share moves nothing at once
-            share = np.where(out.source == FUSED, out.weight, 0.0)
-            d = np.where(np.isfinite(zp) & (out.source != NARX_WARMUP), zp - zn0, np.nan)
-            y, self.d_prev, self.zi_blend = increment_blend(self.sos_blend, share, d, self.d_prev, self.zi_blend)
-            est = zn0 + y
-        code = out.source.astype(int)
-        source = _CONTRACT[code]
-        sigma = np.where(code == PASCKF, sp, sn)
-        fused = code == FUSED
-        if s_fused is not None:
-            sigma = np.where(fused, s_fused, sigma)  # the calibrated in-band error of the blend
-        none = ~np.isfinite(zn) & (out.weight < 1.0)
-        est = np.where(none, np.nan, est)
-        source = np.where(none, 3.0, source)
-        return batch.with_columns(elevation=est, sigma=sigma, source=source, source_reason=code.astype(float),
-                                  weight=out.weight, road_class=cls)
+        nan = np.full(n, np.nan)
+        cols = {k: batch[k][:, None] for k in ("pasckf_elevation", "narx_elevation", "pasckf_sigma", "eta",
+                                               "converged")}
+        for k, default in (("narx_sigma", nan), ("narx_class", np.full(n, 2.0)), ("speed", nan),
+                           ("pasckf_sigma_acc", nan)):
+            cols[k] = (batch[k] if k in batch else default)[:, None]
+        cols["t_ns"] = batch.t_ns[:, None]
+        self.state, out = arbiter_step(self.setup, self.state, cols, np.array([n], np.int64))
+        return batch.with_columns(**{k: v[:, 0] for k, v in out.items()})

@@ -6,35 +6,27 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.signal import butter
 
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
 from roadstream.kernels.elevation import ElevationState, elevation_init, integrated_elevation
+from roadstream.kernels.input_hp import input_highpass_init, input_highpass_step, input_sos
 from roadstream.kernels.pasckf import PasckfParams, pasckf_init, pasckf_run
 from roadstream.kernels.road_model import class_gq
 from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, SckfState
-from roadstream.kernels.sos import sosfilt_fast
 
 from ._delay import delay_merge, flush_held
 
 
 def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch) -> tuple[np.ndarray, np.ndarray | None]:
-    """The two accelerations (N, 2), high-passed by ``sos`` (None: as they are), and the filter state.
-
-    The filter starts from rest: the first sample is signal, not offset (starting in its steady
-    state would subtract it for seconds and integrate into metres). NaN stays NaN (the filter
-    skips what was not measured) and enters the high-pass as 0.
-    """
+    """The two accelerations (N, 2), high-passed by ``sos`` (None: as they are), and the filter state
+    (sections, 2, 2): roadstream.kernels.input_hp on one lane (from rest; NaN stays NaN)."""
     z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
     if sos is None:
         return z, zi
-    if zi is None:
-        zi = np.zeros((sos.shape[0], 2, 2))
-    bad = ~np.isfinite(z)
-    zf, zi = sosfilt_fast(sos, np.where(bad, 0.0, z), zi)
-    zf[bad] = np.nan
-    return zf, zi
+    lanes = input_highpass_init(sos, 1) if zi is None else np.asarray(zi, float).transpose(2, 0, 1)[None]
+    zf, lanes = input_highpass_step(sos, lanes, z[:, None, :], np.array([z.shape[0]], np.int64))
+    return zf[:, 0, :], np.ascontiguousarray(lanes[0].transpose(1, 2, 0))
 
 
 def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
@@ -51,7 +43,7 @@ def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
 
 def input_highpass(p: Any) -> np.ndarray | None:
     """The input high-pass of ``bias: highpass`` (2nd order at highpass_hz, 100 Hz), else None."""
-    return butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" else None
+    return input_sos(p.bias, p.highpass_hz)
 
 
 def filter_example_input() -> Mapping[str, Batch]:

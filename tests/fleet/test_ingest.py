@@ -39,7 +39,7 @@ def drive(seed: int, scenario: str = "P2", dur: float = DUR) -> Batch:
 
 
 @functools.cache
-def reference(seed: int, chunk: int = 1000) -> Batch:
+def reference(seed: int, chunk: int = 1000, mode: str = "fusion") -> Batch:
     """The single-vehicle chain of config/split_cloud.yaml: narx -> pasckf -> arbiter (fusion), stage by stage."""
     from roadstream.stages.arbiter import Arbiter
     from roadstream.stages.narx import Narx
@@ -51,7 +51,7 @@ def reference(seed: int, chunk: int = 1000) -> Batch:
     # and runs the network (estimator narx), not the stage's default Eq. 5 inverse: the stages configured so
     narx = Narx({"class_phase": class_phase(f"car{seed}", 100), "estimator": "narx", "identify_s": 0.0})
     pasckf = Pasckf({"sigma_acc": 0.001, "identify_s": 0.0, "sigma_acc_auto": False})
-    arb = Arbiter({"mode": "fusion"})
+    arb = Arbiter({"mode": mode})
     for s in (narx, pasckf, arb):
         s.open()
     out: list[Batch] = []
@@ -121,6 +121,26 @@ def test_fleet_equals_single_vehicle_chain_and_chunking() -> None:
         assert_matches(ticks[f"car{s}"], ref)
         for col in ESTIMATE_COLUMNS:  # chunked == one pass, to the bit
             np.testing.assert_array_equal(ticks[f"car{s}"][col], whole[f"car{s}"][col], err_msg=col)
+
+
+def test_paper_mode_equals_the_stages_and_params_are_the_stages() -> None:
+    """Paper mode (the arbiter's Sect. 4.2 rules and its 0.05 Hz high-pass) in fleet-ingest equals the stages;
+    FleetParams holds the stages' own Params classes; what ingest cannot run is refused by name."""
+    from roadstream.stages.arbiter import ArbiterStageParams
+    from roadstream.stages.narx import NarxParams
+    from roadstream.stages.pasckf import FilterParams
+
+    p = FleetParams(arbiter=ArbiterStageParams(mode="paper"))
+    assert isinstance(p.narx, NarxParams) and isinstance(p.pasckf, FilterParams)
+    got = run_fleet(FleetEstimator(p, capacity=1), [3], lambda s, k: 7 + k % 13)["car3"]
+    ref = reference(3, mode="paper")
+    assert {1.0, 2.0} <= set(np.unique(ref["source_reason"]).tolist())  # pasckf and narx_eta both in use
+    assert_matches(got, ref)
+    assert FleetParams(sigma_acc=0.02).pasckf.sigma_acc == 0.02
+    with pytest.raises(ValueError, match=r"narx.identify_s = 30.0 is not supported"):
+        FleetParams(narx=NarxParams(estimator="narx"))
+    with pytest.raises(ValueError, match=r"narx.estimator = 'inverse'"):
+        FleetParams(narx=NarxParams(identify_s=0.0))
 
 
 def test_unequal_counts_and_a_vehicle_that_stops() -> None:

@@ -32,9 +32,14 @@ the same chain for ALL vehicles at once in a :class:`FleetEstimator`:
   q + 2 has arrived. At a vehicle's end frame the held rows are flushed with NaN estimates,
   as the stages' flush does, so every input row comes out exactly once.
 
-The result equals the single-vehicle chain narx (``class_phase`` = the vehicle's) -> pasckf
-(``identify_s`` 0: fleet-ingest does not identify vehicles) -> arbiter (mode fusion) per vehicle
-(tests/fleet/test_ingest.py: 1e-9 on the elevation).
+Its parameters are the stages' own Params classes (``FleetParams.narx``, ``.pasckf``, ``.arbiter``), and
+the alignment, input high-pass, road-class fit and hysteresis, eta and the arbiter's rules (fusion and
+paper mode) are the same lane-first kernels the stages call (roadstream/kernels/align.py, input_hp.py,
+road_class.py, arbiter_rules.py; tests/kernels/test_chain_lanes.py: lanes == a loop over single lanes).
+The result equals the single-vehicle chain narx (``estimator: narx``, ``class_phase`` = the vehicle's) ->
+pasckf -> arbiter per vehicle (tests/fleet/test_ingest.py). Not yet over lanes: online vehicle
+identification (``identify_s`` must be 0: the lane-batched SCKF takes one car for all lanes) and the
+Eq. 5 inverse; FleetParams refuses them by name.
 
 **Estimate frames** (:func:`~roadstream.io.zenoh_codec.encode_frame`, one per vehicle per tick
 with rows, port ``estimate``, ``seq`` 0, 1, ... per vehicle, an end frame after the vehicle's

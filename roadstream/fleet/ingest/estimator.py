@@ -4,20 +4,22 @@ See :mod:`roadstream.fleet.ingest` for the design."""
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from roadstream.analysis.iso8608 import CLASS_LETTERS, GD_A
 from roadstream.core.batch import Batch
+from roadstream.kernels.align import aligned_counts, delay_column, delay_estimate, flush_column, held_init
+from roadstream.kernels.arbiter import load_fusion_table
+from roadstream.kernels.arbiter_rules import ArbiterLanes, arbiter_setup, arbiter_step
+from roadstream.kernels.road_class import RoadClassLanes, road_class_lanes
 
 log = logging.getLogger("roadstream.fleet.ingest")
 
@@ -30,7 +32,6 @@ _PASCKF_NEW = ("pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma", 
 ESTIMATE_COLUMNS = ("elevation", "sigma", "source", "source_reason", "weight", "road_class", "narx_elevation",
                     "narx_sigma", "narx_gq", "pasckf_elevation", "pasckf_sigma", "eta", "converged", "gamma",
                     "stroke_rate", "speed", "distance", "latitude", "longitude")
-_CONTRACT = np.array([0, 1, 0, 0, 0, 2], dtype=float)  # arbiter code -> contract source (roadstream/stages/arbiter.py)
 _SCKF_FIELDS = ("x", "S", "t_ns", "started", "v_last", "nis_ema", "n_since_init", "n_reinit")
 
 
@@ -49,53 +50,70 @@ def estimate_key(vehicle_id: str, name: str = "fleet") -> str:
     return zenoh_key(vehicle_id, f"estimate/{name}")
 
 
+def _narx_defaults() -> Any:
+    from roadstream.stages.narx import NarxParams
+
+    return NarxParams(estimator="narx", identify_s=0.0)
+
+
+def _pasckf_defaults() -> Any:
+    from roadstream.stages.pasckf import FilterParams
+
+    return FilterParams(sigma_acc=0.001, identify_s=0.0, sigma_acc_auto=False)
+
+
+def _arbiter_defaults() -> Any:
+    from roadstream.stages.arbiter import ArbiterStageParams
+
+    return ArbiterStageParams(mode="fusion")
+
+
 @dataclass(frozen=True)
 class FleetParams:
-    """The chain's params, as the stages of config/split_cloud.yaml take them (arbiter: fusion)."""
+    """The chain's params: the narx, pasckf and arbiter stages' own Params classes (docs, bounds and
+    defaults there), as config/split_cloud.yaml's stages take them, plus the fleet's batching.
 
-    sigma_acc: float = 0.001  # pasckf sigma_acc (m/s^2); split_cloud.yaml: 0.001 (paper sensors)
-    road_class: str = "C"  # nominal class of Q (gamma = 1)
-    bias: str = "highpass"  # pasckf: "highpass" (inputs high-passed at highpass_hz), "states" or "none"
-    highpass_hz: float = 0.02
-    measurement_delay: int = 1
-    max_gap_s: float = 1.0
-    elevation: str = "integrated"  # pasckf: "integrated" (zr + HP(int zu' dt - zu)) or "posterior" (zr)
-    elevation_hp_hz: float = 0.05
-    narx_model: Path | None = None
-    class_window_s: float = 10.0
-    class_update_s: float = 1.0
-    initial_class: str = "C"
+    Defaults: narx with the network (estimator narx) and no identification, pasckf with the paper
+    sensors (sigma_acc 0.001, fixed) and no identification, arbiter in fusion mode (paper mode works too).
+    """
+
+    narx: Any = field(default_factory=_narx_defaults)  # roadstream.stages.narx.NarxParams
+    pasckf: Any = field(default_factory=_pasckf_defaults)  # roadstream.stages.pasckf.FilterParams
+    arbiter: Any = field(default_factory=_arbiter_defaults)  # roadstream.stages.arbiter.ArbiterStageParams
+    vehicle: Any = None  # VehicleParams of every vehicle; None: the defaults (Table 2)
     stagger_class_fits: bool = True  # each vehicle's class fits at its own phase (class_phase): no fit bursts
-    warmup_s: float = 5.0
-    eta_threshold: float = 0.1
-    converge_timeout_s: float = 10.0
-    fusion_model: Path | None = None
-    blend_hz: float = 0.1  # arbiter fusion: narx + F(w diff(pasckf - narx)), F = HP/(1 - z^-1) (roadstream/stages/arbiter.py)
-    settle_s: float = 10.0  # arbiter fusion: the PASCKF share ramps in over this after warm-up / class change
-    vehicle: Any = None  # VehicleParams; None: the defaults (Table 2)
     block: int = 64  # SCKF lanes per block
     max_rows: int = 128  # a longer step is split into sub-steps of this many rows (same result)
+    sigma_acc: float | None = None  # shorthand for pasckf.sigma_acc (the fleet-ingest CLI's --sigma-acc)
 
     def __post_init__(self) -> None:
-        if self.bias not in ("highpass", "states", "none"):
-            raise ValueError(f"fleet params: bias {self.bias!r} unknown; known: highpass, states, none")
-        if self.elevation not in ("integrated", "posterior"):
-            raise ValueError(f"fleet params: elevation {self.elevation!r} unknown; known: integrated, posterior")
+        if self.sigma_acc is not None:
+            from dataclasses import replace
+
+            object.__setattr__(self, "pasckf", replace(self.pasckf, sigma_acc=float(self.sigma_acc)))
+        n, f = self.narx, self.pasckf
+        unsupported = [("narx.estimator", n.estimator, n.estimator != "narx"),
+                       ("narx.identify_s", n.identify_s, n.identify_s > 0),
+                       ("pasckf.identify_s", f.identify_s, f.identify_s > 0),
+                       ("pasckf.lag", f.lag, f.lag != 0), ("pasckf.class_source", f.class_source,
+                                                         f.class_source != "narx")]
+        for name, value, bad in unsupported:
+            if bad:
+                raise ValueError(f"fleet params: {name} = {value!r} is not supported by fleet-ingest (it runs "
+                                 "the network without identification, lag 0, the NARX class)")
+        if f.bias not in ("highpass", "states", "none"):
+            raise ValueError(f"fleet params: pasckf.bias {f.bias!r} unknown; known: highpass, states, none")
+        if f.elevation not in ("integrated", "posterior"):
+            raise ValueError(f"fleet params: pasckf.elevation {f.elevation!r} unknown; known: integrated, posterior")
+        if self.arbiter.mode not in ("paper", "fusion"):
+            raise ValueError(f"fleet params: arbiter.mode {self.arbiter.mode!r} unknown; known: paper, fusion")
         if self.max_rows < 1 or self.block < 1:
             raise ValueError(f"fleet params: max_rows {self.max_rows} and block {self.block} must be >= 1")
 
 
-# ---- ragged tables: (rows, lanes) padded arrays plus a row count per lane --------------------
-def _gather(a: np.ndarray, start: np.ndarray, n_rows: int) -> np.ndarray:
-    """out[i, l] = a[start[l] + i, l] (indices clipped to a's rows)."""
-    if a.shape[0] == 0 or n_rows == 0:
-        return np.zeros((n_rows, a.shape[1]), a.dtype)
-    idx = np.minimum(start[None, :] + np.arange(n_rows)[:, None], a.shape[0] - 1)
-    return np.take_along_axis(a, idx, axis=0)
-
-
 class _Delay:
-    """The stages' delay_merge on ragged tables: hold the last D rows per slot (right-aligned)."""
+    """The stages' row alignment (roadstream.kernels.align) over slots: per column a held store
+    (slots, D, ...) right-aligned, ``h`` held rows per slot."""
 
     def __init__(self, delay: int, cap: int) -> None:
         self.D = int(delay)
@@ -105,48 +123,42 @@ class _Delay:
     def grow(self, cap: int) -> None:
         self.h = np.concatenate([self.h, np.zeros(cap - self.h.size, np.int64)])
         for k, v in self.held.items():
-            self.held[k] = np.concatenate([v, np.zeros((self.D, cap - v.shape[1]), v.dtype)], axis=1)
+            self.held[k] = np.concatenate([v, np.zeros((cap - v.shape[0], *v.shape[1:]), v.dtype)], axis=0)
 
     def take(self, idx: np.ndarray) -> None:
         self.h = self.h[idx]
-        self.held = {k: v[:, idx] for k, v in self.held.items()}
+        self.held = {k: v[idx] for k, v in self.held.items()}
 
     def reset(self, i: int) -> None:
         self.h[i] = 0
         for v in self.held.values():
-            v[:, i] = 0
+            v[i] = 0
 
-    def _store(self, name: str, dtype: np.dtype) -> np.ndarray:
+    def _store(self, name: str, a: np.ndarray) -> np.ndarray:
         if name not in self.held:
-            self.held[name] = np.zeros((self.D, self.h.size), dtype)
+            self.held[name] = held_init(self.h.size, self.D, a.shape[2:], a.dtype)
         return self.held[name]
 
     def merge(self, slots: np.ndarray, cols: Mapping[str, np.ndarray], cnt: np.ndarray,
               est: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """(output table, counts): row k of est estimates row k - D of the stream."""
-        D = self.D
-        if D == 0:
+        if self.D == 0:
             return {**cols, **est}, cnt
         h = self.h[slots]
-        n_out = np.maximum(h + cnt - D, 0)
-        rows = int(n_out.max()) if n_out.size else 0
-        start = D - h
-        k0 = np.maximum(0, D - h)
         out: dict[str, np.ndarray] = {}
+        n_out, n_new = aligned_counts(h, cnt, self.D)
         for name, a in cols.items():
-            store = self._store(name, a.dtype)
-            comb = np.concatenate([store[:, slots], a], axis=0)
-            out[name] = _gather(comb, start, rows)
-            store[:, slots] = _gather(comb, cnt, D)
+            store = self._store(name, a)
+            out[name], _, store[slots], _ = delay_column(store[slots], h, a, cnt, self.D)
         for name, a in est.items():
-            out[name] = _gather(a, k0, rows)
-        self.h[slots] = np.minimum(D, h + cnt)
+            out[name] = delay_estimate(a, h, cnt, self.D)
+        self.h[slots] = n_new
         return out, n_out
 
     def flush(self, slots: np.ndarray, nan_cols: Sequence[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
         h = self.h[slots].copy()
+        out = {name: flush_column(store[slots], h) for name, store in self.held.items()}
         rows = int(h.max()) if h.size else 0
-        out = {name: _gather(store[:, slots], self.D - h, rows) for name, store in self.held.items()}
         for name in nan_cols:
             out[name] = np.full((rows, slots.size), np.nan)
         self.h[slots] = 0
@@ -189,8 +201,7 @@ class FleetEstimator:
     """
 
     def __init__(self, params: FleetParams | None = None, capacity: int = 16) -> None:
-        from scipy.signal import butter
-
+        from roadstream.kernels.input_hp import input_sos
         from roadstream.kernels.narx import load_model
         from roadstream.kernels.pasckf import PasckfParams
         from roadstream.kernels.road_class import RoadClassParams
@@ -199,32 +210,30 @@ class FleetEstimator:
 
         p = params or FleetParams()
         self.params = p
-        self.model = load_model(p.narx_model)
-        self.rcp = RoadClassParams(window_s=p.class_window_s,
-                                   update_every=max(1, int(round(p.class_update_s / 0.01))),
-                                   initial_class=p.initial_class)
+        pn, pf, pa = p.narx, p.pasckf, p.arbiter
+        self.model = load_model(pn.model)
+        self.rcp = RoadClassParams(window_s=pn.class_window_s,
+                                   update_every=max(1, int(round(pn.class_update_s / 0.01))),
+                                   initial_class=pn.initial_class)
         by_class = self.model.metadata.get("val_residual_std_by_class_m", {}) if isinstance(
             self.model.metadata, dict) else {}
         self.sigma_by_class = np.array([float(by_class.get(c, self.model.residual_std_m)) for c in CLASS_LETTERS])
-        kw: dict[str, Any] = dict(sigma_acc=(p.sigma_acc, p.sigma_acc), gq_nominal=class_gq(p.road_class),
-                                  estimate_bias=p.bias == "states", max_gap_s=p.max_gap_s)
-        if p.vehicle is not None:
-            kw["vehicle"] = p.vehicle
+        ref = (self.model.metadata.get("car_inputs") or {}).get("reference") if isinstance(
+            self.model.metadata, dict) else None
+        self.reference = None if ref is None else (float(ref["ms_mu"]), float(ref["kt_mu"]))
+        v = p.vehicle
+        # the car the network's inputs are mapped from (roadstream.stages.narx: the vehicle file, else the reference)
+        self.car = (v.ms / v.mu, v.kt / v.mu) if v is not None else self.reference
+        kw: dict[str, Any] = dict(sigma_acc=(pf.sigma_acc, pf.sigma_acc), gq_nominal=class_gq(pf.road_class),
+                                  estimate_bias=pf.bias == "states", max_gap_s=pf.max_gap_s)
+        if v is not None:
+            kw["vehicle"] = v
         self.kp = PasckfParams(sckf=SckfParams(**kw))
-        self.sos_in = butter(2, p.highpass_hz, btype="highpass", fs=100.0, output="sos") if p.bias == "highpass" \
-            else None
-        self.sos_el = butter(2, p.elevation_hp_hz, btype="highpass", fs=100.0, output="sos")
-        from roadstream.kernels.arbiter import FusionTable, increment_blend_sos
+        self.sos_in = input_sos(pf.bias, pf.highpass_hz)
+        from scipy.signal import butter
 
-        self.sos_arb = increment_blend_sos(p.blend_hz)
-
-        if p.fusion_model is None:
-            from importlib import resources
-
-            text = (resources.files("roadstream") / "models" / "fusion_v2.json").read_text()
-        else:
-            text = Path(p.fusion_model).read_text()
-        self.fusion = FusionTable.from_json(json.loads(text), p.fusion_model or "roadstream/models/fusion_v2.json")
+        self.sos_el = butter(2, pf.elevation_hp_hz, btype="highpass", fs=100.0, output="sos")
+        self.arb = arbiter_setup(pa, load_fusion_table(pa.fusion_model) if pa.mode == "fusion" else None)
         self.sigma_acc_rms = float(np.sqrt(np.mean(np.square(self.kp.sckf.sigma_acc))))
         self.W = self.rcp.window_samples
         self.R = self.W + p.max_rows  # ring length: a fit's window is never overwritten within a step
@@ -255,7 +264,7 @@ class FleetEstimator:
             self.narx = nb
             self.sckf = batch_init(self.kp.sckf, n)
             self.d_narx = _Delay(self.model.delay_samples, cap)
-            self.d_pasckf = _Delay(self.params.measurement_delay, cap)
+            self.d_pasckf = _Delay(self.params.pasckf.measurement_delay, cap)
         else:
             from roadstream.kernels.narx_batched import NarxBatchState
 
@@ -273,17 +282,40 @@ class FleetEstimator:
         """(attribute, initial value, per-lane shape, dtype) of every per-slot array besides narx/sckf/delays."""
         nsec = 1 if self.sos_in is None else self.sos_in.shape[0]
         return (
+            # road class (roadstream.kernels.road_class.RoadClassLanes, fields prefixed rc_)
             ("rc_y", 0.0, (self.R,), float), ("rc_ds", 0.0, (self.R,), float), ("rc_n", 0, (), np.int64),
-            ("rc_cls", -1, (), np.int64), ("rc_phase", 0, (), np.int64), ("rc_gd", math.nan, (), float),
-            ("hp_zi", 0.0, (2, nsec, 2), float),  # (channel, section, 2)
+            ("rc_class_index", -1, (), np.int64), ("rc_gd_fit", math.nan, (), float), ("rc_phase", 0, (), np.int64),
+            ("hp_zi", 0.0, (2, nsec, 2), float),  # input high-pass (channel, section, 2)
             ("el_t", 0, (), np.int64), ("el_last", 0.0, (3,), float), ("el_started", False, (), bool),
-            ("el_zi", 0.0, (self.sos_el.shape[0], 2), float), ("arb_zi", 0.0, (self.sos_arb.shape[0], 2), float),
-            ("arb_dprev", math.nan, (), float),  # the lane's last pasckf - narx
-            ("arb_t0", -1, (), np.int64),
-            ("arb_cls", -1, (), np.int64),  # NARX class of the lane's last row
-            ("arb_since", 0, (), np.int64),  # ... and since when (ns)
+            ("el_zi", 0.0, (self.sos_el.shape[0], 2), float),
+            # arbiter (roadstream.kernels.arbiter_rules.ArbiterLanes, fields prefixed arb_)
+            ("arb_t0_ns", -1, (), np.int64), ("arb_hp_zi", 0.0, (1, 2), float), ("arb_hp_started", False, (), bool),
+            ("arb_blend_zi", 0.0, (1, 2), float), ("arb_d_prev", math.nan, (), float),
+            ("arb_last_class", -1, (), np.int64), ("arb_since_ns", 0, (), np.int64),
             ("last_t", np.iinfo(np.int64).min, (), np.int64),
         )
+
+    def _all(self, slots: np.ndarray) -> bool:
+        """Whether ``slots`` are all slots in order (then the kernels get the state arrays as they are)."""
+        return slots.size == self.cap and bool(slots[0] == 0 and slots[-1] == self.cap - 1) and bool(
+            (np.diff(slots) == 1).all())
+
+    def _lanes(self, cls: Any, prefix: str, slots: np.ndarray) -> Any:
+        """The kernel state ``cls`` (a dataclass of per-lane arrays) of these slots (the kernels never modify
+        it: all slots in order are passed without a copy)."""
+        s = self.__dict__
+        if self._all(slots):
+            return cls(*(s[prefix + f.name] for f in fields(cls)))
+        return cls(*(s[prefix + f.name][slots] for f in fields(cls)))
+
+    def _put(self, prefix: str, slots: np.ndarray, state: Any) -> None:
+        s = self.__dict__
+        every = self._all(slots)
+        for f in fields(state):
+            if every:
+                s[prefix + f.name] = getattr(state, f.name)
+            else:
+                s[prefix + f.name][slots] = getattr(state, f.name)
 
     def _reset(self, i: int) -> None:
         """Slot i back to the state a new slot has (a freed slot given to another vehicle)."""
@@ -515,11 +547,13 @@ class FleetEstimator:
 
     # ---- NARX and the road class -----------------------------------------------------------------
     def _narx(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
+        from roadstream.kernels.narx import car_inputs
         from roadstream.kernels.narx_batched import narx_run_batched
 
         t0 = time.thread_time()
-        st, y = narx_run_batched(self.model, self.narx.take(slots), cols["acc_sprung"], cols["acc_unsprung"], cnt,
-                                 cols["gap"])
+        a_s, a_u = cols["acc_sprung"], cols["acc_unsprung"]
+        net_in = a_s if self.reference is None else car_inputs(a_s, a_u, self.car, self.reference)
+        st, y = narx_run_batched(self.model, self.narx.take(slots), net_in, a_u, cnt, cols["gap"])
         self.narx.acc[slots], self.narx.y[slots], self.narx.n[slots] = st.acc, st.y, st.n
         t1 = time.thread_time()
         self.timers["narx"] += t1 - t0
@@ -530,50 +564,21 @@ class FleetEstimator:
                 "narx_gq": gq}
 
     def _road_class(self, slots: np.ndarray, y: np.ndarray, v: np.ndarray, cnt: np.ndarray) -> np.ndarray:
-        """road_class_run for every lane: ring buffer writes vectorised, one Python fit per update instant."""
-        p, R, W, U = self.rcp, self.R, self.W, self.rcp.update_every
-        N, A = y.shape
-        ds = np.where(np.isfinite(v), np.abs(v), 0.0) * p.dt
-        n0 = self.rc_n[slots]
-        rows = np.arange(N)[:, None]
-        m = rows < cnt[None, :]
-        ri, li = np.nonzero(m)
-        pos = (n0[li] + ri) % R
-        self.rc_y[slots[li], pos] = y[ri, li]
-        self.rc_ds[slots[li], pos] = ds[ri, li]
-        cls = np.broadcast_to(self.rc_cls[slots], (N, A)).copy()
-        # update after sample g when (g + 1 + phase) % U == 0 (and g + 1 >= W): row i = g - n0
-        first = (-(n0 + 1 + self.rc_phase[slots])) % U
-        fit_rows, fit_lanes = [], []
-        for k in range(N // U + 2):
-            i = first + k * U
-            ok = (i < cnt) & (n0 + i + 1 >= W)
-            fit_rows.append(i[ok])
-            fit_lanes.append(np.flatnonzero(ok))
-        fr, fl = np.concatenate(fit_rows), np.concatenate(fit_lanes)
-        order = np.lexsort((fr, fl))
-        for i, lane in zip(fr[order].tolist(), fl[order].tolist()):
-            s = int(slots[lane])
-            g = int(n0[lane]) + i
-            idx = np.arange(g + 1 - W, g + 1) % R
-            f = _fit_gd(p, self.rc_y[s, idx], self.rc_ds[s, idx])
-            self.fits += 1
-            if math.isfinite(f) and f > 0:
-                self.rc_gd[s] = f
-                c = math.log(f / GD_A, 4.0)
-                k_cls = int(self.rc_cls[s])
-                if k_cls < 0 or abs(c - k_cls) > 0.5 + p.hysteresis:
-                    self.rc_cls[s] = int(min(max(round(c), 0), 7))
-                    cls[i:, lane] = self.rc_cls[s]
-        self.rc_n[slots] = n0 + cnt
-        return np.where(cls >= 0, cls, CLASS_LETTERS.index(p.initial_class))
+        """The class per (row, lane): roadstream.kernels.road_class.road_class_lanes over the slots."""
+        # the ring is this estimator's own state (or a copy of its slots): written in place, not copied again
+        new, cls, fits = road_class_lanes(self.rcp, self._lanes(RoadClassLanes, "rc_", slots), y, v, cnt,
+                                          inplace=True)
+        self._put("rc_", slots, new)
+        self.fits += fits
+        return cls
 
     # ---- PASCKF ------------------------------------------------------------------------------------
     def _pasckf(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> dict[str, np.ndarray]:
         from roadstream.kernels.elevation_batched import integrated_elevation_lanes
+        from roadstream.kernels.input_hp import input_highpass_step
+        from roadstream.kernels.pasckf import eta_of
         from roadstream.kernels.sckf import FLAG_CONVERGED, FLAG_REINIT, FLAG_UPDATED
         from roadstream.kernels.sckf_batched import SckfBatchState, sckf_run_batched
-        from roadstream.kernels.sos_batched import sos_run_lanes
 
         t0 = time.thread_time()
         N, A = cols["acc_sprung"].shape
@@ -586,15 +591,7 @@ class FleetEstimator:
         n = int(c.max())
         z = np.stack([cols["acc_sprung"][:n, sub], cols["acc_unsprung"][:n, sub]], axis=2)  # (n, A', 2)
         pad = np.arange(n)[:, None] >= c[None, :]
-        if self.sos_in is not None:
-            bad = ~np.isfinite(z)
-            zi = np.ascontiguousarray(self.hp_zi[ss].transpose(1, 0, 2, 3))  # (2, A', nsec, 2)
-            zf = np.empty_like(z)
-            for ch in range(2):
-                zf[:, :, ch] = sos_run_lanes(self.sos_in, zi[ch], np.where(bad[:, :, ch], 0.0, z[:, :, ch]), c)
-            self.hp_zi[ss] = zi.transpose(1, 0, 2, 3)
-            zf[bad] = np.nan  # the filter still skips what was not measured
-            z = zf
+        z, self.hp_zi[ss] = input_highpass_step(self.sos_in, self.hp_zi[ss], z, c)
         nom = self.kp.sckf.gq_nominal
         gamma = cols["narx_gq"][:n, sub] / nom
         gamma = np.where(np.isfinite(gamma) & (gamma > 0), gamma, 1.0)
@@ -612,12 +609,8 @@ class FleetEstimator:
         # padding rows counted as samples since (re)init: undo (they cannot re-initialise: no step, no update)
         self.sckf.n_since_init[ss] = st.n_since_init - n_pad
         used = (out.flags & FLAG_UPDATED) != 0
-        num = np.sqrt(np.sum((out.z_post - z) ** 2, axis=2))
-        den = np.maximum(np.sqrt(np.sum(z * z, axis=2)), self.kp.eta_floor)
-        with np.errstate(invalid="ignore", over="ignore"):
-            eta = num / den
-        eta = np.where(used & np.isfinite(eta), eta, np.inf)
-        if self.params.elevation == "integrated":
+        eta = eta_of(out.z_post.reshape(-1, 2), z.reshape(-1, 2), used.ravel(), self.kp.eta_floor).reshape(used.shape)
+        if self.params.pasckf.elevation == "integrated":
             el_t, el_last, el_st, el_zi = (self.el_t[ss], self.el_last[ss], self.el_started[ss], self.el_zi[ss])
             zr = integrated_elevation_lanes(self.sos_el, el_t, el_last, el_st, el_zi, t, out.x,
                                             (out.flags & FLAG_REINIT) != 0, c)
@@ -633,27 +626,9 @@ class FleetEstimator:
         self.timers["pasckf"] += time.thread_time() - t0
         return res
 
-    # ---- arbiter (fusion) ----------------------------------------------------------------------------
-    def _settled(self, slots: np.ndarray, t: np.ndarray, ci: np.ndarray, cnt: np.ndarray,
-                 warm_end: np.ndarray) -> np.ndarray:
-        """Per (row, lane): the fusion's PASCKF-share ramp (roadstream.kernels.arbiter.settle_ramp)."""
-        from roadstream.kernels.arbiter import settle_ramp
-
-        ramp, self.arb_cls[slots], self.arb_since[slots] = settle_ramp(
-            t, ci, cnt, self.arb_cls[slots], self.arb_since[slots], warm_end, self.params.settle_s)
-        return ramp
-
+    # ---- arbiter ---------------------------------------------------------------------------------------
     def _arbiter(self, slots: np.ndarray, cols: dict[str, np.ndarray], cnt: np.ndarray) -> FleetOutput:
-        from roadstream.kernels.arbiter import (
-            FUSED,
-            NARX_INVALID,
-            NARX_UNCONVERGED,
-            NARX_WARMUP,
-            PASCKF,
-            blend_increments,
-        )
-        from roadstream.kernels.sos_batched import sos_run_lanes
-
+        """roadstream.kernels.arbiter_rules.arbiter_step over the slots (paper or fusion mode)."""
         t0 = time.thread_time()
         N = int(cnt.max()) if cnt.size else 0
         A = slots.size
@@ -661,57 +636,12 @@ class FleetEstimator:
         if N == 0:
             return FleetOutput(names, cnt, {k: np.zeros((0, A)) for k in ESTIMATE_COLUMNS}, np.zeros((0, A), np.int64))
         c = {k: v[:N] for k, v in cols.items()}
-        m = np.arange(N)[:, None] < cnt[None, :]
-        t = c["t_ns"]
-        t0s = self.arb_t0[slots]
-        t0s = np.where((t0s < 0) & (cnt > 0), t[0], t0s)
-        self.arb_t0[slots] = t0s
-        el = t - t0s[None, :]
-        warm_ns = int(round(self.params.warmup_s * 1e9))
-        warm = el < warm_ns
-        late = el >= int(round(self.params.converge_timeout_s * 1e9))
-        zn_raw = c["narx_elevation"]
-        zn = np.where(np.isfinite(zn_raw), zn_raw, 0.0)
-        # validity as the stage's: both estimates finite (the blend itself is below, once the shares are known)
-        zp_raw = c["pasckf_elevation"]
-        ok = np.isfinite(zp_raw) & np.isfinite(zn_raw)
-        zp = np.where(ok, zp_raw, np.nan)
-        sp, e = c["pasckf_sigma"], c["eta"]
-        conv = c["converged"] > 0.5
-        cls = c["narx_class"]
-        ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
-        valid = np.isfinite(zp) & np.isfinite(e) & np.isfinite(sp)
-        source = np.full((N, A), FUSED, np.int8)
-        w_tab, s_tab = self.fusion.lookup(ci.ravel(), c["speed"].ravel(),
-                                          np.full(ci.size, self.sigma_acc_rms))
-        w_tab, s_tab = w_tab.reshape(ci.shape), s_tab.reshape(ci.shape)
-        weight = np.clip(np.nan_to_num(w_tab * self._settled(slots, t, ci, cnt, t0s + warm_ns), nan=0.0), 0.0, 1.0)
-        for mask, code in ((late & ~conv, NARX_UNCONVERGED), (~valid, NARX_INVALID), (warm, NARX_WARMUP)):
-            source[mask] = code
-            weight[mask] = 0.0
-        # narx + F(w diff(pasckf - narx)), as roadstream/stages/arbiter.py: the share weights the increments
-        d = np.where(ok & ~warm & m, zp_raw - zn, np.nan)
-        inc, self.arb_dprev[slots] = blend_increments(d, self.arb_dprev[slots], cnt)
-        share = np.where(source == FUSED, weight, 0.0)
-        zi = self.arb_zi[slots]
-        est = zn + sos_run_lanes(self.sos_arb, zi, np.ascontiguousarray(share * inc), cnt)
-        self.arb_zi[slots] = zi
-        code = source.astype(int)
-        src = _CONTRACT[code]
-        sn = c["narx_sigma"]
-        sigma = np.where(code == PASCKF, sp, sn)
-        sigma = np.where(code == FUSED, s_tab, sigma)
-        none = ~np.isfinite(zn_raw) & (weight < 1.0)
-        out = {"elevation": np.where(none, np.nan, est), "sigma": sigma, "source": np.where(none, 3.0, src),
-               "source_reason": code.astype(float), "weight": weight, "road_class": cls,
-               "narx_elevation": zn_raw, "narx_sigma": sn, "narx_gq": c["narx_gq"],
-               "pasckf_elevation": c["pasckf_elevation"], "pasckf_sigma": sp, "eta": e,
-               "converged": c["converged"], "gamma": c["gamma"], "stroke_rate": c["stroke_rate"],
-               "speed": c["speed"], "distance": c["distance"], "latitude": c["latitude"],
-               "longitude": c["longitude"]}
-        del m
+        c["pasckf_sigma_acc"] = np.full((N, A), self.sigma_acc_rms)  # the noise the filter assumes
+        new, arb = arbiter_step(self.arb, self._lanes(ArbiterLanes, "arb_", slots), c, cnt)
+        self._put("arb_", slots, new)
+        out = {k: arb[k] if k in arb else c[k] for k in ESTIMATE_COLUMNS}
         self.timers["arbiter"] += time.thread_time() - t0
-        return FleetOutput(names, cnt, out, t)
+        return FleetOutput(names, cnt, out, c["t_ns"])
 
 
 def _concat_outputs(parts: Sequence[FleetOutput]) -> FleetOutput:
@@ -755,27 +685,6 @@ def class_phase(vehicle_id: str, update_every: int) -> int:
     update interval instead of all landing in one tick. The single-vehicle chain equals a vehicle's ingest
     with ``Narx({"class_phase": class_phase(vehicle_id, update_every)})``."""
     return zlib.crc32(vehicle_id.encode()) % max(1, int(update_every))
-
-
-def _fit_gd(params: Any, y: np.ndarray, ds: np.ndarray) -> float:
-    """road_class._fit without the confidence statistics: the same Gd(n0), the same arithmetic."""
-    from roadstream.analysis.iso8608 import N0
-    from roadstream.analysis.psd import displacement_psd, resample_to_distance
-
-    dist = np.cumsum(ds)
-    if not np.all(np.isfinite(y)) or dist[-1] - dist[0] < params.min_distance_m:
-        return math.nan
-    try:
-        _, z = resample_to_distance(dist, y, params.dx)
-        psd = displacement_psd(z, params.dx, segment_m=params.segment_m)
-    except ValueError:
-        return math.nan
-    n_lo, n_hi = float(params.band[0]), float(params.band[1])
-    nyq = 0.5 / psd.dx
-    sel = np.flatnonzero((psd.n >= n_lo) & (psd.n <= n_hi) & (psd.n > 0) & (psd.n < nyq * (1 - 1e-9)))
-    if sel.size == 0:
-        return math.nan
-    return float(np.mean(psd.g[sel] * (psd.n[sel] / N0) ** 2.0))
 
 
 # ---- the Zenoh service ---------------------------------------------------------------------------
