@@ -19,7 +19,8 @@ its whole CPU time (incl. Zenoh's threads; per thread name in the JSON). Also th
 rate (FleetEstimator.step without Zenoh) for the same N in this run. ``--md PATH`` writes the
 table as markdown with the machine, the exact command and the date (docs/FLEET_INGEST.md).
 
-    .venv/bin/python tools/fleet_ingest_bench.py [--quick] [--n 10 100 1000] [--json out.json] [--md docs/FLEET_INGEST.md]
+    .venv/bin/python tools/fleet_ingest_bench.py [--quick] [--n 10 100 1000] [--json out.json] \
+        [--md docs/FLEET_INGEST.md]
 
 ``--shard I/N``: the ingest runs ``--shard I/N`` while the publisher still sends ALL N vehicles, as
 one of N shards sees them (docs/FLEET_INGEST.md, "Sharding"): offered, achieved and the CPU per
@@ -61,7 +62,8 @@ def drives(k: int, dur: float) -> list:
     for s in range(k):
         d = simulate(get_scenario("P2"), seed=s + 1, duration_s=dur)
         n = d.t_ns.size
-        out.append(Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"], "acc_unsprung": d.suspension["acc_unsprung"],
+        out.append(Batch(d.t_ns, {"acc_sprung": d.suspension["acc_sprung"],
+                                  "acc_unsprung": d.suspension["acc_unsprung"],
                                   "speed": d.truth["speed"], "distance": d.truth["distance"],
                                   "latitude": d.gps["latitude"][0] + 0 * d.truth["speed"],
                                   "longitude": d.gps["longitude"][0] + 0 * d.truth["speed"], "gap": [0.0] * n}))
@@ -239,10 +241,12 @@ def run_one(n: int, dur: float, handler: str = "fifo", publish: str = "session",
         "tick_p50_ms": rep["tick_p50_s"] * 1e3, "tick_p99_ms": rep["tick_p99_s"] * 1e3,
         "handler": handler, "publish": publish, "shard": shard, "own_vehicles": own,
         "frames_decoded": st["frames"], "foreign_frames": st.get("foreign_frames", 0),
-        "us_per_step": {k: tm.get(k, 0.0) / steps * 1e6 for k in ("receive", "decode", "collect", "kernels", "encode_publish", "narx",
+        "us_per_step": {k: tm.get(k, 0.0) / steps * 1e6 for k in ("receive", "decode", "collect", "kernels",
+                                                                 "encode_publish", "narx",
                                                            "road_class", "pasckf", "arbiter", "assemble")},
         "cpu_us_per_step": rep["cpu_s"] / steps * 1e6,
-        "threads_us_per_step": {k: v / steps * 1e6 for k, v in rep.get("threads_cpu_s", {}).items() if v > 0}, "fits": rep["fits"], "publisher": pinfo,
+        "threads_us_per_step": {k: v / steps * 1e6 for k, v in rep.get("threads_cpu_s", {}).items() if v > 0},
+        "fits": rep["fits"], "publisher": pinfo,
     }
 
 
@@ -306,7 +310,8 @@ def markdown(rows: list[dict], command: str, baseline: list[dict] | None = None)
              "whole process's CPU time incl. Zenoh's own threads. Latency runs from a frame's scheduled publish "
              "time to the estimate frame it completed; with a 100 ms tick it includes up to one tick of waiting "
              "(the phase between the publisher's rounds and the ticks is arbitrary).")
-    by_thread = ("Process CPU by thread name since the process started, so with imports and warm-up (us per vehicle-step; 'python': the Python threads, i.e. the tick "
+    by_thread = ("Process CPU by thread name since the process started, so with imports and warm-up (us per "
+                 "vehicle-step; 'python': the Python threads, i.e. the tick "
                  "thread and the idle main thread; rx/tx/net/acc: Zenoh's runtime):")
     out += ["", notes, "", by_thread, ""]
     for r in rows:

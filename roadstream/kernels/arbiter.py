@@ -58,8 +58,9 @@ from scipy.signal import butter
 
 from roadstream.analysis.iso8608 import CLASS_LETTERS
 
-__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state", "arbiter_run",
-           "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES", "select_source", "arbiter_clock",
+__all__ = ["ArbiterParams", "ArbiterState", "ArbiterOutput", "FusionTable", "settle_ramp", "arbiter_init_state",
+           "arbiter_run", "increment_blend_sos", "blend_increments", "increment_blend", "SOURCE_NAMES", "select_source",
+           "arbiter_clock",
            "load_fusion_table",
            "NARX_WARMUP", "PASCKF", "NARX_ETA", "NARX_UNCONVERGED", "NARX_INVALID", "FUSED"]
 

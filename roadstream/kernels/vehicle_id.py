@@ -133,7 +133,8 @@ class VehicleIdResult:
         standard errors, the sensors' noise and biases, and the car it implies."""
         return {"ok": self.ok, "duration_s": self.duration_s, "hold": self.hold,
                 "coefficients": self.coefficients, "stderr": self.coef_stderr, "sensors": self.sensors,
-                "suspension_r2": self.suspension_r2, "damper_model": self.damper_model, "gated": list(self.gated), "notes": list(self.notes),
+                "suspension_r2": self.suspension_r2, "damper_model": self.damper_model, "gated": list(self.gated),
+                "notes": list(self.notes),
                 "vehicle": self.vehicle.to_dict()}
 
 
@@ -498,6 +499,47 @@ def sensor_bias(acc_sprung: np.ndarray, acc_unsprung: np.ndarray) -> tuple[float
     return float(np.mean(acc_sprung)), float(np.mean(acc_unsprung))
 
 
+def _choose_ms_mu(hold: Hold, nominal: VehicleParams, th: np.ndarray, th_se: np.ndarray, th0: np.ndarray, r0: float,
+                  r_free: float, se_free: float, gate_sigma: float, max_r_stderr: float, gated: list[str],
+                  notes: list[str]) -> tuple[float, float]:
+    """ms/mu and its relative standard error under ``hold`` (see :func:`identify`); appends to ``gated``/``notes``."""
+    if hold == "mu_ks":
+        r = nominal.ks_l / (th[0] * nominal.mu)
+        se_r = float(th_se[0] / th[0])
+        if abs(th[0] / th0[0] - 1.0) <= gate_sigma * se_r:
+            r = r0
+            gated.append("ms/mu")
+        return r, se_r
+    if np.isfinite(se_free) and abs(r_free / r0 - 1.0) <= gate_sigma * se_free:
+        gated.append("ms/mu")  # not significantly different from the file's: a random ms/mu error of 4-7 % (the
+        return r0, se_free     # free fit's, measured) is worse than none
+    if np.isfinite(se_free) and se_free <= max_r_stderr and 0.2 < r_free / r0 < 5.0:
+        return r_free, se_free
+    gated.append("ms/mu")
+    notes.append(f"ms/mu from the tyre fit x {r_free / r0:.3f} (standard error {se_free:.3f}) not used: "
+                 "the vehicle file's ms/mu stays")
+    return r0, se_free
+
+
+def _choose_damper(damper: str, a_s: np.ndarray, a_u: np.ndarray, fs: float, band: tuple[float, float],
+                   th: np.ndarray, r2_param: float, ms: float, curve_margin: float, law: dict[str, float],
+                   notes: list[str]) -> tuple[tuple[tuple[float, float], ...] | None, float]:
+    """The damper's form (Eq. 3, or a measured curve where Eq. 3 cannot follow) and the fit's R^2; may zero
+    ``law``'s nonlinear damper terms (a valid parametric stand-in beside a curve)."""
+    if damper not in ("auto", "curve"):
+        return None, r2_param
+    cf = damper_curve_fit(a_s, a_u, fs, band=band)
+    param_ok = damper_monotonic(th[2], th[3], th[4])
+    if not (damper == "curve" or not param_ok or cf.r2 - r2_param > curve_margin):
+        return None, r2_param
+    curve = tuple((float(v), float(F * ms)) for v, F in zip(cf.nodes, cf.force, strict=True))
+    notes.append(f"damper identified as a curve ({cf.nodes.size} nodes): explains {100 * cf.r2:.2f} % "
+                 f"of the sprung acceleration, Eq. 3's form {100 * r2_param:.2f} %")
+    if not param_ok:  # keep a valid parametric stand-in (linear equivalents) beside the curve
+        law.update(cs_a=0.0, cs_n=0.0)
+    return curve, cf.r2
+
+
 def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
              hold: Hold = "mu", noise_sigma: float | None = None,
              suspension_band: tuple[float, float] = (0.8, 20.0), tyre_band: tuple[float, float] = (3.0, 25.0),
@@ -555,22 +597,8 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     loo_free = [_fit_r_w2(ts, r0, w2_0, np.setdiff1d(rows_all, g), start=(r_free, w2_free))[:2] for g in groups]
     se_free = _jackknife(loo_free) / np.array([r_free, w2_free]) if loo_free else np.full(2, np.nan)
 
-    if hold == "mu_ks":
-        r = nominal.ks_l / (th[0] * nominal.mu)
-        se_r = float(th_se[0] / th[0])
-        if abs(th[0] / th0[0] - 1.0) <= gate_sigma * se_r:
-            r = r0
-            gated.append("ms/mu")
-    elif np.isfinite(se_free[0]) and abs(r_free / r0 - 1.0) <= gate_sigma * se_free[0]:
-        r, se_r = r0, float(se_free[0])  # not significantly different from the file's: a random ms/mu error of
-        gated.append("ms/mu")           # 4-7 % (the free fit's, measured) is worse than none
-    elif np.isfinite(se_free[0]) and se_free[0] <= max_r_stderr and 0.2 < r_free / r0 < 5.0:
-        r, se_r = r_free, float(se_free[0])
-    else:
-        r, se_r = r0, float(se_free[0])
-        gated.append("ms/mu")
-        notes.append(f"ms/mu from the tyre fit x {r_free / r0:.3f} (standard error {se_free[0]:.3f}) not used: "
-                     "the vehicle file's ms/mu stays")
+    r, se_r = _choose_ms_mu(hold, nominal, th, th_se, th0, r0, r_free, float(se_free[0]), gate_sigma, max_r_stderr,
+                            gated, notes)
     w2, c = _fit_w2(ts, r, w2_0)
     loo_w2 = [_fit_w2(ts, r, w2_0, np.setdiff1d(rows_all, g))[0] for g in groups]
     se_w2 = float(_jackknife([[x] for x in loo_w2])[0] / w2) if loo_w2 else float("nan")
@@ -588,18 +616,7 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
 
     ms = r * nominal.mu
     law = dict(ks_l=th[0] * ms, ks_n=th[1] * ms, cs_l=th[2] * ms, cs_a=th[3] * ms, cs_n=th[4] * ms)
-    r2 = sf.r2
-    curve: tuple[tuple[float, float], ...] | None = None
-    if damper in ("auto", "curve"):
-        cf = damper_curve_fit(a_s, a_u, fs, band=suspension_band)
-        param_ok = damper_monotonic(th[2], th[3], th[4])
-        if damper == "curve" or not param_ok or cf.r2 - sf.r2 > curve_margin:
-            curve = tuple((float(v), float(F * ms)) for v, F in zip(cf.nodes, cf.force, strict=True))
-            r2 = cf.r2
-            notes.append(f"damper identified as a curve ({cf.nodes.size} nodes): explains {100 * cf.r2:.2f} % "
-                         f"of the sprung acceleration, Eq. 3's form {100 * sf.r2:.2f} %")
-            if not param_ok:  # keep a valid parametric stand-in (linear equivalents) beside the curve
-                law.update(cs_a=0.0, cs_n=0.0)
+    curve, r2 = _choose_damper(damper, a_s, a_u, fs, suspension_band, th, sf.r2, ms, curve_margin, law, notes)
     vehicle = VehicleParams(ms=ms, mu=nominal.mu, kt=kt_mu * nominal.mu, damper_curve=curve, **law)
     scales = {"ms": ms / nominal.ms, "mu": 1.0, "ks": vehicle.ks_l / nominal.ks_l,
               "cs": vehicle.cs_l / nominal.cs_l, "kt": vehicle.kt / nominal.kt}

@@ -32,7 +32,8 @@ class ArbiterStageParams:
                                                        "the same quantity", "min": 1e-4, "max": 5.0})
     settle_s: float = field(default=10.0, metadata={"unit": "s", "doc": "fusion mode: after the NARX class changes "
                                                    "the PASCKF's share ramps from 0 back to its table value over "
-                                                   "this time (one class window: the class and then the filter's Q lag the road)",
+                                                   "this time (one class window: the class and then the filter's Q "
+                                                   "lag the road)",
                                                    "min": 0.0})
     blend_hz: float = field(default=0.1, metadata={"unit": "Hz", "doc": "fusion mode: the estimate is narx + "
                                                    "F(w diff(pasckf - narx)), F = HP/(1 - z^-1) with HP the 2nd-order "
@@ -60,7 +61,8 @@ class Arbiter(Stage):
     (ours): after the same warm-up and validity rules, n + F(w diff(p - n)) (in band w p + (1 - w) n,
     out of band the NARX; see ``blend_hz``) with w the variance-minimising weight of the two in-band
     errors for the current NARX class, the speed and the PASCKF's sensor noise, ramped in over
-    ``settle_s`` after the warm-up and each class change (:class:`FusionTable`, calibrated by tools/calibrate_fusion.py into
+    ``settle_s`` after the warm-up and each class change (:class:`FusionTable`, calibrated by
+    tools/calibrate_fusion.py into
     roadstream/models/fusion_v2.json; measured: w 0 at 20 km/h on every class, where the NARX
     is far better, rising with speed to 0.4-0.6 at 70 km/h on B-D and 0.8 on E).
     """

@@ -18,7 +18,8 @@ from roadstream.kernels.sckf import FLAG_REINIT, SckfParams, SckfState
 from ._delay import delay_merge, flush_held
 
 
-def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None, batch: Batch) -> tuple[np.ndarray, np.ndarray | None]:
+def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None,
+                    batch: Batch) -> tuple[np.ndarray, np.ndarray | None]:
     """The two accelerations (N, 2), high-passed by ``sos`` (None: as they are), and the filter state
     (sections, 2, 2): roadstream.kernels.input_hp on one lane (from rest; NaN stays NaN)."""
     z = np.stack([batch["acc_sprung"], batch["acc_unsprung"]], axis=1).astype(float)
@@ -396,7 +397,7 @@ class Pasckf(Stage):
         if self.params.elevation == "integrated" and self.params.lag == 0:
             self.el, est = integrated_elevation(self.el, batch.t_ns, s.x, (s.flags & FLAG_REINIT) != 0,
                                                 self.params.elevation_hp_hz)
-        sig = s.sigma_zr if lagged is None or self.params.lag == 0 else getattr(s, "sigma_zr_lag")
+        sig = s.sigma_zr if lagged is None or self.params.lag == 0 else s.sigma_zr_lag
         new = {f"{self.prefix}_elevation": est, f"{self.prefix}_sigma": sig,
                # the sensor noise the filter assumes (rms of the two channels): the arbiter's fusion reads it
                f"{self.prefix}_sigma_acc": np.full(len(batch), self.sigma_acc_rms)}

@@ -41,11 +41,10 @@ def drive(seed: int, scenario: str = "P2", dur: float = DUR) -> Batch:
 @functools.cache
 def reference(seed: int, chunk: int = 1000, mode: str = "fusion") -> Batch:
     """The single-vehicle chain of config/split_cloud.yaml: narx -> pasckf -> arbiter (fusion), stage by stage."""
+    from roadstream.fleet.ingest.estimator import class_phase
     from roadstream.stages.arbiter import Arbiter
     from roadstream.stages.narx import Narx
     from roadstream.stages.pasckf import Pasckf
-
-    from roadstream.fleet.ingest.estimator import class_phase
 
     # the vehicle's class fits at its fleet-ingest phase; fleet-ingest does not identify the car (identify_s 0)
     # and runs the network (estimator narx), not the stage's default Eq. 5 inverse: the stages configured so

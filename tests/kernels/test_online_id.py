@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 
 from roadstream.kernels.online_id import (
-    OnlineIdParams, online_id_init, online_id_step, significant_change, usable_stretch,
+    OnlineIdParams,
+    online_id_init,
+    online_id_step,
+    significant_change,
+    usable_stretch,
 )
 from roadstream.physics.vehicle import VehicleParams
 from roadstream.scenarios import custom_scenario, simulate

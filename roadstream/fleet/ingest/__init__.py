@@ -82,7 +82,8 @@ above the next expected, else it is rejected (``seq_rejected``) or, an end frame
 sender (``new_streams``: the old stream ends, the new one starts from a fresh state); a frame over
 ``max_frame_rows`` rows is dropped (``oversize``), and a vehicle's frames beyond ``max_tick_rows``
 rows in a tick wait for the next ticks (the tick's tables are rows x vehicles: one fast sender
-must not blow them up), up to 8 x ``max_tick_rows`` waiting (beyond: dropped, ``oversize``). ``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
+must not blow them up), up to 8 x ``max_tick_rows`` waiting (beyond: dropped, ``oversize``).
+``roadstream fleet-ingest`` stops cleanly on SIGTERM as on Ctrl-C.
 
 Several processes or machines split a fleet with ``--shard I/N`` (a stable BLAKE2b hash of the vehicle
 id) or ``--vehicles KEYEXPR`` (:mod:`.shard`; docs/FLEET_INGEST.md, "Sharding"); liveliness claims make an
