@@ -28,9 +28,20 @@ def bench_md(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_bench_writes_the_report(bench_md: Path) -> None:
     text = bench_md.read_text()
     assert text.startswith("# Benchmarks")
-    for heading in ("## Machine", "## Targets (issue 6) and where we stand", "## Figures"):
+    for heading in ("## Machine", "## Targets (issues 6 and 14) and where we stand", "## Figures"):
         assert heading in text
     assert "| CPU |" in text and "| numba |" in text
+
+
+def test_bench_reports_the_issue_14_targets(bench_md: Path) -> None:
+    """Issue 14 judges the replay as a whole process and the start-up on a cold numba cache: both
+    are rows of the targets table, measured (met or MISSED, never 'not measured')."""
+    text = bench_md.read_text()
+    targets = text[text.index("## Targets"):text.index("## Figures")]
+    for what in ("replay real-time factor, whole process", "first estimate, cold numba cache"):
+        row = next((line for line in targets.splitlines() if line.startswith(f"| {what} |")), None)
+        assert row is not None, f"no target row {what!r} in:\n{targets}"
+        assert row.rstrip().endswith(("| met |", "| MISSED |")), row
 
 
 def test_bench_numbers_are_sane(bench_md: Path) -> None:

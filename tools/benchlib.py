@@ -554,6 +554,19 @@ def _stage_table(summary: Any, n_samples: int, wall_s: float) -> list[str]:
     return lines
 
 
+def _replay_process_s(in_path: Path, out_path: Path) -> float:
+    """Wall seconds of ``python -m roadstream replay IN --out OUT`` as a whole process (interpreter start,
+    imports, numba cache loads, graph open, run, close), the numba cache as this run left it (warm)."""
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "roadstream", "replay", str(in_path), "--out", str(out_path)]
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=str(REPO),
+                          timeout=1800)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"roadstream replay exited {proc.returncode}: {proc.stderr.strip()[-300:]}")
+    return wall
+
+
 def case_replay(quick: bool) -> CaseResult:
     from roadstream.io.drive_mcap import write_drive
 
@@ -604,7 +617,21 @@ def case_replay(quick: bool) -> CaseResult:
         r.extra_md.append("Where the replay's time goes (each stage's own ns/sample counter, same run):")
         r.extra_md.append("")
         r.extra_md.extend(_stage_table(summary, n_samples, wall))
+        proc_s = math.nan
+        if not fallback:
+            proc_s = statistics.median(_replay_process_s(in_path, tmp / f"replay_proc_{i}.mcap")
+                                       for i in range(_pick(3, 1, 1)))
+            r.add("replay real-time factor, whole process (start-up included)", dur / proc_s, "x real time",
+                  "replay real-time factor, in-process (graph open + run)", rtf / (dur / proc_s),
+                  "in-process RTF / whole-process RTF")
+            r.notes.append(f"Whole process: `python -m roadstream replay IN.mcap --out OUT.mcap` in "
+                           f"a subprocess (interpreter start, imports, numba cache loads, graph open, run, "
+                           f"close), warm numba cache, median of {_pick(3, 1, 1)}: {proc_s:.2f} s wall for "
+                           f"{dur:.0f} s of stream.")
         r.targets.append(Target("replay real-time factor", ">= 500x", f"{rtf:.0f}x", rtf >= 500))
+        if math.isfinite(proc_s):
+            r.targets.append(Target("replay real-time factor, whole process", ">= 500x (issue 14)",
+                                    f"{dur / proc_s:.0f}x", dur / proc_s >= 500))
         r.targets.append(Target("replay vs bare I/O loop", "<= 1.5x", f"{wall / bare_s:.2f}x", wall / bare_s <= 1.5))
         if fallback:
             r.notes.append("Not the MCAP-in replay of the issue: mcap_source is missing, so the input side of "
@@ -1208,6 +1235,8 @@ def case_startup(quick: bool) -> CaseResult:
     r.add("first estimate, warm numba cache", w, "s", "import-only subprocess", w / t_imp, "warm / imports")
     r.add("import-only subprocess", t_imp, "s", "itself")
     r.targets.append(Target("first estimate, warm", "<= 5 s", f"{w:.2f} s (cold {cold:.2f} s)", w <= 5.0))
+    r.targets.append(Target("first estimate, cold numba cache", "<= 5 s (issue 14)",
+                            f"{cold:.2f} s (warm {w:.2f} s)", cold <= 5.0))
     return r
 
 
@@ -1314,13 +1343,17 @@ def targets_of(results: Sequence[CaseResult]) -> list[Target]:
     order = [("filter", "filter step"), ("filter", "filter vs filterpy UKF"), ("narx", "NARX step"),
              ("replay", "replay real-time factor"), ("replay", "replay vs bare I/O loop"),
              ("live", "live latency p99, sample in -> Zenoh out"), ("fleet", "fleet throughput"),
-             ("memory", "RSS growth over a 1 h replay"), ("startup", "first estimate, warm")]
+             ("memory", "RSS growth over a 1 h replay"), ("startup", "first estimate, warm"),
+             ("replay", "replay real-time factor, whole process"),
+             ("startup", "first estimate, cold numba cache")]
     targets_default = {"filter step": "<= 2 us/step", "filter vs filterpy UKF": ">= 150x",
                        "NARX step": "<= 0.5 us/sample", "replay real-time factor": ">= 500x",
                        "replay vs bare I/O loop": "<= 1.5x",
                        "live latency p99, sample in -> Zenoh out": "<= 5 ms",
                        "fleet throughput": ">= 100 000 vehicle-steps/s (Zenoh ingest included)",
-                       "RSS growth over a 1 h replay": "<= 10 MB", "first estimate, warm": "<= 5 s"}
+                       "RSS growth over a 1 h replay": "<= 10 MB", "first estimate, warm": "<= 5 s",
+                       "replay real-time factor, whole process": ">= 500x (issue 14)",
+                       "first estimate, cold numba cache": "<= 5 s (issue 14)"}
     by = {res.case: res for res in results}
     out = []
     for case, what in order:
@@ -1347,7 +1380,7 @@ def markdown(results: Sequence[CaseResult], command: str, quick: bool, total_s: 
          "(EVALUATION.md section 5); absolute times are only meaningful next to their reference.", "",
          "## Machine", "", "| | |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in m.items()]
-    L += ["", "## Targets (issue 6) and where we stand", "", "| what | target | measured | status |",
+    L += ["", "## Targets (issues 6 and 14) and where we stand", "", "| what | target | measured | status |",
           "|---|---|---|---|"]
     L += [f"| {t.what} | {t.target} | {t.measured} | {_status(t)} |" for t in targets_of(results)]
     L += ["", "## Figures", ""]

@@ -10,6 +10,13 @@ One *tick*:
    with a fast clock each source releases one batch per tick;
 2. each other stage, in topological order, takes at most one batch from every input queue
    that has one and processes them in one call; the outputs go to the consumers' queues.
+   With a realtime clock, a queue that holds several batches (the catch-up after a stall:
+   a late source releases every due batch at once) is taken whole, its batches joined into
+   one (:meth:`Edge.pop_joined`), so the backlog drains in one tick instead of one tick per
+   batch: each queued sample no longer waits for every batch ahead of it to cross the whole
+   graph one by one (the live p99, docs/BENCHMARKS.md). The stages are chunking-invariant
+   (tests compare chunked to one-pass runs), so the result is the same; the fast clock
+   (replay) keeps one batch per tick.
 
 A stage that raises is handled by its ``on_error`` policy (or the graph's ``on_stage_error``):
 ``stop`` ends the run naming the stage; ``skip`` drops the batch it failed on (its samples
@@ -42,8 +49,8 @@ closed.
 from __future__ import annotations
 
 import contextlib
-import os
 import logging
+import os
 import queue
 import signal
 import threading
@@ -128,6 +135,30 @@ class Edge:
 
     def pop(self) -> Batch:
         return self.queue.popleft()
+
+    def pop_joined(self, limit: int) -> Batch:
+        """The oldest batch joined with the batches queued right behind it that have its columns and
+        its meta (the same object, or both empty), at most ``limit`` batches in all.
+
+        >>> import numpy as np
+        >>> e = Edge(InputSpec("in", "a", "out", queue_size=8), "b")
+        >>> for i in range(3):
+        ...     e.push(Batch(np.array([i]), {"x": np.array([float(i)])}))
+        >>> e.push(Batch(np.array([3]), {"y": np.array([0.0])}))
+        >>> e.pop_joined(8).t_ns.tolist(), len(e.queue)
+        ([0, 1, 2], 1)
+        """
+        first = self.queue.popleft()
+        if not self.queue or limit <= 1:
+            return first
+        parts = [first]
+        cols, meta = first.columns, first.meta
+        while self.queue and len(parts) < limit:
+            nxt = self.queue[0]
+            if nxt.columns != cols or not (nxt.meta is meta or (not nxt.meta and not meta)):
+                break
+            parts.append(self.queue.popleft())
+        return first if len(parts) == 1 else Batch.concat(parts)
 
     def clear(self) -> int:
         """Discard the queue; returns how many samples were in it."""
@@ -549,11 +580,12 @@ class Runtime:
     def _tick_stages(self) -> bool:
         progressed = False
         restart_mode = self.plan.spec.on_stage_error == "restart"
+        join = CATCHUP_LIMIT if self.clock.realtime else 1  # realtime: a backlog is taken whole
         for sid in self.plan.order:
             ins = self.in_edges.get(sid)
             if not ins or sid in self._dead or self._blocked(sid):
                 continue
-            inputs = {e.spec.port: e.pop() for e in ins if e.queue}
+            inputs = {e.spec.port: e.pop_joined(join) for e in ins if e.queue}
             if not inputs:
                 continue
             stage = self.stages[sid]

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from kernels_sim import simulate
+from test_sckf import hostile
+
 from roadstream.kernels.sckf import SckfOutputs, SckfParams, sckf_init
 from roadstream.kernels.sckf_batched import SckfBatchState, batch_init, sckf_run_batched
 from roadstream.kernels.sckf_numba import sckf_run
-from test_sckf import hostile
 
 FIELDS = ("x", "sigma_zr", "z_pred", "z_post", "innov", "nis", "nis_ema", "zr_lag", "sigma_zr_lag")
 
