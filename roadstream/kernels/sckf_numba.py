@@ -33,7 +33,6 @@ definite.
 from __future__ import annotations
 
 import functools
-
 import math
 from dataclasses import dataclass
 
@@ -42,9 +41,37 @@ import numpy as np
 
 from roadstream.kernels.force_law import accel as _accel  # the one force law (Eq. 3-5)
 from roadstream.kernels.sckf import (
-    C_AS, C_DIV, C_DT, C_DV, C_GQNOM, C_HI, C_LAGCORE, C_LAM, C_LO, C_MAXGAP, C_NLAG, C_NSUB, C_POSB, C_SAT, C_SR0, C_SR1,
-    C_USEQM, C_VELB, C_VMAX, C_WARM, FLAG_CONVERGED, FLAG_GAP, FLAG_INVALID, FLAG_REINIT, FLAG_UPDATED,
-    NX, NZ, SckfOutputs, SckfParams, SckfState, prepare_inputs,
+    C_AS,
+    C_DIV,
+    C_DT,
+    C_DV,
+    C_GQNOM,
+    C_HI,
+    C_LAGCORE,
+    C_LAM,
+    C_LO,
+    C_MAXGAP,
+    C_NLAG,
+    C_NSUB,
+    C_POSB,
+    C_SAT,
+    C_SR0,
+    C_SR1,
+    C_USEQM,
+    C_VELB,
+    C_VMAX,
+    C_WARM,
+    FLAG_CONVERGED,
+    FLAG_GAP,
+    FLAG_INVALID,
+    FLAG_REINIT,
+    FLAG_UPDATED,
+    NX,
+    NZ,
+    SckfOutputs,
+    SckfParams,
+    SckfState,
+    prepare_inputs,
 )
 
 __all__ = ["sckf_run", "sckf_run_traced", "SckfTrace", "tria_nb"]
@@ -276,11 +303,51 @@ def _reinit(x: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
             S[r, c] = S0[r, c]
 
 
+@nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+def _write_outputs(k: int, x: np.ndarray, S: np.ndarray, veh: np.ndarray, bias: bool, i_lag: int, nis_ema: float,
+                   fl: int, o_x: np.ndarray, o_szr: np.ndarray, o_zl: np.ndarray, o_szl: np.ndarray, o_zq: np.ndarray,
+                   o_ema: np.ndarray, o_fl: np.ndarray) -> None:
+    """Sample k's outputs: the posterior, sigma of zr and of the lagged road, a_cal = h(x+), NIS EMA, flags."""
+    nx = x.shape[0]
+    p44 = 0.0
+    pll = 0.0
+    for c in range(nx):
+        o_x[k, c] = x[c]
+        p44 += S[4, c] * S[4, c]
+        pll += S[i_lag, c] * S[i_lag, c]
+    o_szr[k] = math.sqrt(p44)
+    o_zl[k] = x[i_lag]
+    o_szl[k] = math.sqrt(pll)
+    a_s, a_u = _accel(veh, x[0], x[1], x[2], x[3], x[4])  # a_cal = h(x+)
+    if bias:
+        a_s += x[NX]
+        a_u += x[NX + 1]
+    o_zq[k, 0] = a_s
+    o_zq[k, 1] = a_u
+    o_ema[k] = nis_ema
+    o_fl[k] = fl
+
+
+@nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+def _write_trace(k: int, x: np.ndarray, S: np.ndarray, link: int, v: float, g: float, tr_x: np.ndarray,
+                 tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
+    """What the smoother needs of sample k (SckfTrace)."""
+    nx = x.shape[0]
+    for r in range(nx):
+        tr_x[k, r] = x[r]
+        for c in range(nx):
+            tr_S[k, r, c] = S[r, c]
+    tr_link[k] = link
+    tr_v[k] = v
+    tr_gq[k] = g
+
+
 @_jit
 def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
                 t: np.ndarray, z: np.ndarray, speed: np.ndarray, gq: np.ndarray,
                 veh: np.ndarray, cfg: np.ndarray, sq_tab: np.ndarray, qm: np.ndarray, S0: np.ndarray,
-                o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_zq: np.ndarray, o_in: np.ndarray, o_nis: np.ndarray,
+                o_x: np.ndarray, o_szr: np.ndarray, o_zp: np.ndarray, o_zq: np.ndarray, o_in: np.ndarray,
+                o_nis: np.ndarray,
                 o_ema: np.ndarray, o_fl: np.ndarray, o_zl: np.ndarray, o_szl: np.ndarray,
                 tr_x: np.ndarray, tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
     """The filter loop. State in place: x, S, ist = [started, t_last, n_since_init, n_reinit],
@@ -366,31 +433,9 @@ def sckf_kernel(x: np.ndarray, S: np.ndarray, ist: np.ndarray, fst: np.ndarray,
             link = -1
         if n_init >= cfg[C_WARM] and cfg[C_LO] <= nis_ema <= cfg[C_HI]:
             fl |= FLAG_CONVERGED
-        p44 = 0.0
-        pll = 0.0
-        for c in range(nx):
-            o_x[k, c] = x[c]
-            p44 += S[4, c] * S[4, c]
-            pll += S[i_lag, c] * S[i_lag, c]
-        o_szr[k] = math.sqrt(p44)
-        o_zl[k] = x[i_lag]
-        o_szl[k] = math.sqrt(pll)
-        a_s, a_u = _accel(veh, x[0], x[1], x[2], x[3], x[4])  # a_cal = h(x+)
-        if bias:
-            a_s += x[NX]
-            a_u += x[NX + 1]
-        o_zq[k, 0] = a_s
-        o_zq[k, 1] = a_u
-        o_ema[k] = nis_ema
-        o_fl[k] = fl
+        _write_outputs(k, x, S, veh, bias, i_lag, nis_ema, fl, o_x, o_szr, o_zl, o_szl, o_zq, o_ema, o_fl)
         if trace:
-            for r in range(nx):
-                tr_x[k, r] = x[r]
-                for c in range(nx):
-                    tr_S[k, r, c] = S[r, c]
-            tr_link[k] = link
-            tr_v[k] = v
-            tr_gq[k] = g
+            _write_trace(k, x, S, link, v, g, tr_x, tr_S, tr_link, tr_v, tr_gq)
     ist[0] = started
     ist[1] = t_last
     ist[2] = n_init
