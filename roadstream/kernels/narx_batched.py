@@ -58,6 +58,30 @@ def narx_batch_init(model: NarxModel, n_vehicles: int) -> NarxBatchState:
                           np.zeros(n_vehicles, np.int64))
 
 
+@nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", inline="always")
+def _clean(a: float) -> float:  # pragma: no cover - compiled
+    """An input sample as the network takes it: NaN and +-inf (and beyond 1e300) as 0, clipped to +-100 m/s^2."""
+    if not (a == a) or a > 1e300 or a < -1e300:
+        a = 0.0
+    return min(max(a, -100.0), 100.0)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", inline="always")
+def _hidden_b(W1, b1, W2, X, zl, acc, V: int) -> None:  # pragma: no cover - compiled
+    """acc += W2 . logsig(W1 X + b1), lane by lane (X: (n_in, V))."""
+    n_h, n_in = W1.shape
+    for i in range(n_h):
+        for ll in range(V):
+            zl[ll] = b1[i]
+        for j in range(n_in):
+            w = W1[i, j]
+            for ll in range(V):
+                zl[ll] += w * X[j, ll]
+        w2 = W2[i]
+        for ll in range(V):
+            acc[ll] += w2 / (1.0 + math.exp(-zl[ll]))  # logsig
+
+
 @nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def _run_b(W1, b1, W2, b2, acc_mean, acc_std, out_mean, out_std, acc_h, y_h, a_s, a_u, gap, counts,
            out):  # pragma: no cover - compiled
@@ -97,14 +121,8 @@ def _run_b(W1, b1, W2, b2, acc_mean, acc_std, out_mean, out_std, acc_h, y_h, a_s
                     u1[ll] = 0.0
                     y1[ll] = 0.0
                     y2[ll] = 0.0
-                a = a_s[k, ll]
-                if not (a == a) or a > 1e300 or a < -1e300:
-                    a = 0.0
-                a = min(max(a, -100.0), 100.0)
-                b = a_u[k, ll]
-                if not (b == b) or b > 1e300 or b < -1e300:
-                    b = 0.0
-                b = min(max(b, -100.0), 100.0)
+                a = _clean(a_s[k, ll])
+                b = _clean(a_u[k, ll])
                 s2[ll] = s1[ll]
                 s1[ll] = s0[ll]
                 s0[ll] = a
@@ -122,16 +140,7 @@ def _run_b(W1, b1, W2, b2, acc_mean, acc_std, out_mean, out_std, acc_h, y_h, a_s
             if n_fb > 1:
                 X[7, ll] = (y2[ll] - out_mean) * inv_y
             acc[ll] = b2
-        for i in range(n_h):
-            for ll in range(V):
-                zl[ll] = b1[i]
-            for j in range(n_in):
-                w = W1[i, j]
-                for ll in range(V):
-                    zl[ll] += w * X[j, ll]
-            w2 = W2[i]
-            for ll in range(V):
-                acc[ll] += w2 / (1.0 + math.exp(-zl[ll]))  # logsig
+        _hidden_b(W1, b1, W2, X, zl, acc, V)
         for ll in range(V):
             if k < counts[ll]:
                 y = acc[ll] * out_std + out_mean
