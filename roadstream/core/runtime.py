@@ -362,9 +362,27 @@ class Runtime:
             return SwapResult.rejected(f"swap refused, old graph keeps running: {exc}")
         if d.empty:
             return SwapResult(True, "no change")
-
         built: dict[str, Stage] = {}
-        resumed, fresh, notes = [], [], []
+        resumed: list[str] = []
+        fresh: list[str] = []
+        notes: list[str] = []
+        failed = self._build_swapped(new, d, built, resumed, fresh, notes)
+        if failed is not None:
+            return failed
+        self._commit_swap(new, d, built, fresh)  # from here on nothing may fail half-way
+        pause = time.perf_counter() - t0
+        result = SwapResult(
+            True,
+            f"swapped: {len(resumed)} resumed, {len(fresh)} fresh, {len(d.added)} added, {len(d.removed)} removed, "
+            f"{len(d.rewired)} rewired; pause {pause * 1000:.2f} ms",
+            tuple(resumed), tuple(fresh), d.added, d.removed, d.rewired, pause, tuple(notes))
+        self.swaps.append(result.as_dict())
+        return result
+
+    def _build_swapped(self, new: GraphPlan, d: Any, built: dict[str, Stage], resumed: list[str], fresh: list[str],
+                       notes: list[str]) -> SwapResult | None:
+        """Build the changed stages (resumed from their snapshots where they fit) and the added ones into
+        ``built``; on a failure close what was built and return the rejection (the old graph runs on)."""
         sid = None
         try:
             for sid in d.changed:
@@ -387,13 +405,13 @@ class Runtime:
                     st.close()
             msg = str(exc) if isinstance(exc, StageError) else f"{type(exc).__name__}: {exc}"
             return SwapResult.rejected(f"swap failed, old graph keeps running: {msg}", failed_stage=sid)
+        return None
 
-        # commit: from here on nothing may fail half-way
+    def _commit_swap(self, new: GraphPlan, d: Any, built: dict[str, Stage], fresh: list[str]) -> None:
+        """Put the built stages in: a stage replaced fresh (and a removed one) flushes its old self downstream
+        first; unchanged queues keep their contents; the old and removed stages are closed."""
         replaced: list[Stage] = []
-        for sid in fresh:
-            with contextlib.suppress(StageError):
-                self._emit(sid, self.stages[sid].flush())
-        for sid in d.removed:
+        for sid in (*fresh, *d.removed):
             with contextlib.suppress(StageError):
                 self._emit(sid, self.stages[sid].flush())
         for sid, st in built.items():
@@ -414,14 +432,6 @@ class Runtime:
         for st in replaced:
             with contextlib.suppress(Exception):
                 st.close()
-        pause = time.perf_counter() - t0
-        result = SwapResult(
-            True,
-            f"swapped: {len(resumed)} resumed, {len(fresh)} fresh, {len(d.added)} added, {len(d.removed)} removed, "
-            f"{len(d.rewired)} rewired; pause {pause * 1000:.2f} ms",
-            tuple(resumed), tuple(fresh), d.added, d.removed, d.rewired, pause, tuple(notes))
-        self.swaps.append(result.as_dict())
-        return result
 
     def _service_control(self) -> None:
         while True:
