@@ -32,10 +32,6 @@ import argparse
 import bisect
 import contextlib
 import json
-
-from roadstream.io.jsoncodec import BACKEND as JSON_BACKEND
-from roadstream.io.jsoncodec import dumps as jdumps
-from roadstream.io.jsoncodec import loads as jloads
 import math
 import os
 import platform
@@ -51,6 +47,10 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+
+from roadstream.io.jsoncodec import BACKEND as JSON_BACKEND
+from roadstream.io.jsoncodec import dumps as jdumps
+from roadstream.io.jsoncodec import loads as jloads
 from roadstream.io.zenoh_session import free_loopback_port as _free_port
 
 __all__ = ["main", "CASES", "run_cases", "CaseResult"]
@@ -529,7 +529,7 @@ def _bare_io_fast(in_path: Path, out_profile: dict[str, tuple[int, str, list[dic
     n_out = 0
     schemas = {topic: schema for topic, (_c, schema, _m) in out_profile.items()}
     with McapJsonWriter(tmp / "bare_fast_out.mcap") as w:
-        for k, (topic, (count, _schema, samples)) in enumerate(out_profile.items()):
+        for topic, (count, _schema, samples) in out_profile.items():
             pay = [jdumps(m) for m in samples]
             lens = np.array([len(x) for x in pay], np.int64)
             offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
@@ -596,7 +596,8 @@ def case_replay(quick: bool) -> CaseResult:
               (dur / bare_s) / rtf, "bare RTF / replay RTF")
         r.add("bare I/O loop (mcap library) real-time factor", dur / bare_s, "x real time", "itself")
         r.add(f"mcap reader + {JSON_BACKEND} loads", bare["n_in"] / bare["read_s"], "messages/s", "input file")
-        r.add(f"mcap writer + {JSON_BACKEND} dumps", bare["n_out"] / bare["write_s"], "messages/s", "as many as the replay wrote")
+        r.add(f"mcap writer + {JSON_BACKEND} dumps", bare["n_out"] / bare["write_s"], "messages/s",
+              "as many as the replay wrote")
         fast = _bare_io_fast(in_path, prof, tmp)
         fast_s = fast["read_s"] + fast["write_s"]
         r.add("replay vs the same bare loop on roadstream's codec", wall / fast_s, "x its wall time",
@@ -605,7 +606,8 @@ def case_replay(quick: bool) -> CaseResult:
               "bare loop, mcap library", bare_s / fast_s, "mcap-library loop / roadstream-codec loop")
         r.notes.append(f"Replay wrote {n_out} messages on {len(prof)} topics "
                        f"({', '.join(f'{k} {c}' for k, (c, _s, _m) in sorted(prof.items()))}); the bare loop "
-                       f"read {bare['n_in']} and wrote {bare['n_out']}. Replay wall {'excludes' if fallback else 'includes'} "
+                       f"read {bare['n_in']} and wrote {bare['n_out']}. "
+                       f"Replay wall {'excludes' if fallback else 'includes'} "
                        f"opening the graph ({t_open:.2f} s{', the simulation' if fallback else ''}).")
         r.notes.append("Codec: the replay reads and writes MCAP through roadstream/io/mcap_fast.py (a chunk's "
                        "records walked and packed by compiled loops, a topic's JSON payloads decoded in one orjson "
@@ -756,7 +758,8 @@ def case_live(quick: bool) -> CaseResult:
                 st.process = wrap(st.process, sink_log[key])
             key = f"roadstream/@v1/vehicle/{spec.vehicle_id}/estimate/road"
             sub_proc = subprocess.Popen(
-                [sys.executable, "-c", f"import sys; sys.path.insert(0, 'tools'); from benchlib import _subscriber_child; "
+                [sys.executable, "-c", "import sys; sys.path.insert(0, 'tools'); "
+                 f"from benchlib import _subscriber_child; "
                  f"_subscriber_child({port}, {key!r})"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE, text=True, cwd=str(REPO))
             line = sub_proc.stdout.readline() if sub_proc.stdout else ""
@@ -788,7 +791,7 @@ def case_live(quick: bool) -> CaseResult:
     late_all: list[float] = []
     if getattr(clock, "_t0", None) is not None:
         w0, t0, sp = clock._wall0, clock._t0, getattr(clock, "speed", 1.0)
-        late_all = [(m - (w0 + (t - t0) / sp)) / 1e6 for m, t in zip(rel_mono, rel_t)]
+        late_all = [(m - (w0 + (t - t0) / sp)) / 1e6 for m, t in zip(rel_mono, rel_t, strict=True)]
     warm = 100  # at least the first second (numba loads, the Q table is built, Zenoh routes) is left out
     while warm < len(late_all) and late_all[warm] > 10.0:
         warm += 1  # ... and the catch-up after it: steady state starts when releases are on time again
@@ -877,7 +880,8 @@ def case_live(quick: bool) -> CaseResult:
                        "machine.")
     p99 = _pct(z_proc, 99) if ok else math.nan
     r.targets.append(Target("live latency p99, sample in -> Zenoh out", "<= 5 ms",
-                            f"{p99:.2f} ms (input -> Zenoh); sample age p99 {_pct(z_age, 99) if ok else math.nan:.1f} ms",
+                            f"{p99:.2f} ms (input -> Zenoh); sample age p99 "
+                            f"{_pct(z_age, 99) if ok else math.nan:.1f} ms",
                             None if not ok else p99 <= 5.0))
     return r
 
@@ -929,13 +933,13 @@ def case_fleet(quick: bool) -> CaseResult:
         n_ticks = int(max(4, min(200 if quick else 3000, budget // n_veh)))
         idx0 = (np.arange(n_veh) * 37) % (L - n_ticks - 8)
 
-        def inputs(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def inputs(k: int, idx0: np.ndarray = idx0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             j = idx0 + k
             return t[k:k + 1], z[j][None, :, :], v[j][None, :]
 
         loop_states = [sckf_init(p) for _ in range(n_veh)]
 
-        def loop_step(k: int) -> np.ndarray:
+        def loop_step(k: int, n_veh: int = n_veh, loop_states: list = loop_states) -> np.ndarray:
             tk, zk, vk = inputs(k)
             zr = np.empty(n_veh)
             for i in range(n_veh):
@@ -948,7 +952,7 @@ def case_fleet(quick: bool) -> CaseResult:
         if fn is not None:
             bstate = [binit(p, n_veh) if binit is not None else [sckf_init(p) for _ in range(n_veh)]]
 
-            def batched_step(k: int) -> np.ndarray:
+            def batched_step(k: int, bstate: list = bstate) -> np.ndarray:
                 tk, zk, vk = inputs(k)
                 bstate[0], o = fn(bstate[0], tk, zk, vk, p)
                 return o.x[0, :, 4]
@@ -1109,7 +1113,8 @@ def case_memory(quick: bool) -> CaseResult:
         if _recording_error() is None:
             write_drive(_drive(dur), in_path)
         graph, how = _replay_graph(in_path, tmp / "out.mcap", tmp, dur)
-        cp = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, 'tools'); from benchlib import _memory_child; "
+        cp = subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, 'tools'); "
+                             f"from benchlib import _memory_child; "
                              f"_memory_child({str(graph)!r})"], capture_output=True, text=True, timeout=3000,
                             cwd=str(REPO))
         if cp.returncode != 0:
@@ -1143,7 +1148,8 @@ def case_memory(quick: bool) -> CaseResult:
     r.add("RSS growth over the run", growth, "MB", f"{m['stream_s'] / 60:.0f} min of stream")
     if "rss2_end" in m:
         r.add("RSS growth over a second replay, same process", (m["rss2_end"] - m["rss2_start"]) * mb, "MB",
-              "RSS growth over the first run", (m["rss2_end"] - m["rss2_start"]) / max(m["rss_end"] - m["rss_start"], 1),
+              "RSS growth over the first run",
+              (m["rss2_end"] - m["rss2_start"]) / max(m["rss_end"] - m["rss_start"], 1),
               "second / first")
     r.add("RSS growth per hour of stream", per_h, "MB/h", "extrapolated linearly" if dur < 3600 else "measured")
     if math.isfinite(m["slope_b_per_s"]):
@@ -1370,11 +1376,20 @@ def _status(t: Target) -> str:
     return "-" if t.met is None else ("met" if t.met else "MISSED")
 
 
+def _mode_note(quick: bool) -> str:
+    if not quick:
+        return ""
+    if _MODE["tiny"]:
+        return " (TINY smoke-test sizes: figures NOT meaningful)"
+    return " (quick mode: small inputs, short runs)"
+
+
 def markdown(results: Sequence[CaseResult], command: str, quick: bool, total_s: float) -> str:
     m = machine_info()
     L = ["# Benchmarks", "",
-         "<!-- Written by tools/bench.py --out docs/BENCHMARKS.md (make bench); do not edit by hand: rerun the tool. -->", "",
-         f"Command: `{command}`{(' (TINY smoke-test sizes: figures NOT meaningful)' if _MODE['tiny'] else ' (quick mode: small inputs, short runs)') if quick else ''}; "
+         "<!-- Written by tools/bench.py --out docs/BENCHMARKS.md (make bench); do not edit by hand: "
+         "rerun the tool. -->", "",
+         f"Command: `{command}`{_mode_note(quick)}; "
          f"written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {total_s:.0f} s.", "",
          "Every figure is a rate or a ratio against a reference measured in the same run "
          "(EVALUATION.md section 5); absolute times are only meaningful next to their reference.", "",
@@ -1456,7 +1471,8 @@ def readme_table(fig: Mapping[str, Mapping[str, Any]]) -> str:
          f"roadstream's own codec"),
         ("live, sample in -> Zenoh out", f"p50 {f('live', 'input -> Zenoh p50'):.1f} ms, p99 "
          f"{f('live', 'input -> Zenoh p99'):.1f} ms",
-         f"bare Zenoh on the same link: one-way p99 {f('live', 'bare Zenoh one-way p99 (same link, same processes)'):.1f} ms"),
+         "bare Zenoh on the same link: one-way p99 "
+         f"{f('live', 'bare Zenoh one-way p99 (same link, same processes)'):.1f} ms"),
         ("fleet kernel (1000 vehicles side by side)",
          f"{f('fleet', 'N=1000 (sckf_run_batched) throughput') / 1e6:.2f} M vehicle-steps/s",
          f"{f('fleet', 'N=1000 (N x sckf_run) throughput [ratio]'):.0f}x separate per-vehicle calls"),
@@ -1466,7 +1482,8 @@ def readme_table(fig: Mapping[str, Mapping[str, Any]]) -> str:
         ("start-up to the first estimate", f"{f('startup', 'first estimate, warm numba cache'):.1f} s warm, "
          f"{f('startup', 'first estimate, cold numba cache'):.1f} s cold", ""),
         ("memory, 1 h replay", f"+{f('memory', 'RSS growth over the run'):.1f} MB",
-         f"a second 1 h replay in the same process: +{f('memory', 'RSS growth over a second replay, same process'):.1f} MB"),
+         "a second 1 h replay in the same process: "
+         f"+{f('memory', 'RSS growth over a second replay, same process'):.1f} MB"),
     ]
     out = ["| what | measured | reference, same run |", "|---|---|---|"]
     out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
