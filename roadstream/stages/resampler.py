@@ -99,6 +99,7 @@ class Resampler(Stage):
     """
 
     Params = ResamplerParams
+    state_version = 2  # v2: the NaN hold, the gap flag and the reorder/fill pending rows; a v1 snapshot is built fresh
     inputs = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
     outputs = {"out": "road_estimate"}
     optional_inputs = frozenset({"gps"})
@@ -122,9 +123,8 @@ class Resampler(Stage):
         self.zi = None if state.zi is None else state.zi.copy()
         self.issues = dict(state.counters)
         self.period_ns = NS / self.params.rate_hz
-        hold = getattr(state, "aa_hold", None)
-        self.aa_hold = None if hold is None else np.array(hold, float)
-        self.in_gap = bool(getattr(state, "in_gap", False))
+        self.aa_hold = None if state.aa_hold is None else np.array(state.aa_hold, float)
+        self.in_gap = bool(state.in_gap)
 
     def _snapshot(self) -> ResamplerState:
         return ResamplerState(_copy_pending(self.pending), self.next_k, self.cut_ns, self.distance, self.prev_speed,
