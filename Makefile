@@ -42,8 +42,12 @@ system-deps:
 web: $(STAMP)
 	$(PY) tools/build_web.py
 
+# two test processes (pytest-xdist; whole files per process, so module fixtures run once): the suite is
+# CPU-bound and CI has 2 cores. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
+
 test: $(STAMP) system-deps web
-	$(PY) -m pytest
+	$(PY) -m pytest $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check roadstream plugins tools tests
