@@ -42,6 +42,16 @@ out cars, but grows on a car with weak compression damping (the correction's noi
 exceeds the fill error there), and with the paper's nominal law instead of the car's it is far worse
 than the fill. So it is opt-in (the stage passes ``filled`` and the identified law) until it is gated by
 its own accuracy.
+
+Complementary mode (``RoadInverseParams.blend_hz`` > 0 and a ``law``; takes precedence over the anchor mode):
+the low frequencies of zu need not come from a_u. zu = zs - d, zs = I^2 a_s (the sprung channel fills well) and
+the stroke d from a_s alone through ms a_s = -Fs(d) - Fd(d'), a stable first-order ODE in d (Heun, substepped
+where the damper is weak; a non-monotone damper uses its linear part). So HP(zu) = HP(I^2 a_u) +
+LP(HP(I^2 (a_s - a_u)) - HP(d_law)), LP = 1 - s^2/(s^2 + 2 zeta w s + w^2) at ``blend_hz``, the correction
+high-passed at BLEND_LO_HZ: a fill error's walk E leaves only its part above the crossover. The correction
+opens at the first filled a_u (``blend_always``: at the first sample) and ramps in over BLEND_RAMP_S. Measured
+offline on dev cars 600000-600002 (/tmp scratch, the resampler's filled output, the car's identified law): see
+docs/RELIABILITY.md. Off (blend_hz 0 or no law) it is the plain kernel, bit for bit.
 """
 
 from __future__ import annotations
@@ -51,8 +61,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
+import numba as nb
 import numpy as np
-from scipy.signal import butter
+from scipy.signal import bilinear, butter
 
 from roadstream.kernels.sos import sosfilt_fast
 
@@ -68,10 +79,15 @@ Law = tuple[float, float, float, float, float]
 class RoadInverseParams:
     hp_hz: float = 0.05
     fs: float = 100.0
+    blend_hz: float = 0.0  # the complementary mode's crossover (0: off): below it zu = zs - d(a_s, law)
+    blend_always: bool = False  # the complementary mode from the first sample, not from the first filled a_u
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.hp_hz) and 0 < self.hp_hz < 0.5 * self.fs and math.isfinite(self.fs)):
             raise ValueError(f"road inverse: hp_hz {self.hp_hz!r} must lie in (0, fs/2), fs {self.fs!r}")
+        b = self.blend_hz
+        if not (math.isfinite(b) and (b == 0 or self.hp_hz < b < 0.25 * self.fs)):
+            raise ValueError(f"road inverse: blend_hz {b!r} must be 0 (off) or lie in (hp_hz, fs/4)")
 
 
 @dataclass(frozen=True)
@@ -82,6 +98,10 @@ class RoadInverseState:
     stroke: np.ndarray | None = None  # (2, 3): the last two samples' (a_s, a_s - a_u, stroke)
     pending: tuple[Any, np.ndarray, bool] | None = None  # open run: (reference, a_u mask, last sample clean)
     stroke_zi: np.ndarray | None = None  # (1, 2): the stroke filter's state
+    # complementary mode only (``blend_hz`` > 0 and a law): the law's stroke (d, a_s at the last sample), the
+    # samples since the gate opened (-1: shut); the states of HP I^2 (a_s - a_u), HP of the law's stroke and
+    # the crossover low-pass with its 0.1 Hz high-pass (4, 2)
+    blend: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @lru_cache(maxsize=8)
@@ -105,6 +125,70 @@ def _stroke_filter(hp_hz: float, fs: float) -> np.ndarray:
     """HP(I^2 x) of the stroke acceleration x = a_s - a_u, Numerov's rule as zu (no drift from the biases)."""
     zu, _ = _filters(hp_hz, fs)
     return zu
+
+
+BLEND_ZETA = 1.0 / math.sqrt(2.0)  # the crossover's damping (complementary pair, see _blend_filters)
+STROKE_BOUND = 1.0  # m: the law's stroke is held within +- this (hostile input never overflows the state)
+ACC_BOUND = 1.0e4  # m/s^2: the complementary terms read the accelerations clipped to +- this
+MAX_SUBSTEPS = 16
+BLEND_LO_HZ = 0.03  # the correction is high-passed here (the a_s bias's double integral is no wheel motion;
+# 0.01 leaves a step where the gate opens, 0.1 more of the walk: tests/kernels/test_road_inverse.py's drive)
+BLEND_RAMP_S = 2.0  # once on, the correction's weight ramps 0 -> 1 over this (no step where it starts)
+
+
+@lru_cache(maxsize=8)
+def _blend_low_pass(fs: float, blend_hz: float) -> np.ndarray:
+    """The crossover low-pass LP = 1 - HP, HP = s^2 / (s^2 + 2 zeta w s + w^2) (bilinear, prewarped): the
+    high-pass's double zero at DC keeps a fill error's random walk (position PSD ~ f^-4) flat below the
+    crossover, and LP + HP = 1 exactly (the bilinear map keeps the identity), so no band is lost."""
+    w = 2.0 * fs * math.tan(math.pi * blend_hz / fs)
+    b, a = bilinear([1.0, 0.0, 0.0], [1.0, 2.0 * BLEND_ZETA * w, w * w], fs)
+    lp = np.array([np.concatenate([a - b, a])]) / a[0]
+    return np.concatenate([lp, butter(2, BLEND_LO_HZ, "high", fs=fs, output="sos")])
+
+
+@nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def _rate(law: np.ndarray, a: float, d: float) -> float:  # pragma: no cover - compiled
+    """The stroke rate v with Fd(v) = -a - Fs(d): Fd = cs_l v + cs_a |v| + cs_n sign(v) sqrt|v| inverted
+    (monotone: cs_l -+ cs_a > 0, cs_n >= 0; checked by the caller), per unit sprung mass."""
+    r = -a - (law[0] * d + law[1] * d * d * d)
+    c = law[2] + law[3] if r >= 0 else law[2] - law[3]
+    ar = abs(r)
+    u = 2.0 * ar / (law[4] + math.sqrt(law[4] * law[4] + 4.0 * c * ar)) if ar > 0 else 0.0
+    return u * u if r >= 0 else -u * u
+
+
+@nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def _law_stroke(law: np.ndarray, a_s: np.ndarray, d: float, a0: float, m: int):  # pragma: no cover - compiled
+    """The stroke d(t) of ms a_s = -Fs(d) - Fd(d'), a stable first-order ODE driven by a_s: Heun's rule in m
+    substeps per sample (a_s linear between samples). Returns (d at each sample, d, a_s at the last)."""
+    n = a_s.size
+    out = np.empty(n)
+    h = 1.0 / m
+    for k in range(n):
+        a1 = a_s[k]
+        for j in range(m):
+            aa = a0 + (a1 - a0) * (j * h)
+            ab = a0 + (a1 - a0) * ((j + 1) * h)
+            v1 = _rate(law, aa, d)
+            dp = min(max(d + law[5] * h * v1, -STROKE_BOUND), STROKE_BOUND)
+            v2 = _rate(law, ab, dp)
+            d = min(max(d + 0.5 * law[5] * h * (v1 + v2), -STROKE_BOUND), STROKE_BOUND)
+        out[k] = d
+        a0 = a1
+    return out, d, a0
+
+
+def _ode_law(law: Law, fs: float) -> tuple[np.ndarray, int]:
+    """(the packed law (ks_l, ks_n, cs_l, cs_a, cs_n, T), substeps) for :func:`_law_stroke`. A damper that is not
+    monotone (cs_l -+ cs_a <= 0 or cs_n < 0) is replaced by its linear part, a negative ks_n dropped."""
+    ks_l, ks_n, cs_l, cs_a, cs_n = law
+    if not (cs_l - abs(cs_a) > 0 and cs_n >= 0):
+        cs_a, cs_n = 0.0, 0.0
+    ks_n = max(ks_n, 0.0)
+    stiff = max(ks_l, 0.0) / (cs_l - abs(cs_a))  # the ODE's pole (1/s) where the damper is weakest
+    m = int(min(MAX_SUBSTEPS, max(1, math.ceil(2.0 * stiff / fs))))  # h * pole <= 0.5
+    return np.array([ks_l, ks_n, cs_l, cs_a, cs_n, 1.0 / fs]), m
 
 
 def suspension_law(source: Any = None) -> Law:
@@ -150,6 +234,8 @@ def road_inverse_run(params: RoadInverseParams, state: RoadInverseState, acc_spr
     a_s = np.nan_to_num(np.asarray(acc_sprung, float), nan=0.0, posinf=0.0, neginf=0.0)
     a_u = np.nan_to_num(np.asarray(acc_unsprung, float), nan=0.0, posinf=0.0, neginf=0.0)
     zu, hp = _filters(params.hp_hz, params.fs)
+    if params.blend_hz > 0 and law is not None:
+        return _run_blend(params, state, a_s, a_u, car, None if filled is None else _bits(filled, a_s.size), law)
     if filled is None:
         y_zu, zi_zu = sosfilt_fast(zu, a_u, state.zi[:, :, 0])
         y_hp, zi_hp = sosfilt_fast(hp, (a_u + r * a_s) / w2, state.zi[:, :, 1])
@@ -283,3 +369,39 @@ def _run_gap_aware(params: RoadInverseParams, state: RoadInverseState, a_s: np.n
             run.anchor(k - 1, ref, pat)
         pending, pos = None, k + 1
     return run.state(pending), run.y
+
+
+def _run_blend(params: RoadInverseParams, state: RoadInverseState, a_s: np.ndarray, a_u: np.ndarray,
+               car: tuple[float, float], bits: np.ndarray | None, law: Law) -> tuple[RoadInverseState, np.ndarray]:
+    """The complementary mode: HP(zu) = HP(I^2 a_u) + LP(HP(I^2 (a_s - a_u)) - HP(d_law)), i.e. zu from a_u above
+    the crossover and zs - d_law below it; d_law is the law's stroke driven by a_s. The plain kernel's output
+    plus the low-passed difference of the two strokes, so a fill error E in I^2 a_u leaves HP_blend(E). Off
+    (the plain output, the terms still run) until the first filled a_u unless ``blend_always``."""
+    r, w2 = car
+    zu, hp = _filters(params.hp_hz, params.fs)
+    sd, lp = _stroke_filter(params.hp_hz, params.fs), _blend_low_pass(params.fs, params.blend_hz)
+    y_zu, zi_zu = sosfilt_fast(zu, a_u, state.zi[:, :, 0])
+    y_hp, zi_hp = sosfilt_fast(hp, (a_u + r * a_s) / w2, state.zi[:, :, 1])
+    y = y_zu + y_hp
+    if state.blend is None:  # ode: (d, a_s) at the last sample, and the samples since the gate opened (-1: shut)
+        ode, zb = np.array([0.0, 0.0, 0.0 if params.blend_always else -1.0]), np.zeros((4, 2))
+    else:
+        ode, zb = state.blend
+    if a_s.size == 0:
+        return RoadInverseState(np.stack([zi_zu, zi_hp], axis=2), blend=(ode, zb)), y
+    cs, cu = np.clip(a_s, -ACC_BOUND, ACC_BOUND), np.clip(a_u, -ACC_BOUND, ACC_BOUND)
+    packed, m = _ode_law(law, params.fs)
+    d_law, d_end, a_end = _law_stroke(packed, cs, float(ode[0]), float(ode[1]), m)
+    d_acc, z0 = sosfilt_fast(sd, cs - cu, zb[0:1])
+    d_hp, z1 = sosfilt_fast(hp, d_law, zb[1:2])
+    c, z2 = sosfilt_fast(lp, d_acc - d_hp, zb[2:4])
+    since = float(ode[2])
+    if since < 0:  # shut: opens at the first filled a_u
+        hit = np.flatnonzero((bits & BIT_UNSPRUNG) > 0) if bits is not None else np.zeros(0, np.int64)
+        k = np.arange(a_s.size, dtype=float) - (hit[0] if hit.size else a_s.size)
+    else:
+        k = since + 1.0 + np.arange(a_s.size, dtype=float)
+    w = np.clip(k / (BLEND_RAMP_S * params.fs), 0.0, 1.0)
+    y = np.where(k >= 0, y + w * c, y)
+    blend = (np.array([d_end, a_end, k[-1] if k[-1] >= 0 else -1.0]), np.concatenate([z0, z1, z2]))
+    return RoadInverseState(np.stack([zi_zu, zi_hp], axis=2), blend=blend), y

@@ -130,3 +130,91 @@ def test_gap_aware_bad_inputs() -> None:
     a2[500] = np.inf
     _, y = road_inverse_run(P, road_inverse_init(P), a2, u, ratios, filled=junk)
     assert np.all(np.isfinite(y))
+
+
+# ---- the complementary mode (issue 13, item 4): below blend_hz, zu = zs - d(a_s, law) ------------------
+B = RoadInverseParams(blend_hz=5.0)
+
+
+def _wild_fills(seed: int = 2, frac: float = 0.02):
+    """The D road of _filled_drive with ``frac`` of the a_u samples replaced by their neighbours' mean (the
+    fill error of white-ish a_u) and flagged, the first one at sample 300."""
+    car = VehicleParams()
+    d = simulate(custom_scenario("D:300", 36.0, 0.03), seed=seed, duration_s=20.0, truth_vehicle=car)
+    a, u = d.suspension["acc_sprung"].copy(), d.suspension["acc_unsprung"].copy()
+    rng = np.random.default_rng(seed)
+    idx = np.flatnonzero(rng.random(a.size) < frac)
+    idx = idx[(idx > 300) & (idx < a.size - 1)]
+    idx = np.concatenate([[300], idx])
+    u[idx] = 0.5 * (u[idx - 1] + u[idx + 1])
+    bits = np.zeros(a.size)
+    bits[idx] = 2.0
+    return d, car, a, u, bits
+
+
+def test_blend_off_is_bit_identical_to_today() -> None:
+    d, car, a, u, bits = _wild_fills()
+    ratios, law = (car.ms / car.mu, car.kt / car.mu), suspension_law(car)
+    _, plain = road_inverse_run(P, road_inverse_init(P), a, u, ratios)
+    _, no_law = road_inverse_run(B, road_inverse_init(B), a, u, ratios)  # no law: the plain kernel
+    np.testing.assert_array_equal(no_law, plain)
+    _, gated = road_inverse_run(B, road_inverse_init(B), a, u, ratios, filled=np.zeros(a.size), law=law)
+    np.testing.assert_array_equal(gated, plain)  # nothing filled: off
+    _, on = road_inverse_run(B, road_inverse_init(B), a, u, ratios, filled=bits, law=law)
+    np.testing.assert_array_equal(on[:300], plain[:300])  # off until the first filled a_u
+    assert np.max(np.abs(on[300:] - plain[300:])) > 1e-4
+
+
+@pytest.mark.parametrize("always", [False, True])
+def test_blend_chunked_equals_one_pass(always: bool) -> None:
+    d, car, a, u, bits = _wild_fills()
+    ratios, law = (car.ms / car.mu, car.kt / car.mu), suspension_law(car)
+    p = RoadInverseParams(blend_hz=5.0, blend_always=always)
+    _, one = road_inverse_run(p, road_inverse_init(p), a, u, ratios, filled=bits, law=law)
+    rng = np.random.default_rng(3)
+    for cuts in ([1, 2, 3, 300, 301, 1000], sorted(rng.choice(np.arange(1, a.size), 150, replace=False).tolist())):
+        st, parts = road_inverse_init(p), []
+        edges = [0, *cuts, a.size]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            st, y = road_inverse_run(p, st, a[lo:hi], u[lo:hi], ratios, filled=bits[lo:hi], law=law)
+            parts.append(y)
+        np.testing.assert_array_equal(np.concatenate(parts), one)
+    st, empty = road_inverse_run(p, road_inverse_init(p), a[:0], u[:0], ratios, filled=bits[:0], law=law)
+    assert empty.size == 0 and st.blend is not None
+
+
+def test_blend_takes_the_fills_random_walk_out() -> None:
+    """2 % of a_u filled: the plain kernel's wheel position random-walks; the complementary mode with the car's
+    law stays close to the estimate from the true samples, in band, and costs the clean input little."""
+    d, car, a, u, bits = _wild_fills()
+    ratios, law = (car.ms / car.mu, car.kt / car.mu), suspension_law(car)
+    dist, elev = d.truth["distance"], d.truth["elevation"]
+
+    def r2(y: np.ndarray) -> float:
+        return m2_inband(dist, elev, np.concatenate([y[1:], y[-1:]])).r2
+
+    a_true = d.suspension["acc_unsprung"]
+    _, clean = road_inverse_run(P, road_inverse_init(P), a, a_true, ratios)
+    _, plain = road_inverse_run(P, road_inverse_init(P), a, u, ratios)
+    _, blend = road_inverse_run(B, road_inverse_init(B), a, u, ratios, filled=bits, law=law)
+    always = RoadInverseParams(blend_hz=5.0, blend_always=True)
+    _, blend_clean = road_inverse_run(always, road_inverse_init(always), a, a_true, ratios, law=law)
+    loss_plain, loss_blend = r2(clean) - r2(plain), r2(clean) - r2(blend)
+    assert loss_plain > 0.2, (r2(clean), r2(plain))  # the loss to be taken out is real (0.42)
+    assert loss_blend < 0.1 * loss_plain, (loss_blend, loss_plain)  # 0.018: a 20 s drive, on from 3 s
+    assert abs(r2(clean) - r2(blend_clean)) < 0.005, (r2(clean), r2(blend_clean))
+
+
+def test_blend_hostile_input_and_laws_stay_finite() -> None:
+    d, car, a, u, bits = _wild_fills()
+    ratios = (car.ms / car.mu, car.kt / car.mu)
+    a2, u2 = a.copy(), u.copy()
+    a2[500], a2[501], u2[700], a2[900] = 1e301, np.nan, -np.inf, -1e300
+    for law in (suspension_law(car), (30.0, -50.0, 4.0, 6.0, -1.0), (5000.0, 0.0, 0.5, 0.0, 0.0)):
+        # a non-monotone damper (|cs_a| > cs_l, cs_n < 0) uses its linear part; a stiff one substeps
+        _, y = road_inverse_run(B, road_inverse_init(B), a2, u2, ratios, filled=bits, law=law)
+        assert np.all(np.isfinite(y))
+    with pytest.raises(ValueError, match="blend_hz"):
+        RoadInverseParams(blend_hz=0.01)
+    with pytest.raises(ValueError, match="blend_hz"):
+        RoadInverseParams(blend_hz=math.nan)
