@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from importlib import resources
-from typing import Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -31,7 +31,8 @@ from .physics.sensors import PAPER_NOISE, REALISTIC_NOISE, AccelSpec, GpsSpec, g
 from .physics.simulate import integrate
 from .physics.vehicle import VehicleParams
 
-__all__ = ["Scenario", "ScenarioError", "SCENARIOS", "get_scenario", "Drive", "simulate"]
+__all__ = ["Scenario", "ScenarioError", "SCENARIOS", "get_scenario", "Drive", "SensorSamples", "sample_sensors",
+           "simulate"]
 
 KMH = 1 / 3.6
 NS = 1_000_000_000
@@ -208,6 +209,37 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
 
     accel = AccelSpec(noise_sigma=scenario.noise_sigma, bias=scenario.bias, scale_error=scenario.scale_error,
                       antialias_hz=None if scenario.twin else 40.0)
+    out = sample_sensors(sim, scenario, accel, rng, start, fs_sim, dec, lead_m, road.class_at)
+    gspec = gps or GpsSpec()
+    lat, lon = gps_track(sim.distance[out.gps_idx] - lead_m, gspec, rng)
+    return Drive(scenario, seed, out.t_ns, out.suspension, out.speed_t_ns, out.speed, out.gps_t_ns,
+                 {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, gspec.altitude)},
+                 out.truth, truth_vehicle, vehicle)
+
+
+@dataclass(frozen=True)
+class SensorSamples:
+    """What :func:`sample_sensors` takes from a simulation: the streams at their instants and the truth."""
+
+    t_ns: np.ndarray  # suspension / truth instants
+    suspension: dict[str, np.ndarray]  # acc_sprung, acc_unsprung, deflection
+    truth: dict[str, np.ndarray]
+    speed_t_ns: np.ndarray
+    speed: np.ndarray
+    gps_idx: np.ndarray  # simulation steps of the GPS fixes (the caller places them)
+    gps_t_ns: np.ndarray
+
+
+def sample_sensors(sim: Any, scenario: Scenario, accel: AccelSpec, rng: np.random.Generator, start: int,
+                   fs_sim: float, dec: int, lead_m: float,
+                   classes: Callable[[np.ndarray], tuple[Any, Any]]) -> SensorSamples:
+    """The sensors of a simulation at ``fs_sim`` (:func:`roadstream.physics.simulate.integrate`) from step
+    ``start`` on, the route's distance 0 at ``lead_m``: accelerometers (anti-aliased over the whole run,
+    then decimated by ``dec``) and deflection at the sensor
+    rate, wheel speed at 50 Hz, the GPS instants at 10 Hz, and the truth at the sensor instants;
+    ``classes(distance)`` gives the truth's road class and gq_n0 there. Draws from ``rng`` in this order:
+    sprung and unsprung accelerometer noise, deflection noise, speed noise (the caller's GPS noise comes
+    after), so a seed gives the same drive."""
     # filter over the whole run (lead-in included) so the anti-alias filter is settled at t = 0
     a_s = _sample(sim.acc[:, 0], fs_sim, dec, accel, rng, start)
     a_u = _sample(sim.acc[:, 1], fs_sim, dec, accel, rng, start)
@@ -217,7 +249,7 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
     defl = sim.state[idx, 0] - sim.state[idx, 2] + rng.standard_normal(n) * 1e-4
 
     dist = sim.distance[idx] - lead_m
-    cls, gq = road.class_at(sim.distance[idx])
+    cls, gq = classes(sim.distance[idx])
     truth = {
         "elevation": sim.zr[idx], "distance": dist, "gq_n0": np.asarray(gq, float),
         "road_class": np.asarray(cls, object),
@@ -230,12 +262,8 @@ def simulate(scenario: Scenario, seed: int = 0, *, duration_s: float | None = No
     speed = np.maximum(sim.speed[sp_idx] + rng.standard_normal(sp_idx.size) * 0.02, 0.0)
     g_idx = np.arange(start, sim.t.size, max(1, int(round(fs_sim / 10.0))))
     gps_t = ((sim.t[g_idx] - scenario.lead_in_s) * NS).round().astype(np.int64)
-    gspec = gps or GpsSpec()
-    lat, lon = gps_track(sim.distance[g_idx] - lead_m, gspec, rng)
-    return Drive(scenario, seed, t_ns, {"acc_sprung": a_s, "acc_unsprung": a_u, "deflection": defl},
-                 speed_t, speed, gps_t,
-                 {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, gspec.altitude)},
-                 truth, truth_vehicle, vehicle)
+    return SensorSamples(t_ns, {"acc_sprung": a_s, "acc_unsprung": a_u, "deflection": defl}, truth, speed_t, speed,
+                         g_idx, gps_t)
 
 
 def _sample(a: np.ndarray, fs: float, dec: int, spec: AccelSpec, rng: np.random.Generator, start: int) -> np.ndarray:

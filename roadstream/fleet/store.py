@@ -55,7 +55,6 @@ API, docs/fleet_pg.md): :func:`open_store` returns a :class:`MapStore` for a fil
 from __future__ import annotations
 
 import json
-import math
 import os
 import sqlite3
 import threading
@@ -78,6 +77,18 @@ from .aggregator import (
     VehicleContrib,
 )
 from .calibration import VehicleCalibration, fit_calibration
+from .rows import (
+    CELL_COLS,
+    CONTRIB_COLS,
+    PASS_COLS,
+    SQL_CALIBRATION,
+    calibration_from_row,
+    calibration_row,
+    cell_from_row,
+    cell_values,
+    nan_of,
+    null_of,
+)
 
 try:
     import fcntl
@@ -88,14 +99,8 @@ __all__ = ["SCHEMA_VERSION", "MapStore", "mask_url", "open_store"]
 
 SCHEMA_VERSION = 3
 
-_CELL_COLS = ("key", "start_lat", "start_lon", "end_lat", "end_lon", "heading", "length_m", "passes", "sw",
-              "swx", "swxx", "votes", "sc", "sclg", "first_ns", "last_ns", "vehicles", "trimmed")
-
-# the order of RawPass's fields, then weight and factor (IngestResult.pass_row)
-_PASS_COLS = ("vehicle", "digest", "t_ns", "start_distance", "key", "iri", "iri_sigma", "road_class",
-              "confidence", "gq_n0", "weight", "factor")
-
-_CONTRIB_COLS = ("win", "n", "m", "passes", "cur", "hist", "first_ns", "last_ns")  # VehicleContrib.to_row()
+# the row codec both stores share (roadstream.fleet.rows): the tables' columns, segments and calibrations
+_CELL_COLS, _PASS_COLS, _CONTRIB_COLS = CELL_COLS, PASS_COLS, CONTRIB_COLS
 
 _DDL = """
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -314,12 +319,8 @@ class MapStore:
         agg = self.aggregator
         where, args = ("", ()) if since is None else (" WHERE gen > ?", (since,))
         for row in self._db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells{where} ORDER BY key", args):
-            d = dict(zip(_CELL_COLS, row, strict=True))
-            d["votes"] = [float(v) for v in json.loads(d["votes"])]
-            d["vehicles"] = set(json.loads(d["vehicles"]))
-            d["trimmed"] = int(d["trimmed"] or 0)
-            old = agg.cells.get(d["key"])
-            cell = MapCell(**d)
+            cell = cell_from_row(row)
+            old = agg.cells.get(cell.key)
             if old is not None:
                 cell.contribs = old.contribs
             agg.add_cell(cell)
@@ -400,9 +401,7 @@ class MapStore:
 
     @staticmethod
     def _cell_row(c: MapCell, gen: int) -> tuple[Any, ...]:
-        return (c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw,
-                c.swx, c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns,
-                json.dumps(sorted(c.vehicles)), c.trimmed, c.mid_lat, c.mid_lon, gen)
+        return (*cell_values(c), gen)
 
     def _put_cells(self, cells: Iterable[MapCell], gen: int) -> None:
         self._db.executemany(f"INSERT OR REPLACE INTO cells ({', '.join(_CELL_COLS)}, mid_lat, mid_lon, gen) "
@@ -502,9 +501,8 @@ class MapStore:
         return self._write(fn)
 
     def _calibration(self) -> dict[str, VehicleCalibration]:
-        rows = self._db.execute("SELECT vehicle, factor, sigma, passes, method, spread FROM calibration "
-                                "ORDER BY vehicle").fetchall()
-        return {r[0]: VehicleCalibration(r[0], r[1], _nan(r[2]), r[3], r[4], _nan(r[5])) for r in rows}
+        rows = self._db.execute(SQL_CALIBRATION).fetchall()
+        return {r[0]: calibration_from_row(r) for r in rows}
 
     def calibration(self) -> dict[str, VehicleCalibration]:
         """The stored per-vehicle factors (vehicles without one are absent: factor 1)."""
@@ -538,8 +536,7 @@ class MapStore:
             db = self._db
             db.execute("DELETE FROM calibration")
             db.executemany("INSERT INTO calibration VALUES (?, ?, ?, ?, ?, ?, ?)",
-                           [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
-                             int(updated_ns)) for c in cals])
+                           [calibration_row(c, updated_ns) for c in cals])
             db.executemany("UPDATE passes SET weight = ?, factor = ?, gen = ? "
                            "WHERE vehicle = ? AND digest = ?",
                            [(w, f, gen, p.vehicle, p.digest)
@@ -617,8 +614,8 @@ def open_store(url_or_path: str | os.PathLike[str], params: FusionParams | None 
 
 
 def _nan(v: Any) -> float:
-    return float("nan") if v is None else float(v)
+    return nan_of(v)
 
 
 def _null(v: float) -> float | None:
-    return None if math.isnan(v) else v
+    return null_of(v)

@@ -55,12 +55,10 @@ import json
 import logging
 import math
 import random
-import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
-from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import psycopg
 from psycopg import errors as pg_errors
@@ -80,128 +78,36 @@ from .aggregator import (
     pass_digest,
 )
 from .calibration import VehicleCalibration, fit_calibration
-from .store import _CELL_COLS, _CONTRIB_COLS, _PASS_COLS, mask_url
+from .pg_schema import (
+    DDL,
+    DEFAULT_SCHEMA,
+    GRID_UNIT,
+    PG_SCHEMA_VERSION,
+    SQL_CELL_UPSERT,
+    SQL_CONTRIB_UPSERT,
+    SQL_LOCK_UNITS,
+    SQL_NEXT_GEN,
+    SQL_PASS_INSERT,
+    parse_pg_url,
+    storable,
+)
+from .rows import (
+    CELL_COLS,
+    CONTRIB_COLS,
+    SQL_CALIBRATION,
+    calibration_from_row,
+    calibration_row,
+    cell_from_row,
+    cell_values,
+)
+from .store import mask_url
 
 __all__ = ["DEFAULT_SCHEMA", "GRID_UNIT", "PG_SCHEMA_VERSION", "PgMapStore", "mask_url", "parse_pg_url"]
 
 log = logging.getLogger("roadstream.fleet")
 
-PG_SCHEMA_VERSION = 1
-DEFAULT_SCHEMA = "roadstream"
-GRID_UNIT = 4  # a lock unit is GRID_UNIT x GRID_UNIT cells of the aggregator's spatial hash
-MAX_URL_CHARS = 4096
-_SCHEMA_RE = re.compile(r"[a-z_][a-z0-9_]{0,62}")
 _T = TypeVar("_T")
 _RETRYABLE = (pg_errors.SerializationFailure, pg_errors.DeadlockDetected, pg_errors.UniqueViolation)
-
-_DDL = """
-CREATE TABLE IF NOT EXISTS meta (name TEXT COLLATE "C" PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS cells (
-    key TEXT COLLATE "C" PRIMARY KEY, start_lat DOUBLE PRECISION NOT NULL,
-    start_lon DOUBLE PRECISION NOT NULL, end_lat DOUBLE PRECISION NOT NULL, end_lon DOUBLE PRECISION NOT NULL,
-    heading DOUBLE PRECISION NOT NULL, length_m DOUBLE PRECISION NOT NULL, passes INTEGER NOT NULL,
-    sw DOUBLE PRECISION, swx DOUBLE PRECISION, swxx DOUBLE PRECISION, votes TEXT, sc DOUBLE PRECISION,
-    sclg DOUBLE PRECISION, first_ns BIGINT, last_ns BIGINT, vehicles TEXT, trimmed INTEGER NOT NULL DEFAULT 0,
-    mid_lat DOUBLE PRECISION, mid_lon DOUBLE PRECISION, grid_row BIGINT NOT NULL, grid_col BIGINT NOT NULL,
-    gen BIGINT NOT NULL);
-CREATE INDEX IF NOT EXISTS cells_grid ON cells (grid_row, grid_col);
-CREATE INDEX IF NOT EXISTS cells_mid ON cells (mid_lat, mid_lon);
-CREATE INDEX IF NOT EXISTS cells_gen ON cells (gen);
-CREATE TABLE IF NOT EXISTS contrib (
-    key TEXT COLLATE "C" NOT NULL REFERENCES cells (key), vehicle TEXT COLLATE "C" NOT NULL, win BIGINT,
-    n INTEGER, m INTEGER, passes INTEGER, cur TEXT, hist TEXT, first_ns BIGINT, last_ns BIGINT,
-    gen BIGINT NOT NULL, PRIMARY KEY (key, vehicle));
-CREATE INDEX IF NOT EXISTS contrib_gen ON contrib (gen);
-CREATE TABLE IF NOT EXISTS passes (
-    vehicle TEXT COLLATE "C" NOT NULL, digest TEXT COLLATE "C" NOT NULL, t_ns BIGINT NOT NULL,
-    start_distance DOUBLE PRECISION, key TEXT COLLATE "C" NOT NULL REFERENCES cells (key),
-    iri DOUBLE PRECISION, weight DOUBLE PRECISION, road_class TEXT COLLATE "C", confidence DOUBLE PRECISION,
-    iri_sigma DOUBLE PRECISION, gq_n0 DOUBLE PRECISION, factor DOUBLE PRECISION DEFAULT 1.0,
-    gen BIGINT NOT NULL, PRIMARY KEY (vehicle, digest));
-CREATE INDEX IF NOT EXISTS passes_key ON passes (key);
-CREATE INDEX IF NOT EXISTS passes_gen ON passes (gen);
-CREATE TABLE IF NOT EXISTS calibration (
-    vehicle TEXT COLLATE "C" PRIMARY KEY, factor DOUBLE PRECISION, sigma DOUBLE PRECISION, passes INTEGER,
-    method TEXT, spread DOUBLE PRECISION, updated_ns BIGINT);
-CREATE TABLE IF NOT EXISTS reference (key TEXT COLLATE "C" PRIMARY KEY, iri DOUBLE PRECISION, source TEXT);
-"""
-
-_CELL_WRITE = (*_CELL_COLS, "mid_lat", "mid_lon", "grid_row", "grid_col", "gen")
-_CONTRIB_WRITE = ("key", "vehicle", *_CONTRIB_COLS, "gen")
-
-
-def _upsert(table: str, cols: Sequence[str], conflict: Sequence[str]) -> str:
-    sets = ", ".join(f"{c} = EXCLUDED.{c}" for c in cols if c not in conflict)
-    return (f"INSERT INTO {table} ({', '.join(cols)}) VALUES ({', '.join(['%s'] * len(cols))}) "
-            f"ON CONFLICT ({', '.join(conflict)}) DO UPDATE SET {sets}")
-
-
-_SQL_CELL_UPSERT = _upsert("cells", _CELL_WRITE, ("key",))
-_SQL_CONTRIB_UPSERT = _upsert("contrib", _CONTRIB_WRITE, ("key", "vehicle"))
-_SQL_PASS_INSERT = (f"INSERT INTO passes ({', '.join(_PASS_COLS)}, gen) "
-                    f"VALUES ({', '.join(['%s'] * (len(_PASS_COLS) + 1))})")
-_SQL_NEXT_GEN = ("UPDATE meta SET value = (value::bigint + 1)::text WHERE name = 'generation' "
-                 "RETURNING value::bigint")
-_SQL_LOCK_UNITS = ("SELECT pg_advisory_xact_lock(k) FROM (SELECT k, i FROM unnest(%s::bigint[]) "
-                   "WITH ORDINALITY AS t(k, i) ORDER BY i) AS s")
-
-
-# ---- the URL -------------------------------------------------------------------------------------
-def parse_pg_url(url: str, schema: str | None = None) -> tuple[str, str, str, list[str]]:
-    """(libpq URL without ``schema``, schema, masked URL, secrets to scrub from messages); ConfigError if bad.
-
-    >>> parse_pg_url("postgresql://map:pw@127.0.0.1:5432/fleet?schema=north")[1:3]
-    ('north', 'postgresql://map:***@127.0.0.1:5432/fleet?schema=north')
-    """
-    if not isinstance(url, str) or len(url) > MAX_URL_CHARS:
-        raise ConfigError(f"map store URL must be a string of at most {MAX_URL_CHARS} characters")
-    masked = mask_url(url)
-    try:
-        parts = urlsplit(url)
-        query = parse_qsl(parts.query, keep_blank_values=True, strict_parsing=bool(parts.query))
-    except ValueError as exc:
-        raise ConfigError(f"map store {masked!r}: not a URL: {exc}") from None
-    if parts.scheme.lower() not in ("postgresql", "postgres"):
-        raise ConfigError(f"map store {masked!r}: expected a postgresql:// URL")
-    secrets = [v for k, v in query if k == "password" and v]
-    if parts.password:
-        secrets.append(parts.password)
-    in_url = [v for k, v in query if k == "schema"]
-    if len(in_url) > 1:
-        raise ConfigError(f"map store {masked!r}: parameter 'schema' given {len(in_url)} times")
-    name = schema if schema is not None else (in_url[0] if in_url else DEFAULT_SCHEMA)
-    if not isinstance(name, str) or not _SCHEMA_RE.fullmatch(name):
-        raise ConfigError(f"map store {masked!r}: schema {str(name)[:80]!r} is not a lower-case identifier "
-                          "(letters, digits, _; at most 63)")
-    rest = urlencode([(k, v) for k, v in query if k != "schema"])
-    return urlunsplit((parts.scheme, parts.netloc, parts.path, rest, "")), name, masked, secrets
-
-
-def _storable(text: str) -> bool:
-    """Whether PostgreSQL can store the string as UTF-8 text (no NUL, no unpaired surrogate)."""
-    if "\x00" in text:
-        return False
-    try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        return False
-    return True
-
-
-def _nan(v: Any) -> float:
-    return float("nan") if v is None else float(v)
-
-
-def _null(v: float) -> float | None:
-    return None if math.isnan(v) else v
-
-
-def _cell_from_row(row: Sequence[Any]) -> MapCell:
-    d = dict(zip(_CELL_COLS, row, strict=True))
-    d["votes"] = [float(v) for v in json.loads(d["votes"])]
-    d["vehicles"] = set(json.loads(d["vehicles"]))
-    d["trimmed"] = int(d["trimmed"] or 0)
-    return MapCell(**d)
 
 
 class PgMapStore:
@@ -308,7 +214,7 @@ class PgMapStore:
                 found = db.execute("SELECT 1 FROM pg_namespace WHERE nspname = %s", (self.schema,)).fetchone()
                 if found is None:
                     db.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(self.schema)))
-                for stmt in _DDL.split(";"):
+                for stmt in DDL.split(";"):
                     if stmt.strip():
                         db.execute(stmt)
                 p = params or FusionParams()
@@ -389,14 +295,14 @@ class PgMapStore:
         """Segments, vehicle sums and pass ids written after generation ``since`` (None: all)."""
         agg, db = self.aggregator, self._db
         where, args = ("", ()) if since is None else (" WHERE gen > %s", (since,))
-        for row in db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells{where} ORDER BY key", args):
-            cell = _cell_from_row(row)
+        for row in db.execute(f"SELECT {', '.join(CELL_COLS)} FROM cells{where} ORDER BY key", args):
+            cell = cell_from_row(row)
             old = agg.cells.get(cell.key)
             if old is not None:
                 cell.contribs = old.contribs
             agg.add_cell(cell)
         for key, vehicle, *rest in db.execute(
-                f"SELECT key, vehicle, {', '.join(_CONTRIB_COLS)} FROM contrib{where}", args):
+                f"SELECT key, vehicle, {', '.join(CONTRIB_COLS)} FROM contrib{where}", args):
             owner = agg.cells.get(key)
             if owner is not None:
                 owner.contribs[vehicle] = VehicleContrib.from_row(rest)
@@ -476,7 +382,7 @@ class PgMapStore:
                 pid = (vehicle, pass_digest(msg))
             except Exception:  # noqa: BLE001 - rejected in the fusion, which says why
                 continue
-            if not _storable(vehicle):
+            if not storable(vehicle):
                 continue
             pids.add(pid)
             units |= self._search_units(0.5 * (lat0 + lat1), 0.5 * (lon0 + lon1))
@@ -486,13 +392,13 @@ class PgMapStore:
         if not units:
             return []
         rows, cols = zip(*sorted(units), strict=True)
-        cells = [_cell_from_row(r) for r in self._db.execute(
-            f"SELECT {', '.join(_CELL_COLS)} FROM cells WHERE (grid_row, grid_col) IN "
+        cells = [cell_from_row(r) for r in self._db.execute(
+            f"SELECT {', '.join(CELL_COLS)} FROM cells WHERE (grid_row, grid_col) IN "
             "(SELECT * FROM unnest(%s::bigint[], %s::bigint[])) ORDER BY key", (list(rows), list(cols)))]
         by_key = {c.key: c for c in cells}
         if by_key:
             for key, vehicle, *rest in self._db.execute(
-                    f"SELECT key, vehicle, {', '.join(_CONTRIB_COLS)} FROM contrib WHERE key = ANY(%s)",
+                    f"SELECT key, vehicle, {', '.join(CONTRIB_COLS)} FROM contrib WHERE key = ANY(%s)",
                     (list(by_key),)):
                 by_key[key].contribs[vehicle] = VehicleContrib.from_row(rest)
         return cells
@@ -524,7 +430,7 @@ class PgMapStore:
             vehicle = item[0] if isinstance(item, (tuple, list)) and len(item) == 3 else None
         except Exception:  # noqa: BLE001 - the fusion rejects it
             vehicle = None
-        if isinstance(vehicle, str) and not _storable(vehicle):
+        if isinstance(vehicle, str) and not storable(vehicle):
             shown = repr(vehicle)
             shown = shown if len(shown) <= 80 else shown[:77] + "..."
             return scratch._reject("vehicle", f"map store: vehicle id {shown} holds a NUL or an unpaired "
@@ -532,10 +438,7 @@ class PgMapStore:
         return scratch.ingest_many([item], now_ns=now)[0]
 
     def _cell_rows(self, cells: Iterable[MapCell], gen: int) -> list[tuple[Any, ...]]:
-        return [(c.key, c.start_lat, c.start_lon, c.end_lat, c.end_lon, c.heading, c.length_m, c.passes, c.sw,
-                 c.swx, c.swxx, json.dumps(c.votes), c.sc, c.sclg, c.first_ns, c.last_ns,
-                 json.dumps(sorted(c.vehicles)), c.trimmed, c.mid_lat, c.mid_lon, *self._unit_of(c), gen)
-                for c in cells]
+        return [(*cell_values(c), *self._unit_of(c), gen) for c in cells]
 
     def _ingest_txn(self, items: Sequence[Any], pids: list[tuple[str, str]], units: set[tuple[int, int]],
                     now: int | None) -> tuple[Aggregator, list[IngestResult], int | None, int]:
@@ -550,7 +453,7 @@ class PgMapStore:
         scratch = Aggregator(main.params, main.limits)
         scratch.calibration = main.calibration if cal_gen == self._cal_gen else self._calibration()
         if units and not exclusive:
-            db.execute(_SQL_LOCK_UNITS, (sorted({self._lock_key("unit", *u) for u in units}),))
+            db.execute(SQL_LOCK_UNITS, (sorted({self._lock_key("unit", *u) for u in units}),))
         for cell in self._cells_in(units):
             scratch.add_cell(cell)
         for vehicle, digest in self._stored_ids(pids):
@@ -560,15 +463,15 @@ class PgMapStore:
         fused = [r for r in results if r.status == "fused" and r.key is not None and r.pass_row is not None]
         gen = None
         if fused:
-            row = db.execute(_SQL_NEXT_GEN).fetchone()  # meta stays locked until COMMIT: gens commit in order
+            row = db.execute(SQL_NEXT_GEN).fetchone()  # meta stays locked until COMMIT: gens commit in order
             gen = int(row[0])  # type: ignore[index]
             with db.cursor() as cur:
                 keys = sorted({str(r.key) for r in fused})
-                cur.executemany(_SQL_CELL_UPSERT, self._cell_rows([scratch.cells[k] for k in keys], gen))
+                cur.executemany(SQL_CELL_UPSERT, self._cell_rows([scratch.cells[k] for k in keys], gen))
                 pairs = sorted({(str(r.key), r.pass_row[0]) for r in fused})  # type: ignore[index]
-                cur.executemany(_SQL_CONTRIB_UPSERT,
+                cur.executemany(SQL_CONTRIB_UPSERT,
                                 [(k, v, *scratch.cells[k].contribs[v].to_row(), gen) for k, v in pairs])
-                cur.executemany(_SQL_PASS_INSERT, [(*r.pass_row, gen) for r in fused])  # type: ignore[misc]
+                cur.executemany(SQL_PASS_INSERT, [(*r.pass_row, gen) for r in fused])  # type: ignore[misc]
         db.execute("COMMIT")
         return scratch, results, gen, cal_gen
 
@@ -649,7 +552,7 @@ class PgMapStore:
         """The fused passes of one map segment (the audit trail), oldest first (as ``MapStore.passes_of``)."""
         names = ("vehicle", "t_ns", "start_distance", "iri", "weight", "road_class", "confidence",
                  "iri_sigma", "gq_n0", "factor")
-        if not isinstance(key, str) or not _storable(key):
+        if not isinstance(key, str) or not storable(key):
             return []
         rows = self._read(f"SELECT {', '.join(names)} FROM passes WHERE key = %s ORDER BY t_ns, vehicle",
                           (key,))
@@ -673,9 +576,8 @@ class PgMapStore:
             return self._retrying(self._reference)
 
     def _calibration(self) -> dict[str, VehicleCalibration]:
-        rows = self._db.execute("SELECT vehicle, factor, sigma, passes, method, spread FROM calibration "
-                                "ORDER BY vehicle").fetchall()
-        return {r[0]: VehicleCalibration(r[0], r[1], _nan(r[2]), r[3], r[4], _nan(r[5])) for r in rows}
+        rows = self._db.execute(SQL_CALIBRATION).fetchall()
+        return {r[0]: calibration_from_row(r) for r in rows}
 
     def calibration(self) -> dict[str, VehicleCalibration]:
         """The stored per-vehicle factors (vehicles without one are absent: factor 1)."""
@@ -693,7 +595,7 @@ class PgMapStore:
             db.execute("BEGIN")
             db.execute("SELECT pg_advisory_xact_lock(%s)", (self._global_key,))
             keys = [it[0] for it in items if isinstance(it, (tuple, list)) and it and isinstance(it[0], str)
-                    and _storable(it[0])]
+                    and storable(it[0])]
             known = {r[0] for r in db.execute("SELECT key FROM cells WHERE key = ANY(%s)", (keys,))}
             rows = []
             for item in items:
@@ -707,7 +609,7 @@ class PgMapStore:
                 if not (isinstance(iri, (int, float)) and iri > 0 and iri < float("inf")):
                     raise ConfigError(f"map store: reference segment {key!r}: iri must be a positive number, "
                                       f"got {iri!r}")
-                if not _storable(str(source)):
+                if not storable(str(source)):
                     raise ConfigError(f"map store: reference segment {key!r}: source {str(source)[:80]!r} "
                                       "holds a NUL or an unpaired surrogate")
                 rows.append((key, float(iri), str(source)))
@@ -735,24 +637,23 @@ class PgMapStore:
             fitted = fit(raw, self._reference())
             cals = [c for c in fitted.values() if c.method != "none"]
             agg = Aggregator(self.aggregator.params, self.aggregator.limits)
-            for row in db.execute(f"SELECT {', '.join(_CELL_COLS)} FROM cells ORDER BY key"):
-                agg.add_cell(_cell_from_row(row))
+            for row in db.execute(f"SELECT {', '.join(CELL_COLS)} FROM cells ORDER BY key"):
+                agg.add_cell(cell_from_row(row))
             agg.calibration = {c.vehicle: c for c in cals}
             applied = agg.rebuild(raw)
-            gen = int(db.execute(_SQL_NEXT_GEN).fetchone()[0])  # type: ignore[index]
+            gen = int(db.execute(SQL_NEXT_GEN).fetchone()[0])  # type: ignore[index]
             db.execute("UPDATE meta SET value = (value::bigint + 1)::text WHERE name = 'calibration_gen'")
             db.execute("DELETE FROM calibration")
             db.execute("DELETE FROM contrib")
             with db.cursor() as cur:
                 cur.executemany("INSERT INTO calibration VALUES (%s, %s, %s, %s, %s, %s, %s)",
-                                [(c.vehicle, c.factor, _null(c.sigma), c.passes, c.method, _null(c.spread),
-                                  int(updated_ns)) for c in cals])
+                                [calibration_row(c, updated_ns) for c in cals])
                 cur.executemany("UPDATE passes SET weight = %s, factor = %s, gen = %s "
                                 "WHERE vehicle = %s AND digest = %s",
                                 [(w, f, gen, p.vehicle, p.digest)
                                  for p, (w, f) in zip(raw, applied, strict=True)])
-                cur.executemany(_SQL_CELL_UPSERT, self._cell_rows(agg.sorted_cells(), gen))
-                cur.executemany(_SQL_CONTRIB_UPSERT, [(k, v, *vc.to_row(), gen)
+                cur.executemany(SQL_CELL_UPSERT, self._cell_rows(agg.sorted_cells(), gen))
+                cur.executemany(SQL_CONTRIB_UPSERT, [(k, v, *vc.to_row(), gen)
                                                       for k, c in sorted(agg.cells.items())
                                                       for v, vc in sorted(c.contribs.items())])
             db.execute("COMMIT")

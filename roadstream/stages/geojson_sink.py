@@ -37,7 +37,16 @@ class GeoJsonSink(Stage):
     Params = GeoJsonSinkParams
     inputs = {"segments": "segments"}
     outputs: Mapping[str, str] = {}
-    conformance_skip = "writes files; covered by tests/fleet/test_geojson.py"
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.testing.fakes import example_segments
+
+        return {"segments": example_segments()}
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"path": "segments.geojson", "mcap_path": "segments.mcap", "every": 3}
 
     def _init(self, state: Any) -> None:
         self.features: list[dict[str, Any]] = [] if state is None else [json.loads(f) for f in state]

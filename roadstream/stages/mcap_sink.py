@@ -41,7 +41,16 @@ class McapSink(Stage):
     inputs = {"estimate": "road_estimate", "segments": "segments", "suspension": "suspension", "speed": "speed",
               "gps": "gps", "truth": "truth"}
     outputs: Mapping[str, str] = {}
-    conformance_skip = "writes a file; covered by tests/io/test_mcap_sink.py"
+
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.testing.fakes import example_streams
+
+        return example_streams()
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"path": "out.mcap", "chunk_kib": 4}
 
     def _init(self, state: Any) -> None:
         self.writer: Any = None

@@ -41,7 +41,19 @@ class RecordingSource(Stage):
     Params = RecordingParams
     inputs: Mapping[str, str] = {}
     outputs = {"suspension": "suspension", "speed": "speed", "gps": "gps", "truth": "truth"}
-    conformance_skip = "reads a file; covered by tests/io/test_replay.py"
+
+    @classmethod
+    def conformance_setup(cls, work_dir: Path) -> None:
+        """The recording the conformance suite replays (``example_params``): a short drive with its truth,
+        as MCAP, read 40 messages a chunk."""
+        from roadstream.io.drive_mcap import write_drive
+        from roadstream.testing.fakes import example_drive
+
+        write_drive(example_drive(), Path(work_dir) / "drive.mcap")
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"path": "drive.mcap", "chunk_size": 40}
 
     def _init(self, state: Any) -> None:
         self.skip = 0 if state is None else int(state)
@@ -136,7 +148,27 @@ class CanBusSource(Stage):
     Params = CanBusParams
     inputs: Mapping[str, str] = {}
     outputs = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
-    conformance_skip = "opens a CAN bus; covered by tests/io/test_replay.py (virtual bus)"
+    conformance_live = True  # a live bus: what was sent while the source was down is gone
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"interface": "virtual", "channel": "roadstream-conformance", "idle_timeout_s": 0.05,
+                "chunk_frames": 25}
+
+    @classmethod
+    def conformance_feed(cls, stage: Stage) -> None:
+        """Send a short drive's frames on the stage's python-can virtual bus (it is open, so they queue)."""
+        import can
+
+        from roadstream.io.can_io import drive_frames
+        from roadstream.testing.fakes import example_drive
+
+        sender = can.Bus(interface="virtual", channel=stage.params.channel, preserve_timestamps=True)
+        try:
+            for frame in drive_frames(example_drive(1.0), stage.params.dbc):
+                sender.send(frame)
+        finally:
+            sender.shutdown()
 
     def _init(self, state: Any) -> None:
         self.src: Any = None

@@ -14,10 +14,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from roadstream.analysis.iso8608 import CLASS_LETTERS
 from roadstream.core.batch import Batch
 from roadstream.core.stage import Stage
-
-CLASS_LETTERS = "ABCDEFGH"
 
 
 def class_index(letters: np.ndarray) -> np.ndarray:
@@ -202,7 +201,7 @@ def simulate_path(scenario: Any, path: NetworkPath, seed: int = 0, *, duration_s
     from roadstream.physics.sensors import AccelSpec
     from roadstream.physics.simulate import integrate
     from roadstream.physics.vehicle import VehicleParams
-    from roadstream.scenarios import NS, Drive, _sample
+    from roadstream.scenarios import Drive, sample_sensors
 
     vehicle = vehicle or VehicleParams()
     truth_vehicle = truth_vehicle or vehicle
@@ -224,26 +223,13 @@ def simulate_path(scenario: Any, path: NetworkPath, seed: int = 0, *, duration_s
                     duration_s=scenario.lead_in_s + run_s, fs_sim=fs_sim, s0=lead_m - scenario.lead_in_s * v0)
     start = int(round(scenario.lead_in_s * fs_sim))
     accel = AccelSpec(noise_sigma=scenario.noise_sigma, antialias_hz=40.0)
-    a_s = _sample(sim.acc[:, 0], fs_sim, dec, accel, rng, start)
-    a_u = _sample(sim.acc[:, 1], fs_sim, dec, accel, rng, start)
-    idx = np.arange(start, sim.t.size, dec)
-    n = idx.size
-    t_ns = np.arange(n, dtype=np.int64) * int(round(NS / scenario.fs_sensor))
-    defl = sim.state[idx, 0] - sim.state[idx, 2] + rng.standard_normal(n) * 1e-4
-    dist = sim.distance[idx] - lead_m
-    truth = {"elevation": sim.zr[idx], "distance": dist, "gq_n0": np.full(n, np.nan),
-             "road_class": np.full(n, "?", object), "zs": sim.state[idx, 0], "vs": sim.state[idx, 1],
-             "zu": sim.state[idx, 2], "vu": sim.state[idx, 3], "acc_sprung": sim.acc[idx, 0],
-             "acc_unsprung": sim.acc[idx, 1], "speed": sim.speed[idx]}
-    sp_idx = np.arange(start, sim.t.size, max(1, int(round(fs_sim / 50.0))))
-    speed_t = ((sim.t[sp_idx] - scenario.lead_in_s) * NS).round().astype(np.int64)
-    speed = np.maximum(sim.speed[sp_idx] + rng.standard_normal(sp_idx.size) * 0.02, 0.0)
-    g_idx = np.arange(start, sim.t.size, max(1, int(round(fs_sim / 10.0))))
-    gps_t = ((sim.t[g_idx] - scenario.lead_in_s) * NS).round().astype(np.int64)
+    out = sample_sensors(sim, scenario, accel, rng, start, fs_sim, dec, lead_m,
+                         lambda d: (np.full(d.size, "?", object), np.full(d.size, np.nan)))  # no classes on a network
+    g_idx = out.gps_idx
     lat, lon = path.latlon(sim.distance[g_idx] - lead_m)
     dn, de = rng.standard_normal(lat.shape) * gps_noise_m, rng.standard_normal(lat.shape) * gps_noise_m
     lat = lat + np.degrees(dn / 6_371_008.8)
     lon = lon + np.degrees(de / (6_371_008.8 * np.cos(np.radians(lat))))
     gps = {"latitude": lat, "longitude": lon, "altitude": np.full(lat.size, 520.0)}
-    return Drive(scenario, seed, t_ns, {"acc_sprung": a_s, "acc_unsprung": a_u, "deflection": defl}, speed_t,
-                 speed, gps_t, gps, truth, truth_vehicle, vehicle)
+    return Drive(scenario, seed, out.t_ns, out.suspension, out.speed_t_ns, out.speed, out.gps_t_ns, gps, out.truth,
+                 truth_vehicle, vehicle)

@@ -71,8 +71,17 @@ class ZenohLinkOut(Stage):
     Params = ZenohLinkOutParams
     inputs: ClassVar[Mapping[str, str]] = {VARIADIC: ANY}
     outputs: ClassVar[Mapping[str, str]] = {}
-    conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh_split.py"
 
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.testing.fakes import example_streams
+
+        streams = example_streams()
+        return {p: streams[p] for p in ("estimate", "gps", "segments")}
+
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"wait_for_subscriber_s": 0.0, "linger_s": 0.0}
 
     def _init(self, state: tuple[int, str] | int | None) -> None:
         # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests
@@ -181,8 +190,25 @@ class ZenohLinkIn(Stage):
     Params = ZenohLinkInParams
     inputs: ClassVar[Mapping[str, str]] = {}
     outputs: ClassVar[Mapping[str, str]] = {}
-    conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh_split.py"
 
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"ports": {"estimate": "road_estimate", "gps": "gps"}, "queue_size": 1000}
+
+    @classmethod
+    def conformance_feed(cls, stage: Stage) -> None:
+        """Put what a sender would: the example streams in steps of 1, 3, 7, ... rows, one frame each
+        (seq 0, 1, ...), then the end frame, on the stage's session."""
+        from roadstream.testing.conformance import split
+        from roadstream.testing.fakes import example_streams
+
+        assert isinstance(stage, ZenohLinkIn)
+        streams = example_streams(1.0)
+        steps = split({p: streams[p] for p in stage.out_ports})
+        session = stage.context.zenoh_session()
+        for seq, batches in enumerate(steps):
+            session.put(stage.key, encode_frame(seq, batches, stream="conformance"))
+        session.put(stage.key, encode_frame(len(steps), {}, eos=True, reason="end_of_stream", stream="conformance"))
 
     @classmethod
     def ports(cls, params: Any = None) -> tuple[dict[str, str], dict[str, str]]:

@@ -127,8 +127,12 @@ class ZenohSink(Stage):
         "estimate": "road_estimate", "segments": "segments", "suspension": "suspension", "speed": "speed",
         "gps": "gps", "truth": "truth"}
     outputs: ClassVar[Mapping[str, str]] = {}
-    conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh.py"
 
+    @classmethod
+    def example_input(cls) -> Mapping[str, Batch]:
+        from roadstream.testing.fakes import example_streams
+
+        return example_streams()
 
     def _init(self, state: Any) -> None:
         # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests

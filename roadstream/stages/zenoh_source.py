@@ -69,8 +69,29 @@ class ZenohSource(Stage):
     Params = ZenohSourceParams
     inputs: ClassVar[Mapping[str, str]] = {}
     outputs: ClassVar[Mapping[str, str]] = {"suspension": "suspension", "speed": "speed", "gps": "gps"}
-    conformance_skip = "opens a Zenoh session; covered by tests/io/test_zenoh.py"
+    conformance_live = True  # a subscription: what was put while the source was down is gone
 
+    @classmethod
+    def example_params(cls) -> Mapping[str, Any]:
+        return {"max_batch": 16}
+
+    @classmethod
+    def conformance_feed(cls, stage: Stage) -> None:
+        """Put a short drive's raw messages, in time order, then ``raw/end``, on the stage's session."""
+        from roadstream.io.contract import encode
+        from roadstream.io.zenoh_codec import encode_time
+        from roadstream.testing.fakes import example_streams, time_ordered
+
+        assert isinstance(stage, ZenohSource)
+        streams = {k: b for k, b in example_streams(1.0).items() if k in RAW_KINDS}
+        # one message per row and sample time (a GPS row without a fix has none)
+        by_time = {port: {t: data for _topic, t, data in encode(port, b)} for port, b in streams.items()}
+        session = stage.context.zenoh_session()
+        for port, t, _row in time_ordered(streams):
+            data = by_time[port].get(t)
+            if data is not None:
+                session.put(stage.prefix + port, data, attachment=encode_time(t))
+        session.put(stage.prefix + END_KEY, b"{}")
 
     def _init(self, state: ZenohSourceState | None) -> None:
         # I/O timeouts only, never stream time: the one wall-clock read, injectable for tests

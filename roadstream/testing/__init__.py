@@ -1,7 +1,9 @@
 """A kit for testing stages: the conformance checks and small deterministic stages.
 
 :func:`check_stage` runs the conformance suite on one Stage class (river's ``check_estimator``):
-a third-party plugin author calls it from their own tests. The ``testing.*`` stages
+a third-party plugin author calls it from their own tests. It runs I/O stages too, against the fakes of
+:mod:`roadstream.testing.fakes` (an in-process Zenoh session, a small drive to write as a recording;
+CAN sources use python-can's virtual bus). The ``testing.*`` stages
 (:mod:`roadstream.testing.stages`: a counter source, a gain, stateful sums and filters, a
 merge, a collector, a stage that fails on purpose) are for tests and examples; they are not
 built-ins and resolve by name only after :func:`enable` (or with ``ROADSTREAM_TESTING_STAGES=1``

@@ -7,11 +7,28 @@ A third-party plugin author runs it from their own tests::
     def test_my_stage_conforms(tmp_path):
         check_stage(MyStage, work_dir=tmp_path)
 
-Hooks a stage provides (see :class:`roadstream.core.stage.Stage`): ``example_input()``
-(operators and sinks), ``example_params()`` (optional; relative paths resolve inside the
-work directory, so a stage that writes a file writes it there), ``conformance_setup(work_dir)``
-(optional; writes the files a stage reads, e.g. a recording for a source), ``conformance_skip``
-(a reason, for stages that open devices or sessions). The checks (each also callable alone):
+Hooks a stage provides (see :class:`roadstream.core.stage.Stage`):
+
+* ``example_input()`` (operators and sinks);
+* ``example_params()`` (optional; relative paths resolve inside the work directory, so a stage
+  that writes a file writes it there);
+* ``conformance_setup(work_dir)`` (optional classmethod; writes the files a stage reads, e.g. a
+  recording for a source), called before each instance is built;
+* ``conformance_feed(stage)`` (optional classmethod; a source fed from outside, a bus or a
+  subscription, gets its traffic here, right after ``open()``: e.g. frames sent on a python-can
+  virtual bus, or samples put on the session ``stage.context.zenoh_session()`` returns). Every
+  instance is fed the same traffic, from its start;
+* ``conformance_live`` (optional, default False): the source reads a live medium whose past is
+  gone when it restarts (a bus, a subscription); its snapshot carries counters only. The resume
+  check then compares a resumed instance with a fresh one fed the same traffic, instead of with
+  the continuation of the first;
+* ``conformance_skip`` (a reason, for stages that need a device no fake stands in for).
+
+Zenoh: each instance gets its own :class:`~roadstream.testing.fakes.FakeZenohSession` as
+``context.zenoh_session()`` (in-process, synchronous delivery: no network, no timing), unless
+``check_stage(..., zenoh_session=factory)`` passes another factory (one call per instance).
+
+The checks (each also callable alone):
 
 * :func:`check_docs`: the class has its own docstring; Params is a frozen dataclass whose every
   field has a ``doc``;
@@ -27,6 +44,7 @@ Each raises :class:`AssertionError` naming the stage and what differs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import pickle
@@ -58,11 +76,24 @@ def _default_vehicle() -> Path:
 
 
 class _Maker:
-    """Builds fresh, opened instances of one stage class in their own work directories."""
+    """Builds fresh, opened (and fed) instances of one stage class in their own work directories."""
 
-    def __init__(self, cls: type[Stage], work_dir: Path, vehicle_params: Path | None) -> None:
+    def __init__(self, cls: type[Stage], work_dir: Path, vehicle_params: Path | None,
+                 zenoh_session: Callable[[], Any] | None = None) -> None:
         self.cls, self.work_dir, self.vehicle_params = cls, Path(work_dir), vehicle_params
+        self.zenoh_session = zenoh_session if zenoh_session is not None else _fake_session
         self.opened: list[Stage] = []
+        self.sessions: list[Any] = []
+
+    def _session_provider(self) -> Callable[[], Any]:
+        box: list[Any] = []
+
+        def provide() -> Any:  # opened on first use, as the runtime's shared session is
+            if not box:
+                box.append(self.zenoh_session())
+                self.sessions.append(box[0])
+            return box[0]
+        return provide
 
     def __call__(self, state: Any = None, batch_samples: int = 64) -> Stage:
         work = self.work_dir / f"s{next(_counter)}"
@@ -72,20 +103,29 @@ class _Maker:
             setup(work)
         ctx = StageContext(stage_id="under_test", plugin=self.cls.__name__, vehicle_id="conformance",
                            vehicle_params_path=self.vehicle_params, clock=FastClock(), base_dir=work,
-                           batch_replay_samples=batch_samples)
+                           batch_replay_samples=batch_samples, zenoh_provider=self._session_provider())
         params = build_params(self.cls.Params, self.cls.example_params(), "under_test", work)
         stage = self.cls(params, resume_state=state, context=ctx)
-        stage.open()
         self.opened.append(stage)
+        stage.open()
+        feed = getattr(self.cls, "conformance_feed", None)
+        if feed is not None:
+            feed(stage)
         return stage
 
     def close_all(self) -> None:
-        for s in self.opened:
-            try:
-                s.close()
-            except Exception:  # noqa: BLE001 - a close error is not what these checks are about
-                pass
+        """Close every instance made, then their sessions (a close error is not what these checks are about)."""
+        for closable in [*self.opened, *self.sessions]:
+            with contextlib.suppress(Exception):
+                closable.close()
         self.opened.clear()
+        self.sessions.clear()
+
+
+def _fake_session() -> Any:
+    from roadstream.testing.fakes import FakeZenohSession
+
+    return FakeZenohSession()
 
 
 def _example(cls: type[Stage]) -> dict[str, Batch]:
@@ -205,7 +245,13 @@ def check_resume(make: _Maker) -> None:
         rest_a = _collect(_poll_n(a, 4))
         assert pickle.dumps(snap) == frozen, f"{cls.__name__}: the snapshot changed when the stage went on"
         b = make(state=pickle.loads(frozen))
-        assert_same(rest_a, _collect(_poll_n(b, 4)), f"{cls.__name__}: resumed source")
+        if getattr(cls, "conformance_live", False):
+            # a live medium: what the source missed while down is gone, so a resumed instance
+            # reads the traffic as a fresh one does
+            assert_same(_collect(_poll_n(make(), 4)), _collect(_poll_n(b, 4)),
+                        f"{cls.__name__}: resumed live source vs a fresh one")
+        else:
+            assert_same(rest_a, _collect(_poll_n(b, 4)), f"{cls.__name__}: resumed source")
         return
     first, second = _halves(_example(cls))
     a.process(first)
@@ -245,10 +291,12 @@ CHECKS: dict[str, Callable[[_Maker], None]] = {
 
 
 def check_stage(cls: type[Stage], *, work_dir: str | Path | None = None, vehicle_params: str | Path | None = None,
-                checks: Iterable[str] | None = None) -> None:
+                checks: Iterable[str] | None = None, zenoh_session: Callable[[], Any] | None = None) -> None:
     """Run the conformance checks on ``cls`` (all by default, or the named ones of :data:`CHECKS` plus
     ``"docs"``). ``work_dir``: where instances write (default: a temporary directory);
-    ``vehicle_params``: the vehicle file the stages get (default: the packaged car).
+    ``vehicle_params``: the vehicle file the stages get (default: the packaged car);
+    ``zenoh_session``: makes the session each instance gets as ``context.zenoh_session()`` (default:
+    a new :class:`~roadstream.testing.fakes.FakeZenohSession`; it is closed with the instances).
 
     Raises :class:`StageSkipped` when the class sets ``conformance_skip``, AssertionError on a failure.
     """
@@ -262,7 +310,7 @@ def check_stage(cls: type[Stage], *, work_dir: str | Path | None = None, vehicle
         raise StageSkipped(f"{cls.__name__}: {cls.conformance_skip}")
     vp = Path(vehicle_params) if vehicle_params is not None else _default_vehicle()
     with tempfile.TemporaryDirectory(prefix="rs-conformance-") as tmp:
-        make = _Maker(cls, Path(work_dir) if work_dir is not None else Path(tmp), vp)
+        make = _Maker(cls, Path(work_dir) if work_dir is not None else Path(tmp), vp, zenoh_session)
         try:
             for name in names:
                 if name != "docs":
@@ -271,6 +319,9 @@ def check_stage(cls: type[Stage], *, work_dir: str | Path | None = None, vehicle
             make.close_all()
 
 
-def maker(cls: type[Stage], work_dir: str | Path, vehicle_params: str | Path | None = None) -> _Maker:
-    """A factory of opened instances of ``cls`` (for a test that runs one check at a time)."""
-    return _Maker(cls, Path(work_dir), Path(vehicle_params) if vehicle_params is not None else _default_vehicle())
+def maker(cls: type[Stage], work_dir: str | Path, vehicle_params: str | Path | None = None,
+          zenoh_session: Callable[[], Any] | None = None) -> _Maker:
+    """A factory of opened instances of ``cls`` (for a test that runs one check at a time; call
+    ``close_all()`` on it when done)."""
+    return _Maker(cls, Path(work_dir), Path(vehicle_params) if vehicle_params is not None else _default_vehicle(),
+                  zenoh_session)

@@ -1,9 +1,10 @@
 """``fleet-ingest``'s service: link frames from Zenoh into vehicle slots, the estimator per tick, estimates
 out.
 
-See :mod:`roadstream.fleet.ingest` for the frame rules and limits, :mod:`.shard` for how several processes
-split a fleet (``shard``, ``vehicles``: the frames of other shards' vehicles are dropped by their key, before
-their payload is copied or decoded)."""
+Its parts: :mod:`.tables` (frames into the tick's input tables), :mod:`.publish` (estimates out),
+:mod:`.claims` (the other shards' claims). See :mod:`roadstream.fleet.ingest` for the frame rules and
+limits, :mod:`.shard` for how several processes split a fleet (``shard``, ``vehicles``: the frames of
+other shards' vehicles are dropped by their key, before their payload is copied or decoded)."""
 
 from __future__ import annotations
 
@@ -13,56 +14,19 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from roadstream.core.batch import Batch
 
-from .estimator import (
-    _IN_COLS,
-    ESTIMATE_COLUMNS,
-    REQUIRED,
-    FleetEstimator,
-    FleetOutput,
-    FleetParams,
-    IngestError,
-    estimate_key,
-)
+from .claims import ShardClaims
+from .estimator import ESTIMATE_COLUMNS, FleetEstimator, FleetOutput, FleetParams, IngestError
+from .publish import EstimatePublishing
 from .shard import ShardRegistry, ShardSpec, VehicleFilter, check_disjoint, vehicle_selector
+from .tables import Plan, collect_tables, concat_any, plan
 
 log = logging.getLogger("roadstream.fleet.ingest")
-
-
-@dataclass(frozen=True, eq=False)
-class _Plan:
-    """How a frame layout's port feeds the input tables (cached per layout)."""
-
-    port: Any  # frame_fast.PortLayout
-    size: int  # frame bytes
-    ok: bool  # every REQUIRED column present, every input column (rows,) numbers: the bulk path applies
-    t_off: int
-    cols: tuple[tuple[str, int, np.dtype], ...]  # (input column, byte offset, dtype)
-
-
-def _column(buf: np.ndarray, off: int, dt: np.dtype, r: int, k: int, m: int) -> np.ndarray:
-    """(k, m * r): the column at byte ``off`` of k vehicles' m frames each (rows ``buf``, one frame a row)."""
-    return buf[:, off:off + r * dt.itemsize].view(dt).reshape(k, m * r)
-
-
-def _plan(lay: Any, port: str) -> _Plan | None:
-    pl = lay.port(port)
-    if pl is None:
-        return None
-    by = {}
-    for name, dt, shape, off in pl.columns:
-        by[name] = (dt, shape, off)  # a repeated name: the last wins, as in the batch's dict
-    ok = all(c in by for c in REQUIRED) and all(
-        by[c][1] == (pl.rows,) and by[c][0].kind in "fiub" and by[c][0].itemsize > 0
-        for c in _IN_COLS if c in by)
-    cols = tuple((c, by[c][2], by[c][0]) for c in _IN_COLS if c in by)
-    return _Plan(pl, lay.size, ok, pl.t_off, cols)
 
 
 _PRESSURE_IDLE_S = 10.0  # while every slot is taken, a vehicle this long without a frame makes room
@@ -86,7 +50,7 @@ class _Stream:
         self.rows = 0  # rows taken this tick (max_tick_rows)
 
 
-class FleetIngestService:
+class FleetIngestService(EstimatePublishing, ShardClaims):
     """Subscribes to every vehicle's link frames, estimates all vehicles per tick, publishes the estimates.
 
     ``start()`` declares the subscriber and starts the tick thread; ``stop()`` ends both.
@@ -198,7 +162,7 @@ class FleetIngestService:
         self._foreign_flagged: set[str] = set()
         self._next_claim_check = -math.inf
         self._decoder = FrameDecoder()
-        self._plans: dict[int, tuple[Any, _Plan | None]] = {}
+        self._plans: dict[int, tuple[Any, Plan | None]] = {}
         self._encoder = EstimateEncoder(ESTIMATE_COLUMNS, "estimate")
         self._streams: dict[str, _Stream] = {}
         self._end_reason: dict[str, str] = {}
@@ -396,15 +360,15 @@ class FleetIngestService:
             ended[vid] = None
             s.ending = True
 
-    def _plan_of(self, lay: Any) -> _Plan | None:
+    def _plan_of(self, lay: Any) -> Plan | None:
         """The layout's plan, made and cached (bounded) on its first sight."""
         if len(self._plans) > 8192:
             self._plans.clear()
-        pl = _plan(lay, self.port)
+        pl = plan(lay, self.port)
         self._plans[id(lay)] = (lay, pl)
         return pl
 
-    def _over(self, vid: str, seq: int, pl: _Plan, data: bytes, r: int) -> None:
+    def _over(self, vid: str, seq: int, pl: Plan, data: bytes, r: int) -> None:
         """A frame beyond the vehicle's max_tick_rows this tick waits for the next ticks (up to 8 x), one over
         max_frame_rows or beyond that is dropped (``oversize``)."""
         max_rows, max_tick = self.max_frame_rows, self.max_tick_rows
@@ -509,65 +473,15 @@ class FleetIngestService:
             self._carry.extend(c)
 
     def _collect(self, per: dict[str, list]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
-        """The tick's input tables: lanes of vehicles whose frames share a layout are filled in bulk."""
-        est = self.estimator
-        groups: dict[tuple[int, int], tuple[_Plan, list[str], list[bytes]]] = {}
-        blocks: list[tuple[list[str], int, dict[str, np.ndarray]]] = []  # (vehicles, rows, {col: (k, rows)})
-        for vid, fr in per.items():
-            if not fr:
-                continue
-            p0 = fr[0][0]
-            if p0.ok and all(p is p0 for p, _ in fr):
-                g = groups.get((id(p0), len(fr)))
-                if g is None:
-                    g = groups[(id(p0), len(fr))] = (p0, [], [])
-                g[1].append(vid)
-                g[2].extend(d for _, d in fr)
-            else:
-                b = self._slow_batch(vid, fr)
-                if b is not None:
-                    cols = {"t_ns": b.t_ns[None, :]}
-                    for c in _IN_COLS:
-                        if c in b:
-                            cols[c] = np.asarray(b[c], float)[None, :]
-                    blocks.append(([vid], len(b), cols))
-        for (_, m), (pl, vids, datas) in groups.items():
-            k, r = len(vids), pl.port.rows
-            buf = np.frombuffer(b"".join(datas), np.uint8).reshape(k * m, pl.size)
-            t = _column(buf, pl.t_off, np.dtype("<i8"), r, k, m).astype(np.int64)
-            cols = {"t_ns": t}
-            for c, off, dt in pl.cols:
-                cols[c] = _column(buf, off, dt, r, k, m)
-            bad = est.check_tables(vids, np.full(k, m * r, np.int64), {"t_ns": t.T})
-            if bad.any():
-                for i in np.flatnonzero(bad).tolist():
-                    self._slow_batch(vids[i], [(pl, d) for d in datas[i * m:(i + 1) * m]])  # reports it
-                keep = np.flatnonzero(~bad)
-                vids = [vids[i] for i in keep.tolist()]
-                cols = {c: a[keep] for c, a in cols.items()}
-            if vids:
-                blocks.append((vids, m * r, cols))
-        A = sum(len(v) for v, _, _ in blocks)
-        N = max((r for _, r, _ in blocks), default=0)
-        tab = est.empty_tables(N, A)
-        vehicles: list[str] = []
-        cnt = np.zeros(A, np.int64)
-        a0 = 0
-        for vids, r, cols in blocks:
-            k = len(vids)
-            for c, a in cols.items():
-                tab[c][:r, a0:a0 + k] = a.T
-            cnt[a0:a0 + k] = r
-            vehicles.extend(vids)
-            a0 += k
-        return vehicles, cnt, tab
+        """The tick's input tables (:func:`.tables.collect_tables`)."""
+        return collect_tables(self.estimator, per, self._slow_batch)
 
     def _slow_batch(self, vid: str, fr: list) -> Batch | None:
         """A vehicle's batch of this tick the general way (frames of differing layouts, odd columns); None
         (reported) when it cannot be estimated."""
         try:
             batches = [pl.port.batch(d) for pl, d in fr]
-            b = batches[0] if len(batches) == 1 else _concat_any(batches)
+            b = batches[0] if len(batches) == 1 else concat_any(batches)
             self.estimator.check(vid, b)
         except (IngestError, ValueError) as exc:
             self._error(f"{exc}; the frame(s) of this tick are dropped")
@@ -623,149 +537,6 @@ class FleetIngestService:
             log.error("fleet-ingest: %d more error(s) this tick, not logged (counted in stats)",
                       self._suppressed)
         return out
-
-    def _publisher(self, vid: str) -> Any:
-        """The callable that publishes one estimate frame of ``vid``.
-
-        ``publish="session"`` (default): ``session.put`` on the vehicle's key (a cached KeyExpr).
-        Declaring one Zenoh publisher per vehicle (``publish="publisher"``) costs the session's
-        receive thread ~100 us per *incoming* frame at 1000 vehicles (Zenoh matches every
-        incoming sample against the declared publishers), so the session put is the default.
-        """
-        pub = self._pubs.get(vid)
-        if pub is None:
-            import zenoh
-
-            from roadstream.io.zenoh_codec import FRAME_SCHEMA
-
-            enc = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_SCHEMA)
-            if self.publish == "publisher":
-                p = self.session.declare_publisher(
-                    estimate_key(vid, self.out_name), encoding=enc,
-                    congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
-                self._declared.append(p)
-                pub = p.put
-            else:
-                put, ke, cc = self.session.put, zenoh.KeyExpr(estimate_key(vid, self.out_name)), \
-                    zenoh.CongestionControl.BLOCK
-
-                def pub(payload: bytes, put: Any = put, ke: Any = ke, enc: Any = enc, cc: Any = cc) -> None:
-                    put(ke, payload, encoding=enc, congestion_control=cc)
-            self._pubs[vid] = pub
-        return pub
-
-    def _publish(self, out: FleetOutput, ended: Sequence[str]) -> None:
-        from roadstream.io.zenoh_codec import encode_frame
-
-        cnt = out.counts
-        lanes = np.flatnonzero(cnt > 0)
-        fast = out.t_ns.dtype == np.int64 and all(out.cols[k].dtype == np.float64 for k in ESTIMATE_COLUMNS)
-        osq = self._out_seq
-        for n in np.unique(cnt[lanes]).tolist():
-            sel = lanes[cnt[lanes] == n]
-            vids = [out.vehicles[i] for i in sel.tolist()]
-            seqs = [osq.get(v, 0) for v in vids]
-            if fast:
-                frames = self._encoder.frames(seqs, sel, n, out.t_ns, out.cols)
-            else:
-                frames = [encode_frame(s, {"estimate": out.batch(i)})
-                          for s, i in zip(seqs, sel.tolist(), strict=True)]
-            for vid, seq, f in zip(vids, seqs, frames, strict=True):
-                self._publisher(vid)(f)
-                osq[vid] = seq + 1
-            self.stats["frames_out"] += len(vids)
-            self.stats["samples_out"] += n * len(vids)
-        for vid in ended:
-            seq = osq.get(vid, 0)
-            reason = self._end_reason.get(vid, "end_of_stream")
-            self._publisher(vid)(encode_frame(seq, {}, eos=True, reason=reason))
-            osq[vid] = seq + 1
-
-    def _check_claims(self, now: float) -> None:
-        """Follow the foreign vehicles (frames dropped as another shard's): each must be claimed by another
-        fleet-ingest within claim_grace_s, else it is counted ``unclaimed`` and logged: nobody estimates it.
-        And take the registry's overlap counters (vehicles claimed by this and another process)."""
-        reg, st, grace = self.registry, self.stats, self.claim_grace_s
-        seen, pending = self._foreign_seen, self._foreign_pending
-        cap = 4 * self.max_vehicles
-        if self._foreign_tick:
-            ft, self._foreign_tick = self._foreign_tick, {}  # (callback handler: Zenoh's threads add to it)
-            for vid in list(ft):
-                if vid not in seen and len(seen) >= cap:  # bounded: fake ids must not grow it
-                    seen.clear()
-                    pending.clear()
-                seen[vid] = now
-                if reg is None:
-                    continue
-                if reg.claimed_by_others(vid, now - grace):
-                    pending.pop(vid, None)
-                    self._foreign_flagged.discard(vid)
-                    self._verified(vid)
-                elif vid not in pending and vid not in self._foreign_flagged:
-                    pending[vid] = now
-        if now < self._next_claim_check:
-            return
-        self._next_claim_check = now + min(1.0, grace / 2)
-        for vid in [v for v, t in seen.items() if t < now - grace]:
-            del seen[vid]
-        st["foreign_vehicles"] = len(seen)
-        if reg is None:
-            return
-        flagged = []
-        for vid, t in list(pending.items()):
-            if now - t < grace:
-                continue
-            del pending[vid]
-            if reg.claimed_by_others(vid, t):
-                self._verified(vid)
-            else:
-                if len(self._foreign_flagged) >= cap:
-                    self._foreign_flagged.clear()
-                self._foreign_flagged.add(vid)
-                flagged.append(vid)
-        if flagged:
-            st["unclaimed"] += len(flagged)
-            self._error(f"{len(flagged)} vehicle(s) outside this shard ({self.filter.spec_chunk()}) "
-                        f"estimated by no fleet-ingest for {grace:g} s (a shard missing, full or with "
-                        "another N?): "
-                        + ", ".join(repr(v) for v in flagged[:5]) + (" ..." if len(flagged) > 5 else ""))
-        st["overlap"] = reg.stats["overlap"]
-        st["overlap_now"] = reg.overlapping()
-        st["instances"] = len(reg.instances())
-
-    def _verified(self, vid: str) -> None:
-        if vid not in self._foreign_verified:
-            if len(self._foreign_verified) >= 4 * self.max_vehicles:
-                self._foreign_verified.clear()
-            self._foreign_verified.add(vid)
-            self.stats["foreign_claimed"] += 1
-
-    def shard_status(self) -> dict[str, Any]:
-        """This process's part of the fleet and what it sees of the others (for the report and the CLI)."""
-        out: dict[str, Any] = {"shard": str(self.filter.shard) if self.filter.shard else None,
-                               "selectors": list(self.filter.selectors), "subscriptions": list(self.keys),
-                               "spec": self.filter.spec_chunk()}
-        if self.registry is not None:
-            out.update(self.registry.coverage())
-            out["zid"] = self.registry.zid
-        return out
-
-    def _coverage_changed(self) -> None:
-        """Log the live instances and the hash space's coverage whenever an instance comes or goes."""
-        if self.registry is None:
-            return
-        cov = self.registry.coverage()
-        specs = ", ".join(cov["specs"])
-        if cov["uncovered"] is None:
-            log.warning("fleet-ingest: %d instance(s) on estimate/%s: %s (selectors: coverage not computed; "
-                        "see the 'overlap' and 'unclaimed' counters)", cov["instances"], self.out_name, specs)
-        elif cov["uncovered"] or cov["overlapped"]:
-            log.error("fleet-ingest: %d instance(s) on estimate/%s: %s: %.1f %% of the vehicles in no shard, "
-                      "%.1f %% in more than one", cov["instances"], self.out_name, specs,
-                      100 * cov["uncovered"], 100 * cov["overlapped"])
-        else:
-            log.info("fleet-ingest: %d instance(s) on estimate/%s: %s: every vehicle in exactly one",
-                     cov["instances"], self.out_name, specs)
 
     def _loop(self) -> None:
         nxt = time.monotonic() + self.tick_s
@@ -847,16 +618,3 @@ class FleetIngestService:
                 "vehicles": self.estimator.live, "fits": self.estimator.fits,
                 "tick_p50_s": float(np.percentile(d, 50)), "tick_p99_s": float(np.percentile(d, 99)),
                 "tick_max_s": float(d.max()), "shards": self.shard_status()}
-
-
-def _concat_any(batches: list[Batch]) -> Batch:
-    """Concatenate a vehicle's batches of one tick (columns in the first batch's order; all must match)."""
-    names = batches[0].columns
-    for b in batches[1:]:
-        if set(b.columns) != set(names):
-            raise IngestError(f"frames of one tick carry different columns: {list(names)} vs "
-                              f"{list(b.columns)}")
-    return Batch.concat([b.select(names) for b in batches])
-
-
-# ---- CLI -----------------------------------------------------------------------------------------
