@@ -1,5 +1,9 @@
 """Fuzz the input decoders: hypothesis-driven, time-bounded, one target per decoder.
 
+Decoders (issue 13): MCAP records (``mcap_*``), CAN frames and logs (``can_*``), CSV rows (``csv_*``),
+Zenoh link frames (``zenoh_frames``) and segment messages (``zenoh_segments``: through the aggregator and
+the SQLite store, any vehicle id), graph YAML (``graph_yaml``: load_yaml, parse_graph, compile_graph).
+
     .venv/bin/python tools/fuzz.py --seconds 60            # every target, 60 s in all
     .venv/bin/python tools/fuzz.py --seconds 30 --target mcap_mutated --target csv_rows
     .venv/bin/python tools/fuzz.py --list
@@ -486,6 +490,143 @@ def _csv_mutated(muts: list) -> None:
     read_file("mutated.csv", mutate_lines(text, muts).encode("utf-8", "surrogatepass"))
 
 
+# ---- what a peer on the network sends: Zenoh link frames (fleet-ingest) and segment messages (fleet) ----------
+@functools.lru_cache(maxsize=1)
+def _valid_frames() -> tuple[bytes, ...]:
+    from roadstream.core.batch import Batch
+    from roadstream.io.zenoh_codec import encode_frame
+
+    t = np.arange(6, dtype=np.int64) * 10_000_000
+    b = Batch(t, {"iri": np.linspace(1.0, 3.0, 6), "n": np.arange(6, dtype=np.int32)}, {"k": [1]})
+    two = Batch(t, {"m": np.arange(12.0).reshape(6, 2)})
+    return (encode_frame(4, {"estimate": b}), encode_frame(9, {"estimate": b.slice(0, 2), "x": two}, stream="s1"),
+            encode_frame(2, {}, eos=True, reason="end_of_stream"), encode_frame(0, {"estimate": b.slice(0, 0)}))
+
+
+def _zenoh_frame(args: tuple[int, list, bytes]) -> None:
+    """decode_frame and the cached-layout FrameDecoder: FrameError only, the same frame from both, arrays
+    within the frame's bytes, seq an int64."""
+    from roadstream.io.frame_fast import FrameDecoder
+    from roadstream.io.zenoh_codec import FrameError, decode_frame
+
+    which, muts, raw = args
+    frames = _valid_frames()
+    data = raw if which < 0 else mutate(frames[which % len(frames)], muts)
+    try:
+        f = decode_frame(data)
+    except FrameError as exc:
+        f, err = None, str(exc)
+    dec = FrameDecoder()
+    for v in frames:  # layouts cached: the fast path sees the bytes too
+        dec.decode(v)
+    try:
+        g = dec.decode(data)
+    except FrameError as exc:
+        assert f is None and str(exc) == err, (str(exc), f)
+        return
+    assert f is not None and (g.seq, g.eos, g.reason, g.stream, list(g.batches)) == \
+        (f.seq, f.eos, f.reason, f.stream, list(f.batches))
+    assert -(1 << 63) <= f.seq < 1 << 63
+    for b in f.batches.values():
+        assert b.t_ns.nbytes <= len(data)
+        for name in b.columns:
+            assert b[name].nbytes <= len(data) and b[name].shape[0] == len(b)
+
+
+_SEGMENT = {"iri": 2.4, "iri_sigma": 0.2, "road_class": "B", "confidence": 0.8, "gq_n0": 6e-5,
+            "start": {"latitude": 48.0, "longitude": 11.0}, "end": {"latitude": 48.0009, "longitude": 11.0},
+            "start_distance": 0.0, "end_distance": 100.0, "samples": 1000, "valid": True}
+_JSON = st.recursive(st.none() | st.booleans() | st.integers(-(2 ** 70), 2 ** 70) | st.floats(allow_nan=True)
+                     | st.text(max_size=12),
+                     lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+                     max_leaves=16)
+
+
+@functools.lru_cache(maxsize=1)
+def _store() -> Any:
+    from roadstream.fleet.store import MapStore
+
+    return MapStore(_TMP / "fuzz-map.sqlite")
+
+
+def _zenoh_segment(args: tuple[Any, list, bytes | None, int]) -> None:
+    """decode_segment raises SegmentError only; Aggregator.ingest and MapStore.ingest never raise, whatever the
+    vehicle id (any text: lone surrogates, NUL) and fields; a fused pass has finite values in range; the store's
+    memory and database hold the same counts."""
+    from roadstream.fleet.aggregator import Aggregator, SegmentError, decode_segment
+
+    vehicle, fields, raw, t_ns = args
+    if raw is not None:
+        payload = raw
+    else:
+        msg = dict(_SEGMENT)
+        for name, value in fields:
+            msg[name] = value
+        try:
+            payload = __import__("json").dumps(msg).encode("utf-8", "surrogatepass")
+        except (ValueError, TypeError):
+            return
+    try:
+        msg = decode_segment(payload)
+    except SegmentError:
+        return
+    assert isinstance(msg, dict)
+    agg = Aggregator()
+    r = agg.ingest(vehicle, t_ns, msg)
+    assert r.status in ("fused", "rejected", "duplicate"), r
+    if r.status == "fused":
+        c = agg.cells[r.key]
+        assert all(np.isfinite([c.iri, c.start_lat, c.start_lon, c.end_lat, c.end_lon]))
+        assert -90 <= c.start_lat <= 90 and -180 <= c.start_lon <= 180
+    store = _store()
+    before = store.stats()["fused"]
+    (res,) = store.ingest([(vehicle, t_ns, msg)])  # never raises: a bad pass is rejected on its own
+    assert res.status in ("fused", "rejected", "duplicate"), res
+    assert store.stats()["fused"] == before + (res.status == "fused")
+
+
+_GRAPH_FILES = ("replay.yaml", "live.yaml", "can.yaml", "fleet_vehicle.yaml", "split_vehicle.yaml")
+_YAML_TOKENS = st.sampled_from(["{", "}", "[", "]", ": ", "- ", "&a ", "*a", "!!python/object:os.system", "? ",
+                                "|", ">", "'", '"', "#", "  ", "\t", "~", "null", ".inf", "-.nan", "1e999",
+                                "0x7fffffffffffffffff", "/etc/passwd", "evil.py:Evil", "os:system", "<<: *a",
+                                "%YAML 1.1", "---", "...", "\ud800", "on_error: restart", "plugin: recording",
+                                "inputs: {in: x.out}", "id: source"])
+_YAML_LINE = st.lists(_YAML_TOKENS | _TEXT, max_size=6).map("".join)
+
+
+@st.composite
+def yaml_mutations(draw: Any) -> list[tuple[str, float, str]]:
+    ops = st.one_of(
+        st.tuples(st.sampled_from(["replace", "insert", "field", "char"]), st.floats(0, 1), _YAML_LINE),
+        st.tuples(st.sampled_from(["delete", "dup"]), st.floats(0, 1), st.just("")),
+        st.tuples(st.just("char"), st.floats(0, 1), st.characters(codec="utf-8")),
+    )
+    return draw(st.lists(ops, min_size=1, max_size=6))
+
+
+@functools.lru_cache(maxsize=None)
+def _graph_text(name: str) -> str:
+    return (Path(__file__).resolve().parents[1] / "config" / name).read_text()
+
+
+def _graph_yaml(args: tuple[str, list, bool]) -> None:
+    """A shipped graph's YAML, lines mutated -> load_yaml, parse_graph, compile_graph: a RoadstreamError
+    (GraphError, ConfigError) or a plan, never another exception; no local plugin is accepted."""
+    from roadstream.core.errors import RoadstreamError
+    from roadstream.core.graph import compile_graph, load_yaml, parse_graph
+
+    name, muts, as_bytes = args
+    text = mutate_lines(_graph_text(name), muts)
+    base = Path(__file__).resolve().parents[1] / "config"
+    try:
+        data = load_yaml(text.encode("utf-8", "surrogatepass") if as_bytes else text, name)
+        plan = compile_graph(parse_graph(data, base))
+    except RoadstreamError:
+        return
+    for sp in plan.stages.values():
+        assert ":" not in str(sp.spec.plugin), f"a local plugin was accepted: {sp.spec.plugin!r}"
+
+
 _MCAP_KINDS = st.sampled_from(["mcap", "mcap_lz4", "mcap_plain"])
 _muts = st.lists(mutation, min_size=1, max_size=5)
 
@@ -517,6 +658,19 @@ TARGETS: dict[str, Target] = {t.name: t for t in [
     Target("csv_rows", "random CSV rows under the default header -> CsvSource",
            lambda: st.lists(st.lists(_NUMBERISH, min_size=0, max_size=10), max_size=12), _csv_rows),
     Target("csv_mutated", "a valid CSV recording, lines mutated -> CsvSource", text_mutations, _csv_mutated),
+    Target("zenoh_frames", "link frames (fleet-ingest): random bytes, valid frames mutated -> decode_frame, "
+           "FrameDecoder", lambda: st.tuples(st.integers(-1, 3), _muts, st.binary(max_size=400)), _zenoh_frame),
+    Target("zenoh_segments", "segment messages (fleet): any vehicle id, valid segments with fields replaced by "
+           "any JSON, random bytes -> decode_segment, Aggregator.ingest, MapStore.ingest",
+           lambda: st.tuples(st.text(max_size=12) | st.sampled_from(["car1", "car\ud800", "a\x00b", ""]),
+                             st.lists(st.tuples(st.sampled_from(sorted(_SEGMENT) + ["way", "direction",
+                                                                                    "chainage_start", "flags"]),
+                                                _JSON), max_size=3),
+                             st.none() | st.binary(max_size=300),
+                             st.integers(0, 10**6) | st.sampled_from([-1, 1 << 63, (1 << 63) - 1])),
+           _zenoh_segment),
+    Target("graph_yaml", "the shipped graphs' YAML, lines mutated -> load_yaml, parse_graph, compile_graph",
+           lambda: st.tuples(st.sampled_from(_GRAPH_FILES), yaml_mutations(), st.booleans()), _graph_yaml),
 ]}
 
 
@@ -549,6 +703,11 @@ def warm_up() -> None:
     mcap_fast.warm_up()
     for kind in ("mcap", "mcap_lz4", "mcap_plain", "log", "asc", "trc", "can_csv", "blf", "csv"):
         corpus(kind)
+    _valid_frames()
+    _store()
+    for name in _GRAPH_FILES:
+        with contextlib.suppress(Exception):
+            _graph_yaml((name, [("dup", 0.0, "")], False))
     _inner_records()
     _dbc()
     for fn, arg in ((_mcap_mutated, ("mcap", [("dup", 0.5, 8)])), (_csv_mutated, [("dup", 0.5, "")]),

@@ -204,7 +204,8 @@ def cmd_acl(args: argparse.Namespace) -> int:
         if args.node == "hub":
             if not args.vehicle:
                 raise UsageError("acl --for hub: give every vehicle id with --vehicle (one rule per vehicle)")
-            acl = fleet_acl(args.vehicle, aggregator=args.aggregator, operators=ops)
+            acl = fleet_acl(args.vehicle, aggregator=args.aggregator, operators=ops,
+                            ingest=args.ingest or ["fleet-ingest"])
             what = f"the fleet hub (roadstream fleet, or a router); vehicles {args.vehicle}"
         else:
             if not args.vehicle or len(args.vehicle) != 1:
@@ -368,6 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--aggregator", default="aggregator", help="the aggregator's certificate common name")
     s.add_argument("--operator", action="append", default=[], metavar="CN",
                    help="common names that may query control/state (repeatable; default: operator)")
+    s.add_argument("--ingest", action="append", default=[], metavar="CN",
+                   help="common names of the fleet-ingest processes (repeatable; default: fleet-ingest)")
     s.add_argument("--out", help="write here instead of stdout")
     s.set_defaults(func=cmd_acl)  # --zenoh-config/--tls-*/--acl/--allow-insecure on fleet, fleet-ingest
 

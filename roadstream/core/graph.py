@@ -105,15 +105,17 @@ def load_yaml(text: str | bytes, name: str = "graph", max_bytes: int = MAX_GRAPH
     size = len(text.encode("utf-8", "replace") if isinstance(text, str) else text)
     if size > max_bytes:
         raise GraphError(f"{name}: graph text is {size} bytes, more than the limit of {max_bytes}")
-    loader = _StrictLoader(text)
+    loader = None
     try:
+        loader = _StrictLoader(text)  # the reader checks the characters here (a control character: ReaderError)
         return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise GraphError(f"{name}: invalid YAML: {exc}") from None
     except RecursionError:
         raise GraphError(f"{name}: invalid YAML: nested too deeply") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 @lru_cache(maxsize=1)

@@ -369,13 +369,14 @@ class Runtime:
         failed = self._build_swapped(new, d, built, resumed, fresh, notes)
         if failed is not None:
             return failed
-        self._commit_swap(new, d, built, fresh)  # from here on nothing may fail half-way
+        errors = self._commit_swap(new, d, built, fresh)  # from here on nothing may fail half-way
         pause = time.perf_counter() - t0
         result = SwapResult(
             True,
             f"swapped: {len(resumed)} resumed, {len(fresh)} fresh, {len(d.added)} added, {len(d.removed)} removed, "
-            f"{len(d.rewired)} rewired; pause {pause * 1000:.2f} ms",
-            tuple(resumed), tuple(fresh), d.added, d.removed, d.rewired, pause, tuple(notes))
+            f"{len(d.rewired)} rewired; pause {pause * 1000:.2f} ms"
+            + (f"; {len(errors)} error(s) flushing/closing the old stages" if errors else ""),
+            tuple(resumed), tuple(fresh), d.added, d.removed, d.rewired, pause, tuple(notes), errors=tuple(errors))
         self.swaps.append(result.as_dict())
         return result
 
@@ -407,21 +408,25 @@ class Runtime:
             return SwapResult.rejected(f"swap failed, old graph keeps running: {msg}", failed_stage=sid)
         return None
 
-    def _commit_swap(self, new: GraphPlan, d: Any, built: dict[str, Stage], fresh: list[str]) -> None:
+    def _commit_swap(self, new: GraphPlan, d: Any, built: dict[str, Stage], fresh: list[str]) -> list[str]:
         """Put the built stages in: a stage replaced fresh (and a removed one) flushes its old self downstream
-        first; unchanged queues keep their contents; the old and removed stages are closed."""
-        replaced: list[Stage] = []
+        first; unchanged queues keep their contents; the old and removed stages are closed. A flush or close
+        error does not undo the swap: it is recorded, logged and returned (``SwapResult.errors``)."""
+        errors: list[str] = []
+        replaced: list[tuple[str, Stage]] = []
         for sid in (*fresh, *d.removed):
-            with contextlib.suppress(StageError):
+            try:
                 self._emit(sid, self.stages[sid].flush())
+            except StageError as exc:
+                errors.append(self._swap_error(sid, exc, "flush of the swapped-out stage failed"))
         for sid, st in built.items():
             if sid in self.stages:
                 st.counters = self.stages[sid].counters
-                replaced.append(self.stages[sid])
+                replaced.append((sid, self.stages[sid]))
             self.stages[sid] = st
             self.restarts.setdefault(sid, 0)
         for sid in d.removed:
-            replaced.append(self.stages.pop(sid))
+            replaced.append((sid, self.stages.pop(sid)))
             self._pending.pop(sid, None)
             self._done_sources.discard(sid)
         self.plan = new
@@ -429,9 +434,17 @@ class Runtime:
         if new.spec.on_stage_error == "restart":
             for sid in built:
                 self._last_snap[sid] = self.stages[sid].snapshot()
-        for st in replaced:
-            with contextlib.suppress(Exception):
+        for sid, st in replaced:
+            try:
                 st.close()
+            except Exception as exc:  # noqa: BLE001 - a plugin's close: recorded, the swap stands
+                errors.append(self._swap_error(sid, exc, "close of the swapped-out stage failed"))
+        return errors
+
+    def _swap_error(self, sid: str, exc: Exception, action: str) -> str:
+        self._record(sid, str(exc), f"swap: {action}")
+        log.error("swap: stage %r: %s: %s", sid, action, exc)
+        return f"stage {sid!r}: {action}: {exc}"
 
     def _service_control(self) -> None:
         while True:

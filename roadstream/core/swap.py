@@ -17,7 +17,9 @@ A swap, given a validated new :class:`~roadstream.core.graph.GraphPlan`:
    closed and the old graph keeps running (rollback).
 3. *commit* -- a stage replaced fresh first flushes its old self downstream (its buffered
    samples are not lost); queues whose endpoints did not change are kept with their
-   contents, so no sample is lost or duplicated; old and removed stages are closed.
+   contents, so no sample is lost or duplicated; old and removed stages are closed. A flush or
+   close error of an old stage does not undo the swap (the new stages are in): it is recorded in
+   the runtime's errors (status, summary), logged, and listed in ``SwapResult.errors``.
 
 The time from 2 to the end of 3 is the stream's pause, reported in ``SwapResult.pause_s``.
 Swaps are requested with :meth:`Runtime.request_swap <roadstream.core.runtime.Runtime.request_swap>`:
@@ -50,6 +52,7 @@ class SwapResult:
     pause_s: float = 0.0
     notes: tuple[str, ...] = field(default=())
     failed_stage: str | None = None  # the stage whose build failed (a rejected swap)
+    errors: tuple[str, ...] = ()  # flush/close errors of the swapped-out stages (the swap still completed)
 
     @classmethod
     def rejected(cls, message: str, failed_stage: str | None = None) -> "SwapResult":
@@ -58,7 +61,8 @@ class SwapResult:
     def as_dict(self) -> dict[str, Any]:
         return {"ok": self.ok, "message": self.message, "resumed": list(self.resumed), "fresh": list(self.fresh),
                 "added": list(self.added), "removed": list(self.removed), "rewired": list(self.rewired),
-                "pause_ms": round(self.pause_s * 1000, 3), "notes": list(self.notes)}
+                "pause_ms": round(self.pause_s * 1000, 3), "notes": list(self.notes),
+                "errors": list(self.errors)}
 
 
 @dataclass(frozen=True)

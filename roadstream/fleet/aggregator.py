@@ -88,8 +88,9 @@ IRI outside [0, ``max_iri``] m/km (``iri_range``), ``iri_sigma``, ``confidence``
 ``gq_n0``, ``samples``, ``start_distance``/``end_distance`` out of range, a latitude outside
 [-90, 90] or a longitude outside [-180, 180] (``position_range``), a segment shorter than
 ``min_length_m`` or longer than ``max_length_m`` (``length``), a vehicle id that is not a string
-of 1-``max_vehicle_id`` characters (``vehicle``), a time that is not int ns in [0, 2^63)
-(``time``), and a new map segment beyond ``max_new_cells_per_vehicle`` per vehicle or
+of 1-``max_vehicle_id`` characters or not storable text (a lone surrogate, a control character:
+``vehicle``), a time that is not int ns in [0, 2^63) (``time``), and a new map segment beyond
+``max_new_cells_per_vehicle`` per vehicle or
 ``max_new_cells_total`` in all per ``new_cell_window_s`` (``new_cells_vehicle``,
 ``new_cells_total``; the window runs on ``now_ns``, the arrival clock the store passes, else on
 ``t_ns``). The reason names the stage, the field and the value. :func:`decode_segment` turns a
@@ -116,6 +117,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from statistics import median
@@ -144,6 +146,19 @@ from .passes import (
     parse_segment_key,
     pass_digest,
 )
+
+_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def _storable_text(s: str) -> bool:
+    """Whether ``s`` encodes to UTF-8 (no lone surrogate, which JSON's ``\\ud800`` escape gives) and holds no
+    control character: what SQLite's and PostgreSQL's text columns take (no NUL there), and a log prints."""
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return _CONTROL_RE.search(s) is None
+
 
 __all__ = [
     "CLASS_LETTERS",
@@ -454,6 +469,9 @@ class Aggregator:
         if not isinstance(vehicle, str) or not 0 < len(vehicle) <= lim.max_vehicle_id:
             raise _Reject("vehicle", f"aggregator: vehicle id {_show(vehicle)} is not a string of 1-"
                                      f"{lim.max_vehicle_id} characters")
+        if not _storable_text(vehicle):
+            raise _Reject("vehicle", f"aggregator: vehicle id {ascii(vehicle)[:80]} is not storable text "
+                                     "(a lone UTF-16 surrogate or a control character)")
         if type(t_ns) is not int or not 0 <= t_ns < 1 << 63:
             raise _Reject("time", f"aggregator: time {_show(t_ns)} is not int ns in [0, 2^63)")
         valid, flags = msg.get("valid"), msg.get("flags")

@@ -38,7 +38,6 @@ import heapq
 import io
 import math
 import struct
-import zlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +49,7 @@ from .checks import CheckConfig
 from .fields import CHANNELS, FIELDS, InputError
 from .issues import IssueKind, to_float
 from .jsoncodec import loads_lenient as fast_loads
+from .mcap_chunk import CHUNK_FIXED, MAX_CHUNK_BYTES, ChunkError, chunk_records
 from .mcap_fast import MAGIC, RecordScan, float_column, json_rows, scan_records
 from .streams import RowJoiner, SensorReader
 
@@ -62,76 +62,7 @@ __all__ = ["MAX_CHUNK_BYTES", "V1_MAPPING", "ChunkError", "FieldSource", "McapMa
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _OP_DATA_END = 0x0F
 _MESSAGE_FIXED = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
-_CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8  # start, end, uncompressed_size, crc, compression string length, records length
 _T_MAX = (1 << 63) - 1  # log_time is u64 in MCAP, int64 ns here: larger ones are rejected
-
-#: the most bytes one chunk may declare (and inflate to), and the largest record read into memory; a chunk
-#: that declares more is skipped as damaged without decompressing it (writers use 1-64 MiB chunks)
-MAX_CHUNK_BYTES = 256 << 20
-
-
-class ChunkError(ValueError):
-    """A chunk that cannot be used: cut short, unknown compression, does not inflate to its declared size, bad CRC."""
-
-
-def _inflate(compression: str, data: bytes | memoryview, size: int) -> bytes:
-    """``data`` decompressed to at most ``size`` bytes (more is an error: nothing beyond ``size + 1`` is made)."""
-    if compression == "":
-        out = bytes(data)
-    elif compression == "zstd":
-        import zstandard
-
-        try:
-            dctx = zstandard.ZstdDecompressor(max_window_size=1 << 27)
-            with dctx.stream_reader(data, read_across_frames=True) as reader:
-                parts, got = [], 0
-                while got <= size:
-                    part = reader.read(size + 1 - got)
-                    if not part:
-                        break
-                    parts.append(part)
-                    got += len(part)
-            out = b"".join(parts)
-        except zstandard.ZstdError as exc:
-            raise ChunkError(f"zstd: {exc}") from None
-    elif compression == "lz4":
-        import lz4.frame
-
-        try:
-            d = lz4.frame.LZ4FrameDecompressor()
-            out = d.decompress(bytes(data), max_length=size + 1)
-        except RuntimeError as exc:
-            raise ChunkError(f"lz4: {exc}") from None
-    else:
-        raise ChunkError(f"unknown compression {compression[:40]!r} (readable: '', 'zstd', 'lz4')")
-    if len(out) > size:
-        raise ChunkError(f"{compression or 'uncompressed'} data inflates beyond the {size} bytes the chunk declares")
-    if len(out) < size:
-        raise ChunkError(f"{compression or 'uncompressed'} data gives {len(out)} bytes, the chunk declares {size}")
-    return out
-
-
-def chunk_records(body: bytes | memoryview, *, limit: int = MAX_CHUNK_BYTES) -> bytes:
-    """A Chunk record's body -> its records: decompressed, bounded by the declared ``uncompressed_size``
-    (itself at most ``limit``) and CRC-checked. Raises :class:`ChunkError` saying why not."""
-    n = len(body)
-    if n < _CHUNK_FIXED:
-        raise ChunkError(f"chunk record of {n} bytes is shorter than its {_CHUNK_FIXED}-byte fixed fields")
-    _t0, _t1, size, crc, clen = struct.unpack_from("<QQQII", body, 0)
-    if clen > n - _CHUNK_FIXED:
-        raise ChunkError(f"compression name of {clen} bytes runs past the record")
-    comp = bytes(body[32:32 + clen]).decode("utf-8", "replace")
-    (rlen,) = struct.unpack_from("<Q", body, 32 + clen)
-    p = 40 + clen
-    if rlen > n - p:
-        raise ChunkError(f"records of {rlen} bytes run past the record ({n - p} left)")
-    if size > limit:
-        raise ChunkError(f"declares {size} bytes uncompressed, more than the limit of {limit} bytes "
-                         "(McapSource max_chunk_bytes)")
-    out = _inflate(comp, memoryview(body)[p:p + rlen], size)
-    if crc != 0 and zlib.crc32(out) != crc:
-        raise ChunkError(f"CRC of the uncompressed records is {zlib.crc32(out):#010x}, the chunk says {crc:#010x}")
-    return out
 
 
 @dataclass(frozen=True)
@@ -394,7 +325,7 @@ class McapSource(SensorReader):
         """A Chunk or a Message record at ``pos`` (the file just after its header) as a block; one too short for
         its fixed fields is skipped with an issue. Other records are not data blocks."""
         if op == _OP_CHUNK:
-            if length < _CHUNK_FIXED:
+            if length < CHUNK_FIXED:
                 self._bad_record(pos, f"chunk record of {length} bytes is shorter than its fixed fields")
             else:
                 start, end = struct.unpack("<QQ", fh.read(16))
@@ -538,8 +469,10 @@ class McapSource(SensorReader):
                 continue
             scan = self._scan_chunk(data, block)
             order = np.argsort(scan.log_time, kind="stable") if np.any(np.diff(scan.log_time) < 0) else None
+            counts = self.messages, self.side_skipped
             cols = self._bulk_decode(scan, order, plan, seen)
-            if cols is None:  # something a check must name: this chunk message by message
+            if cols is None:  # something a check must name: this chunk message by message, counted there only
+                self.messages, self.side_skipped = counts
                 yield from self._per_message(self._records_of(scan, order), seen)
                 continue
             self.fast_chunks += 1

@@ -330,6 +330,7 @@ def _effective(settings: ZenohSettings) -> ZenohSettings:
 # ---- access control (Zenoh's access_control section) -----------------------------------------------
 _V = "roadstream/@v1/vehicle"
 _MAP = "roadstream/@v1/map/**"
+_REGISTRY = "roadstream/@v1/fleet-ingest"  # fleet-ingest's liveliness registry (roadstream.fleet.ingest.shard)
 _DECLARE = ["declare_subscriber", "declare_queryable", "liveliness_token", "declare_liveliness_subscriber"]
 
 
@@ -347,42 +348,67 @@ def _check_ids(ids: list[str], what: str) -> None:
 
 
 def fleet_acl(vehicles: list[str], aggregator: str = "aggregator",
-              operators: Sequence[str] = ("operator",)) -> dict:
+              operators: Sequence[str] = ("operator",), ingest: Sequence[str] = ("fleet-ingest",)) -> dict:
     """The ``access_control`` section for the fleet's hub: the aggregator (``roadstream fleet``) or a router.
 
     Subjects are certificate common names (mutual TLS): vehicle ``<id>`` may publish only under
     ``roadstream/@v1/vehicle/<id>/**``; only ``aggregator`` may serve or write ``roadstream/@v1/map/**``
     and receive every vehicle's segments; every authenticated peer may query the map; ``operators``
-    may query vehicles' ``control``/``state`` and receive their output. Anything else is denied.
-    Zenoh rules cannot name "the subject's own id", so there is one rule per vehicle.
+    may query vehicles' ``control``/``state`` and receive their output; ``ingest`` (``roadstream
+    fleet-ingest``) receives the vehicles' link frames, publishes ``.../<id>/estimate/**`` and holds the
+    registry's liveliness tokens (``roadstream/@v1/fleet-ingest/**``). Anything else is denied.
+
+    Declarations are per subject too (a subscriber, queryable or liveliness token routes traffic and is
+    itself a claim): a vehicle declares only under its own prefix (its ``control``/``state`` queryables,
+    its ``alive`` token); the aggregator its segment subscription and the map; fleet-ingest its link
+    subscriptions and registry tokens; operators subscriptions to the vehicles' keys and the registry.
+    The hub forwards every allowed declaration to every authenticated peer (egress). Zenoh rules
+    cannot name "the subject's own id", so there is one rule per vehicle.
     """
-    vehicles, operators = list(vehicles), list(operators)
-    _check_ids(vehicles + [aggregator] + operators, "ACL id")
+    vehicles, operators, ingest = list(vehicles), list(operators), list(ingest)
+    _check_ids(vehicles + [aggregator] + operators + ingest, "ACL id")
     rules = [
-        _rule("routes", ["egress", "ingress"], list(_DECLARE), ["roadstream/@v1/**"]),
+        _rule("routes-out", ["egress"], list(_DECLARE), ["roadstream/@v1/**"]),
         _rule("read-map", ["ingress"], ["query"], [_MAP]),
         _rule("read-map-reply", ["egress"], ["reply"], [_MAP]),
         _rule("aggregator-map", ["ingress"], ["put", "delete", "reply"], [_MAP]),
         _rule("aggregator-map-query", ["egress"], ["query"], [_MAP]),
         _rule("aggregator-segments", ["egress"], ["put"], [f"{_V}/*/segments"]),
+        _rule("aggregator-declare-segments", ["ingress"], ["declare_subscriber"], [f"{_V}/*/segments"]),
+        _rule("aggregator-declare-map", ["ingress"], list(_DECLARE), [_MAP]),
         _rule("operator-query", ["ingress"], ["query", "liveliness_query"], [f"{_V}/*/control", f"{_V}/*/state",
                                                                              f"{_V}/*/alive"]),
         _rule("operator-receive", ["egress"], ["put", "delete", "reply"], [f"{_V}/**"]),
+        _rule("operator-declare", ["ingress"], ["declare_subscriber", "declare_liveliness_subscriber"],
+              [f"{_V}/**", f"{_REGISTRY}/**"]),
+        _rule("ingest-receive", ["egress"], ["put", "delete"], [f"{_V}/*/link/**"]),
+        _rule("ingest-publish", ["ingress"], ["put", "delete"], [f"{_V}/*/estimate/**"]),
+        _rule("ingest-declare-links", ["ingress"], ["declare_subscriber"], [f"{_V}/*/link/**"]),
+        _rule("ingest-registry", ["ingress"], ["liveliness_token", "declare_liveliness_subscriber"],
+              [f"{_REGISTRY}/**"]),
     ]
     subjects = [{"id": "authenticated"}, {"id": "aggregator", "cert_common_names": [aggregator]}]
-    policies = [{"id": "everyone", "rules": ["routes", "read-map", "read-map-reply"], "subjects": ["authenticated"]},
-                {"id": "aggregator", "rules": ["aggregator-map", "aggregator-map-query", "aggregator-segments"],
+    policies = [{"id": "everyone", "rules": ["routes-out", "read-map", "read-map-reply"],
+                 "subjects": ["authenticated"]},
+                {"id": "aggregator", "rules": ["aggregator-map", "aggregator-map-query", "aggregator-segments",
+                                               "aggregator-declare-segments", "aggregator-declare-map"],
                  "subjects": ["aggregator"]}]
     if operators:
         subjects.append({"id": "operators", "cert_common_names": operators})
-        policies.append({"id": "operators", "rules": ["operator-query", "operator-receive"], "subjects": ["operators"]})
+        policies.append({"id": "operators", "rules": ["operator-query", "operator-receive", "operator-declare"],
+                         "subjects": ["operators"]})
+    if ingest:
+        subjects.append({"id": "fleet-ingest", "cert_common_names": ingest})
+        policies.append({"id": "fleet-ingest", "rules": ["ingest-receive", "ingest-publish", "ingest-declare-links",
+                                                         "ingest-registry"], "subjects": ["fleet-ingest"]})
     for v in vehicles:
         rules.append(_rule(f"vehicle-{v}-publish", ["ingress"], ["put", "delete", "reply"], [f"{_V}/{v}/**"]))
+        rules.append(_rule(f"vehicle-{v}-declare", ["ingress"], list(_DECLARE), [f"{_V}/{v}/**"]))
         rules.append(_rule(f"vehicle-{v}-queried", ["egress"], ["query", "liveliness_query"],
                            [f"{_V}/{v}/control", f"{_V}/{v}/state", f"{_V}/{v}/alive"]))
         subjects.append({"id": f"vehicle-{v}", "cert_common_names": [v]})
-        policies.append({"id": f"vehicle-{v}", "rules": [f"vehicle-{v}-publish", f"vehicle-{v}-queried"],
-                         "subjects": [f"vehicle-{v}"]})
+        policies.append({"id": f"vehicle-{v}", "rules": [f"vehicle-{v}-publish", f"vehicle-{v}-declare",
+                                                         f"vehicle-{v}-queried"], "subjects": [f"vehicle-{v}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

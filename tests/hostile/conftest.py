@@ -8,12 +8,12 @@ import pytest
 
 from hostile import Pki, make_pki, openssl_available
 
-NAMES = ["aggregator", "car1", "car2", "operator", "intruder", "viewer"]
+NAMES = ["aggregator", "car1", "car2", "operator", "intruder", "viewer", "fleet-ingest"]
 
 
 @pytest.fixture(scope="session")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
-    """CA + certificates for aggregator, car1, car2, operator, intruder, viewer (CN = name)."""
+    """CA + certificates for aggregator, car1, car2, operator, intruder, viewer, fleet-ingest (CN = name)."""
     if not openssl_available():
         pytest.skip("the openssl CLI is needed to make test certificates")
     return make_pki(tmp_path_factory.mktemp("pki"), NAMES)
