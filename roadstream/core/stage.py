@@ -170,13 +170,19 @@ class Stage:
     * ``_open()`` / ``_close()`` -- acquire and release files, devices, sessions (optional;
       ``close()`` calls ``_close()`` at most once).
 
-    **Conformance hooks** (``tests/core/test_conformance.py`` runs every registered plugin):
+    **Conformance hooks** (:func:`roadstream.testing.check_stage`; ``tests/core/test_conformance.py``
+    runs every registered plugin):
 
     * ``example_input()`` -- classmethod returning ``{port: Batch}`` for operators and sinks:
       a realistic input of a few hundred samples (deterministic, no randomness at call time).
     * ``example_params()`` -- classmethod returning the raw params mapping to test with
       (default ``{}``: the defaults).
-    * ``conformance_skip`` -- a reason string for stages that open devices or sessions.
+    * ``conformance_setup(work_dir)`` -- classmethod writing the files an instance reads (e.g. a
+      recording for a source); ``conformance_feed(stage)`` -- classmethod giving an opened source
+      its traffic (frames on a python-can virtual bus, samples on ``context.zenoh_session()``,
+      which the suite makes an in-process fake); ``conformance_live = True`` -- a source on a live
+      medium, resumed like a fresh one (see :mod:`roadstream.testing.conformance`).
+    * ``conformance_skip`` -- a reason string for stages that need a device no fake stands in for.
 
     The suite checks: class and Params have docstrings / field docs, ``process`` leaves its
     input unchanged, the snapshot pickles and is not altered by later processing, a stage
