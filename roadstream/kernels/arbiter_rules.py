@@ -87,6 +87,7 @@ class ArbiterLanes:
     t0_ns: np.ndarray  # (A,) int64: first sample's time, -1 before it
     hp_zi: np.ndarray  # (A, 1, 2): paper high-pass state
     hp_started: np.ndarray  # (A,) bool: the high-pass has seen a valid sample
+    hp_last: np.ndarray  # (A,): the last valid PASCKF value (NaN: none yet), held through missing ones
     blend_zi: np.ndarray  # (A, 1, 2): fusion blend filter state
     d_prev: np.ndarray  # (A,): the last row's pasckf - narx (NaN: not valid)
     last_class: np.ndarray  # (A,) int64: NARX class of the last row (-1: none yet)
@@ -95,7 +96,8 @@ class ArbiterLanes:
 
 def arbiter_lanes_init(lanes: int) -> ArbiterLanes:
     return ArbiterLanes(np.full(lanes, -1, np.int64), np.zeros((lanes, 1, 2)), np.zeros(lanes, bool),
-                        np.zeros((lanes, 1, 2)), np.full(lanes, math.nan), np.full(lanes, -1, np.int64),
+                        np.full(lanes, math.nan), np.zeros((lanes, 1, 2)), np.full(lanes, math.nan),
+                        np.full(lanes, -1, np.int64),
                         np.zeros(lanes, np.int64))
 
 
@@ -105,9 +107,13 @@ def arbiter_lanes_take(state: ArbiterLanes, idx: np.ndarray) -> ArbiterLanes:
 
 
 def paper_highpass(sos: np.ndarray, zi: np.ndarray, started: np.ndarray, zp_raw: np.ndarray, ok: np.ndarray,
-                   counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(high-passed PASCKF estimate (N, A), NaN where not ``ok``; new zi; new started); see the module doc."""
+                   counts: np.ndarray, last: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(high-passed PASCKF estimate (N, A), NaN where not ``ok``; new zi; new started; new last); see the
+    module doc. ``last`` (A,): the last valid value of each lane before this batch (NaN: none yet), held
+    through missing values across batch boundaries too, so a split inside a run of them changes nothing."""
     N, A = zp_raw.shape
+    prev = np.full(A, np.nan) if last is None else np.asarray(last, float)
     has = ok.any(axis=0)
     first = np.argmax(ok, axis=0)
     v_first = zp_raw[first, np.arange(A)]
@@ -119,9 +125,13 @@ def paper_highpass(sos: np.ndarray, zi: np.ndarray, started: np.ndarray, zp_raw:
     np.maximum.accumulate(idx, axis=0, out=idx)
     held = np.where(ok, zp_raw, np.nan)
     held = np.where(ok, zp_raw, np.take_along_axis(held, idx, axis=0))  # the last valid value through NaNs
-    held = np.where(np.isfinite(held), held, np.where(has, v_first, 0.0)[None, :])
+    before = np.where(np.isfinite(prev), prev, np.where(has, v_first, 0.0))  # rows before the batch's first
+    held = np.where(np.isfinite(held), held, before[None, :])
     zp = sos_run_lanes(sos, zi, held, np.where(started, counts, 0))
-    return np.where(ok, zp, np.nan), zi, started
+    rows = np.arange(N)[:, None] < np.asarray(counts)[None, :]
+    lastrow = np.where(ok & rows, np.arange(N)[:, None], -1).max(axis=0)
+    new_last = np.where(lastrow >= 0, zp_raw[np.maximum(lastrow, 0), np.arange(A)], prev)
+    return np.where(ok, zp, np.nan), zi, started, new_last
 
 
 def fusion_blend(sos: np.ndarray, share: np.ndarray, d: np.ndarray, d_prev: np.ndarray, zi: np.ndarray,
@@ -167,8 +177,9 @@ def arbiter_step(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np
     new = replace(state, t0_ns=t0)
     s_fused = share = None
     if setup.fusion is None:
-        zp, hp_zi, hp_started = paper_highpass(setup.sos_hp, state.hp_zi, state.hp_started, zp_raw, okp, cnt)
-        new = replace(new, hp_zi=hp_zi, hp_started=hp_started)
+        zp, hp_zi, hp_started, hp_last = paper_highpass(setup.sos_hp, state.hp_zi, state.hp_started, zp_raw, okp,
+                                                        cnt, state.hp_last)
+        new = replace(new, hp_zi=hp_zi, hp_started=hp_started, hp_last=hp_last)
         valid = np.isfinite(zp) & np.isfinite(eta)
     else:
         zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)

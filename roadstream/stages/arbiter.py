@@ -82,7 +82,9 @@ class Arbiter(Stage):
                                 "pasckf_elevation": road * 1.02, "pasckf_sigma": np.full(n, 1e-3), "eta": eta,
                                 "converged": (np.arange(n) > 200).astype(float), "narx_class": np.full(n, 2.0)})}
 
-    state_version = 2  # 2: the kernel's lane state (v1 snapshots: a fresh arbiter, the swap reports it)
+    # 2: the kernel's lane state; 3: + hp_last (the paper high-pass holds a missing value across batches);
+    # older snapshots: a fresh arbiter, the swap reports it
+    state_version = 3
 
     def _init(self, state: ArbiterStageState | None) -> None:
         p = self.params

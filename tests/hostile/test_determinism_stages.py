@@ -6,7 +6,8 @@ at the same random times), then narx, pasckf, arbiter (fusion mode, as in the re
 the fixed-lag smoother (short windows, so a split falls inside many); one port, cut at random rows, batches
 of one row included. The input is a simulated P1 drive through the chain, computed once in one batch per
 stage; every split must reproduce that stage's output exactly (times and the bytes of every column) and
-leave the same state (snapshot). The arbiter's paper mode is an open finding (the xfail below).
+leave the same state (snapshot). The arbiter's paper mode holds a missing PASCKF value across batches
+(its own test below).
 """
 
 from __future__ import annotations
@@ -183,16 +184,16 @@ def _with_missing_pasckf(b: Batch, a: int, z: int) -> Batch:
     return Batch(b.t_ns, cols, b.meta)
 
 
-@pytest.mark.xfail(strict=True, reason="open finding: the paper-mode high-pass (kernels/arbiter_rules.py "
-                   "paper_highpass) holds a missing PASCKF value only within a batch: a batch boundary inside a "
-                   "run of missing values changes every later estimate")
 def test_paper_mode_does_not_depend_on_a_split_inside_missing_pasckf_values(chain):
-    """100 missing PASCKF samples, the batch boundary in the middle of them. Measured: 872 of the 901 rows after
-    the run differ, by up to 7.7 mm (fusion mode, the replay graph's, is unaffected: the property test above)."""
+    """100 missing PASCKF samples, the batch boundary in the middle of them. Before the kernel carried the last
+    valid value across batches (ArbiterLanes.hp_last), 872 of the 901 rows after the run differed, by up to 7.7 mm."""
     x = _with_missing_pasckf(chain["arbiter_in"], 1500, 1600)
     whole, _ = feed(make("arbiter", {"mode": "paper"}), [{"in": x}])
     split, _ = feed(make("arbiter", {"mode": "paper"}), [{"in": x.slice(0, 1550)}, {"in": x.slice(1550, len(x))}])
     assert same(whole, split)
+    for cut in (1500, 1501, 1599, 1600):  # the run's edges too
+        again, _ = feed(make("arbiter", {"mode": "paper"}), [{"in": x.slice(0, cut)}, {"in": x.slice(cut, len(x))}])
+        assert same(whole, again), cut
 
 
 def test_fusion_mode_does_not_depend_on_a_split_inside_missing_pasckf_values(chain):

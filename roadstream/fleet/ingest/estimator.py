@@ -290,6 +290,7 @@ class FleetEstimator:
             ("el_zi", 0.0, (self.sos_el.shape[0], 2), float),
             # arbiter (roadstream.kernels.arbiter_rules.ArbiterLanes, fields prefixed arb_)
             ("arb_t0_ns", -1, (), np.int64), ("arb_hp_zi", 0.0, (1, 2), float), ("arb_hp_started", False, (), bool),
+            ("arb_hp_last", math.nan, (), float),
             ("arb_blend_zi", 0.0, (1, 2), float), ("arb_d_prev", math.nan, (), float),
             ("arb_last_class", -1, (), np.int64), ("arb_since_ns", 0, (), np.int64),
             ("last_t", np.iinfo(np.int64).min, (), np.int64),
