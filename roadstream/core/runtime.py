@@ -50,20 +50,19 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import queue
-import signal
 import threading
 import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import IO, Any, Callable, Iterator, Mapping
+from typing import IO, Any, Callable, Mapping
 
 from .batch import Batch
 from .clock import Clock, FastClock, RealtimeClock
 from .errors import RoadstreamError, StageError
 from .graph import GraphPlan, GraphSpec, InputSpec, StagePlan, compile_graph
+from .signals import install_signal_handlers
 from .stage import Stage, StageContext, StageSnapshot
 from .swap import SwapResult, diff_plans
 
@@ -772,33 +771,3 @@ class Runtime:
         return RunSummary(reason=reason, wall_s=s["wall_s"], stream_s=s["stream_time_s"],
                           stages={k: dict(v) for k, v in s["stages"].items()}, drops=s["drops"],
                           errors=list(self.errors), swaps=list(self.swaps), ok=not fatal)
-
-
-@contextlib.contextmanager
-def install_signal_handlers(runtime: Runtime) -> Iterator[None]:
-    """SIGINT/SIGTERM -> ``runtime.stop("signal")`` (graceful: drain, flush, close); a second one is fatal."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def handler(signum: int, frame: Any) -> None:
-        # stop first; then say so with os.write, not print: the handler may interrupt the main
-        # thread inside a write to the same buffered stderr (a reentrant call there raises)
-        runtime.stop("signal")
-        for sig, prev in previous.items():
-            signal.signal(sig, prev)
-        try:
-            os.write(2, f"\nroadstream: {signal.Signals(signum).name}: stopping (drain, flush, close); "
-                        f"again to abort\n".encode())
-        except OSError:
-            pass
-
-    for sig in previous:
-        signal.signal(sig, handler)
-    try:
-        yield
-    finally:
-        for sig, prev in previous.items():
-            signal.signal(sig, prev)
-
