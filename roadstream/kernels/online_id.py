@@ -19,11 +19,30 @@ Gaps: NaN runs of up to ``max_fill`` samples are interpolated linearly for the f
 split the window, and the fit uses its longest gap-free stretch (at least
 :data:`roadstream.kernels.vehicle_id.MIN_DURATION_S`). A window with no such stretch is skipped
 (``result`` None, counted), never an error.
+
+Off the tick (``apply_delay_s`` > 0): a run that falls due at sample n is handed to a background
+worker (one daemon thread, shared by every stage) and its result is applied at sample
+n + apply_delay, where the kernel takes it (waiting only if it is not done by then, computing it
+itself where no worker has it, e.g. after a resume from a snapshot). The state keeps the pending
+runs as plain data ((apply_at, window copy)), so the events do not depend on timing, chunking or
+thread scheduling. ``apply_delay_s`` 0: computed and applied at n, as before.
+
+Memo: the stages that identify (narx, pasckf, smoother) see the same accelerations at the same
+counted samples; :func:`identify_memo` keeps the last few outcomes, keyed by the inputs (a digest
+of the window's bytes, the car, the settings), so the second stage gets the first one's result
+(the same object) instead of identifying the same window again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import queue
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,8 +50,8 @@ import numpy as np
 from roadstream.kernels.vehicle_id import MIN_DURATION_S, VehicleIdError, VehicleIdResult, identify
 from roadstream.physics.vehicle import VehicleParams
 
-__all__ = ["OnlineIdParams", "OnlineIdState", "online_id_init", "online_id_step", "usable_stretch",
-           "significant_change"]
+__all__ = ["OnlineIdParams", "OnlineIdState", "identify_memo", "memo_clear", "online_id_init", "online_id_step",
+           "usable_stretch", "significant_change"]
 
 
 @dataclass(frozen=True)
@@ -47,9 +66,11 @@ class OnlineIdParams:
     antialias_hz: float | None = 40.0
     noise_sigma: float | None = None  # None: estimated from the data
     fs: float = 100.0
+    apply_delay_s: float = 0.0  # > 0: computed in the background, applied this much after the run falls due
 
     def __post_init__(self) -> None:
-        for name in ("first_s", "window_s", "every_s", "min_change", "min_change_tyre", "change_sigma", "fs"):
+        for name in ("first_s", "window_s", "every_s", "min_change", "min_change_tyre", "change_sigma", "fs",
+                     "apply_delay_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"online identification: {name} must be a finite number >= 0, got {v!r}")
@@ -68,6 +89,10 @@ class OnlineIdParams:
     def n_every(self) -> int:
         return int(round(self.every_s * self.fs))
 
+    @property
+    def n_delay(self) -> int:
+        return int(round(self.apply_delay_s * self.fs))
+
 
 @dataclass(frozen=True)
 class OnlineIdState:
@@ -79,6 +104,7 @@ class OnlineIdState:
     switches: int = 0
     skipped: int = 0  # windows without a usable stretch, or whose fit failed
     history: tuple[tuple[int, bool], ...] = field(default=())  # (sample count, accepted) of the last runs
+    pending: tuple[tuple[int, np.ndarray], ...] = field(default=())  # (apply_at, window copy): runs not yet applied
 
 
 def online_id_init(params: OnlineIdParams) -> OnlineIdState:
@@ -128,45 +154,192 @@ def significant_change(new: VehicleIdResult, old: VehicleIdResult, params: Onlin
     return new.damper_model != old.damper_model
 
 
-def _run(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> VehicleIdResult | None:
+# ------------------------------------------------------------------ the memo and the background worker
+
+MEMO_SIZE = 8  # outcomes kept (each stage has at most a run or two in flight)
+_ID_ERRORS = (VehicleIdError, np.linalg.LinAlgError, ValueError, FloatingPointError)
+_lock = threading.Lock()
+_memo: OrderedDict[Hashable, Future[VehicleIdResult]] = OrderedDict()  # done, or in flight on the worker
+_jobs: queue.SimpleQueue[tuple[Hashable, Future[VehicleIdResult], Callable[[], VehicleIdResult]]] | None = None
+_worker_pid: int | None = None
+
+
+def _key(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
+         antialias_hz: float | None) -> Hashable:
+    data = np.ascontiguousarray(acc, dtype=float)
+    digest = hashlib.blake2b(data.data, digest_size=20).digest()
+    car: Hashable = nominal
+    try:
+        hash(nominal)
+    except TypeError:  # an unhashable car (a list somewhere in it): its text
+        car = repr(nominal)
+    return digest, data.shape, float(fs), car, noise_sigma, antialias_hz
+
+
+def _identify_fn(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
+                 antialias_hz: float | None) -> Callable[[], VehicleIdResult]:
+    err = np.geterr()  # the caller's floating-point error handling, also on the worker (numpy's is per thread)
+
+    def fn() -> VehicleIdResult:
+        with np.errstate(**err):  # ``identify`` looked up at call time (tests count the calls through the name)
+            return identify(acc[:, 0], acc[:, 1], fs, nominal, noise_sigma=noise_sigma, antialias_hz=antialias_hz)
+    return fn
+
+
+def _claim(key: Hashable) -> tuple[Future[VehicleIdResult], bool]:
+    """The memo's future for ``key`` and whether the caller must compute it (a new entry); under the lock."""
+    global _jobs, _worker_pid
+    if _worker_pid is not None and _worker_pid != os.getpid():  # a forked child: the parent's worker is not here
+        _memo.clear()
+        _jobs, _worker_pid = None, None
+    fut = _memo.get(key)
+    if fut is not None:
+        _memo.move_to_end(key)
+        return fut, False
+    fut = Future()
+    _memo[key] = fut
+    while len(_memo) > MEMO_SIZE:
+        _memo.popitem(last=False)  # an evicted run still in flight completes for whoever holds its future
+    return fut, True
+
+
+def _compute(key: Hashable, fut: Future[VehicleIdResult], fn: Callable[[], VehicleIdResult],
+             reraise: bool = True) -> None:
+    if not fut.set_running_or_notify_cancel():
+        return
+    try:
+        fut.set_result(fn())
+    except Exception as exc:  # deterministic: the same inputs fail the same way, so the failure is kept too
+        fut.set_exception(exc)
+    except BaseException as exc:  # an interrupt is not an outcome: forget it (a later caller computes again)
+        with _lock:
+            if _memo.get(key) is fut:
+                del _memo[key]
+        fut.set_exception(exc)
+        if reraise:
+            raise
+
+
+def _work(jobs: queue.SimpleQueue[tuple[Hashable, Future[VehicleIdResult], Callable[[], VehicleIdResult]]]) -> None:
+    while True:  # never dies: a job's failure is its future's
+        key, fut, fn = jobs.get()
+        _compute(key, fut, fn, reraise=False)
+
+
+def memo_clear() -> None:
+    """Forget every kept outcome (runs in flight complete for whoever holds them): as in a fresh process."""
+    with _lock:
+        _memo.clear()
+
+
+def identify_memo(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None = None,
+                  antialias_hz: float | None = None) -> VehicleIdResult:
+    """``identify(acc[:, 0], acc[:, 1], fs, nominal, ...)`` through the process-wide memo: the same inputs give
+    the same result object (or raise the same error) without identifying again; waits for a run the background
+    worker has in hand. Thread-safe."""
+    key = _key(acc, fs, nominal, noise_sigma, antialias_hz)
+    with _lock:
+        fut, mine = _claim(key)
+    if mine:
+        _compute(key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz))
+    return fut.result()
+
+
+def _prefetch(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
+              antialias_hz: float | None) -> None:
+    """Start identifying on the background worker (nothing if the memo has it, done or in flight)."""
+    global _jobs, _worker_pid
+    key = _key(acc, fs, nominal, noise_sigma, antialias_hz)
+    with _lock:
+        fut, mine = _claim(key)
+        if not mine:
+            return
+        if _jobs is None:
+            _jobs, _worker_pid = queue.SimpleQueue(), os.getpid()
+            threading.Thread(target=_work, args=(_jobs,), name="roadstream-online-id", daemon=True).start()
+        jobs = _jobs
+    jobs.put((key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz)))
+
+
+# ------------------------------------------------------------------------------------------ the kernel
+
+def _stretch(params: OnlineIdParams, buf: np.ndarray) -> np.ndarray | None:
     acc = usable_stretch(buf, params.max_fill)
-    if acc.shape[0] < MIN_DURATION_S * params.fs:
+    return None if acc.shape[0] < MIN_DURATION_S * params.fs else acc
+
+
+def _run(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> VehicleIdResult | None:
+    acc = _stretch(params, buf)
+    if acc is None:
         return None
     try:
-        return identify(acc[:, 0], acc[:, 1], params.fs, nominal, noise_sigma=params.noise_sigma,
-                        antialias_hz=params.antialias_hz)
-    except (VehicleIdError, np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return identify_memo(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz)
+    except _ID_ERRORS:
         # hostile or broken data (e.g. finite values near 1e300 overflow the FFT, the least squares
         # then fail to converge, or the fit is not a valid car): a skipped window, never a dead stage
         return None
 
 
+def _submit(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> None:
+    acc = _stretch(params, buf)
+    if acc is not None:
+        _prefetch(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz)
+
+
+@dataclass
+class _Tally:
+    """The counters of one online_id_step call (a working copy of the state's)."""
+
+    current: VehicleIdResult | None
+    runs: int
+    switches: int
+    skipped: int
+    history: tuple[tuple[int, bool], ...]
+
+    def apply(self, params: OnlineIdParams, res: VehicleIdResult | None, n: int) -> bool:
+        self.runs += 1
+        accepted = False
+        if res is None:
+            self.skipped += 1
+        elif res.ok and (self.current is None or significant_change(res, self.current, params)):
+            self.current, accepted = res, True
+            self.switches += 1
+        self.history = (self.history + ((n, accepted),))[-20:]
+        return accepted
+
+
 def online_id_step(params: OnlineIdParams, state: OnlineIdState, acc_sprung: np.ndarray, acc_unsprung: np.ndarray,
                    nominal: VehicleParams) -> tuple[OnlineIdState, list[tuple[int, VehicleIdResult | None, bool]]]:
-    """Feed one batch; identification runs where the counted samples reach ``next_at``."""
+    """Feed one batch; identification runs where the counted samples reach ``next_at`` (and, with an
+    ``apply_delay_s``, is applied ``n_delay`` samples later)."""
     z = np.stack([np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float)], axis=1)
-    buf, n, next_at, current = state.buf, state.n, state.next_at, state.current
-    runs, switches, skipped, history = state.runs, state.switches, state.skipped, state.history
+    buf, n, next_at = state.buf, state.n, state.next_at
+    tally = _Tally(state.current, state.runs, state.switches, state.skipped, state.history)
+    pending = list(state.pending)
     events: list[tuple[int, VehicleIdResult | None, bool]] = []
-    w = params.n_window
+    w, delay = params.n_window, params.n_delay
     pos = 0
     while True:
-        take = z.shape[0] - pos if next_at < 0 else min(z.shape[0] - pos, next_at - n)
+        due = [t for t in (next_at, pending[0][0] if pending else -1) if t >= 0]
+        stop = min(due) if due else -1
+        take = z.shape[0] - pos if stop < 0 else min(z.shape[0] - pos, stop - n)
         if take > 0:
             buf = np.concatenate([buf, z[pos:pos + take]])[-w:] if w > 0 else buf
             n += take
             pos += take
-        if next_at < 0 or n < next_at:
+        if stop < 0 or n < stop:
             break
-        res = _run(params, buf, nominal)
-        runs += 1
-        accepted = False
-        if res is None:
-            skipped += 1
-        elif res.ok and (current is None or significant_change(res, current, params)):
-            current, accepted = res, True
-            switches += 1
-        events.append((pos, res, accepted))
-        history = (history + ((n, accepted),))[-20:]
+        if pending and pending[0][0] == n:  # a run handed off n_delay samples ago: its result applies now
+            res = _run(params, pending.pop(0)[1], nominal)  # the memo has it (or waits for it), else computed here
+            events.append((pos, res, tally.apply(params, res, n)))
+            continue
+        if delay > 0:
+            window = buf.copy()
+            _submit(params, window, nominal)
+            pending.append((n + delay, window))
+        else:
+            res = _run(params, buf, nominal)
+            events.append((pos, res, tally.apply(params, res, n)))
         next_at = n + params.n_every if params.n_every > 0 else -1
-    return OnlineIdState(buf, n, next_at, current, runs, switches, skipped, history), events
+    return OnlineIdState(buf, n, next_at, tally.current, tally.runs, tally.switches, tally.skipped, tally.history,
+                         tuple(pending)), events

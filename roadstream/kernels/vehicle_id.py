@@ -153,13 +153,22 @@ def _band_weight(f: np.ndarray, lo: float, hi: float, taper: float = 0.5) -> np.
     return w
 
 
-def _fft_filter(x: np.ndarray, weight: np.ndarray, integrate: int = 0, fs: float = 100.0) -> np.ndarray:
-    """Zero-phase band-pass by FFT, optionally integrated once or twice (1/(i w)^k)."""
-    X = np.fft.rfft(x)
-    om = 2 * np.pi * np.fft.rfftfreq(x.size, 1.0 / fs)
+def _fft_apply(X: np.ndarray, weight: np.ndarray, n: int, integrate: int = 0, fs: float = 100.0) -> np.ndarray:
+    """Zero-phase band-pass by FFT, optionally integrated once or twice (1/(i w)^k), of the ``n`` samples whose
+    rfft is ``X`` (one rfft serves several filters); ``X`` (n // 2 + 1, ...) may hold several signals in its later
+    axes (columns: each as alone, bit for bit)."""
+    w = weight if X.ndim == 1 else weight.reshape((-1,) + (1,) * (X.ndim - 1))
+    if integrate == 0:  # dividing by (1j om)^0 = 1 + 0j changes nothing
+        return np.fft.irfft(X * w, n, axis=0)
+    om = 2 * np.pi * np.fft.rfftfreq(n, 1.0 / fs)
     om[0] = 1.0  # weight is 0 there
-    X = X * weight / (1j * om) ** integrate
-    return np.fft.irfft(X, x.size)
+    d = (1j * om) ** integrate
+    return np.fft.irfft(X * w / (d if X.ndim == 1 else d.reshape(w.shape)), n, axis=0)
+
+
+def _rfft_columns(x: np.ndarray) -> np.ndarray:
+    """rfft of each column of ``x`` (n, k): (n // 2 + 1, k), each column bit for bit its own rfft."""
+    return np.fft.rfft(np.ascontiguousarray(x.T), axis=1).T
 
 
 TERMS = ("ks_l", "ks_n", "cs_l", "cs_a", "cs_n")  # the force law's coefficients, each per unit sprung mass
@@ -219,7 +228,8 @@ class SuspensionFit:
 def _stroke(a_s: np.ndarray, a_u: np.ndarray, fs: float, w_rec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dd = a_s - a_u
     dd = dd - dd.mean()
-    return _fft_filter(dd, w_rec, 2, fs), _fft_filter(dd, w_rec, 1, fs)
+    spec = np.fft.rfft(dd)  # one transform for both
+    return _fft_apply(spec, w_rec, dd.size, 2, fs), _fft_apply(spec, w_rec, dd.size, 1, fs)
 
 
 @dataclass(frozen=True)
@@ -235,11 +245,12 @@ class _FitData:
     y: np.ndarray  # the band-passed sprung acceleration, edges cut
     e: int
     n: int
+    a_spec: np.ndarray  # rfft of the centred sprung acceleration (y's, and the noise band's)
 
-    def regress(self, phi: np.ndarray, fs: float) -> np.ndarray:
-        """The columns of ``phi`` through the fit band, edges cut."""
-        x = np.stack([_fft_filter(phi[:, j], self.w_fit, 0, fs) for j in range(phi.shape[1])], 1)
-        return x[self.e:self.n - self.e]
+    def regress(self, phi: np.ndarray, fs: float, spectra: np.ndarray | None = None) -> np.ndarray:
+        """The columns of ``phi`` through the fit band, edges cut (``spectra``: their rfft, if at hand)."""
+        spec = _rfft_columns(phi) if spectra is None else spectra
+        return np.ascontiguousarray(_fft_apply(spec, self.w_fit, self.n, 0, fs)[self.e:self.n - self.e])
 
 
 def _fit_data(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, band: tuple[float, float],
@@ -251,8 +262,9 @@ def _fit_data(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, band:
     w_fit = _band_weight(f, band[0], min(band[1], 0.3 * fs))
     d, v = _stroke(a_s, a_u, fs, w_rec)
     e = min(round(edge_s * fs), n // 4)  # the FFT's circular wrap spoils the ends
-    y = _fft_filter(a_s - a_s.mean(), w_rec * w_fit, 0, fs)[e:n - e]
-    return a_s, _FitData(f, w_rec, w_fit, d, v, y, e, n)
+    a_spec = np.fft.rfft(a_s - a_s.mean())
+    y = _fft_apply(a_spec, w_rec * w_fit, n, 0, fs)[e:n - e]
+    return a_s, _FitData(f, w_rec, w_fit, d, v, y, e, n, a_spec)
 
 
 def _lstsq_fixed(x: np.ndarray, y: np.ndarray, theta0: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -277,10 +289,17 @@ def suspension_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, 
     (``gate_sigma`` jackknife standard errors) or fitted outside their physical range (ks_n, cs_n < 0,
     a damper force that falls with |v|) are held at the file's value and the rest refitted.
     """
-    a_s, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
+    _, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
+    return _suspension_fit(fd, fs, nominal, noise_band, n_blocks, gate_sigma)[0]
+
+
+def _suspension_fit(fd: _FitData, fs: float, nominal: VehicleParams, noise_band: tuple[float, float],
+                    n_blocks: int, gate_sigma: float) -> tuple[SuspensionFit, np.ndarray]:
+    """:func:`suspension_fit` on its prepared data; also returns the band-passed regressors (edges cut)."""
     f, n, e, y = fd.f, fd.n, fd.e, fd.y
     phi = _regressors(fd.d, fd.v)
-    x = fd.regress(phi, fs)
+    spec = _rfft_columns(phi)  # the fit band's regressors and the noise band's from one transform
+    x = fd.regress(phi, fs, spec)
     scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300  # conditioning: columns of unit rms
     xs = x / scale
     theta0 = _nominal_theta(nominal) * scale
@@ -317,13 +336,13 @@ def suspension_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, 
     r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
     # the sensor noise: the fitted model over the noise band, the residual is the sprung sensor's noise
     w_nb = _band_weight(f, noise_band[0], min(noise_band[1], 0.45 * fs), taper=0.05)
-    phi_nb = np.stack([_fft_filter(phi[:, j], w_nb, 0, fs) for j in range(phi.shape[1])], 1)[e:n - e]
-    r_nb = _fft_filter(a_s - a_s.mean(), w_nb, 0, fs)[e:n - e] + phi_nb @ (th / scale)
+    phi_nb = np.ascontiguousarray(_fft_apply(spec, w_nb, n, 0, fs)[e:n - e])
+    r_nb = _fft_apply(fd.a_spec, w_nb, n, 0, fs)[e:n - e] + phi_nb @ (th / scale)
     frac = float(np.sum(w_nb**2) / max(w_nb.size - 1, 1))  # the band's share of 0..fs/2
     resid_sigma = float(np.sqrt(np.mean(r_nb**2) / frac)) if frac > 0 else float("nan")
     fixed = tuple(TERMS[i] for i in range(len(TERMS)) if not free[i])
     se_t = np.where(free, se / scale, 0.0)
-    return SuspensionFit(th / scale, se_t, fixed, r2, resid_sigma)
+    return SuspensionFit(th / scale, se_t, fixed, r2, resid_sigma), x
 
 
 CURVE_NODES = (0.02, 0.05, 0.1, 0.2, 0.4, 0.8)  # m/s: the damper curve's nodes per direction (dyno-sheet spacing)
@@ -359,9 +378,34 @@ def damper_curve_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float
     stroke rates the record reaches), with the spring's two terms: for dampers Eq. 3 cannot
     follow (digressive valves, an asymmetry that is not linear in |v|). Linear in the node forces
     (hat functions), fitted as non-decreasing increments outward from F(0) = 0 (bounded least squares)."""
+    _, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
+    return _damper_curve_fit(fd, fs)
+
+
+def _reduced_lsq(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A (k + 1, k) least-squares problem whose residual norm equals that of ``a`` (m, k) x = ``b`` at every x:
+    the Cholesky factor of a'a, and what of |b|^2 it cannot reach in one more row. A bounded solver gives the
+    same solution (measured: 1e-13 relative, the same iterations and active set; the columns come scaled to
+    unit rms, condition ~20) without the pivoted QR of the tall matrix, which is slow where BLAS threads
+    contend (5600 x 14: 150 ms against 3 ms on one thread). ``a``, ``b`` as they are where a'a is singular."""
+    try:
+        low = np.linalg.cholesky(a.T @ a)
+    except np.linalg.LinAlgError:
+        return a, b
+    if not np.all(np.isfinite(low)):
+        return a, b
+    from scipy.linalg import solve_triangular
+
+    rb = solve_triangular(low, a.T @ b, lower=True)
+    rest = math.sqrt(max(float(b @ b - rb @ rb), 0.0))
+    return np.vstack([low.T, np.zeros((1, low.shape[0]))]), np.concatenate([rb, [rest]])
+
+
+def _damper_curve_fit(fd: _FitData, fs: float, spring: np.ndarray | None = None) -> DamperCurveFit:
+    """:func:`damper_curve_fit` on its prepared data; ``spring``: the band-passed [d, d^3] (edges cut), if at
+    hand (the suspension fit's first two regressors)."""
     from scipy.optimize import lsq_linear
 
-    _, fd = _fit_data(acc_sprung, acc_unsprung, fs, band, reconstruction_band, edge_s)
     d, v, y = fd.d, fd.v, fd.y
     vmax_r, vmax_c = np.quantile(v, 0.998), -np.quantile(v, 0.002)
     pos = [x for x in CURVE_NODES if x < vmax_r] + [max(vmax_r, CURVE_NODES[0])]
@@ -377,10 +421,12 @@ def damper_curve_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float
             inc[j, k0:j] = 1.0
         elif j < k0:
             inc[j, j:k0] = -1.0
-    phi = np.concatenate([np.stack([d, d**3], 1), hat @ inc], 1)
-    x = fd.regress(phi, fs)
+    if spring is None:
+        x = fd.regress(np.concatenate([np.stack([d, d**3], 1), hat @ inc], 1), fs)
+    else:
+        x = np.concatenate([spring, fd.regress(hat @ inc, fs)], 1)
     scale = np.sqrt(np.mean(x**2, axis=0)) + 1e-300
-    sol = lsq_linear(-x / scale, y, bounds=(0.0, np.inf))
+    sol = lsq_linear(*_reduced_lsq(-x / scale, y), bounds=(0.0, np.inf))
     c = sol.x / scale
     resid = y + x @ c
     r2 = float(1.0 - resid.var() / y.var()) if y.var() > 0 else float("nan")
@@ -396,14 +442,11 @@ def _block_spectra(a_s: np.ndarray, a_u: np.ndarray, fs: float, nperseg: int,
 
     n_blocks = max(1, int(a_s.size // (block_s * fs)))
     length = a_s.size // n_blocks
-    out = []
-    for b in range(n_blocks):
-        sl = slice(b * length, (b + 1) * length)
-        f, sss = welch(a_s[sl], fs, nperseg=min(nperseg, length))
-        _, suu = welch(a_u[sl], fs, nperseg=min(nperseg, length))
-        _, sus = csd(a_u[sl], a_s[sl], fs, nperseg=min(nperseg, length))
-        out.append((sss, suu, sus.real))
-    return f, np.asarray(out)
+    # all blocks in one call per estimator (each row bit for bit as a call of its own)
+    s_b, u_b = a_s[:n_blocks * length].reshape(n_blocks, length), a_u[:n_blocks * length].reshape(n_blocks, length)
+    f, p = welch(np.concatenate([s_b, u_b]), fs, nperseg=min(nperseg, length), axis=-1)
+    _, sus = csd(u_b, s_b, fs, nperseg=min(nperseg, length), axis=-1)
+    return f, np.stack([p[:n_blocks], p[n_blocks:], sus.real], axis=1)
 
 
 @dataclass(frozen=True)
@@ -413,18 +456,44 @@ class _TyreSpectra:
     suu: np.ndarray
     sus: np.ndarray
     slope: float
+    om2: np.ndarray = field(init=False, repr=False)  # (2 pi f)^2
+    lf: np.ndarray = field(init=False, repr=False)  # slope log f
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "om2", (2 * np.pi * self.f) ** 2)
+        object.__setattr__(self, "lf", self.slope * np.log(self.f))
+
+    def subset(self, rows: np.ndarray) -> _TyreSpectra:
+        """These blocks only (a jackknife fit's): ``cost`` on it equals ``cost(..., rows)``, bit for bit."""
+        return _TyreSpectra(self.f, self.sss[rows], self.suu[rows], self.sus[rows], self.slope)
 
     def cost(self, r: float, w2: float, rows: np.ndarray | None = None) -> float:
         """Mean squared log-spectrum residual of zr'' around level_b * f^slope."""
-        g = (2 * np.pi * self.f) ** 2 / w2
-        sss, suu, sus = (self.sss, self.suu, self.sus) if rows is None else \
-            (self.sss[rows], self.suu[rows], self.sus[rows])
-        s = (1 - g) ** 2 * suu + (r * g) ** 2 * sss - 2 * r * g * (1 - g) * sus
-        if np.any(~(s > 0)):
+        if rows is not None:
+            return self.subset(rows).cost(r, w2)
+        g = self.om2 / w2
+        h = 1 - g
+        s = h**2 * self.suu + (r * g) ** 2 * self.sss - 2 * r * g * h * self.sus
+        if not np.minimum.reduce(s, axis=None) > 0:  # NaN propagates: also 1e3
             return 1e3
-        ls = np.log(s) - self.slope * np.log(self.f)
-        ls = ls - ls.mean(axis=1, keepdims=True)
-        return float(np.mean(ls**2))
+        ls = np.log(s) - self.lf
+        ls = ls - np.add.reduce(ls, axis=1, keepdims=True) / ls.shape[1]  # = mean, bit for bit (sum / count)
+        return float(np.add.reduce(ls**2, axis=None) / ls.size)
+
+    def costs(self, r: np.ndarray, w2: np.ndarray) -> np.ndarray:
+        """``cost`` at many points (r[k], w2[k]) in one pass, each bit for bit the scalar one."""
+        rr = np.asarray(r, float)[:, None, None]
+        g = self.om2 / np.asarray(w2, float)[:, None, None]
+        s = (1 - g) ** 2 * self.suu + (rr * g) ** 2 * self.sss - 2 * rr * g * (1 - g) * self.sus
+        pos = s > 0
+        ls = np.log(np.where(pos, s, 1.0)) - self.lf
+        ls = ls - np.add.reduce(ls, axis=2, keepdims=True) / ls.shape[2]
+        sq = ls**2
+        # the mean over each point's (blocks, freqs) in one reduction of that 2-D slice, as ``cost`` does: a
+        # 2-D reduction does not add up in the order of the flat one, so a single (k, blocks * freqs) reduction
+        # would differ in the last bits
+        c = np.array([np.add.reduce(q, axis=None) for q in sq]) / sq[0].size
+        return np.where(pos.reshape(pos.shape[0], -1).all(axis=1), c, 1e3)
 
 
 def _tyre_spectra(a_s: np.ndarray, a_u: np.ndarray, fs: float, *, band: tuple[float, float], noise_sigma: float,
@@ -447,11 +516,13 @@ def _tyre_spectra(a_s: np.ndarray, a_u: np.ndarray, fs: float, *, band: tuple[fl
 
 def _fit_w2(ts: _TyreSpectra, r: float, w2_0: float, rows: np.ndarray | None = None) -> tuple[float, float]:
     """1-D fit of W^2 = kt/mu with r = ms/mu fixed: (W^2, cost). Coarse grid, then bounded refine."""
+    if rows is not None:
+        ts = ts.subset(rows)
     grid = np.log(w2_0) + np.linspace(np.log(0.3), np.log(3.0), 41)
-    costs = [ts.cost(r, math.exp(g), rows) for g in grid]
+    costs = ts.costs(np.full(grid.size, r), np.array([math.exp(g) for g in grid]))
     i = int(np.argmin(costs))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-    o = minimize_scalar(lambda lg: ts.cost(r, math.exp(lg), rows), bounds=(lo, hi), method="bounded",
+    o = minimize_scalar(lambda lg: ts.cost(r, math.exp(lg)), bounds=(lo, hi), method="bounded",
                         options={"xatol": 1e-6})
     return math.exp(o.x), float(o.fun)
 
@@ -459,15 +530,18 @@ def _fit_w2(ts: _TyreSpectra, r: float, w2_0: float, rows: np.ndarray | None = N
 def _fit_r_w2(ts: _TyreSpectra, r0: float, w2_0: float, rows: np.ndarray | None = None,
               start: tuple[float, float] | None = None) -> tuple[float, float, float]:
     """Free 2-D fit of (r, W^2): coarse log grid, then Nelder-Mead. Returns (r, W^2, cost)."""
+    if rows is not None:
+        ts = ts.subset(rows)
     if start is None:
         gr = np.log(r0) + np.linspace(np.log(0.4), np.log(2.5), 15)
         gw = np.log(w2_0) + np.linspace(np.log(0.4), np.log(2.5), 15)
-        c = np.array([[ts.cost(math.exp(a), math.exp(b), rows) for b in gw] for a in gr])
+        er, ew = np.array([math.exp(a) for a in gr]), np.array([math.exp(b) for b in gw])
+        c = ts.costs(np.repeat(er, ew.size), np.tile(ew, er.size)).reshape(er.size, ew.size)
         i, j = np.unravel_index(int(np.argmin(c)), c.shape)
         x0 = np.array([gr[i], gw[j]])
     else:
         x0 = np.log(np.asarray(start, float))
-    o = minimize(lambda lx: ts.cost(math.exp(lx[0]), math.exp(lx[1]), rows), x0, method="Nelder-Mead",
+    o = minimize(lambda lx: ts.cost(math.exp(lx[0]), math.exp(lx[1])), x0, method="Nelder-Mead",
                  options={"xatol": 1e-6, "fatol": 1e-12, "maxiter": 2000})
     return math.exp(o.x[0]), math.exp(o.x[1]), float(o.fun)
 
@@ -521,14 +595,14 @@ def _choose_ms_mu(hold: Hold, nominal: VehicleParams, th: np.ndarray, th_se: np.
     return r0, se_free
 
 
-def _choose_damper(damper: str, a_s: np.ndarray, a_u: np.ndarray, fs: float, band: tuple[float, float],
+def _choose_damper(damper: str, fd: _FitData, spring: np.ndarray, fs: float,
                    th: np.ndarray, r2_param: float, ms: float, curve_margin: float, law: dict[str, float],
                    notes: list[str]) -> tuple[tuple[tuple[float, float], ...] | None, float]:
     """The damper's form (Eq. 3, or a measured curve where Eq. 3 cannot follow) and the fit's R^2; may zero
     ``law``'s nonlinear damper terms (a valid parametric stand-in beside a curve)."""
     if damper not in ("auto", "curve"):
         return None, r2_param
-    cf = damper_curve_fit(a_s, a_u, fs, band=band)
+    cf = _damper_curve_fit(fd, fs, spring)  # = damper_curve_fit(a_s, a_u, fs, band=the suspension band)
     param_ok = damper_monotonic(th[2], th[3], th[4])
     if not (damper == "curve" or not param_ok or cf.r2 - r2_param > curve_margin):
         return None, r2_param
@@ -577,7 +651,8 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     duration = a_s.size / fs
     n_blocks = int(min(10, max(3, duration // block_s)))
     bias_s, bias_u = sensor_bias(a_s, a_u)
-    sf = suspension_fit(a_s, a_u, fs, nominal, band=suspension_band, n_blocks=n_blocks, gate_sigma=gate_sigma)
+    _, fd = _fit_data(a_s, a_u, fs, suspension_band, (0.25, 40.0), 2.0)  # suspension_fit's defaults; the damper
+    sf, x_sus = _suspension_fit(fd, fs, nominal, (22.0, 38.0), n_blocks, gate_sigma)  # curve fit reuses both
     th, th_se = sf.theta, sf.stderr
     if not (th[0] > 0 and th[2] > 0):
         raise VehicleIdError(f"vehicle id: suspension fit gave ks_l/ms {th[0]:.4g}, cs_l/ms {th[2]:.4g} 1/s^2, "
@@ -594,13 +669,14 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     r_free, w2_free, c_free = _fit_r_w2(ts, r0, w2_0)
     rows_all = np.arange(ts.sss.shape[0])
     groups = np.array_split(rows_all, min(10, rows_all.size)) if rows_all.size >= 3 else []
-    loo_free = [_fit_r_w2(ts, r0, w2_0, np.setdiff1d(rows_all, g), start=(r_free, w2_free))[:2] for g in groups]
+    subs = [ts.subset(np.setdiff1d(rows_all, g)) for g in groups]  # the jackknife's spectra, each built once
+    loo_free = [_fit_r_w2(sub, r0, w2_0, start=(r_free, w2_free))[:2] for sub in subs]
     se_free = _jackknife(loo_free) / np.array([r_free, w2_free]) if loo_free else np.full(2, np.nan)
 
     r, se_r = _choose_ms_mu(hold, nominal, th, th_se, th0, r0, r_free, float(se_free[0]), gate_sigma, max_r_stderr,
                             gated, notes)
     w2, c = _fit_w2(ts, r, w2_0)
-    loo_w2 = [_fit_w2(ts, r, w2_0, np.setdiff1d(rows_all, g))[0] for g in groups]
+    loo_w2 = [_fit_w2(sub, r, w2_0)[0] for sub in subs]
     se_w2 = float(_jackknife([[x] for x in loo_w2])[0] / w2) if loo_w2 else float("nan")
     kt_mu = w2
     if not (np.isfinite(se_w2) and abs(w2 / w2_0 - 1) > gate_sigma * se_w2):
@@ -616,7 +692,7 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
 
     ms = r * nominal.mu
     law = dict(ks_l=th[0] * ms, ks_n=th[1] * ms, cs_l=th[2] * ms, cs_a=th[3] * ms, cs_n=th[4] * ms)
-    curve, r2 = _choose_damper(damper, a_s, a_u, fs, suspension_band, th, sf.r2, ms, curve_margin, law, notes)
+    curve, r2 = _choose_damper(damper, fd, x_sus[:, :2], fs, th, sf.r2, ms, curve_margin, law, notes)
     vehicle = VehicleParams(ms=ms, mu=nominal.mu, kt=kt_mu * nominal.mu, damper_curve=curve, **law)
     scales = {"ms": ms / nominal.ms, "mu": 1.0, "ks": vehicle.ks_l / nominal.ks_l,
               "cs": vehicle.cs_l / nominal.cs_l, "kt": vehicle.kt / nominal.kt}

@@ -99,6 +99,13 @@ class IdentifyParams:
                                                             "min": 0.0, "max": 86400.0})
     identify_window_s: float = field(default=60.0, metadata={"unit": "s", "doc": "the re-identification window",
                                                              "min": 10.0, "max": 3600.0})
+    identify_apply_delay_s: float = field(default=3.0, metadata={
+        "unit": "s", "doc": "an identification falling due at sample n runs on a background thread and its car "
+                            "is taken into use at n + this (the same sample whatever the chunking, timing or "
+                            "resume: the kernel waits for it, or computes it, there), so the ~0.3 s fit never "
+                            "stalls the live tick; 0: computed in the tick and used from n on. The narx, pasckf "
+                            "and smoother stages share one result per window (the smoother, which holds its "
+                            "input for its one fit, does not delay)", "min": 0.0, "max": 60.0})
     identify_antialias_hz: float | None = field(default=40.0, metadata={
         "unit": "Hz", "doc": "the accelerometers' common 4th-order anti-alias corner, divided out of the tyre "
                              "fit (the emulator's 40 Hz); null: not corrected"})
@@ -118,7 +125,8 @@ def online_id_params(stage: Stage) -> Any:
     p = stage.params
     return OnlineIdParams(first_s=p.identify_s, window_s=max(p.identify_window_s, p.identify_s),
                           every_s=p.identify_every_s, antialias_hz=p.identify_antialias_hz,
-                          noise_sigma=None if p.sigma_acc_auto else getattr(p, "sigma_acc", None))
+                          noise_sigma=None if p.sigma_acc_auto else getattr(p, "sigma_acc", None),
+                          apply_delay_s=p.identify_apply_delay_s)
 
 
 def report_identification(stage: Stage, sample: int, res: Any, accepted: bool) -> None:
@@ -139,15 +147,15 @@ def report_identification(stage: Stage, sample: int, res: Any, accepted: bool) -
 
 
 def identify_vehicle(stage: Stage, acc_sprung: np.ndarray, acc_unsprung: np.ndarray, nominal: Any) -> Any:
-    """The stage's VehicleIdResult for these accelerations (None when they cannot be used); logged either way."""
-    from roadstream.kernels.online_id import usable_stretch
-    from roadstream.kernels.vehicle_id import VehicleIdError, identify
+    """The stage's VehicleIdResult for these accelerations (None when they cannot be used); logged either way.
+    Through the online kernel's memo: a window another stage identified (pasckf's first run) is not fitted twice."""
+    from roadstream.kernels.online_id import identify_memo, usable_stretch
+    from roadstream.kernels.vehicle_id import VehicleIdError
 
     p = stage.params
     acc = usable_stretch(np.stack([np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float)], 1), 5)
     try:
-        res = identify(acc[:, 0], acc[:, 1], 100.0, nominal, noise_sigma=None if p.sigma_acc_auto else p.sigma_acc,
-                       antialias_hz=p.identify_antialias_hz)
+        res = identify_memo(acc, 100.0, nominal, None if p.sigma_acc_auto else p.sigma_acc, p.identify_antialias_hz)
     except VehicleIdError as exc:
         stage.log.warning("stage %r: vehicle identification not possible on %.1f s (%s): the vehicle file stays",
                           stage.stage_id, len(acc_sprung) / 100.0, exc)
