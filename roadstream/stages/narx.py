@@ -13,7 +13,13 @@ from roadstream.core.stage import Stage
 from roadstream.kernels.narx import NarxModel, NarxState, car_inputs, load_model, narx_init_state, narx_run
 from roadstream.kernels.online_id import OnlineIdState, online_id_init, online_id_step
 from roadstream.kernels.road_class import RoadClassParams, RoadClassState, road_class_init_state, road_class_run
-from roadstream.kernels.road_inverse import RoadInverseParams, RoadInverseState, road_inverse_init, road_inverse_run
+from roadstream.kernels.road_inverse import (
+    RoadInverseParams,
+    RoadInverseState,
+    road_inverse_init,
+    road_inverse_run,
+    suspension_law,
+)
 
 from ._delay import delay_merge, flush_held
 from .pasckf import IdentifyParams, online_id_params, report_identification
@@ -37,6 +43,12 @@ class NarxParams(IdentifyParams):
                                                         "(as the pasckf stage's): the inverse at sample k is the "
                                                         "road at k - measurement_delay; 0 for sensors without one "
                                                         "(the twin protocol)", "min": 0, "max": 10})
+    blend_hz: float = field(default=8.0, metadata={"unit": "Hz", "doc": "the inverse's complementary mode once "
+                                                   "a car is identified and an acc_unsprung sample was filled: "
+                                                   "below this the wheel's motion comes from acc_sprung and the "
+                                                   "identified force law, not from the double integral of "
+                                                   "acc_unsprung (roadstream/kernels/road_inverse.py); 0: off",
+                                                   "min": 0.0, "max": 24.0})
     guard_m: float = field(default=0.01, metadata={"unit": "m", "doc": "'guarded': the rms difference of network "
                                                    "and inverse beyond which the network is not trusted",
                                                    "min": 1e-4, "max": 1.0})
@@ -105,7 +117,7 @@ class Narx(Stage):
         ref = (self.model.metadata.get("car_inputs") or {}).get("reference") if isinstance(
             self.model.metadata, dict) else None
         self.reference = None if ref is None else (float(ref["ms_mu"]), float(ref["kt_mu"]))
-        self.inv_params = RoadInverseParams(hp_hz=self.model.hp_hz, fs=1.0 / self.model.dt)
+        self.inv_params = RoadInverseParams(hp_hz=self.model.hp_hz, fs=1.0 / self.model.dt, blend_hz=p.blend_hz)
         self.identifying = p.identify_s > 0
         self.id_params = online_id_params(self) if self.identifying else None
         self.n_guard = max(1, int(round(p.guard_s / self.model.dt)))
@@ -137,11 +149,17 @@ class Narx(Stage):
             return v.ms / v.mu, v.kt / v.mu
         return self.reference if self.reference is not None else (400.0 / 70.0, 200000.0 / 70.0)
 
-    def _estimate(self, a_s: np.ndarray, a_u: np.ndarray, car: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    def _estimate(self, a_s: np.ndarray, a_u: np.ndarray, car: tuple[float, float],
+                  filled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(network, inverse) estimates of one gap-free stretch driven by ``car`` (ms/mu, kt/mu)."""
         net_in = a_s if self.reference is None else car_inputs(a_s, a_u, car, self.reference)
         self.narx, y_net = narx_run(self.model, self.narx, net_in, a_u)
-        self.inverse, y_inv = road_inverse_run(self.inv_params, self.inverse, a_s, a_u, car)
+        law, mask = None, None
+        if self.inv_params.blend_hz > 0:  # the complementary mode's terms run on the file's law until identified,
+            cur = None if self.online is None else self.online.current  # and it opens only with an identified one
+            law = suspension_law(cur if cur is not None else self.nominal)
+            mask = filled if cur is not None else np.zeros(a_s.size)
+        self.inverse, y_inv = road_inverse_run(self.inv_params, self.inverse, a_s, a_u, car, filled=mask, law=law)
         return y_net, y_inv
 
     def _guarded(self, y_net: np.ndarray, y_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +180,7 @@ class Narx(Stage):
             return None
         a_s, a_u = batch["acc_sprung"], batch["acc_unsprung"]
         gap = batch["gap"] if "gap" in batch else np.zeros(len(batch))
+        filled = batch["filled"] if "filled" in batch else np.zeros(len(batch))
         gaps = set(np.flatnonzero(gap > 0).tolist())
         car = self._car()  # the car in use before this batch
         switches: list[tuple[int, tuple[float, float]]] = []
@@ -181,7 +200,7 @@ class Narx(Stage):
             for off, c in switches:  # the car at this stretch (switches at its start included)
                 if off <= i0:
                     car = c
-            y_net, y_inv = self._estimate(a_s[i0:i1], a_u[i0:i1], car)
+            y_net, y_inv = self._estimate(a_s[i0:i1], a_u[i0:i1], car, filled[i0:i1])
             nets.append(y_net)
             invs.append(y_inv)
         y_net, y_inv = np.concatenate(nets), np.concatenate(invs)
