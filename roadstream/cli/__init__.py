@@ -77,6 +77,12 @@ def cmd_iri(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_warmup(args: argparse.Namespace) -> int:
+    from .warmup import warmup
+
+    return warmup(args.graphs)
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from ..report import write_report
 
@@ -335,6 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_security_arguments(s)
     s.set_defaults(func=_cmd_run)
+
+    s = sub.add_parser("warmup", help="compile every numba kernel the graphs use into numba's disk cache (the first "
+                                      "run then starts in seconds; honours NUMBA_CACHE_DIR)")
+    s.add_argument("graphs", nargs="*", default=["live"], help="graph files or packaged graph names (default: live)")
+    s.set_defaults(func=cmd_warmup)
 
     s = sub.add_parser("replay", help="reprocess a recording (MCAP, CAN log, CSV) through a graph")
     s.add_argument("input", help="recording: .mcap, .asc, .blf, .log, .trc, .csv")

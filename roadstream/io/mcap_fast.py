@@ -179,7 +179,10 @@ def _join(buf, start, length, out, cls):  # pragma: no cover - compiled
             pos += 1
         s = start[i]
         n = length[i]
-        out[pos:pos + n] = buf[s:s + n]
+        if s < 0 or n < 0 or s + n > buf.shape[0]:
+            raise ValueError("json_rows: a payload lies outside the data")
+        for q in range(n):  # not a slice assignment: its shape check compiles numba's string formatting (seconds)
+            out[pos + q] = buf[s + q]
         pos += n
         depth = 0
         in_str = False

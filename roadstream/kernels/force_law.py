@@ -42,7 +42,15 @@ MS, MU, KS_L, KS_N, CS_L, CS_N, CS_A, KT, N_SPRING, N_DAMPER = range(10)
 N_PARAM = 8  # the parametric fields, in the order above
 HEADER = 10
 
+# accel, spring_force and damper_force are inlined into the callers' IR (inline="always": numba's call
+# convention would otherwise cost ~3x per simulator step, measured); the curves' interpolation is a plain
+# call, so the inlined law stays small (a copy is re-typed and lowered at every call site, which is what a
+# cold start pays for). Only a vehicle with measured curves takes that call.
 _jit = nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+# one explicit signature: spring_force passes its offset as a literal (HEADER) and damper_force as a
+# computed int, which would otherwise compile two specialisations
+_jit_call = nb.njit("float64(float64[::1], int64, int64, float64)", cache=True, fastmath=False, error_model="numpy",
+                    nogil=True)
 
 
 def pack(params: tuple[float, ...] | list[float] | np.ndarray, spring: np.ndarray | None = None,
@@ -60,7 +68,7 @@ def pack(params: tuple[float, ...] | list[float] | np.ndarray, spring: np.ndarra
     return np.ascontiguousarray(np.concatenate(parts))
 
 
-@_jit
+@_jit_call
 def _interp(p: np.ndarray, off: int, n: int, x: float) -> float:
     """Piecewise-linear interpolation of the n nodes at p[off:off+n] (x) and p[off+n:off+2n] (F),
     linear extrapolation with the end segments."""

@@ -387,15 +387,16 @@ def sckf_init(params: SckfParams, x0: np.ndarray | None = None) -> SckfState:
 def prepare_inputs(
     t_ns: np.ndarray, z: np.ndarray, speed: np.ndarray | float, params: SckfParams, gq: np.ndarray | float | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Contiguous int64 / float64 arrays of the right shapes (one compiled specialisation)."""
-    t = np.ascontiguousarray(t_ns, dtype=np.int64).reshape(-1)
+    """Contiguous, writable int64 / float64 arrays of the right shapes (one compiled specialisation:
+    numba types a read-only array apart, and np.broadcast_to of an (n,) array is a read-only view)."""
+    t = np.require(np.asarray(t_ns, dtype=np.int64).reshape(-1), requirements=("C", "W"))
     n = t.shape[0]
-    zz = np.ascontiguousarray(z, dtype=np.float64)
+    zz = np.require(np.asarray(z, dtype=np.float64), requirements=("C", "W"))
     if zz.shape != (n, NZ):
         raise ValueError(f"z must have shape ({n}, {NZ}) to match t_ns, got {zz.shape}")
-    v = np.ascontiguousarray(np.broadcast_to(np.asarray(speed, dtype=np.float64), (n,)))
+    v = np.require(np.broadcast_to(np.asarray(speed, dtype=np.float64), (n,)), requirements=("C", "W"))
     g = params.gq_nominal if gq is None else gq
-    gg = np.ascontiguousarray(np.broadcast_to(np.asarray(g, dtype=np.float64), (n,)))
+    gg = np.require(np.broadcast_to(np.asarray(g, dtype=np.float64), (n,)), requirements=("C", "W"))
     return t, zz, v, gg
 
 

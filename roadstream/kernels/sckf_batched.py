@@ -72,7 +72,7 @@ from roadstream.kernels.sckf import (
     SckfState,
     sckf_init,
 )
-from roadstream.kernels.sckf_numba import _accel, _model_arrays
+from roadstream.kernels.sckf_numba import _accel, _model_arrays, _rk4_car
 
 __all__ = ["SckfBatchState", "batch_init", "sckf_run_batched"]
 
@@ -208,45 +208,10 @@ def _f_b(veh: np.ndarray, X: np.ndarray, a_t: np.ndarray, h: float, n_sub: int, 
          n_core: int, nl: int) -> None:
     """RK4 of every point of every lane (the arithmetic of sckf_numba._f_point)."""
     n = X.shape[0]
-    hh = 0.5 * h
-    h6 = h / 6.0
     for col in range(n_pts):
         for ll in range(nl):
-            at = a_t[ll]
-            s0 = X[0, col, ll]
-            s1 = X[1, col, ll]
-            s2 = X[2, col, ll]
-            s3 = X[3, col, ll]
-            s4 = X[4, col, ll]
-            for _ in range(n_sub):
-                a1s, a1u = _accel(veh, s0, s1, s2, s3, s4)
-                k10, k11, k12, k13, k14 = s1, a1s, s3, a1u, -at * s4
-                t0 = s0 + hh * k10
-                t1 = s1 + hh * k11
-                t2 = s2 + hh * k12
-                t3 = s3 + hh * k13
-                t4 = s4 + hh * k14
-                a2s, a2u = _accel(veh, t0, t1, t2, t3, t4)
-                k20, k21, k22, k23, k24 = t1, a2s, t3, a2u, -at * t4
-                t0 = s0 + hh * k20
-                t1 = s1 + hh * k21
-                t2 = s2 + hh * k22
-                t3 = s3 + hh * k23
-                t4 = s4 + hh * k24
-                a3s, a3u = _accel(veh, t0, t1, t2, t3, t4)
-                k30, k31, k32, k33, k34 = t1, a3s, t3, a3u, -at * t4
-                t0 = s0 + h * k30
-                t1 = s1 + h * k31
-                t2 = s2 + h * k32
-                t3 = s3 + h * k33
-                t4 = s4 + h * k34
-                a4s, a4u = _accel(veh, t0, t1, t2, t3, t4)
-                k40, k41, k42, k43, k44 = t1, a4s, t3, a4u, -at * t4
-                s0 = s0 + h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
-                s1 = s1 + h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
-                s2 = s2 + h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
-                s3 = s3 + h6 * (k13 + 2.0 * k23 + 2.0 * k33 + k43)
-                s4 = s4 + h6 * (k14 + 2.0 * k24 + 2.0 * k34 + k44)
+            s0, s1, s2, s3, s4 = _rk4_car(veh, X[0, col, ll], X[1, col, ll], X[2, col, ll], X[3, col, ll],
+                                          X[4, col, ll], a_t[ll], h, n_sub)
             Y[0, col, ll] = s0
             Y[1, col, ll] = s1
             Y[2, col, ll] = s2

@@ -112,47 +112,45 @@ def tria_nb(W: np.ndarray, n: int, m: int, L: np.ndarray) -> None:
             L[r, i] = W[r, i] * sgn if r >= i else 0.0
 
 
+@nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+def _rk4_car(veh: np.ndarray, s0: float, s1: float, s2: float, s3: float, s4: float, a_t: float, h: float,
+             n_sub: int) -> tuple[float, float, float, float, float]:
+    """n_sub RK4 steps of the car + road mean [zs, zs', zu, zu', zr] (also sckf_batched's f).
+
+    The four stages share one call of the force law: numba inlines the law at every call site, and one
+    site compiles in a fraction of the time of four (the cold start, issue 14). The sums run in the order
+    of s + h/6 (k1 + 2 k2 + 2 k3 + k4), so the result is that of the stages written out, bit for bit
+    (tests/kernels/test_numba_compile.py)."""
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(n_sub):
+        t0, t1, t2, t3, t4 = s0, s1, s2, s3, s4
+        q0 = q1 = q2 = q3 = q4 = 0.0
+        for j in range(4):
+            a_s, a_u = _accel(veh, t0, t1, t2, t3, t4)
+            k0, k1, k2, k3, k4 = t1, a_s, t3, a_u, -a_t * t4
+            if j == 0:
+                q0, q1, q2, q3, q4 = k0, k1, k2, k3, k4
+            elif j == 3:
+                q0, q1, q2, q3, q4 = q0 + k0, q1 + k1, q2 + k2, q3 + k3, q4 + k4
+            else:
+                q0, q1, q2, q3, q4 = q0 + 2.0 * k0, q1 + 2.0 * k1, q2 + 2.0 * k2, q3 + 2.0 * k3, q4 + 2.0 * k4
+            c = h if j == 2 else hh
+            t0, t1, t2, t3, t4 = s0 + c * k0, s1 + c * k1, s2 + c * k2, s3 + c * k3, s4 + c * k4
+        s0 = s0 + h6 * q0
+        s1 = s1 + h6 * q1
+        s2 = s2 + h6 * q2
+        s3 = s3 + h6 * q3
+        s4 = s4 + h6 * q4
+    return s0, s1, s2, s3, s4
+
+
 @_jit
 def _f_point(veh: np.ndarray, X: np.ndarray, col: int, a_t: float, h: float, n_sub: int, Y: np.ndarray,
              n_core: int) -> None:
     """RK4 of the car + road mean for one point (column col of X) into column col of Y; biases
     (rows 5 .. n_core - 1) constant, road history (rows n_core ..) shifted by one."""
-    s0 = X[0, col]
-    s1 = X[1, col]
-    s2 = X[2, col]
-    s3 = X[3, col]
-    s4 = X[4, col]
-    hh = 0.5 * h
-    h6 = h / 6.0
-    for _ in range(n_sub):
-        a1s, a1u = _accel(veh, s0, s1, s2, s3, s4)
-        k10, k11, k12, k13, k14 = s1, a1s, s3, a1u, -a_t * s4
-        t0 = s0 + hh * k10
-        t1 = s1 + hh * k11
-        t2 = s2 + hh * k12
-        t3 = s3 + hh * k13
-        t4 = s4 + hh * k14
-        a2s, a2u = _accel(veh, t0, t1, t2, t3, t4)
-        k20, k21, k22, k23, k24 = t1, a2s, t3, a2u, -a_t * t4
-        t0 = s0 + hh * k20
-        t1 = s1 + hh * k21
-        t2 = s2 + hh * k22
-        t3 = s3 + hh * k23
-        t4 = s4 + hh * k24
-        a3s, a3u = _accel(veh, t0, t1, t2, t3, t4)
-        k30, k31, k32, k33, k34 = t1, a3s, t3, a3u, -a_t * t4
-        t0 = s0 + h * k30
-        t1 = s1 + h * k31
-        t2 = s2 + h * k32
-        t3 = s3 + h * k33
-        t4 = s4 + h * k34
-        a4s, a4u = _accel(veh, t0, t1, t2, t3, t4)
-        k40, k41, k42, k43, k44 = t1, a4s, t3, a4u, -a_t * t4
-        s0 = s0 + h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
-        s1 = s1 + h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
-        s2 = s2 + h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
-        s3 = s3 + h6 * (k13 + 2.0 * k23 + 2.0 * k33 + k43)
-        s4 = s4 + h6 * (k14 + 2.0 * k24 + 2.0 * k34 + k44)
+    s0, s1, s2, s3, s4 = _rk4_car(veh, X[0, col], X[1, col], X[2, col], X[3, col], X[4, col], a_t, h, n_sub)
     Y[0, col] = s0
     Y[1, col] = s1
     Y[2, col] = s2
@@ -303,7 +301,7 @@ def _reinit(x: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
             S[r, c] = S0[r, c]
 
 
-@nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+@_jit
 def _write_outputs(k: int, x: np.ndarray, S: np.ndarray, veh: np.ndarray, bias: bool, i_lag: int, nis_ema: float,
                    fl: int, o_x: np.ndarray, o_szr: np.ndarray, o_zl: np.ndarray, o_szl: np.ndarray, o_zq: np.ndarray,
                    o_ema: np.ndarray, o_fl: np.ndarray) -> None:
@@ -328,7 +326,7 @@ def _write_outputs(k: int, x: np.ndarray, S: np.ndarray, veh: np.ndarray, bias: 
     o_fl[k] = fl
 
 
-@nb.njit(cache=True, fastmath=False, error_model="numpy", nogil=True, inline="always")
+@_jit
 def _write_trace(k: int, x: np.ndarray, S: np.ndarray, link: int, v: float, g: float, tr_x: np.ndarray,
                  tr_S: np.ndarray, tr_link: np.ndarray, tr_v: np.ndarray, tr_gq: np.ndarray) -> None:
     """What the smoother needs of sample k (SckfTrace)."""

@@ -87,19 +87,26 @@ def _rk4_loop(p: np.ndarray, h: float, n: int, dx: float, z: np.ndarray, ends: n
         s_next = s + h * vm
         zr_half = _road_at(s_half, dx, z)
         zr1 = _road_at(s_next, dx, z)
-        k1 = (vs, a1s, vu, a1u)
-        a2s, a2u = _acc(p, zs + 0.5 * h * k1[0], vs + 0.5 * h * k1[1], zu + 0.5 * h * k1[2], vu + 0.5 * h * k1[3],
-                        zr_half)
-        k2 = (vs + 0.5 * h * k1[1], a2s, vu + 0.5 * h * k1[3], a2u)
-        a3s, a3u = _acc(p, zs + 0.5 * h * k2[0], vs + 0.5 * h * k2[1], zu + 0.5 * h * k2[2], vu + 0.5 * h * k2[3],
-                        zr_half)
-        k3 = (vs + 0.5 * h * k2[1], a3s, vu + 0.5 * h * k2[3], a3u)
-        a4s, a4u = _acc(p, zs + h * k3[0], vs + h * k3[1], zu + h * k3[2], vu + h * k3[3], zr1)
-        k4 = (vs + h * k3[1], a4s, vu + h * k3[3], a4u)
-        zs += h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        vs += h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        zu += h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vu += h / 6.0 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        # stages 2-4 of RK4 share one call of the force law (inlined by numba at every call site: fewer
+        # sites, faster compile); k_j = (stage velocity, a_s, stage velocity, a_u) and the sums run in the
+        # order of h/6 (k1 + 2 k2 + 2 k3 + k4), bit for bit
+        c0, c1, c2, c3 = vs, a1s, vu, a1u
+        q0, q1, q2, q3 = c0, c1, c2, c3
+        for j in range(3):
+            c = h if j == 2 else 0.5 * h
+            zr_j = zr1 if j == 2 else zr_half
+            tv = vs + c * c1
+            tw = vu + c * c3
+            a_s, a_u = _acc(p, zs + c * c0, tv, zu + c * c2, tw, zr_j)
+            c0, c1, c2, c3 = tv, a_s, tw, a_u
+            if j == 2:
+                q0, q1, q2, q3 = q0 + c0, q1 + c1, q2 + c2, q3 + c3
+            else:
+                q0, q1, q2, q3 = q0 + 2.0 * c0, q1 + 2.0 * c1, q2 + 2.0 * c2, q3 + 2.0 * c3
+        zs += h / 6.0 * q0
+        vs += h / 6.0 * q1
+        zu += h / 6.0 * q2
+        vu += h / 6.0 * q3
         s = s_next
 
 
