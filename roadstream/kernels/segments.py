@@ -4,7 +4,10 @@ Pure function over the samples of one segment (plus a lead-in from the previous 
 
 * standard IRI (golden car, roadstream.analysis.iri) of the estimated profile, resampled in
   distance onto ``dx`` (0.05 m) and started ``lead_in`` metres before the segment so that
-  the car's 11 m initialisation falls outside the segment;
+  the car's 11 m initialisation falls outside the segment. The resampling is a cubic spline through
+  the samples (:func:`profile_on_grid`), not linear: the samples lie V / 100 Hz apart (0.22 m at
+  80 km/h), and linear interpolation between them is a low-pass in distance that took 3.1 % of the
+  IRI at 65-90 km/h and 1.1 % at 40-65 km/h (the spline: 0.2 % and 0.0 %; tools/iri_study.py);
 * its uncertainty: the IRI of ``n_draws`` profiles perturbed by the estimator's sigma
   (smoothed over 1 m, i.e. correlated like the estimation error), 1-sigma spread;
 * Eq. 2 IRI from the vehicle's own estimated stroke rate (roadstream.analysis.iri.iri_stroke);
@@ -25,8 +28,8 @@ import numpy as np
 from ..analysis.iri import iri_continuous, iri_cumulative, iri_stroke
 from ..analysis.iso8608 import classify, fit_gd_n0
 
-__all__ = ["SegmentSpec", "analyse_segment", "NETWORK_COLUMNS", "NetworkCutSpec", "NetState", "net_append",
-           "net_cut", "net_state", "FLAG_LOW_SPEED", "FLAG_GAP", "FLAG_SHORT", "SEGMENT_COLUMNS"]
+__all__ = ["SegmentSpec", "analyse_segment", "profile_on_grid", "NETWORK_COLUMNS", "NetworkCutSpec", "NetState",
+           "net_append", "net_cut", "net_state", "FLAG_LOW_SPEED", "FLAG_GAP", "FLAG_SHORT", "SEGMENT_COLUMNS"]
 
 FLAG_LOW_SPEED, FLAG_GAP, FLAG_SHORT = 1, 2, 4
 CLASS_LETTERS = "ABCDEFGH"
@@ -69,7 +72,7 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
     if d.size < 4 or d[-1] - d[0] < spec.event_window:
         return row
     x = np.arange(d[0], d[-1], spec.dx)
-    y = np.interp(x, d, z)
+    y = profile_on_grid(d, z, x)
     i_start = int(np.searchsorted(x, start))
     i_end = min(int(np.searchsorted(x, end)), x.size - 1)
     if i_end - i_start < 2:
@@ -82,6 +85,46 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
     _add_class(spec, row, y[i_start:i_end], iri)
     _add_event(spec, row, x, y, i_start, i_end, iri)
     return row
+
+
+def profile_on_grid(d: np.ndarray, z: np.ndarray, x: np.ndarray, min_step: float = 0.1) -> np.ndarray:
+    """The profile sampled at distances ``d`` (strictly increasing) on the grid ``x``: a not-a-knot cubic spline
+    through each run of regularly spaced samples (every interval at least ``min_step`` m and within a factor 2
+    of its neighbours, at least 4 samples), linear elsewhere: where the samples are dense (slow driving, where
+    linear loses nothing) and where the spacing jumps (the car stopping, a gap: a spline through near-duplicate
+    noisy samples would ring into its neighbours).
+
+    Why: linear interpolation between samples h apart keeps (2 + cos(2 pi n h)) / 3 of a component's power
+    on average over the grid points, 0.73 at a 1 m wavelength with h = 0.22 m (80 km/h at 100 Hz), which
+    the IRI and the class fit read as a smoother road.
+
+    >>> d = np.arange(0.0, 20.0, 0.2); x = np.arange(0.5, 19.0, 0.05)
+    >>> bool(np.max(np.abs(profile_on_grid(d, np.sin(2 * np.pi * d), x) - np.sin(2 * np.pi * x))) < 0.01)
+    True
+    """
+    out = np.interp(x, d, z)
+    if d.size < 4:
+        return out
+    from scipy.interpolate import CubicSpline
+
+    h = np.diff(d)
+    ok = h >= min_step
+    ratio = h[1:] / h[:-1]
+    brk = np.flatnonzero((ratio > 2.0) | (ratio < 0.5)) + 1  # interval i starts a new run
+    starts = np.concatenate([[0], brk])
+    ends = np.concatenate([brk, [h.size]])
+    for i0, i1 in zip(starts.tolist(), ends.tolist(), strict=True):  # intervals [i0, i1): nodes i0..i1
+        run_ok = ok[i0:i1]
+        # split further at too-short intervals: the maximal sub-runs of intervals >= min_step
+        edges = np.diff(np.concatenate([[0], run_ok.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True):
+            n0, n1 = i0 + a, i0 + b  # nodes n0..n1
+            if n1 - n0 < 3:
+                continue
+            sel = (x >= d[n0]) & (x <= d[n1])
+            if sel.any():
+                out[sel] = CubicSpline(d[n0:n1 + 1], z[n0:n1 + 1])(x[sel])
+    return out
 
 
 def _flags(spec: SegmentSpec, speed_mean: float, gap: np.ndarray, d: np.ndarray, start: float, end: float) -> int:

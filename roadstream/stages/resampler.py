@@ -44,6 +44,12 @@ class ResamplerParams:
     fill_points: int = field(default=3, metadata={
         "unit": "samples", "min": 1, "max": 8,
         "doc": "samples used on each side of a filled gap (1: linear, 2: cubic, 3: 6-point Lagrange)"})
+    interp_points: int = field(default=3, metadata={
+        "unit": "samples", "min": 1, "max": 4,
+        "doc": "the suspension is interpolated onto the grid from this many samples each side (Lagrange: 3 is "
+               "6-point, which keeps 0.985 of a 20 Hz wheel-hop component half a sample off the grid, where "
+               "1, linear, keeps 0.81 and costs 4-5 % of IRI at 80 km/h); linear where the stencil is not "
+               "regular (a time gap) or not finite"})
     reorder_s: float = field(default=0.05, metadata={
         "unit": "s", "min": 0.0, "max": 10.0,
         "doc": "reorder window: a grid point is emitted once the suspension is this far past it, so a sample "
@@ -290,8 +296,8 @@ class Resampler(Stage):
                 vals[c] = v
                 continue
             vals[c], masks[c], first = fill_nan_runs(ts, v, p.fill_samples, p.fill_points, final)
-            if first is not None:
-                t_lim = int(ts[first - 1])
+            if first is not None:  # the interpolation's stencil reaches interp_points samples past a grid point
+                t_lim = int(ts[max(0, first - max(1, p.interp_points))])
                 limit = t_lim if limit is None else min(limit, t_lim)
         return vals, masks, limit
 
@@ -304,6 +310,8 @@ class Resampler(Stage):
             horizon -= int(round(p.reorder_s * NS))
             if p.fill_samples > 0:  # a time gap's stencil reaches fill_points samples past its interval
                 horizon = min(horizon, int(ts[max(0, ts.size - p.fill_points)]))
+            if p.interp_points > 1:  # the interpolation's stencil reaches interp_points samples past the point
+                horizon = min(horizon, int(ts[max(0, ts.size - p.interp_points)]))
             if limit is not None:
                 horizon = min(horizon, limit)
             for port, timeout in (("speed", self.params.speed_timeout_s), ("gps", self.params.gps_timeout_s)):
@@ -321,7 +329,8 @@ class Resampler(Stage):
                     fmask: Mapping[str, np.ndarray], k_end: int, restart: bool) -> Batch:
         """Grid points next_k..k_end (``restart``: the first one follows a long gap: flagged, no distance step)."""
         grid = np.round(np.arange(self.next_k, k_end + 1) * self.period_ns).astype(np.int64)
-        out = {c: np.interp(grid, ts, sc[c]) if c in sc else np.full(grid.size, np.nan) for c in SUSP}
+        out = {c: _interp_stencil(ts, sc[c], grid, self.params.interp_points) if c in sc
+               else np.full(grid.size, np.nan) for c in SUSP}
         # gaps: grid points between two suspension samples further apart than gap_s are not filled
         idx = np.clip(np.searchsorted(ts, grid, side="left"), 0, ts.size - 1)
         exact = ts[idx] == grid
@@ -408,6 +417,8 @@ class Resampler(Stage):
         t, cols = pend
         keep = self.params.fill_samples + self.params.fill_points + 1 if (
             port == "suspension" and self.params.fill_samples > 0) else 1
+        if port == "suspension":
+            keep = max(keep, self.params.interp_points + 1)
         j = max(0, int(np.searchsorted(t, cut, side="right")) - keep)
         self.pending[port] = (t[j:], {c: a[j:] for c, a in cols.items()})
 
@@ -435,3 +446,33 @@ class Resampler(Stage):
             hold = ok & ((t[ii] - t[ii - 1]) > timeout_s * NS)
             res[hold] = v[ii[hold] - 1]
         return res
+
+
+def _interp_stencil(ts: np.ndarray, v: np.ndarray, grid: np.ndarray, side: int) -> np.ndarray:
+    """``v`` (at times ``ts``; null values already filled) at the grid points: the Lagrange polynomial through the
+    ``side`` samples each side where they are finite and regularly spaced (no interval over 1.5 x the shortest),
+    else linear (also on a sample itself, and where fewer than ``side`` samples lie on a side). A grid point 2 or
+    3 samples from a filled value (not flagged: ``filled`` marks the two next to it) carries a small part of the
+    fill's error (its outer stencil weights, about 0.1-0.15 at side 3)."""
+    y = np.interp(grid, ts, v)
+    if side < 2 or ts.size < 2 * side or grid.size == 0:
+        return y
+    i = np.searchsorted(ts, grid, side="right")  # the first sample after each grid point
+    ok = (i - side >= 0) & (i + side <= ts.size)
+    ok &= ts[np.clip(i - 1, 0, ts.size - 1)] != grid
+    rows = np.flatnonzero(ok)
+    if rows.size == 0:
+        return y
+    idx = i[rows, None] + np.arange(-side, side)
+    tn = (ts[idx] - grid[rows, None]).astype(float) * 1e-9  # node times relative to the grid point (s)
+    vn = v[idx]
+    dt = np.diff(tn, axis=1)
+    reg = (dt.max(axis=1) <= 1.5 * dt.min(axis=1)) & np.all(np.isfinite(vn), axis=1)
+    tn, vn, rows = tn[reg], vn[reg], rows[reg]
+    w = np.ones(tn.shape)
+    for a in range(2 * side):
+        for b in range(2 * side):
+            if a != b:
+                w[:, a] *= (0.0 - tn[:, b]) / (tn[:, a] - tn[:, b])
+    y[rows] = np.sum(w * vn, axis=1)
+    return y

@@ -155,7 +155,12 @@ def test_filled_values_are_accurate_and_flagged() -> None:
     f = got["filled"] == 1.0
     assert f.sum() == 2 * bad.sum() and not np.any(got["filled"] >= 2.0)
     err = np.abs(got["acc_sprung"] - ref["acc_sprung"])
-    assert err[f].max() < 0.03 and err[~f].max() == 0.0
+    # a grid point not flagged carries the fill error only through the outer weights of the resampler's 6-point
+    # interpolation stencil (interp_points 3): well under the fill's own; exact with linear interpolation
+    assert err[f].max() < 0.03 and err[~f].max() < 0.2 * err[f].max()
+    exact = _resample(susp, speed, [], {"interp_points": 1})
+    ref1 = _resample(Batch(t, {"acc_sprung": x, "acc_unsprung": x.copy()}), speed, [], {"interp_points": 1})
+    assert np.abs(exact["acc_sprung"] - ref1["acc_sprung"])[exact["filled"] == 0].max() == 0.0
     lin = _resample(susp, speed, [], {"fill_points": 1})
     assert np.abs(lin["acc_sprung"] - ref["acc_sprung"])[f].max() > 0.1
 
