@@ -18,7 +18,12 @@ filters, so the estimate does not jump.
 Gaps: NaN runs of up to ``max_fill`` samples are interpolated linearly for the fit; longer gaps
 split the window, and the fit uses its longest gap-free stretch (at least
 :data:`roadstream.kernels.vehicle_id.MIN_DURATION_S`). A window with no such stretch is skipped
-(``result`` None, counted), never an error.
+(``result`` None, counted), never an error. ``filled`` (the resampler's bit mask per sample: 1
+acc_sprung, 2 acc_unsprung interpolated across a short gap), when given, goes with the samples to the
+fit, together with the samples interpolated here, and the fit re-estimates the filled unsprung
+samples from the suspension equation (:func:`roadstream.kernels.vehicle_id.refill_unsprung`); at
+100 Hz a filled a_u sample is off by ~0.4 of its rms, enough to make the fit refuse the window.
+Without it (or with no sample flagged), the fit is the same as before.
 
 Off the tick (``apply_delay_s`` > 0): a run that falls due at sample n is handed to a background
 worker (one daemon thread, shared by every stage) and its result is applied at sample
@@ -44,6 +49,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +110,9 @@ class OnlineIdState:
     switches: int = 0
     skipped: int = 0  # windows without a usable stretch, or whose fit failed
     history: tuple[tuple[int, bool], ...] = field(default=())  # (sample count, accepted) of the last runs
-    pending: tuple[tuple[int, np.ndarray], ...] = field(default=())  # (apply_at, window copy): runs not yet applied
+    pending: tuple[tuple[Any, ...], ...] = field(default=())  # (apply_at, window copy[, its filled bits]): runs not
+    # yet applied
+    fbuf: np.ndarray | None = None  # the filled bits of buf's rows (None: no ``filled`` given yet)
 
 
 def online_id_init(params: OnlineIdParams) -> OnlineIdState:
@@ -113,9 +121,15 @@ def online_id_init(params: OnlineIdParams) -> OnlineIdState:
 
 def usable_stretch(acc: np.ndarray, max_fill: int) -> np.ndarray:
     """The longest gap-free stretch of ``acc`` (n, 2), with NaN runs of <= max_fill samples interpolated."""
+    return _usable(acc, max_fill)[0]
+
+
+def _usable(acc: np.ndarray, max_fill: int) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """:func:`usable_stretch`, its first row's index in ``acc``, and the filled bits (1 column 0, 2 column 1) of
+    the values interpolated here, over the stretch (None: none)."""
     bad = ~np.all(np.isfinite(acc), axis=1)
     if not bad.any():
-        return acc
+        return acc, 0, None
     n = acc.shape[0]
     edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
@@ -127,18 +141,21 @@ def usable_stretch(acc: np.ndarray, max_fill: int) -> np.ndarray:
         if e - s > max_fill or s == 0 or e == n:
             long_gap[s:e] = True
     fill = bad & ~long_gap
+    bits = np.zeros(n, np.int64)
     if fill.any() and good.sum() >= 2:
         for c in range(acc.shape[1]):
             m = fill & ~np.isfinite(acc[:, c])  # only the missing values: a measured one stays
             ok = np.isfinite(acc[:, c])
             out[m, c] = np.interp(idx[m], idx[ok], acc[ok, c])
+            bits[m] |= 1 << c
     # longest run without a long gap
     edges = np.diff(np.concatenate([[1], long_gap.astype(np.int8), [1]]))
     rs, re_ = np.flatnonzero(edges == -1), np.flatnonzero(edges == 1)
     if rs.size == 0:
-        return out[:0]
+        return out[:0], 0, None
     k = int(np.argmax(re_ - rs))
-    return out[rs[k]:re_[k]]
+    sl = slice(int(rs[k]), int(re_[k]))
+    return out[sl], sl.start, bits[sl] if bits[sl].any() else None
 
 
 def significant_change(new: VehicleIdResult, old: VehicleIdResult, params: OnlineIdParams) -> bool:
@@ -165,7 +182,7 @@ _worker_pid: int | None = None
 
 
 def _key(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
-         antialias_hz: float | None) -> Hashable:
+         antialias_hz: float | None, filled: np.ndarray | None = None) -> Hashable:
     data = np.ascontiguousarray(acc, dtype=float)
     digest = hashlib.blake2b(data.data, digest_size=20).digest()
     car: Hashable = nominal
@@ -173,16 +190,23 @@ def _key(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float 
         hash(nominal)
     except TypeError:  # an unhashable car (a list somewhere in it): its text
         car = repr(nominal)
-    return digest, data.shape, float(fs), car, noise_sigma, antialias_hz
+    key: tuple[Hashable, ...] = (digest, data.shape, float(fs), car, noise_sigma, antialias_hz)
+    if filled is not None:  # the same samples with other fills flagged are another fit
+        bits = np.ascontiguousarray(filled, dtype=np.int64)
+        key += (hashlib.blake2b(bits.data, digest_size=20).digest(),)
+    return key
 
 
 def _identify_fn(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
-                 antialias_hz: float | None) -> Callable[[], VehicleIdResult]:
+                 antialias_hz: float | None, filled: np.ndarray | None = None) -> Callable[[], VehicleIdResult]:
     err = np.geterr()  # the caller's floating-point error handling, also on the worker (numpy's is per thread)
 
     def fn() -> VehicleIdResult:
         with np.errstate(**err):  # ``identify`` looked up at call time (tests count the calls through the name)
-            return identify(acc[:, 0], acc[:, 1], fs, nominal, noise_sigma=noise_sigma, antialias_hz=antialias_hz)
+            if filled is None:  # as before (a stand-in for identify need not know the argument)
+                return identify(acc[:, 0], acc[:, 1], fs, nominal, noise_sigma=noise_sigma, antialias_hz=antialias_hz)
+            return identify(acc[:, 0], acc[:, 1], fs, nominal, noise_sigma=noise_sigma, antialias_hz=antialias_hz,
+                            filled=filled)
     return fn
 
 
@@ -233,23 +257,23 @@ def memo_clear() -> None:
 
 
 def identify_memo(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None = None,
-                  antialias_hz: float | None = None) -> VehicleIdResult:
+                  antialias_hz: float | None = None, filled: np.ndarray | None = None) -> VehicleIdResult:
     """``identify(acc[:, 0], acc[:, 1], fs, nominal, ...)`` through the process-wide memo: the same inputs give
     the same result object (or raise the same error) without identifying again; waits for a run the background
-    worker has in hand. Thread-safe."""
-    key = _key(acc, fs, nominal, noise_sigma, antialias_hz)
+    worker has in hand. Thread-safe. ``filled``: identify's bit mask (None: not passed)."""
+    key = _key(acc, fs, nominal, noise_sigma, antialias_hz, filled)
     with _lock:
         fut, mine = _claim(key)
     if mine:
-        _compute(key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz))
+        _compute(key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz, filled))
     return fut.result()
 
 
 def _prefetch(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: float | None,
-              antialias_hz: float | None) -> None:
+              antialias_hz: float | None, filled: np.ndarray | None = None) -> None:
     """Start identifying on the background worker (nothing if the memo has it, done or in flight)."""
     global _jobs, _worker_pid
-    key = _key(acc, fs, nominal, noise_sigma, antialias_hz)
+    key = _key(acc, fs, nominal, noise_sigma, antialias_hz, filled)
     with _lock:
         fut, mine = _claim(key)
         if not mine:
@@ -258,32 +282,41 @@ def _prefetch(acc: np.ndarray, fs: float, nominal: VehicleParams, noise_sigma: f
             _jobs, _worker_pid = queue.SimpleQueue(), os.getpid()
             threading.Thread(target=_work, args=(_jobs,), name="roadstream-online-id", daemon=True).start()
         jobs = _jobs
-    jobs.put((key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz)))
+    jobs.put((key, fut, _identify_fn(acc, fs, nominal, noise_sigma, antialias_hz, filled)))
 
 
 # ------------------------------------------------------------------------------------------ the kernel
 
-def _stretch(params: OnlineIdParams, buf: np.ndarray) -> np.ndarray | None:
-    acc = usable_stretch(buf, params.max_fill)
-    return None if acc.shape[0] < MIN_DURATION_S * params.fs else acc
+def _stretch(params: OnlineIdParams, buf: np.ndarray,
+             fbuf: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The window's usable stretch (None: too short) and, where ``fbuf`` (the window's filled bits) is given,
+    the stretch's filled bits with the values interpolated here added (None where none is flagged)."""
+    acc, lo, mine = _usable(buf, params.max_fill)
+    if acc.shape[0] < MIN_DURATION_S * params.fs:
+        return None, None
+    if fbuf is None:
+        return acc, None
+    bits = np.asarray(fbuf[lo:lo + acc.shape[0]], np.int64) | (0 if mine is None else mine)
+    return acc, bits if bits.any() else None
 
 
-def _run(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> VehicleIdResult | None:
-    acc = _stretch(params, buf)
+def _run(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams,
+         fbuf: np.ndarray | None = None) -> VehicleIdResult | None:
+    acc, bits = _stretch(params, buf, fbuf)
     if acc is None:
         return None
     try:
-        return identify_memo(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz)
+        return identify_memo(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz, bits)
     except _ID_ERRORS:
         # hostile or broken data (e.g. finite values near 1e300 overflow the FFT, the least squares
         # then fail to converge, or the fit is not a valid car): a skipped window, never a dead stage
         return None
 
 
-def _submit(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams) -> None:
-    acc = _stretch(params, buf)
+def _submit(params: OnlineIdParams, buf: np.ndarray, nominal: VehicleParams, fbuf: np.ndarray | None = None) -> None:
+    acc, bits = _stretch(params, buf, fbuf)
     if acc is not None:
-        _prefetch(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz)
+        _prefetch(acc, params.fs, nominal, params.noise_sigma, params.antialias_hz, bits)
 
 
 @dataclass
@@ -308,11 +341,28 @@ class _Tally:
         return accepted
 
 
+def _filled_rows(state: OnlineIdState, filled: np.ndarray | None, size: int) -> tuple[np.ndarray | None,
+                                                                                    np.ndarray | None]:
+    """(the buffer's filled bits, the batch's), both None while no ``filled`` was ever given."""
+    fbuf = getattr(state, "fbuf", None)  # a state from before the field: none
+    if filled is None and fbuf is None:
+        return None, None
+    rows = np.zeros(size, np.int64) if filled is None else np.asarray(filled).ravel().astype(np.int64)
+    if rows.size != size:
+        raise ValueError(f"online identification: filled has {rows.size} rows, the batch {size}")
+    m = state.buf.shape[0]
+    old = np.zeros(m, np.int64) if fbuf is None or fbuf.size != m else np.asarray(fbuf, np.int64)
+    return old, rows
+
+
 def online_id_step(params: OnlineIdParams, state: OnlineIdState, acc_sprung: np.ndarray, acc_unsprung: np.ndarray,
-                   nominal: VehicleParams) -> tuple[OnlineIdState, list[tuple[int, VehicleIdResult | None, bool]]]:
+                   nominal: VehicleParams, filled: np.ndarray | None = None
+                   ) -> tuple[OnlineIdState, list[tuple[int, VehicleIdResult | None, bool]]]:
     """Feed one batch; identification runs where the counted samples reach ``next_at`` (and, with an
-    ``apply_delay_s``, is applied ``n_delay`` samples later)."""
+    ``apply_delay_s``, is applied ``n_delay`` samples later). ``filled``: the batch's filled bits (the
+    resampler's column; module docstring), None: none flagged."""
     z = np.stack([np.asarray(acc_sprung, float), np.asarray(acc_unsprung, float)], axis=1)
+    fbuf, frows = _filled_rows(state, filled, z.shape[0])
     buf, n, next_at = state.buf, state.n, state.next_at
     tally = _Tally(state.current, state.runs, state.switches, state.skipped, state.history)
     pending = list(state.pending)
@@ -325,21 +375,24 @@ def online_id_step(params: OnlineIdParams, state: OnlineIdState, acc_sprung: np.
         take = z.shape[0] - pos if stop < 0 else min(z.shape[0] - pos, stop - n)
         if take > 0:
             buf = np.concatenate([buf, z[pos:pos + take]])[-w:] if w > 0 else buf
+            if fbuf is not None and frows is not None:
+                fbuf = np.concatenate([fbuf, frows[pos:pos + take]])[-w:] if w > 0 else fbuf
             n += take
             pos += take
         if stop < 0 or n < stop:
             break
         if pending and pending[0][0] == n:  # a run handed off n_delay samples ago: its result applies now
-            res = _run(params, pending.pop(0)[1], nominal)  # the memo has it (or waits for it), else computed here
-            events.append((pos, res, tally.apply(params, res, n)))
+            job = pending.pop(0)
+            res = _run(params, job[1], nominal, job[2] if len(job) > 2 else None)  # the memo has it (or waits for
+            events.append((pos, res, tally.apply(params, res, n)))  # it), else computed here
             continue
         if delay > 0:
-            window = buf.copy()
-            _submit(params, window, nominal)
-            pending.append((n + delay, window))
+            window, fwin = buf.copy(), None if fbuf is None else fbuf.copy()
+            _submit(params, window, nominal, fwin)
+            pending.append((n + delay, window) if fwin is None else (n + delay, window, fwin))
         else:
-            res = _run(params, buf, nominal)
+            res = _run(params, buf, nominal, fbuf)
             events.append((pos, res, tally.apply(params, res, n)))
         next_at = n + params.n_every if params.n_every > 0 else -1
     return OnlineIdState(buf, n, next_at, tally.current, tally.runs, tally.switches, tally.skipped, tally.history,
-                         tuple(pending)), events
+                         tuple(pending), fbuf), events

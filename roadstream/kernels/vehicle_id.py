@@ -86,8 +86,8 @@ from roadstream.physics.vehicle import VehicleParams, damper_monotonic
 if TYPE_CHECKING:
     from roadstream.scenarios import Drive
 
-__all__ = ["SuspensionFit", "VehicleIdError", "VehicleIdResult", "identify", "identify_drive", "sensor_bias",
-           "suspension_fit", "tyre_fit"]
+__all__ = ["SuspensionFit", "VehicleIdError", "VehicleIdResult", "identify", "identify_drive", "refill_unsprung",
+           "sensor_bias", "suspension_fit", "tyre_fit"]
 
 Hold = Literal["mu_ks", "mu"]
 MIN_DURATION_S = 8.0
@@ -343,6 +343,90 @@ def _suspension_fit(fd: _FitData, fs: float, nominal: VehicleParams, noise_band:
     fixed = tuple(TERMS[i] for i in range(len(TERMS)) if not free[i])
     se_t = np.where(free, se / scale, 0.0)
     return SuspensionFit(th / scale, se_t, fixed, r2, resid_sigma), x
+
+
+FILL_UNSPRUNG = 2  # the resampler's ``filled`` bit of acc_unsprung (1: acc_sprung)
+REFILL_ITERATIONS = 8  # measured on 5 dev cars: ks/ms bias -3.5 % after 3, -2.5 % after 6, -2.1 % after 10
+_LAGRANGE6 = np.array([0.05, -0.3, 0.75, 0.75, -0.3, 0.05])  # 6-point Lagrange weights, nodes -3..-1, 1..3, at 0
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The [start, end) index runs where ``mask`` is True."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
+
+
+def _fill_sigma(a_u: np.ndarray, mask: np.ndarray) -> float:
+    """The rms error of a 6-point Lagrange fill of ``a_u`` at a single sample, measured on the samples
+    whose stencil holds no filled one (leave one out): the prior size of each fill's error."""
+    n = a_u.size
+    if n < 20:
+        return float("nan")
+    offs = (-3, -2, -1, 1, 2, 3)
+    idx = np.arange(3, n - 3)
+    ok = ~mask[idx]
+    for o in offs:
+        ok &= ~mask[idx + o]
+    idx = idx[ok]
+    if idx.size < 10:
+        return float("nan")
+    pred = sum(w * a_u[idx + o] for w, o in zip(_LAGRANGE6, offs, strict=True))
+    return float(np.sqrt(np.mean((a_u[idx] - pred) ** 2)))
+
+
+def _fill_columns(fd: _FitData, theta: np.ndarray, runs: list[tuple[int, int]], fs: float) -> np.ndarray:
+    """Per run of filled unsprung samples, the fit residual a unit error on each of its samples makes
+    (linearised about the fitted force law): the error e in a_u is -e in the stroke acceleration, so
+    a step -e T in the rate and a ramp in the stroke, through the reconstruction band, the force law's
+    slopes, and the fit band. Columns (rows of the fit, edges cut)."""
+    n = fd.n
+    om = 2 * np.pi * fd.f
+    om[0] = 1.0
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    spec = np.fft.rfft(imp) * fd.w_rec
+    g1 = np.fft.irfft(spec / (1j * om), n)  # the rate's and the stroke's response to a unit sample at 0
+    g2 = np.fft.irfft(spec / (1j * om) ** 2, n)
+    d, v = fd.d, fd.v
+    f_d = theta[0] + 3.0 * theta[1] * d**2  # dF/dd, dF/dv per unit sprung mass (sqrt term: slope at >= 5 cm/s)
+    f_v = theta[2] + theta[3] * np.sign(v) + 0.5 * theta[4] / np.sqrt(np.maximum(np.abs(v), 0.05))
+    cols = np.zeros((n, len(runs)))
+    for j, (a, b) in enumerate(runs):
+        for i in range(a, b):
+            cols[:, j] -= f_d * np.roll(g2, i) + f_v * np.roll(g1, i)
+    return np.ascontiguousarray(_fft_apply(_rfft_columns(cols), fd.w_fit, n, 0, fs)[fd.e:n - fd.e])
+
+
+def refill_unsprung(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams,
+                    filled: np.ndarray, *, band: tuple[float, float] = (0.8, 20.0), n_blocks: int = 6,
+                    gate_sigma: float = 2.0, iterations: int = REFILL_ITERATIONS) -> np.ndarray:
+    """``acc_unsprung`` with its filled samples (``filled``: the resampler's bit mask, bit 2) re-estimated
+    from the suspension equation: at 100 Hz a_u is nearly white, so an interpolated sample is off by
+    ~0.4 of its rms, a step in the rebuilt stroke rate that the suspension fit cannot explain. Fit the
+    force law, estimate one error per run of filled samples as the least-squares amplitudes of the
+    residual patterns that run makes (:func:`_fill_columns`), shrunk towards 0 by the Lagrange fill's
+    own measured error (a ridge: a run the fit cannot see stays as filled), correct, and refit;
+    ``iterations`` times. The sprung channel's fills are left as they are (its fill error is ~1 %
+    of a_u's)."""
+    a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
+    mask = (np.asarray(filled).ravel().astype(np.int64) & FILL_UNSPRUNG) > 0
+    if mask.shape != a_u.shape:
+        raise VehicleIdError(f"vehicle id: filled has {mask.size} samples, the accelerations {a_u.size}")
+    runs = _runs(mask)
+    if not runs:
+        return a_u
+    sigma_e = _fill_sigma(a_u, mask)
+    a_u = a_u.copy()
+    for _ in range(max(int(iterations), 0)):
+        _, fd = _fit_data(a_s, a_u, fs, band, (0.25, 40.0), 2.0)
+        sf, x = _suspension_fit(fd, fs, nominal, (22.0, 38.0), n_blocks, gate_sigma)
+        r = fd.y + x @ sf.theta  # y = -x theta + residual
+        j = _fill_columns(fd, sf.theta, runs, fs)
+        lam = float(np.mean(r**2) / sigma_e**2) if np.isfinite(sigma_e) and sigma_e > 0 else 0.0
+        est = np.linalg.solve(j.T @ j + lam * np.eye(len(runs)), j.T @ r)
+        for (a, b), e in zip(runs, est, strict=True):
+            a_u[a:b] -= e
+    return a_u
 
 
 CURVE_NODES = (0.02, 0.05, 0.1, 0.2, 0.4, 0.8)  # m/s: the damper curve's nodes per direction (dyno-sheet spacing)
@@ -619,7 +703,8 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
              suspension_band: tuple[float, float] = (0.8, 20.0), tyre_band: tuple[float, float] = (3.0, 25.0),
              waviness: float = 2.0, block_s: float = 5.0, antialias_hz: float | None = None,
              gate_sigma: float = 2.0, max_stderr: float = 0.03, max_r_stderr: float = 0.15,
-             damper: Literal["auto", "parametric", "curve"] = "auto", curve_margin: float = 0.005) -> VehicleIdResult:
+             damper: Literal["auto", "parametric", "curve"] = "auto", curve_margin: float = 0.005,
+             filled: np.ndarray | None = None) -> VehicleIdResult:
     """Identify the car from ``acc_sprung`` and ``acc_unsprung`` sampled at ``fs`` Hz.
 
     The whole force law per unit sprung mass (:func:`suspension_fit`: ks_l, ks_n, cs_l, cs_a, cs_n
@@ -642,6 +727,10 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     ``damper``: "parametric" is Eq. 3's form; "curve" a measured-curve damper (:func:`damper_curve_fit`);
     "auto" (default) the curve only where Eq. 3's form cannot follow the car: its fit is not
     dissipative, or the curve explains ``curve_margin`` more of the sprung acceleration.
+
+    ``filled``: the resampler's bit mask per sample (1 acc_sprung, 2 acc_unsprung interpolated across a
+    short gap); the filled unsprung samples are first re-estimated from the suspension equation
+    (:func:`refill_unsprung`). None, or no unsprung bit set: the record is used as it is.
     """
     if damper not in ("auto", "parametric", "curve"):
         raise VehicleIdError(f"vehicle id: damper {damper!r} unknown; known: 'auto', 'parametric', 'curve'")
@@ -651,6 +740,13 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     duration = a_s.size / fs
     n_blocks = int(min(10, max(3, duration // block_s)))
     bias_s, bias_u = sensor_bias(a_s, a_u)
+    notes: list[str] = []
+    if filled is not None:
+        n_fill = int(np.count_nonzero(np.asarray(filled).ravel().astype(np.int64) & FILL_UNSPRUNG))
+        if n_fill:
+            a_u = refill_unsprung(a_s, a_u, fs, nominal, filled, band=suspension_band, n_blocks=n_blocks,
+                                  gate_sigma=gate_sigma)
+            notes.append(f"{n_fill} filled acc_unsprung samples re-estimated from the suspension equation")
     _, fd = _fit_data(a_s, a_u, fs, suspension_band, (0.25, 40.0), 2.0)  # suspension_fit's defaults; the damper
     sf, x_sus = _suspension_fit(fd, fs, nominal, (22.0, 38.0), n_blocks, gate_sigma)  # curve fit reuses both
     th, th_se = sf.theta, sf.stderr
@@ -659,7 +755,6 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
                              "1/s: not physical")
     sigma = float(sf.resid_sigma) if noise_sigma is None else float(noise_sigma)
     gated: list[str] = list(sf.fixed)
-    notes: list[str] = []
     th0 = _nominal_theta(nominal)
 
     ts = _tyre_spectra(a_s, a_u, fs, band=tyre_band, noise_sigma=sigma if np.isfinite(sigma) else 0.0,

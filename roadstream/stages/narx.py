@@ -186,7 +186,8 @@ class Narx(Stage):
         switches: list[tuple[int, tuple[float, float]]] = []
         if self.identifying:
             self.online, events = online_id_step(self.id_params, self.online, a_s, a_u,
-                                                 self.nominal if self.nominal is not None else _nominal())
+                                                 self.nominal if self.nominal is not None else _nominal(),
+                                                 filled=batch["filled"] if "filled" in batch else None)
             for off, res, accepted in events:
                 report_identification(self, self.online.n - len(batch) + off, res, accepted)
                 if accepted:

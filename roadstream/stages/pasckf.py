@@ -326,7 +326,7 @@ class Pasckf(Stage):
         nominal = self.nominal if self.nominal is not None else self.kp.sckf.vehicle
         pending, self.event_pending = self.event_pending, False
         self.online, events = online_id_step(self.id_params, self.online, batch["acc_sprung"], batch["acc_unsprung"],
-                                             nominal)
+                                             nominal, filled=batch["filled"] if "filled" in batch else None)
         # the car changes at exactly the counted sample of each accepted run (chunking does not matter)
         parts, pos = [], 0
         if pending:  # the car taken into use after the previous batch's last row: this first row flags it
