@@ -89,10 +89,10 @@ def analyse_segment(spec: SegmentSpec, start: float, end: float, distance: np.nd
 
 def profile_on_grid(d: np.ndarray, z: np.ndarray, x: np.ndarray, min_step: float = 0.1) -> np.ndarray:
     """The profile sampled at distances ``d`` (strictly increasing) on the grid ``x``: a not-a-knot cubic spline
-    through each run of regularly spaced samples (every interval at least ``min_step`` m and within a factor 2
-    of its neighbours, at least 4 samples), linear elsewhere: where the samples are dense (slow driving, where
-    linear loses nothing) and where the spacing jumps (the car stopping, a gap: a spline through near-duplicate
-    noisy samples would ring into its neighbours).
+    through each run of regularly spaced samples (every interval within a factor 2 of its neighbours and at
+    least min_step / 2, the run's median at least ``min_step`` m, at least 4 samples), linear elsewhere: where
+    the samples are dense (slow driving, where linear loses nothing) and where the spacing jumps (the car
+    stopping, a gap: a spline through near-duplicate noisy samples would ring into its neighbours).
 
     Why: linear interpolation between samples h apart keeps (2 + cos(2 pi n h)) / 3 of a component's power
     on average over the grid points, 0.73 at a 1 m wavelength with h = 0.22 m (80 km/h at 100 Hz), which
@@ -108,22 +108,24 @@ def profile_on_grid(d: np.ndarray, z: np.ndarray, x: np.ndarray, min_step: float
     from scipy.interpolate import CubicSpline
 
     h = np.diff(d)
-    ok = h >= min_step
     ratio = h[1:] / h[:-1]
-    brk = np.flatnonzero((ratio > 2.0) | (ratio < 0.5)) + 1  # interval i starts a new run
-    starts = np.concatenate([[0], brk])
-    ends = np.concatenate([brk, [h.size]])
-    for i0, i1 in zip(starts.tolist(), ends.tolist(), strict=True):  # intervals [i0, i1): nodes i0..i1
-        run_ok = ok[i0:i1]
-        # split further at too-short intervals: the maximal sub-runs of intervals >= min_step
-        edges = np.diff(np.concatenate([[0], run_ok.astype(np.int8), [0]]))
-        for a, b in zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True):
-            n0, n1 = i0 + a, i0 + b  # nodes n0..n1
-            if n1 - n0 < 3:
-                continue
-            sel = (x >= d[n0]) & (x <= d[n1])
-            if sel.any():
-                out[sel] = CubicSpline(d[n0:n1 + 1], z[n0:n1 + 1])(x[sel])
+    # runs of intervals: cut where the spacing jumps (a factor 2) and at dense intervals (under half of
+    # min_step: the car all but stopped); a run is splined when its median spacing is at least min_step.
+    # Deciding per run, not per interval, keeps a drive near min_step / 10 ms (36 km/h) in one run: one
+    # spline per run, not one per stretch between intervals that happen to fall under the threshold
+    cut = np.zeros(h.size + 1, bool)
+    cut[np.flatnonzero((ratio > 2.0) | (ratio < 0.5)) + 1] = True
+    dense = h < 0.5 * min_step
+    cut[:-1] |= dense
+    cut[1:] |= dense
+    cut[0] = cut[-1] = True
+    bounds = np.flatnonzero(cut)
+    for i0, i1 in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):  # intervals [i0, i1): nodes i0..i1
+        if i1 - i0 < 3 or dense[i0] or float(np.median(h[i0:i1])) < min_step:
+            continue
+        sel = (x >= d[i0]) & (x <= d[i1])
+        if sel.any():
+            out[sel] = CubicSpline(d[i0:i1 + 1], z[i0:i1 + 1])(x[sel])
     return out
 
 
