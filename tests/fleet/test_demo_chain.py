@@ -46,7 +46,10 @@ def test_fleet_map_from_the_real_estimators(demo):
     assert fused["iri_median_abs_rel_error"] <= max(singles)
     raw = res["evaluation_uncalibrated"]
     assert raw["fused"]["segments"] == 17
-    assert fused["iri_median_abs_rel_error"] < 0.5 * raw["fused"]["iri_median_abs_rel_error"]
+    # the calibration takes each car's amplitude error out: it must lower the fused error (measured 2026-12-17:
+    # 0.23 % calibrated, 0.36 % without; before the resampler's 6-point interpolation the cars read further off
+    # and the calibration halved it)
+    assert fused["iri_median_abs_rel_error"] < raw["fused"]["iri_median_abs_rel_error"]
     assert raw["fused"]["iri_median_abs_rel_error"] <= 0.03  # one scale even before calibration
     factors = {v: c["factor"] for v, c in res["calibration"].items()}
     assert len(factors) == 5 and all(0.9 < f < 1.1 for f in factors.values())
