@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import IO, Callable, Iterable
+from typing import IO, Any, Callable, Iterable
 
 import numpy as np
 
@@ -84,14 +84,19 @@ KERNELS: dict[str, Callable[[], None]] = {"simulator": _simulator, "filters": _f
                                           "sos": _sos, "codec": _codec, "iri": _iri}
 
 
-def _graph_operators(path: Path, out: IO[str]) -> int:
-    """Each operator of the graph through its own warm_up (its params, the runtime's warm-up input)."""
+def _plan(path: Path) -> tuple[Any, Any]:
+    """The graph's spec and compiled plan (a bad graph raises here, before any compiling)."""
     from roadstream.core.graph import compile_graph, load_graph
-    from roadstream.core.stage import StageContext
     from roadstream.resources import packaged_graph
 
     spec = load_graph(packaged_graph(path) or path)
-    plan = compile_graph(spec)
+    return spec, compile_graph(spec)
+
+
+def _graph_operators(spec: Any, plan: Any) -> int:
+    """Each operator of the graph through its own warm_up (its params, the runtime's warm-up input)."""
+    from roadstream.core.stage import StageContext
+
     n = 0
     for sid in plan.order:
         sp = plan.stages[sid]
@@ -110,13 +115,14 @@ def warmup(graphs: Iterable[str | Path] = ("live",), out: IO[str] | None = None)
 
     out = out or sys.stdout
     t_all = time.perf_counter()
+    plans = [(g, *_plan(Path(g))) for g in graphs]  # every graph checked first: a bad one costs no compiling
     for name, fn in KERNELS.items():
         t0 = time.perf_counter()
         fn()
         print(f"warmup: {name:<10} {time.perf_counter() - t0:6.2f} s", file=out)
-    for g in graphs:
+    for g, spec, plan in plans:
         t0 = time.perf_counter()
-        n = _graph_operators(Path(g), out)
+        n = _graph_operators(spec, plan)
         print(f"warmup: graph {g}: {n} operators {time.perf_counter() - t0:6.2f} s", file=out)
     from numba.core.config import CACHE_DIR
 
