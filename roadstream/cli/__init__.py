@@ -394,6 +394,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ..core.errors import ConfigError
 
     try:
+        from ..core.threads import limit_blas_threads
+
+        limit_blas_threads()  # one BLAS thread per process unless ROADSTREAM_BLAS_THREADS says otherwise
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130

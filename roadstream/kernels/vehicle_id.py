@@ -630,6 +630,47 @@ def _fit_r_w2(ts: _TyreSpectra, r0: float, w2_0: float, rows: np.ndarray | None 
     return math.exp(o.x[0]), math.exp(o.x[1]), float(o.fun)
 
 
+#: the local quadratic's stencil half-width in log r and log W^2 (see :func:`_loo_quadratic`)
+LOO_STEP = 0.03
+
+
+def _loo_quadratic(ts: _TyreSpectra, r: float, w2: float, h: float = LOO_STEP) -> tuple[float, float] | None:
+    """A leave-one-out optimum of the free tyre fit by one quadratic step from the full fit's (r, W^2).
+
+    The cost is fitted by a quadratic in (log r, log W^2) on a 3 x 3 stencil of half-width ``h`` around
+    the full fit's optimum, in one vectorised ``costs`` call, and its stationary point is the estimate.
+    A jackknife's leave-one-out optima sit within a few standard errors of the full optimum, where the
+    log-spectrum misfit is close to quadratic, so this stands in for a Nelder-Mead run per subset (70 %
+    of an identification's time) at a tenth of the cost. None where the quadratic is not convex or its
+    step leaves the stencil's 3 h (the caller then runs Nelder-Mead from the full optimum).
+    """
+    k = np.array([-1.0, 0.0, 1.0]) * h
+    du, dw = np.repeat(k, 3), np.tile(k, 3)
+    lr, lw = math.log(r), math.log(w2)
+    c = ts.costs(np.exp(lr + du), np.exp(lw + dw))
+    if not np.all(c < 1e3):
+        return None
+    X = np.stack([np.ones(9), du, dw, du * du, du * dw, dw * dw], axis=1)
+    q = np.linalg.lstsq(X, c, rcond=None)[0]
+    H = np.array([[2 * q[3], q[4]], [q[4], 2 * q[5]]])
+    if not (H[0, 0] > 0 and np.linalg.det(H) > 0):
+        return None
+    step = -np.linalg.solve(H, q[1:3])
+    if not np.all(np.abs(step) <= 3 * h):
+        return None
+    return math.exp(lr + step[0]), math.exp(lw + step[1])
+
+
+def _loo_free(sub: _TyreSpectra, r0: float, w2_0: float, r: float, w2: float, method: str) -> tuple[float, float]:
+    """One leave-one-out optimum of the free tyre fit: ``method`` "quadratic" (:func:`_loo_quadratic`, falling
+    back to Nelder-Mead where it declines) or "nelder-mead" (a full run from the full fit's optimum)."""
+    if method == "quadratic":
+        est = _loo_quadratic(sub, r, w2)
+        if est is not None:
+            return est
+    return _fit_r_w2(sub, r0, w2_0, start=(r, w2))[:2]
+
+
 def tyre_fit(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nominal: VehicleParams, *,
              ms_mu: float | None = None, band: tuple[float, float] = (3.0, 25.0), noise_sigma: float = 0.0,
              waviness: float = 2.0, block_s: float = 5.0, nperseg: int = 128, antialias_hz: float | None = None,
@@ -704,7 +745,8 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
              waviness: float = 2.0, block_s: float = 5.0, antialias_hz: float | None = None,
              gate_sigma: float = 2.0, max_stderr: float = 0.03, max_r_stderr: float = 0.15,
              damper: Literal["auto", "parametric", "curve"] = "auto", curve_margin: float = 0.005,
-             filled: np.ndarray | None = None) -> VehicleIdResult:
+             filled: np.ndarray | None = None,
+             jackknife: Literal["quadratic", "nelder-mead"] = "quadratic") -> VehicleIdResult:
     """Identify the car from ``acc_sprung`` and ``acc_unsprung`` sampled at ``fs`` Hz.
 
     The whole force law per unit sprung mass (:func:`suspension_fit`: ks_l, ks_n, cs_l, cs_a, cs_n
@@ -731,9 +773,15 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     ``filled``: the resampler's bit mask per sample (1 acc_sprung, 2 acc_unsprung interpolated across a
     short gap); the filled unsprung samples are first re-estimated from the suspension equation
     (:func:`refill_unsprung`). None, or no unsprung bit set: the record is used as it is.
+
+    ``jackknife``: how the free tyre fit's leave-one-out optima (its standard errors, which gate ms/mu)
+    are found: "quadratic" (default, :func:`_loo_quadratic`: one local quadratic step each) or
+    "nelder-mead" (a full optimisation each, the reference; 2.5x the time of a whole identification).
     """
     if damper not in ("auto", "parametric", "curve"):
         raise VehicleIdError(f"vehicle id: damper {damper!r} unknown; known: 'auto', 'parametric', 'curve'")
+    if jackknife not in ("quadratic", "nelder-mead"):
+        raise VehicleIdError(f"vehicle id: jackknife {jackknife!r} unknown; known: 'quadratic', 'nelder-mead'")
     if hold not in ("mu_ks", "mu"):
         raise VehicleIdError(f"vehicle id: hold {hold!r} unknown; known: 'mu_ks', 'mu'")
     a_s, a_u = _check(acc_sprung, acc_unsprung, fs)
@@ -765,7 +813,7 @@ def identify(acc_sprung: np.ndarray, acc_unsprung: np.ndarray, fs: float, nomina
     rows_all = np.arange(ts.sss.shape[0])
     groups = np.array_split(rows_all, min(10, rows_all.size)) if rows_all.size >= 3 else []
     subs = [ts.subset(np.setdiff1d(rows_all, g)) for g in groups]  # the jackknife's spectra, each built once
-    loo_free = [_fit_r_w2(sub, r0, w2_0, start=(r_free, w2_free))[:2] for sub in subs]
+    loo_free = [_loo_free(sub, r0, w2_0, r_free, w2_free, jackknife) for sub in subs]
     se_free = _jackknife(loo_free) / np.array([r_free, w2_free]) if loo_free else np.full(2, np.nan)
 
     r, se_r = _choose_ms_mu(hold, nominal, th, th_se, th0, r0, r_free, float(se_free[0]), gate_sigma, max_r_stderr,

@@ -104,3 +104,30 @@ def test_identify_with_shared_fit_data_equals_the_separate_fits() -> None:
     forces = [f for _v, f in res.vehicle.damper_curve.rebound] if hasattr(res.vehicle.damper_curve, "rebound") \
         else None
     assert forces is None or all(math.isfinite(f) for f in forces)
+
+
+@pytest.mark.parametrize("seconds, seed, ms, cs", [(33.37, 2, 0.8, 1.2), (45.0, 5, 1.3, 0.8)])
+def test_quadratic_jackknife_tracks_the_nelder_mead_one(seconds: float, seed: int, ms: float, cs: float) -> None:
+    """One local quadratic step per leave-one-out subset stands in for a Nelder-Mead run from the full optimum:
+    the free tyre fit's standard errors agree within 10 %, and every decision they gate (ms/mu, kt/mu) is the
+    same, so the car identified is the same to the bit."""
+    car = VehicleParams().scaled(ms=ms, cs_l=cs)
+    d = simulate(custom_scenario("C:400", 54.0, 0.03), seed=seed, duration_s=seconds, truth_vehicle=car)
+    a_s, a_u = d.suspension["acc_sprung"], d.suspension["acc_unsprung"]
+    ref = vid.identify(a_s, a_u, 100.0, VehicleParams(), antialias_hz=40.0, jackknife="nelder-mead")
+    new = vid.identify(a_s, a_u, 100.0, VehicleParams(), antialias_hz=40.0)
+    assert math.isfinite(ref.stderr["ms/mu_free"])
+    assert new.stderr["ms/mu_free"] == pytest.approx(ref.stderr["ms/mu_free"], rel=0.10)
+    assert new.gated == ref.gated and new.vehicle == ref.vehicle and new.ok == ref.ok
+
+
+def test_quadratic_step_finds_a_quadratic_bowls_minimum() -> None:
+    """On the real spectra, the step from a point off the optimum lands near the Nelder-Mead optimum."""
+    ts = spectra()
+    r0, w0 = VehicleParams().ms / VehicleParams().mu, VehicleParams().kt / VehicleParams().mu
+    r, w2, _c = vid._fit_r_w2(ts, r0, w0)
+    est = vid._loo_quadratic(ts, r * 1.01, w2 * 0.99)
+    assert est is not None
+    assert est[0] == pytest.approx(r, rel=2e-3) and est[1] == pytest.approx(w2, rel=2e-3)
+    with pytest.raises(vid.VehicleIdError, match="jackknife"):
+        vid.identify(*accs(), 100.0, VehicleParams(), jackknife="bfgs")  # type: ignore[arg-type]
