@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q pip==$(PIP_VERSION)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e '.[test,train,dask,lint,postgres]'
+	$(PY) -m roadstream warmup  # numba's disk cache filled once here: a first run then starts in seconds
 	touch $(STAMP)
 
 demo: $(STAMP)

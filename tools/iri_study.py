@@ -64,6 +64,9 @@ VARIANTS: dict[str, dict[str, dict]] = {
     "id10": {"narx": {"identify_s": 10.0}, "pasckf": {"identify_s": 10.0}},
     "id10e10": {"narx": {"identify_s": 10.0, "identify_every_s": 10.0},
                 "pasckf": {"identify_s": 10.0, "identify_every_s": 10.0}},
+    # the shipped chain started from a vehicle file that `roadstream identify --skip 40` wrote from the same
+    # drive's data after 40 s (a car identified on an earlier drive; disjoint from the first 33 s scored)
+    "carfile": {},
 }
 
 
@@ -79,6 +82,14 @@ def variant_graph(seed: int, variant: str, work: Path) -> Path:
     if variant == "oracle":
         vehicle = work / "truth_vehicle.yaml"
         vehicle.write_text(yaml.safe_dump({k: float(v) for k, v in car_params(seed).items()}))
+    if variant == "carfile":
+        import subprocess
+
+        vehicle = work / "identified_after_40s.yaml"
+        proc = subprocess.run([sys.executable, "-m", "roadstream", "identify", str(work / "input.mcap"), "--skip",
+                               "40", "--out", str(vehicle)], capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"roadstream identify exited {proc.returncode}: {proc.stderr[-300:]}")
     g["vehicle"]["params"] = str(vehicle)
     for st in g["stages"]:
         st["params"] = {**(st.get("params") or {}), **VARIANTS[variant].get(st["id"], {})}

@@ -144,6 +144,7 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
                        "iri": _pct([abs(s[3]) for r in rs for s in (_get(r, "estimators", name, "iri", "segments")
                                                                      or []) if s[3] is not None])}
                 for name in ESTIMATORS}}
+    out["by_phase"] = phase_split(good)
     t = [r.get("timings_s", {}) for r in good]
     out["timings_per_car_s"] = {k: _pct([x.get(k) for x in t]) for k in ("truth", "chain", "total")}
     out["drive_seconds"] = _pct([r.get("duration_s") for r in good])
@@ -355,6 +356,75 @@ def _md_groups_and_worst(s: dict[str, Any]) -> list[str]:
     return L
 
 
+def first_car_s() -> float:
+    """Seconds of a drive that run on the vehicle file's car: the shipped graphs' first identification
+    (``identify_s``) plus the delay before its car is taken into use (``identify_apply_delay_s``)."""
+    from roadstream.stages.pasckf import IdentifyParams
+
+    p = IdentifyParams()
+    return float(p.identify_s + p.identify_apply_delay_s)
+
+
+def _first_car_m(r: dict[str, Any], seconds: float) -> float:
+    """The distance (m from the recording's start) the car ``r`` has covered after ``seconds`` of its drive
+    (its drive plan's speed profile, in closed form)."""
+    from .drives import drive_plan
+
+    return float(drive_plan(int(r["seed"]), duration_s=r.get("duration_s")).speed.distance(seconds))
+
+
+def phase_split(good: list[dict[str, Any]], seconds: float | None = None) -> dict[str, Any]:
+    """IRI error and class accuracy per 100 m, split into the segments that end before the first identified
+    car is in use (the drive's first :func:`first_car_s` seconds, on the vehicle file's car) and the rest."""
+    seconds = first_car_s() if seconds is None else seconds
+    split: dict[str, Any] = {"seconds": seconds}
+    ends = {r["seed"]: _first_car_m(r, seconds) for r in good}
+    for name in ESTIMATORS + ("causal /segments",):
+        entry: dict[str, Any] = {}
+        for phase in ("file car", "identified"):
+            iri: list[float] = []
+            cls: list[bool] = []
+            for r in good:
+                early = phase == "file car"
+                if name == "causal /segments":
+                    segs = [q for q in (_get(r, "segments", "causal", "segments") or []) if q[6]]
+                    iri += [abs(q[3]) for q in segs if q[3] is not None and (q[0] + 100.0 <= ends[r["seed"]]) == early]
+                    cls += [q[4] == q[5] for q in segs if (q[0] + 100.0 <= ends[r["seed"]]) == early]
+                    continue
+                for q in _get(r, "estimators", name, "iri", "segments") or []:
+                    if q[3] is not None and (q[0] + 100.0 <= ends[r["seed"]]) == early:
+                        iri.append(abs(q[3]))
+                for q in _get(r, "estimators", name, "iso_class", "segments") or []:
+                    if (q[0] + 100.0 <= ends[r["seed"]]) == early:
+                        cls.append(q[1] == q[2])
+            entry[phase] = {"iri": _pct(iri), "class_accuracy": float(np.mean(cls)) if cls else None,
+                            "class_segments": len(cls)}
+        split[name] = entry
+    return split
+
+
+def _md_phase(s: dict[str, Any]) -> list[str]:
+    ph = s.get("by_phase")
+    if not ph:
+        return []
+    L = [f"## Before and after the first identified car (the first {ph['seconds']:g} s of each drive)", "",
+         "| estimator | segments on the file's car: IRI error median | p95 | class | n | after: IRI error median "
+         "| p95 | class | n |", "|---|---|---|---|---|---|---|---|---|"]
+    for name in ESTIMATORS + ("causal /segments",):
+        a, b = ph[name]["file car"], ph[name]["identified"]
+        L.append(f"| {name} | {_f(a['iri']['p50'], 3, True)} | {_f(a['iri']['p95'], 3, True)} | "
+                 f"{_f(a['class_accuracy'], 3, True)} | {a['iri']['n']} | {_f(b['iri']['p50'], 3, True)} | "
+                 f"{_f(b['iri']['p95'], 3, True)} | {_f(b['class_accuracy'], 3, True)} | {b['iri']['n']} |")
+    L += ["", ("A segment counts as 'on the file's car' when it ends before the car has covered its first "
+               f"{ph['seconds']:g} s (identify_s plus identify_apply_delay_s of the shipped graphs): until then "
+               "the causal estimators run on config/vehicle.yaml's car, whatever car drives. The smoother "
+               "identifies first and smooths the whole record with its car, so it has no such phase; its row "
+               "shows the same split for comparison. The drives are 60-120 s, so a third of their segments fall "
+               "in the first phase, where a fleet vehicle spends its first half-minute once (a vehicle file "
+               "written by `roadstream identify` starts later drives on its own car)."), ""]
+    return L
+
+
 def render_markdown(doc: dict[str, Any], before: dict[str, Any] | None = None) -> str:
     """docs/POPULATION.md of a run (``doc``: :func:`aggregate`'s document), with a baseline run's figures beside
     its own when ``before`` is given."""
@@ -363,6 +433,7 @@ def render_markdown(doc: dict[str, Any], before: dict[str, Any] | None = None) -
     L += ["## Targets", ""] + _md_targets(targets_table(s), targets_table(before["summary"]) if before else None) + [""]
     L += _md_r2(s, before)
     L += _md_iri(s)
+    L += _md_phase(s)
     L += _md_identification(s)
     L += _md_groups_and_worst(s)
     L += ["", METHOD]
