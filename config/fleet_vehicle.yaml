@@ -10,6 +10,10 @@ batch: {replay_samples: 1000}
 vehicle:
   id: car1
   params: vehicle.yaml
+  # the car identified on this vehicle's earlier drives (the `store` stage below writes it): a run starts on
+  # it when it exists, so only a vehicle's very first drive spends identify_s on the generic vehicle file.
+  # One file per vehicle: change it with --vehicle-id, as the map's paths.
+  start_from: ../out/fleet/car1.vehicle.yaml
 zenoh:
   mode: peer
   connect: ["tcp/127.0.0.1:7447"]
@@ -30,6 +34,10 @@ stages:
     plugin: pasckf
     params: {}   # R: sigma_acc 0.03 a priori, then the sensor noise identified from the data (sigma_acc_auto)
     inputs: {in: narx.out}
+  - id: store
+    plugin: vehicle_store
+    params: {path: ../out/fleet/car1.vehicle.yaml}
+    inputs: {in: pasckf.out}
   - id: estimate
     plugin: arbiter
     params: {mode: fusion}

@@ -26,6 +26,10 @@ Example graph (see ``config/`` for complete ones)::
         params: {alpha: 0.2}
         inputs: {in: {from: src.out, queue_size: 8, policy: drop_oldest}}
       - {id: sink, plugin: testing.collect, inputs: {in: smooth.out}}
+
+``vehicle.start_from`` (optional): a vehicle file stored on an earlier drive (the ``vehicle_store`` sink
+writes the car identified online there); when it exists and is valid the run starts on it, else on
+``params``. A fleet vehicle then spends its first ``identify_s`` on the generic vehicle file only once.
 """
 
 from __future__ import annotations
@@ -167,7 +171,7 @@ class GraphSpec:
     stages: tuple[StageSpec, ...]
     version: int = 1
     vehicle_id: str = "vehicle"
-    vehicle_params: Path | None = None
+    vehicle_params: Path | None = None  # the car the run starts on (start_from's file when it was usable)
     clock: str = "realtime"
     batch_live_ms: int = 10
     batch_replay_samples: int = 1000
@@ -177,6 +181,7 @@ class GraphSpec:
     path: Path | None = None
     base_dir: Path = field(default_factory=Path.cwd)
     plugin_policy: PluginPolicy = field(default_factory=PluginPolicy)
+    vehicle_start_from: Path | None = None  # vehicle.start_from as given (resolved), used or not
 
     def stage(self, stage_id: str) -> StageSpec:
         for s in self.stages:
@@ -246,6 +251,28 @@ def _schema_error_message(err: jsonschema.ValidationError, data: Any, name: str)
     return f"{prefix}: field {where!r} = {value!r}: {msg}"
 
 
+def _start_vehicle(start_from: Path, params: Path | None) -> Path | None:
+    """The vehicle file a run starts on: ``start_from`` (a car stored by the vehicle_store sink on an earlier
+    drive) when it is a readable, valid vehicle file, else ``params``. A missing file is the normal first drive
+    (logged at info); an unreadable or invalid one is logged as a warning and never stops the run."""
+    import logging
+
+    from roadstream.physics.vehicle import VehicleParams
+
+    log = logging.getLogger("roadstream.graph")
+    if not start_from.is_file():
+        log.info("vehicle.start_from %s does not exist yet: starting on %s", start_from, params)
+        return params
+    try:
+        VehicleParams.from_yaml(start_from)
+    except Exception as exc:  # noqa: BLE001 - any unreadable store falls back to the file, reported
+        log.warning("vehicle.start_from %s is not a usable vehicle file (%s: %s): starting on %s instead",
+                    start_from, type(exc).__name__, exc, params)
+        return params
+    log.info("vehicle.start_from: starting on the stored car %s", start_from)
+    return start_from
+
+
 def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = None, *,
                 allow_local_plugins: bool = False) -> GraphSpec:
     """Check ``data`` (a mapping from YAML) against the schema and build a :class:`GraphSpec`.
@@ -280,6 +307,11 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
     if vparams is not None:
         vpath = Path(vparams).expanduser()
         vpath = (vpath if vpath.is_absolute() else base_dir / vpath).resolve()
+    start_from = None
+    if vehicle.get("start_from") is not None:
+        start_from = Path(vehicle["start_from"]).expanduser()
+        start_from = (start_from if start_from.is_absolute() else base_dir / start_from).resolve()
+        vpath = _start_vehicle(start_from, vpath)
     batch = data.get("batch") or {}
     zenoh = None
     if data.get("zenoh") is not None:
@@ -298,6 +330,7 @@ def parse_graph(data: Any, base_dir: Path | None = None, path: Path | None = Non
         version=int(data["version"]),
         vehicle_id=str(vehicle.get("id", "vehicle")),
         vehicle_params=vpath,
+        vehicle_start_from=start_from,
         clock=data.get("clock", "realtime"),
         batch_live_ms=int(batch.get("live_ms", 10)),
         batch_replay_samples=int(batch.get("replay_samples", 1000)),

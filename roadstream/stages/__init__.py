@@ -34,6 +34,7 @@ BUILTIN_PLUGINS: dict[str, str] = {
     "mcap_sink": "roadstream.stages.mcap_sink:McapSink",
     "zenoh_sink": "roadstream.stages.zenoh_sink:ZenohSink",
     "geojson_sink": "roadstream.stages.geojson_sink:GeoJsonSink",
+    "vehicle_store": "roadstream.stages.vehicle_store:VehicleStore",
     "zenoh_link_out": "roadstream.stages.zenoh_link:ZenohLinkOut",
     "memory_sink": "roadstream.stages.memory_sink:MemorySink",
     "foxglove": "roadstream.stages.foxglove_sink:FoxgloveSink",
