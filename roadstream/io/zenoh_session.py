@@ -417,12 +417,21 @@ def vehicle_acl(vehicle_id: str, operators: Sequence[str] = ("operator",), aggre
 
     Only ``operators`` (certificate common names) may query ``.../control`` and ``.../state`` and
     receive the vehicle's output; ``aggregator`` receives its segments and answers its map queries.
+
+    Declarations are per subject too, as in :func:`fleet_acl`: the vehicle's own (its queryables, its
+    ``alive`` token, its map query) go out to every authenticated peer; in, ``operators`` may declare
+    only subscribers (and liveliness subscribers) to the vehicle's own keys, ``aggregator`` only its
+    subscription to the vehicle's segments and its map queryable. Another authenticated peer can
+    declare nothing in the vehicle's session (no subscriber, queryable or token for it to route to).
     """
     operators = list(operators)
     _check_ids([vehicle_id, aggregator] + operators, "ACL id")
     own = f"{_V}/{vehicle_id}"
     rules = [
-        _rule("routes", ["egress", "ingress"], list(_DECLARE), ["roadstream/@v1/**"]),
+        _rule("routes-out", ["egress"], list(_DECLARE), ["roadstream/@v1/**"]),
+        _rule("operator-declare", ["ingress"], ["declare_subscriber", "declare_liveliness_subscriber"], [f"{own}/**"]),
+        _rule("aggregator-declare-segments", ["ingress"], ["declare_subscriber"], [f"{own}/segments"]),
+        _rule("aggregator-declare-map", ["ingress"], ["declare_queryable"], [_MAP]),
         _rule("operator-control", ["ingress"], ["query", "liveliness_query"],
               [f"{own}/control", f"{own}/state", f"{own}/alive"]),
         _rule("operator-receive", ["egress"], ["put", "delete", "reply"], [f"{own}/**"]),
@@ -431,12 +440,13 @@ def vehicle_acl(vehicle_id: str, operators: Sequence[str] = ("operator",), aggre
         _rule("aggregator-map-reply", ["ingress"], ["reply"], [_MAP]),
     ]
     subjects = [{"id": "authenticated"}, {"id": "aggregator", "cert_common_names": [aggregator]}]
-    policies = [{"id": "everyone", "rules": ["routes"], "subjects": ["authenticated"]},
-                {"id": "aggregator", "rules": ["aggregator-segments", "aggregator-map", "aggregator-map-reply"],
+    policies = [{"id": "everyone", "rules": ["routes-out"], "subjects": ["authenticated"]},
+                {"id": "aggregator", "rules": ["aggregator-segments", "aggregator-map", "aggregator-map-reply",
+                                               "aggregator-declare-segments", "aggregator-declare-map"],
                  "subjects": ["aggregator"]}]
     if operators:
         subjects.append({"id": "operators", "cert_common_names": operators})
-        policies.append({"id": "operators", "rules": ["operator-control", "operator-receive"],
+        policies.append({"id": "operators", "rules": ["operator-control", "operator-receive", "operator-declare"],
                          "subjects": ["operators"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

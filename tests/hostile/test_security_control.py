@@ -150,6 +150,51 @@ def test_only_the_operator_certificate_gets_an_answer(tmp_path, pki, rogue_pki):
 
 
 # ---- what an authorised request may still not do ---------------------------------------------
+def test_another_certificate_cannot_declare_in_the_vehicles_session(tmp_path, pki):
+    """Vehicle ACL declarations: a peer with a valid certificate but another name declares a queryable on the
+    vehicle's control key and a subscriber to its output; the operator's query is answered by the vehicle
+    alone, and the intruder's subscriber receives nothing the vehicle publishes."""
+    from roadstream.io.zenoh_session import SharedSession, free_loopback_port, open_session, vehicle_acl
+
+    section = vehicle_acl("car1", operators=["operator"])
+    rules = {r["id"]: r for r in section["rules"]}
+    everyone = next(p for p in section["policies"] if p["subjects"] == ["authenticated"])
+    for rid in everyone["rules"]:  # any certificate of the CA: it may declare nothing in the vehicle's session
+        assert "ingress" not in rules[rid]["flows"] or not any(m.startswith(("declare", "liveliness_token"))
+                                                                 for m in rules[rid]["messages"]), rid
+    acl = write_acl(tmp_path / "acl.json5", section)
+    ep = f"tls/127.0.0.1:{free_loopback_port()}"
+    shared = SharedSession(pki.settings("car1", listen=(ep,), acl=acl))
+    rt = Runtime(compile_graph(parse_graph(endless(tmp_path), tmp_path)), zenoh_provider=shared, warmup=False)
+    ctl = ControlServer(rt, shared(), settings=shared.settings).start()
+    run = Running(rt)
+    got: list[str] = []
+    sessions = []
+    try:
+        op = open_session(pki.settings("operator", connect=(ep,)))
+        intruder = open_session(pki.settings("intruder", connect=(ep,)))
+        sessions += [op, intruder]
+        key = control_key("car1")
+        fake = intruder.declare_queryable(key, lambda q: q.reply(key, json.dumps({"ok": True, "fake": True})))
+        sub = intruder.declare_subscriber("roadstream/@v1/vehicle/car1/**", lambda smp: got.append(str(smp.key_expr)))
+        assert wait_until(lambda: query_json(op, key, {"status": True}, timeout=1) is not None, 10)
+        time.sleep(0.5)
+        replies = [json.loads(r.ok.payload.to_string()) for r in op.get(key, payload=json.dumps({"status": True}),
+                                                                      timeout=2) if r.ok is not None]
+        assert replies and not any(r.get("fake") for r in replies), replies
+        shared().put("roadstream/@v1/vehicle/car1/segments", b"{}")
+        time.sleep(0.5)
+        assert got == []
+        fake.undeclare()
+        sub.undeclare()
+    finally:
+        run.stop()
+        for s_ in sessions:
+            s_.close()
+        ctl.stop()
+        shared.close()
+
+
 def test_a_sink_cannot_be_pointed_at_another_file(tmp_path, running):
     victim = tmp_path / "victim.mcap"
     victim.write_bytes(b"precious")
