@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-identify", action="store_true", help="skip roadstream identify")
     p.add_argument("--roadstream", default=None, help="checkout whose roadstream/plugins/config to run")
     p.add_argument("--label", default=None, help="a sentence shown under the report's header (kept in the JSON)")
+    p.add_argument("--later-drive", action="store_true",
+                   help="score each car's later drive: its own drive first stores the car it identifies "
+                        "(vehicle_store), then another drive plan runs from that car (vehicle.start_from)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -139,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     duration = args.duration if args.duration is not None else (40.0 if args.quick else None)
     opts = Options(duration_s=duration, lead_s=4.0 if args.quick else None, n_harmonics=600 if args.quick else 1500,
-                   identify=not args.no_identify, keep_dir=args.keep)
+                   identify=not args.no_identify, keep_dir=args.keep, later_drive=args.later_drive)
     import roadstream
 
     rs_path = str(Path(roadstream.__file__).resolve().parents[1])

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ESTIMATOR_TOPICS", "REPO", "ChainOutput", "parse_identified", "read_outputs", "run_chain"]
+__all__ = ["ESTIMATOR_TOPICS", "REPO", "ChainOutput", "graph_variant", "parse_identified", "read_outputs",
+           "run_chain"]
 
 REPO = Path(__file__).resolve().parents[2]
 #: the checkout whose config/ graphs run (tools/evaluate_population.py --roadstream DIR sets it)
@@ -161,14 +162,37 @@ def read_outputs(files: dict[str, Path], out: ChainOutput) -> None:
                 out.identified_topic = {"graph": graph, "message": msgs[-1], "count": len(msgs)}
 
 
-def run_chain(rec: Path, workdir: Path, identify: bool = True) -> ChainOutput:
-    """Both graphs and ``roadstream identify`` on ``rec``; outputs go to ``workdir``."""
+def graph_variant(base: Path, dest: Path, *, start_from: Path | None = None, store: Path | None = None) -> Path:
+    """``base`` (a shipped graph) written to ``dest`` with its vehicle file made absolute and, optionally,
+    ``vehicle.start_from`` (start on a stored car) and a ``vehicle_store`` stage on the pasckf stage's
+    output (keep the car it identifies): a fleet vehicle's graph, as config/fleet_vehicle.yaml has it."""
+    import yaml
+
+    g = yaml.safe_load(base.read_text())
+    veh = g.setdefault("vehicle", {})
+    if veh.get("params"):
+        veh["params"] = str((base.parent / veh["params"]).resolve())
+    if start_from is not None:
+        veh["start_from"] = str(start_from.resolve())
+    if store is not None:
+        src = next(st["id"] for st in g["stages"] if st["plugin"] == "pasckf")
+        g["stages"].append({"id": "store", "plugin": "vehicle_store", "params": {"path": str(store.resolve())},
+                            "inputs": {"in": f"{src}.out"}})
+    dest.write_text(yaml.safe_dump(g, sort_keys=False))
+    return dest
+
+
+def run_chain(rec: Path, workdir: Path, identify: bool = True,
+              graphs: dict[str, Path] | None = None) -> ChainOutput:
+    """Both graphs (``graphs``: "causal" and "reprocess" in place of the shipped ones) and ``roadstream
+    identify`` on ``rec``; outputs go to ``workdir``."""
     import time
 
     workdir.mkdir(parents=True, exist_ok=True)
     out = ChainOutput()
     files = {"causal": workdir / "causal.mcap", "reprocess": workdir / "reprocess.mcap"}
-    for graph, g in (("causal", CAUSAL_GRAPH), ("reprocess", REPROCESS_GRAPH)):
+    use = {"causal": CAUSAL_GRAPH, "reprocess": REPROCESS_GRAPH, **(graphs or {})}
+    for graph, g in use.items():
         t0 = time.perf_counter()
         try:
             code, log = _replay(rec, files[graph], g)

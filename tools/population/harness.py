@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Options", "evaluate_car", "evaluate_population"]
+__all__ = ["Options", "evaluate_car", "evaluate_population", "later_plan_seed"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,39 @@ class Options:
     n_harmonics: int = 1500
     identify: bool = True
     keep_dir: str | None = None  # keep each drive's recordings here (else a temporary directory)
+    #: a vehicle's later drive: the car first drives its own drive plan through the causal graph with a
+    #: vehicle_store stage, then the drive scored (another plan, :func:`later_plan_seed`, the same car and
+    #: sensors) runs on both graphs with vehicle.start_from = the stored car
+    later_drive: bool = False
+
+
+def later_plan_seed(seed: int) -> int:
+    """The drive plan of a car's later drive: another evaluation seed's plan (plans and cars are separate
+    streams of a seed), 500 seeds on within the same thousand."""
+    base = seed - seed % 1000
+    return base + (seed % 1000 + 500) % 1000
+
+
+def _earlier_drive(seed: int, car: dict[str, float], options: Options, work: Path) -> tuple[Path, dict[str, Any]]:
+    """The car's own drive through the causal graph with a vehicle_store stage: the stored car's path and a
+    summary (the drive, whether a car was stored)."""
+    from .chain import CAUSAL_GRAPH, _replay, graph_variant
+    from .drives import drive_plan, plan_road, rng_for
+    from .sensors import measure, write_mcap
+    from .truth import simulate
+
+    plan = drive_plan(seed, options.duration_s) if options.lead_s is None else drive_plan(
+        seed, options.duration_s, options.lead_s)
+    truth = simulate(car, plan_road(plan, options.n_harmonics), plan.speed, plan.duration_s, plan.lead_s)
+    rec = measure(truth, plan.sensors, rng_for(seed, 4), plan.duration_s)
+    work.mkdir(parents=True, exist_ok=True)
+    rec_path = work / "earlier.mcap"
+    write_mcap(rec, rec_path, {"seed": str(seed), "tool": "tools/evaluate_population.py (earlier drive)"})
+    stored = work / "stored_vehicle.yaml"
+    graph = graph_variant(CAUSAL_GRAPH, work / "earlier_graph.yaml", store=stored)
+    code, log = _replay(rec_path, work / "earlier_causal.mcap", graph)
+    return stored, {"describe": plan.describe(), "exit": code, "stored": stored.is_file(),
+                    "log": log.strip()[-300:] if code else ""}
 
 
 def evaluate_car(seed: int, options: Options) -> dict[str, Any]:
@@ -45,8 +78,22 @@ def evaluate_car(seed: int, options: Options) -> dict[str, Any]:
     work = Path(options.keep_dir) / f"car_{seed}" if options.keep_dir else Path(tempfile.mkdtemp(prefix=f"pop{seed}-"))
     try:
         car = car_params(seed)
-        plan = drive_plan(seed, options.duration_s) if options.lead_s is None else drive_plan(
-            seed, options.duration_s, options.lead_s)
+        plan_seed = later_plan_seed(seed) if options.later_drive else seed
+        plan = drive_plan(plan_seed, options.duration_s) if options.lead_s is None else drive_plan(
+            plan_seed, options.duration_s, options.lead_s)
+        graphs = None
+        if options.later_drive:
+            from dataclasses import replace
+
+            from .chain import CAUSAL_GRAPH, REPROCESS_GRAPH, graph_variant
+
+            t1 = time.perf_counter()
+            stored, out["earlier_drive"] = _earlier_drive(seed, car, options, work)
+            timings["earlier_drive"] = time.perf_counter() - t1
+            plan = replace(plan, sensors=drive_plan(seed).sensors)  # the same car's sensors
+            graphs = {"causal": graph_variant(CAUSAL_GRAPH, work / "later_causal.yaml", start_from=stored),
+                      "reprocess": graph_variant(REPROCESS_GRAPH, work / "later_reprocess.yaml", start_from=stored)}
+            out["plan_seed"] = plan_seed
         out.update({"car": car, "truth_ratios": truth_ratios(car), "kind": plan.kind,
                     "route": "-".join(p.kind for p in plan.parts), "duration_s": plan.duration_s,
                     "speed_kmh": [plan.speed.v_a * 3.6, plan.speed.v_b * 3.6], "sensors": plan.sensors.to_dict(),
@@ -59,13 +106,13 @@ def evaluate_car(seed: int, options: Options) -> dict[str, Any]:
         out["truth_nfev"] = truth.nfev
         out["distance_m"] = float(plan.speed.distance(plan.duration_s))
         t1 = time.perf_counter()
-        rec = measure(truth, plan.sensors, rng_for(seed, 4), plan.duration_s)
+        rec = measure(truth, plan.sensors, rng_for(seed, 5 if options.later_drive else 4), plan.duration_s)
         work.mkdir(parents=True, exist_ok=True)
         rec_path = work / "input.mcap"
         write_mcap(rec, rec_path, {"seed": str(seed), "tool": "tools/evaluate_population.py"})
         timings["sensors"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        chain = run_chain(rec_path, work, identify=options.identify)
+        chain = run_chain(rec_path, work, identify=options.identify, graphs=graphs)
         timings["chain"] = time.perf_counter() - t1
         timings.update({f"chain_{k}": v for k, v in chain.seconds.items()})
         out["chain_notes"] = chain.notes

@@ -370,7 +370,8 @@ def _first_car_m(r: dict[str, Any], seconds: float) -> float:
     (its drive plan's speed profile, in closed form)."""
     from .drives import drive_plan
 
-    return float(drive_plan(int(r["seed"]), duration_s=r.get("duration_s")).speed.distance(seconds))
+    seed = int(r.get("plan_seed", r["seed"]))  # a later drive runs another seed's plan
+    return float(drive_plan(seed, duration_s=r.get("duration_s")).speed.distance(seconds))
 
 
 def phase_split(good: list[dict[str, Any]], seconds: float | None = None) -> dict[str, Any]:
