@@ -672,8 +672,14 @@ def _subscriber_child(port: int, key: str) -> None:
     print(json.dumps(got))
 
 
-def _warm_tick_ms(duration_s: float) -> float:
-    """Wall ms per 10 ms of stream of config/live.yaml on the fast clock in one-sample batches, without Zenoh."""
+def _warm_tick_ms(duration_s: float, warm_s: float = 5.0) -> float:
+    """Wall ms per 10 ms of stream of config/live.yaml on the fast clock in one-sample batches, without Zenoh,
+    in the steady state: timed from the first source release ``warm_s`` of stream after the first one to the
+    end (the first seconds, with the first calls of each kernel and the first fits, left out), divided by the
+    stream after that point. tools/live_tick_profile.py gives the same run per stage."""
+    from roadstream.core.graph import compile_graph, load_graph
+    from roadstream.core.runtime import Runtime
+
     with tempfile.TemporaryDirectory(prefix="rs-bench-warm-") as td:
         tmp = Path(td)
 
@@ -684,16 +690,34 @@ def _warm_tick_ms(duration_s: float) -> float:
             data["stages"] = [st for st in data["stages"] if st["plugin"] != "zenoh_sink"]
             for st in data["stages"]:
                 if st["plugin"] == "synthetic":
-                    st["params"] = {**(st.get("params") or {}), "duration_s": duration_s}
+                    st["params"] = {**(st.get("params") or {}), "duration_s": duration_s + warm_s}
                 if st["plugin"] == "mcap_sink":
                     st["params"] = {**(st.get("params") or {}), "path": str(tmp / "warm.mcap")}
 
+        mark: dict[str, float] = {}
+
+        class MarkedRuntime(Runtime):
+            def _release(self, sid: str, out: dict) -> None:  # noqa: ANN001
+                if "wall" not in mark:
+                    t = [int(b.t_ns[-1]) for b in out.values() if len(b)]
+                    if t:
+                        mark.setdefault("t_first", float(min(t)))
+                        if max(t) - mark["t_first"] >= warm_s * 1e9:
+                            mark["wall"], mark["t_ns"] = time.perf_counter(), float(max(t))
+                super()._release(sid, out)
+
         try:
-            _summary, _t_open, t_run = _run_graph(_graph_yaml(CONFIG / "live.yaml", mutate, tmp / "warm.yaml"),
-                                                  timed_open=False)
+            rt = MarkedRuntime(compile_graph(load_graph(_graph_yaml(CONFIG / "live.yaml", mutate,
+                                                                    tmp / "warm.yaml"))))
+            rt.open()
+            summary = rt.run()
+            t_end = time.perf_counter()
+            if not summary.ok or "wall" not in mark:
+                return math.nan
+            stream_s = summary.stream_s - (mark["t_ns"] - mark["t_first"]) * 1e-9
         except Exception:  # noqa: BLE001 - a reference figure only
             return math.nan
-    return t_run * 1e3 / (duration_s * 100.0)
+    return (t_end - mark["wall"]) * 1e3 / (stream_s * 100.0) if stream_s > 0 else math.nan
 
 
 def case_live(quick: bool) -> CaseResult:
@@ -871,13 +895,18 @@ def case_live(quick: bool) -> CaseResult:
         r.add("the same graph's whole work per estimate cycle (20 ms of stream), fast clock", 2 * warm, "ms",
               "input -> zenoh_sink puts returned p50 (realtime)", _pct(put_done, 50) / (2 * warm),
               "realtime / warm (a lower bound)")
+        ratio = _pct(put_done, 50) / (2 * warm)
         r.notes.append("Warm vs realtime: the fast-clock figure runs the same graph (no Zenoh) with one-sample batches "
-                       "back to back, so its caches stay warm. An estimate cycle is 20 ms: the resampler releases rows "
-                       "when the 50 Hz speed sample comes. The fast-clock figure holds all of a cycle's work (also the "
-                       "segments and the MCAP sink, which in realtime run after the put), so 'realtime / warm' is a "
-                       "lower bound of how much longer the same work takes when every tick starts after ~8 ms idle. "
-                       "That factor, not the amount of work, holds the p99 above its target on this shared 2-core "
-                       "machine.")
+                       "back to back, timed in the steady state (after its first 5 s of stream). An estimate cycle is "
+                       "20 ms: the resampler releases rows when the 50 Hz speed sample comes. The fast-clock figure "
+                       "holds all of a cycle's work (also the segments and the MCAP sink, which in realtime run after "
+                       "the put), so 'realtime / warm' is a lower bound of how much longer the same work takes when "
+                       "every tick starts after ~8 ms idle. "
+                       + (f"Here it is {ratio:.2f} (< 1): the realtime tick takes no longer than the same work back to "
+                          "back, so the amount of work per cycle, not idle caches, holds the latency up "
+                          "(per-stage costs: tools/live_tick_profile.py)." if ratio < 1.0 else
+                          f"Here it is {ratio:.2f}: the same work takes that much longer after the idle wait than back "
+                          "to back (per-stage costs of the work itself: tools/live_tick_profile.py)."))
     p99 = _pct(z_proc, 99) if ok else math.nan
     r.targets.append(Target("live latency p99, sample in -> Zenoh out", "<= 5 ms",
                             f"{p99:.2f} ms (input -> Zenoh); sample age p99 "

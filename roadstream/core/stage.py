@@ -133,10 +133,16 @@ def _cached_example(cls: Any) -> Any:
 
 
 def _freeze(batch: Batch) -> None:
-    batch.t_ns.flags.writeable = False
+    """The batch's arrays read-only. Reading the flag costs a sixth of setting it, and most arrays of a live
+    graph's batches are already read-only (a fan-out's second consumer, columns passed through)."""
+    f = batch.t_ns.flags
+    if f.writeable:
+        f.writeable = False
     for a in batch.data.values():
-        if isinstance(a, np.ndarray):
-            a.flags.writeable = False
+        if type(a) is np.ndarray or isinstance(a, np.ndarray):
+            f = a.flags
+            if f.writeable:
+                f.writeable = False
 
 
 class Stage:

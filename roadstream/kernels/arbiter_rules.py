@@ -26,7 +26,7 @@ function is pure: the state passed in is never modified, the new one is returned
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -34,6 +34,9 @@ from scipy.signal import butter, sosfilt_zi
 
 from .arbiter import (
     FUSED,
+    NARX_INVALID,
+    NARX_UNCONVERGED,
+    NARX_WARMUP,
     PASCKF,
     FusionTable,
     arbiter_clock,
@@ -66,6 +69,8 @@ class ArbiterSetup:
     sos_hp: np.ndarray  # paper: the PASCKF estimate's high-pass
     sos_blend: np.ndarray  # fusion: F
     fusion: FusionTable | None
+    noise_rows: dict[float | None, int] = field(default_factory=dict, compare=False, repr=False)  # a memo of
+    # the fusion table's noise row per sensor noise (the one-lane fast path's)
 
 
 def arbiter_setup(p: Any, fusion: FusionTable | None = None) -> ArbiterSetup:
@@ -166,6 +171,8 @@ def arbiter_step(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np
     N, A = t.shape
     if N == 0:
         return state, {k: np.zeros((0, A)) for k in ARBITER_OUT}
+    if A == 1 and N <= SMALL_ROWS and setup.fusion is not None and int(cnt[0]) == N:
+        return _fusion_one_lane(setup, state, cols, t[:, 0])
     rows = np.arange(N)[:, None] < cnt[None, :]
     zp_raw, zn = cols["pasckf_elevation"], cols["narx_elevation"]
     okp = np.isfinite(zp_raw) & rows
@@ -174,12 +181,12 @@ def arbiter_step(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np
     ci = np.clip(np.where(np.isfinite(cls), cls, 2.0), 0, 7).astype(int)
     t0, warm, late = arbiter_clock(t, state.t0_ns, cnt, setup.warmup_s, setup.converge_timeout_s)
     zn0 = np.where(np.isfinite(zn), zn, 0.0)
-    new = replace(state, t0_ns=t0)
+    new = _lanes(state, t0_ns=t0)
     s_fused = share = None
     if setup.fusion is None:
         zp, hp_zi, hp_started, hp_last = paper_highpass(setup.sos_hp, state.hp_zi, state.hp_started, zp_raw, okp,
                                                         cnt, state.hp_last)
-        new = replace(new, hp_zi=hp_zi, hp_started=hp_started, hp_last=hp_last)
+        new = _lanes(new, hp_zi=hp_zi, hp_started=hp_started, hp_last=hp_last)
         valid = np.isfinite(zp) & np.isfinite(eta)
     else:
         zp = np.where(okp & np.isfinite(zn), zp_raw, np.nan)
@@ -190,7 +197,7 @@ def arbiter_step(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np
         ramp, last_class, since = settle_ramp(t, ci, cnt, state.last_class, state.since_ns,
                                               t0 + int(round(setup.warmup_s * 1e9)), setup.settle_s)
         share = w_tab * ramp
-        new = replace(new, last_class=last_class, since_ns=since)
+        new = _lanes(new, last_class=last_class, since_ns=since)
     code8, weight = select_source(setup.mode, warm, late, np.asarray(cols["converged"]) > 0.5, valid, eta,
                                   setup.eta_threshold, share)
     if setup.fusion is None:
@@ -199,10 +206,124 @@ def arbiter_step(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np
         d = np.where(np.isfinite(zp) & ~warm, zp - zn0, np.nan)
         y, d_prev, blend_zi = fusion_blend(setup.sos_blend, np.where(code8 == FUSED, weight, 0.0), d,
                                            state.d_prev, state.blend_zi, cnt)
-        new = replace(new, d_prev=d_prev, blend_zi=blend_zi)
+        new = _lanes(new, d_prev=d_prev, blend_zi=blend_zi)
         est = zn0 + y
     code = code8.astype(int)
     est, source = contract_source(code, est, zn, weight)
     sigma = output_sigma(code, sp, cols["narx_sigma"], s_fused)
     return new, {"elevation": est, "sigma": sigma, "source": source, "source_reason": code.astype(float),
                  "weight": weight, "road_class": cls}
+
+
+SMALL_ROWS = 8  # one lane with at most this many rows (a live tick's 1-2): the fusion step row by row in floats
+
+
+def _lanes(state: ArbiterLanes, **changes: Any) -> ArbiterLanes:
+    """``dataclasses.replace(state, **changes)`` by the constructor (a third of the cost)."""
+    return ArbiterLanes(changes.get("t0_ns", state.t0_ns), changes.get("hp_zi", state.hp_zi),
+                        changes.get("hp_started", state.hp_started), changes.get("hp_last", state.hp_last),
+                        changes.get("blend_zi", state.blend_zi), changes.get("d_prev", state.d_prev),
+                        changes.get("last_class", state.last_class), changes.get("since_ns", state.since_ns))
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one float (NaN stays NaN, a value equal to a bound is kept, -0.0 included)."""
+    return lo if x < lo else (hi if x > hi else x)
+
+
+def _fusion_one_lane(setup: ArbiterSetup, state: ArbiterLanes, cols: Mapping[str, np.ndarray],
+                     t: np.ndarray) -> tuple[ArbiterLanes, dict[str, np.ndarray]]:
+    """:func:`arbiter_step` in fusion mode for one lane of a few rows, all of them used: the same operations
+    in the same order, on Python floats instead of (N, 1) arrays (the per-call cost of numpy on a live tick's
+    1-2 rows is most of the step's). tests/stages/test_small_batch_arbiter.py holds it to the general path
+    bit for bit."""
+    fus = setup.fusion
+    assert fus is not None
+    isfinite = math.isfinite
+    n = t.shape[0]
+    tl = t.tolist()
+    zp_raw = cols["pasckf_elevation"][:, 0].tolist()
+    zn = cols["narx_elevation"][:, 0].tolist()
+    sp = cols["pasckf_sigma"][:, 0].tolist()
+    eta = cols["eta"][:, 0].tolist()
+    conv = cols["converged"][:, 0].tolist()
+    cls_col = cols["narx_class"]
+    cls = cls_col[:, 0].tolist()
+    t0 = int(state.t0_ns[0])
+    if t0 < 0:
+        t0 = tl[0]
+    warm_ns, late_ns = int(round(setup.warmup_s * 1e9)), int(round(setup.converge_timeout_s * 1e9))
+    ci = [int(_clip(c if isfinite(c) else 2.0, 0.0, 7.0)) for c in cls]
+    noise = cols["pasckf_sigma_acc"][:, 0].tolist()
+    speed = np.asarray(cols["speed"], float).ravel()
+    nz0 = noise[0]
+    if all(c == ci[0] for c in ci) and (all(x == nz0 for x in noise) or all(math.isnan(x) for x in noise)):
+        # FusionTable.lookup's one-class, one-noise case, with the noise row memoised on the setup
+        key = nz0 if isfinite(nz0) else None
+        kk = setup.noise_rows.get(key)
+        if kk is None:
+            kk = setup.noise_rows[key] = fus._noise_row(float(nz0))
+        v = speed if all(isfinite(x) for x in speed.tolist()) else np.where(
+            np.isfinite(speed), speed, fus.speeds[len(fus.speeds) // 2])
+        w_l = np.interp(v, fus.speeds, fus.w[ci[0], kk]).tolist()
+        s_l = np.interp(v, fus.speeds, fus.s[ci[0], kk]).tolist()
+    else:
+        w_tab, s_fused = fus.lookup(np.array(ci), speed, np.asarray(cols["pasckf_sigma_acc"], float).ravel())
+        w_l, s_l = w_tab.tolist(), s_fused.tolist()
+    # the settle ramp (arbiter.settle_ramp), the blend's increments and filter (fusion_blend), row by row
+    last_class, since = int(state.last_class[0]), int(state.since_ns[0])
+    warm_end = t0 + warm_ns
+    d_prev = float(state.d_prev[0])
+    sos = setup.sos_blend
+    if sos.shape[0] != 1:
+        raise ValueError("arbiter: the blend filter must be one section")
+    b0, b1, b2, _a0, a1, a2 = sos[0].tolist()
+    z0, z1 = state.blend_zi[0, 0].tolist()
+    est, sigma, source, reason, weight = ([0.0] * n for _ in range(5))
+    for i in range(n):
+        ti = tl[i]
+        el = ti - t0
+        warm, late = el < warm_ns, el >= late_ns
+        c = ci[i]
+        if c != last_class:
+            since = ti
+        last_class = c
+        if setup.settle_s <= 0:
+            ramp = 1.0
+        else:
+            ramp = _clip((ti - max(since, warm_end)) * 1e-9 / setup.settle_s, 0.0, 1.0)
+        zni = zn[i]
+        zn_ok = isfinite(zni)
+        zn0 = zni if zn_ok else 0.0
+        zpi = zp_raw[i] if isfinite(zp_raw[i]) and zn_ok else math.nan
+        zp_ok = isfinite(zpi)
+        valid = zp_ok and isfinite(eta[i]) and isfinite(sp[i])
+        share = w_l[i] * ramp
+        code, wgt = FUSED, _clip(0.0 if math.isnan(share) else share, 0.0, 1.0)
+        if late and not conv[i] > 0.5:
+            code, wgt = NARX_UNCONVERGED, 0.0
+        if not valid:
+            code, wgt = NARX_INVALID, 0.0
+        if warm:
+            code, wgt = NARX_WARMUP, 0.0
+        d = zpi - zn0 if zp_ok and not warm else math.nan
+        inc = d - d_prev if isfinite(d) and isfinite(d_prev) else 0.0
+        d_prev = d
+        xn = (wgt if code == FUSED else 0.0) * inc
+        cur = b0 * xn + z0
+        z0 = b1 * xn - a1 * cur + z1
+        z1 = b2 * xn - a2 * cur
+        e = zn0 + cur
+        if not zn_ok and wgt < 1.0:
+            est[i], source[i] = math.nan, 3.0
+        else:
+            est[i], source[i] = e, float(CONTRACT[code])
+        sg = sp[i] if code == PASCKF else cols["narx_sigma"][i, 0]
+        sigma[i] = s_l[i] if code == FUSED else float(sg)
+        reason[i], weight[i] = float(code), wgt
+    new = ArbiterLanes(np.array([t0], np.int64), state.hp_zi, state.hp_started, state.hp_last,
+                       np.array([[[z0, z1]]]), np.array([d_prev]), np.array([last_class], np.int64),
+                       np.array([since], np.int64))
+    col = np.array
+    return new, {"elevation": col(est)[:, None], "sigma": col(sigma)[:, None], "source": col(source)[:, None],
+                 "source_reason": col(reason)[:, None], "weight": col(weight)[:, None], "road_class": cls_col}

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from roadstream.kernels.road_class import append_tail as _append_tail
 from roadstream.kernels.vehicle_id import MIN_DURATION_S, VehicleIdError, VehicleIdResult, identify
 from roadstream.physics.vehicle import VehicleParams
 
@@ -374,9 +375,9 @@ def online_id_step(params: OnlineIdParams, state: OnlineIdState, acc_sprung: np.
         stop = min(due) if due else -1
         take = z.shape[0] - pos if stop < 0 else min(z.shape[0] - pos, stop - n)
         if take > 0:
-            buf = np.concatenate([buf, z[pos:pos + take]])[-w:] if w > 0 else buf
+            buf = _append_tail(buf, z[pos:pos + take], w) if w > 0 else buf
             if fbuf is not None and frows is not None:
-                fbuf = np.concatenate([fbuf, frows[pos:pos + take]])[-w:] if w > 0 else fbuf
+                fbuf = _append_tail(fbuf, frows[pos:pos + take], w) if w > 0 else fbuf
             n += take
             pos += take
         if stop < 0 or n < stop:

@@ -180,6 +180,17 @@ def _law_stroke(law: np.ndarray, a_s: np.ndarray, d: float, a0: float, m: int): 
 
 
 def _ode_law(law: Law, fs: float) -> tuple[np.ndarray, int]:
+    """:func:`_ode_law_of`, memoised (the same law every batch; the signs in the key keep -0.0 apart from 0.0).
+    The packed array is shared: :func:`_law_stroke` only reads it."""
+    return _ode_law_cached(law, fs, tuple(math.copysign(1.0, x) for x in law))
+
+
+@lru_cache(maxsize=16)
+def _ode_law_cached(law: Law, fs: float, _signs: tuple[float, ...]) -> tuple[np.ndarray, int]:
+    return _ode_law_of(law, fs)
+
+
+def _ode_law_of(law: Law, fs: float) -> tuple[np.ndarray, int]:
     """(the packed law (ks_l, ks_n, cs_l, cs_a, cs_n, T), substeps) for :func:`_law_stroke`. A damper that is not
     monotone (cs_l -+ cs_a <= 0 or cs_n < 0) is replaced by its linear part, a negative ks_n dropped."""
     ks_l, ks_n, cs_l, cs_a, cs_n = law
@@ -231,8 +242,10 @@ def road_inverse_run(params: RoadInverseParams, state: RoadInverseState, acc_spr
     r, w2 = car
     if not (math.isfinite(r) and math.isfinite(w2) and r > 0 and w2 > 0):
         raise ValueError(f"road inverse: car (ms/mu, kt/mu) must be finite and > 0, got {car!r}")
-    a_s = np.nan_to_num(np.asarray(acc_sprung, float), nan=0.0, posinf=0.0, neginf=0.0)
-    a_u = np.nan_to_num(np.asarray(acc_unsprung, float), nan=0.0, posinf=0.0, neginf=0.0)
+    a_s = np.asarray(acc_sprung, float)  # non-finite -> 0 (np.nan_to_num's values, for less per call)
+    a_s = np.where(np.isfinite(a_s), a_s, 0.0)
+    a_u = np.asarray(acc_unsprung, float)
+    a_u = np.where(np.isfinite(a_u), a_u, 0.0)
     zu, hp = _filters(params.hp_hz, params.fs)
     if params.blend_hz > 0 and law is not None:
         return _run_blend(params, state, a_s, a_u, car, None if filled is None else _bits(filled, a_s.size), law)
