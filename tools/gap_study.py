@@ -246,16 +246,34 @@ def score(res: RunResult, truth: Any, duration_s: float, ratios: dict[str, float
     return out
 
 
+def stored_car_graph(seed: int, duration_s: float | None, work: Path) -> tuple[Path, dict[str, Any]]:
+    """``--later-drive``: the car drives another plan first (clean, ``roadstream replay`` of the causal graph
+    with a vehicle_store stage); the replay graph with vehicle.start_from = the car it stored."""
+    from tools.population.cars import car_params
+    from tools.population.chain import graph_variant
+    from tools.population.harness import Options, earlier_drive, later_plan_seed
+
+    stored, info = earlier_drive(seed, car_params(seed), Options(duration_s=duration_s), work,
+                                 plan_seed=later_plan_seed(seed))
+    return graph_variant(REPLAY, work / "later_replay.yaml", start_from=stored), info
+
+
 def study_car(
-    seed: int, duration_s: float | None, deg: Degradation, batch_ms: float, overrides: list[str]
+    seed: int, duration_s: float | None, deg: Degradation, batch_ms: float, overrides: list[str],
+    later_drive: bool = False,
 ) -> dict[str, Any]:
+    import tempfile
+
     from tools.population.drives import rng_for
 
     truth, rec, plan, ratios = make_drive(seed, duration_s)
     row: dict[str, Any] = {"seed": seed, "drive": plan.describe()}
+    graph = REPLAY
+    if later_drive:
+        graph, row["earlier_drive"] = stored_car_graph(seed, duration_s, Path(tempfile.mkdtemp(prefix="gapstudy-")))
     for name, d in (("clean", None), ("degraded", deg)):
         arr = recording_arrivals(rec, d, rng_for(seed, 77), batch_ms)
-        row[name] = score(run_graph(arr, overrides), truth, plan.duration_s, ratios)
+        row[name] = score(run_graph(arr, overrides, graph), truth, plan.duration_s, ratios)
     return row
 
 
@@ -327,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="STAGE.PARAM=VALUE",
         help="override a param of the replay graph (both runs)",
     )
+    p.add_argument("--later-drive", action="store_true",
+                   help="a vehicle's later drive: the car first drives another plan (clean) and stores the car it "
+                        "identifies; both runs then start on that car (vehicle.start_from)")
     p.add_argument("--max-loss", type=float, default=0.01, help="the target: fused R^2 loss at most this")
     p.add_argument("--check", action="store_true", help="exit 1 when a car misses the target")
     p.add_argument("--json", default=None, help="write all figures here")
@@ -357,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rows = []
     for s in seeds:
-        rows.append(study_car(s, args.duration or None, deg, args.batch_ms, args.overrides))
+        rows.append(study_car(s, args.duration or None, deg, args.batch_ms, args.overrides, args.later_drive))
         print(
             f"car {s}: fused R^2 {_f(rows[-1]['clean']['r2_fused'], 4)} -> "
             f"{_f(rows[-1]['degraded']['r2_fused'], 4)}",

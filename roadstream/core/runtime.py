@@ -253,7 +253,9 @@ class Runtime:
         plan = plan or self.plan
         spec = plan.spec
         return StageContext(stage_id=sid, plugin=plan.stages[sid].spec.plugin, vehicle_id=spec.vehicle_id,
-                            vehicle_params_path=spec.vehicle_params, clock=self.clock,
+                            vehicle_params_path=spec.vehicle_params,
+                            vehicle_identified=spec.vehicle_start_from is not None
+                            and spec.vehicle_params == spec.vehicle_start_from, clock=self.clock,
                             logger=logging.getLogger(f"roadstream.stage.{sid}"), base_dir=spec.base_dir,
                             batch_live_ms=spec.batch_live_ms, batch_replay_samples=spec.batch_replay_samples,
                             zenoh_provider=self.zenoh_provider)

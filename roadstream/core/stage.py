@@ -85,6 +85,9 @@ class StageContext:
     plugin: str = ""
     vehicle_id: str = "vehicle"
     vehicle_params_path: Path | None = None
+    #: the vehicle file is a car identified on an earlier drive (the graph's vehicle.start_from was used):
+    #: estimators may treat it as identified from the first sample (the narx stage's complementary inverse)
+    vehicle_identified: bool = False
     clock: Clock = field(default_factory=FastClock)
     logger: logging.Logger | None = None
     base_dir: Path = field(default_factory=Path.cwd)

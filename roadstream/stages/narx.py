@@ -44,7 +44,8 @@ class NarxParams(IdentifyParams):
                                                         "road at k - measurement_delay; 0 for sensors without one "
                                                         "(the twin protocol)", "min": 0, "max": 10})
     blend_hz: float = field(default=8.0, metadata={"unit": "Hz", "doc": "the inverse's complementary mode once "
-                                                   "a car is identified and an acc_unsprung sample was filled: "
+                                                   "a car is identified (or the run started on a stored car, "
+                                                   "vehicle.start_from) and an acc_unsprung sample was filled: "
                                                    "below this the wheel's motion comes from acc_sprung and the "
                                                    "identified force law, not from the double integral of "
                                                    "acc_unsprung (roadstream/kernels/road_inverse.py); 0: off",
@@ -157,8 +158,9 @@ class Narx(Stage):
         law, mask = None, None
         if self.inv_params.blend_hz > 0:  # the complementary mode's terms run on the file's law until identified,
             cur = None if self.online is None else self.online.current  # and it opens only with an identified one
-            law = suspension_law(cur if cur is not None else self.nominal)
-            mask = filled if cur is not None else np.zeros(a_s.size)
+            law = suspension_law(cur if cur is not None else self.nominal)  # (a stored car is one from the start)
+            known = cur is not None or (self.nominal is not None and self.context.vehicle_identified)
+            mask = filled if known else np.zeros(a_s.size)
         self.inverse, y_inv = road_inverse_run(self.inv_params, self.inverse, a_s, a_u, car, filled=mask, law=law)
         return y_net, y_inv
 

@@ -203,7 +203,8 @@ def identified_sigma(stage: Stage, res: Any) -> float | None:
 
 # the identified car, on every row (NaN before the first identification); id_event = 1 where it changed
 ID_COLUMNS = ("id_event", "id_ks_l_ms", "id_ks_n_ms", "id_cs_l_ms", "id_cs_a_ms", "id_cs_n_ms", "id_kt_mu",
-              "id_ms_mu", "id_sigma_acc", "id_bias_sprung", "id_bias_unsprung", "id_r2", "id_curve")
+              "id_ms_mu", "id_sigma_acc", "id_bias_sprung", "id_bias_unsprung", "id_r2", "id_curve",
+              "id_kt_mu_used")  # the kt/mu the filters use: the fit's, or the file's where the fit was gated
 
 
 def id_columns(res: Any, n: int, event_at: int | None) -> dict[str, np.ndarray]:
@@ -211,7 +212,8 @@ def id_columns(res: Any, n: int, event_at: int | None) -> dict[str, np.ndarray]:
         res.coefficients["ks_l/ms"], res.coefficients["ks_n/ms"], res.coefficients["cs_l/ms"],
         res.coefficients["cs_a/ms"], res.coefficients["cs_n/ms"], res.coefficients["kt/mu"],
         res.coefficients["ms/mu"], res.sensors["sigma_sprung"], res.sensors["bias_sprung"],
-        res.sensors["bias_unsprung"], res.suspension_r2, float(res.damper_model == "curve")]
+        res.sensors["bias_unsprung"], res.suspension_r2, float(res.damper_model == "curve"),
+        res.vehicle.kt / res.vehicle.mu]
     ev = np.zeros(n)
     if event_at is not None and n:
         ev[event_at] = 1.0

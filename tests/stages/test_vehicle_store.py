@@ -45,7 +45,7 @@ def test_the_car_the_pasckf_stage_identified_is_stored_and_reads_back(tmp_path: 
     st.close()
     stored = VehicleParams.from_yaml(tmp_path / "store" / "car.yaml")
     used = pk.in_use.vehicle
-    for k in ("ms", "mu", "ks_l", "ks_n", "cs_l", "cs_a", "cs_n"):
+    for k in ("ms", "mu", "kt", "ks_l", "ks_n", "cs_l", "cs_a", "cs_n"):
         assert getattr(stored, k) == pytest.approx(getattr(used, k), rel=1e-12), k
     # the identified car, not the file's: ks/ms of the heavier truth car (x 1/1.2)
     assert stored.ks_l / stored.ms == pytest.approx(d.vehicle.ks_l / d.vehicle.ms / 1.2, rel=0.05)
@@ -89,3 +89,17 @@ def test_start_from_is_used_when_valid_and_params_otherwise(tmp_path: Path, capl
         spec = parse_graph(_graph(tmp_path), tmp_path)
     assert spec.vehicle_params == (tmp_path / "vehicle.yaml").resolve()
     assert "not a usable vehicle file" in caplog.text
+
+
+def test_the_runtime_tells_stages_when_they_start_on_a_stored_car(tmp_path: Path) -> None:
+    from roadstream.core.graph import compile_graph
+    from roadstream.core.runtime import Runtime
+
+    (tmp_path / "vehicle.yaml").write_text(yaml.safe_dump(VehicleParams().to_dict()))
+    rt = Runtime(compile_graph(parse_graph(_graph(tmp_path), tmp_path)), warmup=False)
+    assert rt.make_context("src").vehicle_identified is False  # nothing stored: the generic file
+    (tmp_path / "store").mkdir()
+    (tmp_path / "store" / "car.yaml").write_text(yaml.safe_dump(VehicleParams().scaled(ms=1.3).to_dict()))
+    rt = Runtime(compile_graph(parse_graph(_graph(tmp_path), tmp_path)), warmup=False)
+    ctx = rt.make_context("src")
+    assert ctx.vehicle_identified is True and ctx.vehicle_params_path == (tmp_path / "store" / "car.yaml").resolve()

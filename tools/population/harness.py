@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Options", "evaluate_car", "evaluate_population", "later_plan_seed"]
+__all__ = ["Options", "earlier_drive", "evaluate_car", "evaluate_population", "later_plan_seed"]
 
 
 @dataclass(frozen=True)
@@ -41,16 +41,21 @@ def later_plan_seed(seed: int) -> int:
     return base + (seed % 1000 + 500) % 1000
 
 
-def _earlier_drive(seed: int, car: dict[str, float], options: Options, work: Path) -> tuple[Path, dict[str, Any]]:
-    """The car's own drive through the causal graph with a vehicle_store stage: the stored car's path and a
-    summary (the drive, whether a car was stored)."""
+def earlier_drive(seed: int, car: dict[str, float], options: Options, work: Path,
+                  plan_seed: int | None = None) -> tuple[Path, dict[str, Any]]:
+    """The car's own drive (or ``plan_seed``'s plan, with the car's sensors) through the causal graph with a
+    vehicle_store stage: the stored car's path and a summary (the drive, whether a car was stored)."""
+    from dataclasses import replace
+
     from .chain import CAUSAL_GRAPH, _replay, graph_variant
     from .drives import drive_plan, plan_road, rng_for
     from .sensors import measure, write_mcap
     from .truth import simulate
 
-    plan = drive_plan(seed, options.duration_s) if options.lead_s is None else drive_plan(
-        seed, options.duration_s, options.lead_s)
+    ps = seed if plan_seed is None else plan_seed
+    plan = drive_plan(ps, options.duration_s) if options.lead_s is None else drive_plan(
+        ps, options.duration_s, options.lead_s)
+    plan = replace(plan, sensors=drive_plan(seed).sensors)
     truth = simulate(car, plan_road(plan, options.n_harmonics), plan.speed, plan.duration_s, plan.lead_s)
     rec = measure(truth, plan.sensors, rng_for(seed, 4), plan.duration_s)
     work.mkdir(parents=True, exist_ok=True)
@@ -88,7 +93,7 @@ def evaluate_car(seed: int, options: Options) -> dict[str, Any]:
             from .chain import CAUSAL_GRAPH, REPROCESS_GRAPH, graph_variant
 
             t1 = time.perf_counter()
-            stored, out["earlier_drive"] = _earlier_drive(seed, car, options, work)
+            stored, out["earlier_drive"] = earlier_drive(seed, car, options, work)
             timings["earlier_drive"] = time.perf_counter() - t1
             plan = replace(plan, sensors=drive_plan(seed).sensors)  # the same car's sensors
             graphs = {"causal": graph_variant(CAUSAL_GRAPH, work / "later_causal.yaml", start_from=stored),
