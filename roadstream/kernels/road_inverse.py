@@ -36,7 +36,8 @@ value matters there, and the fill is the better one). ``law``: the force law per
 ks_n, cs_l, cs_a, cs_n)/ms (:func:`suspension_law`), default the paper's car.
 Without ``filled`` (or with no a_u bit set) the output is bit-identical to the plain kernel's.
 
-Measured (scratch scripts, see docs/RELIABILITY.md "Gaps and jitter"): with the car's true force law the
+Measured (scratch scripts of an earlier session, not in the repository; docs/RELIABILITY.md "Gaps and
+jitter"): with the car's true force law the
 inverse's loss to 2 % null a_u falls from 0.04-0.22 to 0.003-0.005 of in-band R^2 on three of four held-
 out cars, but grows on a car with weak compression damping (the correction's noise, sigma_acc / (F' T),
 exceeds the fill error there), and with the paper's nominal law instead of the car's it is far worse
@@ -50,8 +51,8 @@ where the damper is weak; a non-monotone damper uses its linear part). So HP(zu)
 LP(HP(I^2 (a_s - a_u)) - HP(d_law)), LP = 1 - s^2/(s^2 + 2 zeta w s + w^2) at ``blend_hz``, the correction
 high-passed at BLEND_LO_HZ: a fill error's walk E leaves only its part above the crossover. The correction
 opens at the first filled a_u (``blend_always``: at the first sample) and ramps in over BLEND_RAMP_S. Measured
-offline on dev cars 600000-600002 (/tmp scratch, the resampler's filled output, the car's identified law): see
-docs/RELIABILITY.md. Off (blend_hz 0 or no law) it is the plain kernel, bit for bit.
+offline on dev cars 600000/600001 (``tools/offline_studies.py inverse``: the resampler's filled output, the car's
+identified law): see docs/RELIABILITY.md. Off (blend_hz 0 or no law) it is the plain kernel, bit for bit.
 """
 
 from __future__ import annotations
