@@ -12,6 +12,7 @@ import pytest
 from scipy.optimize import lsq_linear
 from scipy.signal import csd, welch
 
+from roadstream.kernels import tyre_spectra as tsp
 from roadstream.kernels import vehicle_id as vid
 from roadstream.physics.vehicle import VehicleParams
 from roadstream.scenarios import custom_scenario, simulate
@@ -24,15 +25,15 @@ def accs(seconds: float = 33.37) -> tuple[np.ndarray, np.ndarray]:
     return d.suspension["acc_sprung"], d.suspension["acc_unsprung"]
 
 
-def spectra() -> vid._TyreSpectra:
+def spectra() -> tsp._TyreSpectra:
     a_s, a_u = accs()
-    return vid._tyre_spectra(a_s, a_u, 100.0, band=(3.0, 25.0), noise_sigma=0.03, waviness=2.0, block_s=5.0,
+    return tsp._tyre_spectra(a_s, a_u, 100.0, band=(3.0, 25.0), noise_sigma=0.03, waviness=2.0, block_s=5.0,
                              nperseg=128, antialias_hz=40.0, antialias_order=4)
 
 
 def test_block_spectra_in_one_call_equal_block_by_block() -> None:
     a_s, a_u = accs()
-    f, spec = vid._block_spectra(a_s, a_u, 100.0, 128, 5.0)
+    f, spec = tsp._block_spectra(a_s, a_u, 100.0, 128, 5.0)
     n_b = int(a_s.size // 500)
     length = a_s.size // n_b
     assert spec.shape[0] == n_b
@@ -43,7 +44,7 @@ def test_block_spectra_in_one_call_equal_block_by_block() -> None:
         np.testing.assert_array_equal(spec[b, 2], csd(a_u[sl], a_s[sl], 100.0, nperseg=128)[1].real)
 
 
-def reference_cost(ts: vid._TyreSpectra, r: float, w2: float, rows: np.ndarray | None = None) -> float:
+def reference_cost(ts: tsp._TyreSpectra, r: float, w2: float, rows: np.ndarray | None = None) -> float:
     """The cost as it was written before (one grid point per call)."""
     g = (2 * np.pi * ts.f) ** 2 / w2
     sss, suu, sus = (ts.sss, ts.suu, ts.sus) if rows is None else (ts.sss[rows], ts.suu[rows], ts.sus[rows])
@@ -61,7 +62,7 @@ def test_cost_grids_and_subsets_equal_the_scalar_cost_to_the_bit() -> None:
     r = 5.7 * np.exp(rng.normal(0, 0.6, 200))
     w2 = 2850.0 * np.exp(rng.normal(0, 0.8, 200))
     # and a cross-spectrum so large that the quadratic form turns negative at some points (cost 1e3)
-    odd = vid._TyreSpectra(ts.f, ts.sss, ts.suu, 3.0 * ts.sus, ts.slope)
+    odd = tsp._TyreSpectra(ts.f, ts.sss, ts.suu, 3.0 * ts.sus, ts.slope)
     for t in (ts, odd):
         ref = np.array([reference_cost(t, a, b) for a, b in zip(r, w2, strict=True)])
         assert (ref < 1e3).any()
@@ -125,8 +126,8 @@ def test_quadratic_step_finds_a_quadratic_bowls_minimum() -> None:
     """On the real spectra, the step from a point off the optimum lands near the Nelder-Mead optimum."""
     ts = spectra()
     r0, w0 = VehicleParams().ms / VehicleParams().mu, VehicleParams().kt / VehicleParams().mu
-    r, w2, _c = vid._fit_r_w2(ts, r0, w0)
-    est = vid._loo_quadratic(ts, r * 1.01, w2 * 0.99)
+    r, w2, _c = tsp._fit_r_w2(ts, r0, w0)
+    est = tsp._loo_quadratic(ts, r * 1.01, w2 * 0.99)
     assert est is not None
     assert est[0] == pytest.approx(r, rel=2e-3) and est[1] == pytest.approx(w2, rel=2e-3)
     with pytest.raises(vid.VehicleIdError, match="jackknife"):
