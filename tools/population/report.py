@@ -378,7 +378,7 @@ def phase_split(good: list[dict[str, Any]], seconds: float | None = None) -> dic
     """IRI error and class accuracy per 100 m, split into the segments that end before the first identified
     car is in use (the drive's first :func:`first_car_s` seconds, on the vehicle file's car) and the rest."""
     seconds = first_car_s() if seconds is None else seconds
-    split: dict[str, Any] = {"seconds": seconds}
+    split: dict[str, Any] = {"seconds": seconds, "later_drive": any("plan_seed" in r for r in good)}
     ends = {r["seed"]: _first_car_m(r, seconds) for r in good}
     for name in ESTIMATORS + ("causal /segments",):
         entry: dict[str, Any] = {}
@@ -408,14 +408,21 @@ def _md_phase(s: dict[str, Any]) -> list[str]:
     ph = s.get("by_phase")
     if not ph:
         return []
+    later = bool(ph.get("later_drive"))
+    first = "on the stored car" if later else "on the file's car"
     L = [f"## Before and after the first identified car (the first {ph['seconds']:g} s of each drive)", "",
-         "| estimator | segments on the file's car: IRI error median | p95 | class | n | after: IRI error median "
+         f"| estimator | segments {first}: IRI error median | p95 | class | n | after: IRI error median "
          "| p95 | class | n |", "|---|---|---|---|---|---|---|---|---|"]
     for name in ESTIMATORS + ("causal /segments",):
         a, b = ph[name]["file car"], ph[name]["identified"]
         L.append(f"| {name} | {_f(a['iri']['p50'], 3, True)} | {_f(a['iri']['p95'], 3, True)} | "
                  f"{_f(a['class_accuracy'], 3, True)} | {a['iri']['n']} | {_f(b['iri']['p50'], 3, True)} | "
                  f"{_f(b['iri']['p95'], 3, True)} | {_f(b['class_accuracy'], 3, True)} | {b['iri']['n']} |")
+    if later:
+        L += ["", (f"Later drives: the first {ph['seconds']:g} s run on the car the earlier drive stored "
+                   "(vehicle.start_from), not on config/vehicle.yaml's; after them the drive's own identification "
+                   "may replace it (a significant change only)."), ""]
+        return L
     L += ["", ("A segment counts as 'on the file's car' when it ends before the car has covered its first "
                f"{ph['seconds']:g} s (identify_s plus identify_apply_delay_s of the shipped graphs): until then "
                "the causal estimators run on config/vehicle.yaml's car, whatever car drives. The smoother "
