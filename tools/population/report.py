@@ -428,8 +428,9 @@ def _md_phase(s: dict[str, Any]) -> list[str]:
                "the causal estimators run on config/vehicle.yaml's car, whatever car drives. The smoother "
                "identifies first and smooths the whole record with its car, so it has no such phase; its row "
                "shows the same split for comparison. The drives are 60-120 s, so a third of their segments fall "
-               "in the first phase, where a fleet vehicle spends its first half-minute once (a vehicle file "
-               "written by `roadstream identify` starts later drives on its own car)."), ""]
+               "in the first phase, where a fleet vehicle spends its first half-minute once: the vehicle_store "
+               "sink keeps the identified car and vehicle.start_from starts later drives on it "
+               "(docs/POPULATION_LATER.md, `tools/evaluate_population.py --later-drive`)."), ""]
     return L
 
 
