@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-identify", action="store_true", help="skip roadstream identify")
     p.add_argument("--roadstream", default=None, help="checkout whose roadstream/plugins/config to run")
     p.add_argument("--label", default=None, help="a sentence shown under the report's header (kept in the JSON)")
+    p.add_argument("--summary-of-first", type=int, default=None, metavar="N",
+                   help="print the targets table of the first N cars of --json (aggregated again) and exit; "
+                        "writes nothing (to compare a run with a smaller one on the same seeds)")
     p.add_argument("--later-drive", action="store_true",
                    help="score each car's later drive: its own drive first stores the car it identifies "
                         "(vehicle_store), then another drive plan runs from that car (vehicle.start_from)")
@@ -120,6 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     out_md, out_json = Path(args.out), Path(args.json)
+    if args.summary_of_first is not None:
+        cars = sorted(json.loads(out_json.read_text())["cars"], key=lambda r: r["seed"])[:args.summary_of_first]
+        print(f"{out_json}: the first {len(cars)} cars (seeds {cars[0]['seed']}..{cars[-1]['seed']})")
+        print(render_targets_text(targets_table(aggregate(cars))))
+        return 0
     if args.render_only:
         doc = rescore(json.loads(out_json.read_text()))
         if args.label is not None:
