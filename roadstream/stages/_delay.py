@@ -31,6 +31,16 @@ def _through(held: np.ndarray | None, h: int, x: np.ndarray, delay: int) -> tupl
     return y[:int(n_out[0]), 0], new[0, delay - int(nh[0]):]
 
 
+SMALL_BATCH = 4  # rows: delay_merge joins the held rows and a batch this small by plain concatenation
+
+
+def _joinable(held: Batch, batch: Batch, new: Mapping[str, np.ndarray], n: int) -> bool:
+    """The held rows have the batch's columns and dtypes, and every estimate has a value per batch row."""
+    hd, bd = held.data, batch.data
+    return (len(hd) == len(bd) and all(c in hd and hd[c].dtype == a.dtype for c, a in bd.items())
+            and all(v.shape == (n,) for v in new.values()))
+
+
 def delay_merge(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndarray],
                 delay: int) -> tuple[Batch | None, Batch]:
     """(new held rows, output rows). ``new_cols[k]`` estimates input row k - delay.
@@ -44,6 +54,13 @@ def delay_merge(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndar
     n = len(batch)
     if h == delay == n:  # the live steady state: emit the held rows, hold the new (what the kernel gives)
         return batch, held.select(batch.columns).with_columns(**new)  # type: ignore[union-attr]
+    if held is not None and h == delay < n <= SMALL_BATCH and _joinable(held, batch, new, n):
+        # a live tick of a few rows: the held rows and the batch's first n - delay joined directly (what the
+        # per-column kernel below computes, without its ~3 us per column), the batch's last delay rows held
+        k = n - delay
+        cols = {c: np.concatenate([held[c], batch[c][:k]]) for c in batch.columns}
+        cols.update(new)
+        return batch.slice(k, n), Batch._trusted(np.concatenate([held.t_ns, batch.t_ns[:k]]), cols, batch.meta)
     t, t_held = _through(None if held is None else held.t_ns, h, batch.t_ns, delay)
     out, keep = {}, {}
     for name in batch.columns:

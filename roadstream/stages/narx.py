@@ -21,8 +21,8 @@ from roadstream.kernels.road_inverse import (
     suspension_law,
 )
 
-from ._delay import flush_held
-from .pasckf import IdentifyParams, delay_rows, online_id_params, report_identification
+from ._delay import delay_merge, flush_held
+from .pasckf import IdentifyParams, online_id_params, report_identification
 
 NEW = ("narx_elevation", "narx_sigma", "narx_class", "narx_gq", "narx_net", "inverse_elevation", "narx_guard")
 ESTIMATORS = ("inverse", "narx", "guarded")
@@ -222,7 +222,7 @@ class Narx(Stage):
         new = {"narx_elevation": y, "narx_sigma": self.sigma_by_class[ci], "narx_class": ci.astype(float),
                "narx_gq": np.asarray(cls.gq, float), "narx_net": y_net, "inverse_elevation": y_inv,
                "narx_guard": guard}
-        self.held, out = delay_rows(self.held, batch, new, self.model.delay_samples)
+        self.held, out = delay_merge(self.held, batch, new, self.model.delay_samples)
         return out if len(out) else None
 
     def _flush(self) -> dict[str, Batch]:

@@ -30,35 +30,6 @@ def highpass_inputs(sos: np.ndarray | None, zi: np.ndarray | None,
     return zf[:, 0, :], np.ascontiguousarray(lanes[0].transpose(1, 2, 0))
 
 
-SMALL_BATCH = 4  # rows: delay_rows joins the held rows and a batch this small by plain concatenation
-
-
-def delay_rows(held: Batch | None, batch: Batch, new_cols: Mapping[str, np.ndarray],
-               delay: int) -> tuple[Batch | None, Batch]:
-    """``_delay.delay_merge`` (new held rows, output rows), with the live tick's case done directly: ``delay``
-    rows held, a batch of ``delay`` to ``SMALL_BATCH`` rows with the held rows' columns and dtypes. The output
-    is the held rows and the batch's first n - delay rows, estimate row k = ``new_cols[k]``; the batch's last
-    ``delay`` rows are held (what delay_merge's per-column kernel computes, without its ~3 us per column)."""
-    n = len(batch)
-    if held is None or delay <= 0 or len(held) != delay or not delay <= n <= SMALL_BATCH:
-        return delay_merge(held, batch, new_cols, delay)
-    hd, bd = held.data, batch.data
-    if len(hd) != len(bd) or any(c not in hd or hd[c].dtype != a.dtype for c, a in bd.items()):
-        return delay_merge(held, batch, new_cols, delay)
-    est = {c: np.asarray(v, float) for c, v in new_cols.items()}
-    if any(v.shape != (n,) for v in est.values()):
-        return delay_merge(held, batch, new_cols, delay)
-    k = n - delay
-    if k == 0:  # delay_merge's own shortcut: the held rows out (their meta), the batch held
-        cols = {c: hd[c] for c in bd}
-        t, meta = held.t_ns, held.meta
-    else:
-        cols = {c: np.concatenate([hd[c], a[:k]]) for c, a in bd.items()}
-        t, meta = np.concatenate([held.t_ns, batch.t_ns[:k]]), batch.meta
-    cols.update(est)
-    return batch.slice(k, n), Batch._trusted(t, cols, meta)
-
-
 def sckf_params(stage: Stage, **extra: Any) -> SckfParams:
     """The SckfParams of an SCKF-based stage: its SensorFilterParams, ``bias``, and the graph's vehicle
     (unless ``extra`` names one)."""
@@ -443,7 +414,7 @@ class Pasckf(Stage):
         if self.adaptive:
             new.update(eta=out.eta, converged=out.converged.astype(float), gamma=out.gamma,
                        stroke_rate=s.x[:, 1] - s.x[:, 3], **id_columns(self.in_use, len(batch), event_at))
-        self.held, res = delay_rows(self.held, batch, new, self.delay)
+        self.held, res = delay_merge(self.held, batch, new, self.delay)
         return res if len(res) else None
 
     def _flush(self) -> dict[str, Batch]:
