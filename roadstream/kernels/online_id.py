@@ -53,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from roadstream.kernels.road_class import append_tail as _append_tail
 from roadstream.kernels.vehicle_id import MIN_DURATION_S, VehicleIdError, VehicleIdResult, identify
+from roadstream.kernels.window import append_tail as _append_tail
 from roadstream.physics.vehicle import VehicleParams
 
 __all__ = ["OnlineIdParams", "OnlineIdState", "identify_memo", "memo_clear", "online_id_init", "online_id_step",
