@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -419,6 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="shipped", choices=list(VARIANTS), help="chain variant (see VARIANTS)")
     p.add_argument("--after-s", type=float, default=None,
                    help="analyse: only segments that end after this time (s): e.g. after the first identification")
+    p.add_argument("--before-s", type=float, default=None,
+                   help="analyse: only segments that end by this time (s): e.g. the first 33 s, before the first "
+                        "identified car is in use")
     p.add_argument("--json", default=None, help="analyse: also write the per-car results here")
     p.add_argument("--tag", default="", help="suffix of the chain's output names (e.g. a patched tree's)")
     args = p.parse_args(argv)
@@ -439,8 +443,10 @@ def main(argv: list[str] | None = None) -> int:
     for s in seeds:
         if (cache / f"car_{s}" / _out_name(args.variant)).is_file():
             r = analyse_car(s, cache, args.topic, args.variant)
-            if args.after_s is not None:
-                keep = [i for i, seg in enumerate(r["iri"]) if seg[3] > args.after_s]
+            if args.after_s is not None or args.before_s is not None:
+                lo = -math.inf if args.after_s is None else args.after_s
+                hi = math.inf if args.before_s is None else args.before_s
+                keep = [i for i, seg in enumerate(r["iri"]) if lo < seg[3] <= hi]
                 for k in ("iri", "iri_vs_lp", "lp_vs_truth", "lpi_vs_truth", "iri_fine"):
                     r[k] = [r[k][i] for i in keep if i < len(r[k])]
                 if not keep:

@@ -7,7 +7,8 @@ from the graph's vehicle file) and replaces ``path`` atomically each time the ca
 leaves half a file. A graph whose ``vehicle.start_from`` names the same file starts its next run on that
 car: the first ``identify_s`` of a drive then no longer runs on the generic vehicle file.
 
-Measured on development cars 600000-600015 (tools/iri_study.py, variant ``carfile``: the shipped causal
+Measured on development cars 600000-600015 (tools/iri_study.py ``analyse --variant carfile --before-s 33``
+against ``--variant shipped``: the shipped causal
 chain started from a car identified on the same car's data after 40 s, disjoint from the first 33 s
 scored): IRI per 100 m error in the first 33 s, median 7.6 % -> 2.3 %, 95th percentile 56.8 % -> 7.8 %;
 whole drives 3.7 % -> 2.1 % and 36.9 % -> 8.6 %.
